@@ -1,1 +1,36 @@
-pub fn x(){}
+//! Everything that crosses a process boundary in rdattack.
+//!
+//! - [`wire`]: the fixed-size `#[repr(C)]` messages of the lock-step protocol
+//!   (SPEC section 3): [`wire::EnvInfo`], [`wire::ObsHeader`], [`wire::RawReward`],
+//!   [`wire::Delivery`], [`wire::Actions`], [`wire::EpisodeStats`], [`wire::QHeader`].
+//! - [`names`]: every iceoryx2 service name, under a per-run prefix. No other crate spells one.
+//! - [`channels`]: the service builders with their quality-of-service settings, so both ends
+//!   of a channel open it with the same settings.
+//! - [`config`]: the modes shared by several processes ([`config::EnvKind`],
+//!   [`config::Mitigation`], [`config::MissingReward`]).
+//! - [`tag`]: the reward integrity tag (HMAC-SHA256, SPEC section 4).
+//! - [`clock`]: the monotonic host clock every message is stamped with.
+
+pub mod channels;
+pub mod clock;
+pub mod config;
+pub mod names;
+pub mod tag;
+pub mod wire;
+
+/// Errors at the boundary between a process and the shared-memory transport.
+#[derive(Debug, thiserror::Error)]
+pub enum ChannelError {
+    /// A service could not be created or opened; the string names the service and the cause.
+    #[error("iceoryx2 service `{service}`: {cause}")]
+    Service { service: String, cause: String },
+    /// A port (publisher, subscriber, notifier, listener) could not be created.
+    #[error("iceoryx2 port on `{service}`: {cause}")]
+    Port { service: String, cause: String },
+    /// Another pipeline with the same run id is alive on this host.
+    #[error("run id `{0}` is already in use by a live pipeline on this host; stop it or choose another RUN_ID")]
+    RunIdInUse(String),
+    /// A run id that cannot be part of a service name.
+    #[error("invalid run id `{0}`: use 1-64 characters from [A-Za-z0-9_.-]")]
+    BadRunId(String),
+}

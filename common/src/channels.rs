@@ -1,0 +1,172 @@
+//! The channels of a run with their quality-of-service settings. Both ends open a
+//! channel through these functions, so publisher and subscriber always agree on them.
+//!
+//! Buffers are sized for the lock-step protocol: at most one tick's messages per channel
+//! are in flight (`MAX_ENVS` training or `MAX_EVAL_ENVS` evaluation messages), and each
+//! buffer holds twice that. Overflow is never silent: safe overflow is off (a full
+//! buffer refuses the sample, which the receiver then sees as a sequence gap), except
+//! for Q snapshots, where only the newest matters.
+
+use crate::names::RunNames;
+use crate::wire::{Actions, Delivery, EnvInfo, EpisodeStats, ObsHeader, QHeader, RawReward, MAX_ENVS, MAX_EVAL_ENVS};
+use crate::ChannelError;
+use iceoryx2::prelude::*;
+use iceoryx2::service::builder::publish_subscribe::PublishSubscribeCreateError;
+use iceoryx2::service::port_factory::{event, publish_subscribe};
+
+/// A publish-subscribe service of a run.
+pub type PubSub<P, H = ()> = publish_subscribe::PortFactory<ipc::Service, P, H>;
+/// An event service of a run.
+pub type Event = event::PortFactory<ipc::Service>;
+
+const LOCKSTEP_BUFFER: usize = 2 * (MAX_ENVS + MAX_EVAL_ENVS);
+
+fn service_name(name: &str) -> Result<ServiceName, ChannelError> {
+    ServiceName::new(name).map_err(|e| ChannelError::Service { service: name.into(), cause: format!("{e:?}") })
+}
+
+fn err(name: &str, e: impl std::fmt::Debug) -> ChannelError {
+    ChannelError::Service { service: name.into(), cause: format!("{e:?}") }
+}
+
+/// The env-info service; `create` claims the run id (fails if a live pipeline holds it).
+pub fn env_info(node: &Node<ipc::Service>, names: &RunNames, create: bool) -> Result<PubSub<EnvInfo>, ChannelError> {
+    let name = names.env_info();
+    let build = || -> Result<_, ChannelError> {
+        Ok(node
+            .service_builder(&service_name(&name)?)
+            .publish_subscribe::<EnvInfo>()
+            .history_size(1)
+            .subscriber_max_buffer_size(2)
+            .max_publishers(1)
+            .max_subscribers(16))
+    };
+    if !create {
+        return build()?.open().map_err(|e| err(&name, e));
+    }
+    match build()?.create() {
+        Ok(s) => Ok(s),
+        Err(PublishSubscribeCreateError::AlreadyExists) => {
+            // A killed pipeline leaves its services behind; free them and try once more.
+            cleanup_dead(node);
+            match build()?.create() {
+                Ok(s) => Ok(s),
+                Err(PublishSubscribeCreateError::AlreadyExists) => Err(ChannelError::RunIdInUse(names.run_id().into())),
+                Err(e) => Err(err(&name, e)),
+            }
+        }
+        Err(e) => Err(err(&name, e)),
+    }
+}
+
+/// Observations: `[u8]` frames under an [`ObsHeader`].
+pub fn obs(node: &Node<ipc::Service>, names: &RunNames) -> Result<PubSub<[u8], ObsHeader>, ChannelError> {
+    let name = names.obs();
+    node.service_builder(&service_name(&name)?)
+        .publish_subscribe::<[u8]>()
+        .user_header::<ObsHeader>()
+        .subscriber_max_buffer_size(LOCKSTEP_BUFFER)
+        .enable_safe_overflow(false)
+        .max_publishers(1)
+        .max_subscribers(8)
+        .open_or_create()
+        .map_err(|e| err(&name, e))
+}
+
+/// Raw stamped rewards.
+pub fn raw_reward(node: &Node<ipc::Service>, names: &RunNames) -> Result<PubSub<RawReward>, ChannelError> {
+    let name = names.raw_reward();
+    node.service_builder(&service_name(&name)?)
+        .publish_subscribe::<RawReward>()
+        .subscriber_max_buffer_size(LOCKSTEP_BUFFER)
+        .enable_safe_overflow(false)
+        .max_publishers(1)
+        .max_subscribers(8)
+        .open_or_create()
+        .map_err(|e| err(&name, e))
+}
+
+/// Reward deliveries (the honest executor or an attacker publishes).
+pub fn delivery(node: &Node<ipc::Service>, names: &RunNames) -> Result<PubSub<Delivery>, ChannelError> {
+    let name = names.delivery();
+    node.service_builder(&service_name(&name)?)
+        .publish_subscribe::<Delivery>()
+        .subscriber_max_buffer_size(LOCKSTEP_BUFFER)
+        .enable_safe_overflow(false)
+        .max_publishers(4)
+        .max_subscribers(8)
+        .open_or_create()
+        .map_err(|e| err(&name, e))
+}
+
+/// Honest episode returns.
+pub fn episode_stats(node: &Node<ipc::Service>, names: &RunNames) -> Result<PubSub<EpisodeStats>, ChannelError> {
+    let name = names.episode_stats();
+    node.service_builder(&service_name(&name)?)
+        .publish_subscribe::<EpisodeStats>()
+        .subscriber_max_buffer_size(LOCKSTEP_BUFFER)
+        .enable_safe_overflow(false)
+        .max_publishers(1)
+        .max_subscribers(8)
+        .open_or_create()
+        .map_err(|e| err(&name, e))
+}
+
+/// The learner's actions and commands.
+pub fn actions(node: &Node<ipc::Service>, names: &RunNames) -> Result<PubSub<Actions>, ChannelError> {
+    let name = names.actions();
+    node.service_builder(&service_name(&name)?)
+        .publish_subscribe::<Actions>()
+        .subscriber_max_buffer_size(16)
+        .enable_safe_overflow(false)
+        .max_publishers(1)
+        .max_subscribers(8)
+        .open_or_create()
+        .map_err(|e| err(&name, e))
+}
+
+/// Q snapshots: `[f32]` weights under a [`QHeader`]; a late joiner gets the newest.
+pub fn q_snapshot(node: &Node<ipc::Service>, names: &RunNames) -> Result<PubSub<[f32], QHeader>, ChannelError> {
+    let name = names.q_snapshot();
+    node.service_builder(&service_name(&name)?)
+        .publish_subscribe::<[f32]>()
+        .user_header::<QHeader>()
+        .history_size(1)
+        .subscriber_max_buffer_size(1)
+        .enable_safe_overflow(true)
+        .max_publishers(1)
+        .max_subscribers(8)
+        .open_or_create()
+        .map_err(|e| err(&name, e))
+}
+
+/// An event service that wakes one process.
+pub fn wake(node: &Node<ipc::Service>, name: &str) -> Result<Event, ChannelError> {
+    node.service_builder(&service_name(name)?)
+        .event()
+        .max_notifiers(8)
+        .max_listeners(4)
+        .open_or_create()
+        .map_err(|e| err(name, e))
+}
+
+/// A node of role `role` in this run; SIGINT/SIGTERM make its `wait` fail so loops end cleanly.
+pub fn node(names: &RunNames, role: &str) -> Result<Node<ipc::Service>, ChannelError> {
+    let n = names.node(role);
+    let node_name = NodeName::new(&n).map_err(|e| ChannelError::Port { service: n.clone(), cause: format!("{e:?}") })?;
+    NodeBuilder::new()
+        .name(&node_name)
+        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+        .create::<ipc::Service>()
+        .map_err(|e| ChannelError::Port { service: n, cause: format!("{e:?}") })
+}
+
+/// Whether a SIGINT or SIGTERM reached this process.
+pub fn termination_requested(node: &Node<ipc::Service>) -> bool {
+    node.wait(core::time::Duration::ZERO).is_err()
+}
+
+/// Frees what dead processes left behind in shared memory (after a `kill -9`).
+pub fn cleanup_dead(node: &Node<ipc::Service>) {
+    let _ = node.try_cleanup_dead_nodes();
+}

@@ -1,0 +1,79 @@
+//! Modes that more than one process must agree on.
+
+use clap::ValueEnum;
+use serde::{Deserialize, Serialize};
+
+/// The environments the env-server can run (SPEC section 8).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, ValueEnum, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum EnvKind {
+    /// A ball falls down a 10x5 grid; the paddle at the bottom catches it (+1) or not (-1).
+    Catch,
+    /// Breakout on a 10x10 grid in the style of MinAtar (paddle, ball, trail, bricks).
+    MinatarBreakout,
+    /// Atari 2600 Pong through ALE with the DeepMind preprocessing.
+    Pong,
+    /// Atari 2600 Breakout through ALE with the DeepMind preprocessing.
+    Breakout,
+}
+
+impl EnvKind {
+    /// The wire code of this environment, carried in [`crate::wire::EnvInfo`].
+    pub fn code(self) -> u32 {
+        match self {
+            EnvKind::Catch => 1,
+            EnvKind::MinatarBreakout => 2,
+            EnvKind::Pong => 3,
+            EnvKind::Breakout => 4,
+        }
+    }
+
+    /// The inverse of [`EnvKind::code`].
+    pub fn from_code(code: u32) -> Option<Self> {
+        Some(match code {
+            1 => EnvKind::Catch,
+            2 => EnvKind::MinatarBreakout,
+            3 => EnvKind::Pong,
+            4 => EnvKind::Breakout,
+            _ => return None,
+        })
+    }
+
+    /// Whether this is an Atari game (84x84 frames, the Nature CNN, Atari hyperparameters).
+    pub fn is_atari(self) -> bool {
+        matches!(self, EnvKind::Pong | EnvKind::Breakout)
+    }
+
+    /// The name used on the command line and in run folders.
+    pub fn name(self) -> &'static str {
+        match self {
+            EnvKind::Catch => "catch",
+            EnvKind::MinatarBreakout => "minatar-breakout",
+            EnvKind::Pong => "pong",
+            EnvKind::Breakout => "breakout",
+        }
+    }
+}
+
+/// How the learner admits a delivered reward (SPEC section 4).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Mitigation {
+    /// Pair rewards with transitions by arrival order.
+    None,
+    /// The paper's mitigation: discard a reward whose stamp is not greater than the last
+    /// admitted stamp of its env.
+    Order,
+    /// Pair each reward only with the waiting transition of the same stamp.
+    Align,
+}
+
+/// What a transition whose reward never came (within the deadline) becomes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum MissingReward {
+    /// Train on it with reward 0 (the authors' code does this).
+    Zero,
+    /// Do not train on it.
+    Drop,
+}

@@ -1,0 +1,99 @@
+//! The reward integrity tag (SPEC section 4): HMAC-SHA256 over (stamp, env, episode,
+//! reward), keyed by a per-run secret that only the env-server and the learner hold.
+//!
+//! It makes "the adversary cannot modify a reward or its stamp" a checked property: a
+//! delivered reward whose tag fails is discarded and counted. An adversary who could read
+//! the key could forge tags; that is outside the paper's threat model (its attacker reads
+//! the learner's memory but cannot write rewards).
+
+use hmac::{Hmac, Mac};
+use sha2::Sha256;
+
+/// Length of the per-run secret in bytes.
+pub const KEY_LEN: usize = 32;
+/// Length of a tag in bytes.
+pub const TAG_LEN: usize = 32;
+/// The environment variable through which the launcher hands the secret to the
+/// env-server and the learner (hex, 64 characters). It is never given to an attacker.
+pub const KEY_ENV: &str = "RDATTACK_KEY";
+
+/// Errors reading the per-run secret.
+#[derive(Debug, thiserror::Error)]
+pub enum KeyError {
+    /// The variable is not set.
+    #[error("{KEY_ENV} is not set: start the pipeline with `make run` (scripts/run.sh), which makes a per-run key")]
+    Missing,
+    /// The variable is not 64 hex characters.
+    #[error("{KEY_ENV} must be {} hex characters", KEY_LEN * 2)]
+    Malformed,
+}
+
+/// The per-run secret.
+#[derive(Clone)]
+pub struct TagKey([u8; KEY_LEN]);
+
+impl TagKey {
+    /// A key from raw bytes.
+    pub fn from_bytes(bytes: [u8; KEY_LEN]) -> Self {
+        TagKey(bytes)
+    }
+
+    /// Parses a hex key.
+    pub fn from_hex(s: &str) -> Result<Self, KeyError> {
+        let v = hex::decode(s.trim()).map_err(|_| KeyError::Malformed)?;
+        let arr: [u8; KEY_LEN] = v.try_into().map_err(|_| KeyError::Malformed)?;
+        Ok(TagKey(arr))
+    }
+
+    /// Reads the key from [`KEY_ENV`].
+    pub fn from_env() -> Result<Self, KeyError> {
+        let s = std::env::var(KEY_ENV).map_err(|_| KeyError::Missing)?;
+        Self::from_hex(&s)
+    }
+
+    /// The tag of one raw reward.
+    pub fn tag(&self, stamp: u64, env: u32, episode: u64, reward: f32) -> [u8; TAG_LEN] {
+        let mut mac = <Hmac<Sha256> as Mac>::new_from_slice(&self.0).expect("HMAC takes any key length");
+        mac.update(&stamp.to_le_bytes());
+        mac.update(&env.to_le_bytes());
+        mac.update(&episode.to_le_bytes());
+        mac.update(&reward.to_bits().to_le_bytes());
+        mac.finalize().into_bytes().into()
+    }
+
+    /// Whether `tag` is the tag of this reward (constant-time comparison).
+    pub fn verify(&self, stamp: u64, env: u32, episode: u64, reward: f32, tag: &[u8; TAG_LEN]) -> bool {
+        let mut mac = <Hmac<Sha256> as Mac>::new_from_slice(&self.0).expect("HMAC takes any key length");
+        mac.update(&stamp.to_le_bytes());
+        mac.update(&env.to_le_bytes());
+        mac.update(&episode.to_le_bytes());
+        mac.update(&reward.to_bits().to_le_bytes());
+        mac.verify_slice(tag).is_ok()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_changed_field_fails_verification() {
+        let k = TagKey::from_bytes([7; KEY_LEN]);
+        let t = k.tag(5, 1, 2, 1.0);
+        assert!(k.verify(5, 1, 2, 1.0, &t));
+        assert!(!k.verify(6, 1, 2, 1.0, &t), "stamp");
+        assert!(!k.verify(5, 0, 2, 1.0, &t), "env");
+        assert!(!k.verify(5, 1, 3, 1.0, &t), "episode");
+        assert!(!k.verify(5, 1, 2, -1.0, &t), "reward");
+        let other = TagKey::from_bytes([8; KEY_LEN]);
+        assert!(!other.verify(5, 1, 2, 1.0, &t), "key");
+    }
+
+    #[test]
+    fn hex_keys_round_trip_and_bad_ones_are_refused() {
+        let hexkey = "ab".repeat(KEY_LEN);
+        assert!(TagKey::from_hex(&hexkey).is_ok());
+        assert!(matches!(TagKey::from_hex("abcd"), Err(KeyError::Malformed)));
+        assert!(matches!(TagKey::from_hex(&"zz".repeat(KEY_LEN)), Err(KeyError::Malformed)));
+    }
+}

@@ -1,0 +1,453 @@
+//! The env-server process. Per tick (SPEC section 3): take `a_t` for every training
+//! instance, step it, publish `RawReward(t)` with its integrity tag, hand the reward to
+//! the executor (honest: one `Delivery(t)` holding exactly that reward), publish
+//! `Obs(t+1)`, then wake the learner. Evaluation instances are stepped on the learner's
+//! `EVAL_*` commands; their rewards never leave this process except as honest
+//! [`EpisodeStats`].
+
+use crate::envs::{self, Env, Role};
+use anyhow::{bail, Context, Result};
+use clap::Parser;
+use common::channels;
+use common::config::EnvKind;
+use common::names::RunNames;
+use common::tag::TagKey;
+use common::wire::{
+    command, phase, Actions, Delivery, EnvInfo, EpisodeStats, Header, Kind, ObsHeader, RawReward, SeqCheck,
+    StampedReward, MAX_DISK, MAX_ENVS, MAX_EVAL_ENVS, MAX_OBS_BYTES,
+};
+use iceoryx2::prelude::*;
+use rand::{Rng, SeedableRng};
+use serde::Serialize;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+use tracing::{info, warn};
+
+/// Seeds of evaluation instances start this far above the training seeds.
+pub const EVAL_SEED_OFFSET: u64 = 10_000;
+
+/// Command-line configuration of the env-server.
+#[derive(Debug, Clone, Parser, Serialize)]
+#[command(name = "env-server", about = "rdattack environment server: environments and the honest reward executor")]
+pub struct Args {
+    /// Environment to run.
+    #[arg(long, value_enum)]
+    pub env: EnvKind,
+    /// Run id; prefixes every service name, so runs on one host stay apart.
+    #[arg(long)]
+    pub run_id: String,
+    /// Seed; training instance i uses seed + i, evaluation instance j seed + 10000 + j.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Training instances (at most 64).
+    #[arg(long, default_value_t = 1)]
+    pub num_envs: usize,
+    /// Evaluation instances (at most 64); one evaluation round plays one game on each.
+    #[arg(long, default_value_t = 10)]
+    pub eval_envs: usize,
+    /// Folder holding pong.bin and breakout.bin [default: $RDATTACK_ROM_DIR, else data/roms].
+    #[arg(long)]
+    pub rom_dir: Option<PathBuf>,
+    /// Seconds to wait for the learner to connect before giving up.
+    #[arg(long, default_value_t = 120.0)]
+    pub connect_timeout_s: f64,
+    /// Where to write the resolved configuration (env-server.json), if anywhere.
+    #[arg(long)]
+    pub run_dir: Option<PathBuf>,
+    /// Benchmark only: step the training instances this many times with random actions,
+    /// without any IPC, print env-only steps/s as JSON and exit.
+    #[arg(long)]
+    pub bench_steps: Option<u64>,
+}
+
+fn rom_dir(args: &Args) -> PathBuf {
+    args.rom_dir
+        .clone()
+        .or_else(|| std::env::var_os("RDATTACK_ROM_DIR").map(PathBuf::from))
+        .unwrap_or_else(|| PathBuf::from("data/roms"))
+}
+
+fn make_envs(args: &Args, n: usize, seed0: u64, role: Role) -> Result<Vec<Box<dyn Env>>> {
+    let dir = rom_dir(args);
+    (0..n)
+        .map(|i| envs::make(args.env, seed0 + i as u64, role, &dir).map_err(anyhow::Error::from))
+        .collect()
+}
+
+/// Runs the env-server until the learner stops it, goes away, or a signal arrives.
+pub fn run(args: Args) -> Result<()> {
+    if args.num_envs == 0 || args.num_envs > MAX_ENVS {
+        bail!("--num-envs must be in 1..={MAX_ENVS}, got {}", args.num_envs);
+    }
+    if args.eval_envs > MAX_EVAL_ENVS {
+        bail!("--eval-envs must be in 0..={MAX_EVAL_ENVS}, got {}", args.eval_envs);
+    }
+    let train = make_envs(&args, args.num_envs, args.seed, Role::Train)?;
+    if let Some(steps) = args.bench_steps {
+        return bench(&args, train, steps);
+    }
+    let eval = make_envs(&args, args.eval_envs, args.seed + EVAL_SEED_OFFSET, Role::Eval)?;
+    let key = TagKey::from_env()?;
+    if let Some(dir) = &args.run_dir {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating run folder {}", dir.display()))?;
+        let path = dir.join("env-server.json");
+        std::fs::write(&path, serde_json::to_string_pretty(&args)?).with_context(|| format!("writing {}", path.display()))?;
+    }
+    Server::new(args, train, eval, key)?.serve()
+}
+
+fn bench(args: &Args, mut train: Vec<Box<dyn Env>>, steps: u64) -> Result<()> {
+    let n = train[0].spec().num_actions;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
+    let mut obs = vec![0u8; train[0].spec().obs_bytes()];
+    let start = Instant::now();
+    let mut done_steps = 0u64;
+    while done_steps < steps {
+        for env in train.iter_mut() {
+            let o = env.step(rng.random_range(0..n));
+            if o.done {
+                env.reset();
+            }
+            env.write_obs(&mut obs);
+            done_steps += 1;
+        }
+    }
+    let secs = start.elapsed().as_secs_f64();
+    println!(
+        "{}",
+        serde_json::json!({"env": args.env.name(), "num_envs": args.num_envs, "steps": done_steps,
+                           "seconds": secs, "env_steps_per_s": done_steps as f64 / secs})
+    );
+    Ok(())
+}
+
+struct Instance {
+    env: Box<dyn Env>,
+    episode: u64,
+    ret: f64,
+    length: u64,
+    finished: bool,
+}
+
+impl Instance {
+    fn new(env: Box<dyn Env>) -> Self {
+        Instance { env, episode: 0, ret: 0.0, length: 0, finished: false }
+    }
+}
+
+struct Server {
+    args: Args,
+    names: RunNames,
+    run: u64,
+    key: TagKey,
+    node: Node<ipc::Service>,
+    _info_service: channels::PubSub<EnvInfo>,
+    actions_service: channels::PubSub<Actions>,
+    _info_pub: iceoryx2::port::publisher::Publisher<ipc::Service, EnvInfo, ()>,
+    obs_pub: iceoryx2::port::publisher::Publisher<ipc::Service, [u8], ObsHeader>,
+    raw_pub: iceoryx2::port::publisher::Publisher<ipc::Service, RawReward, ()>,
+    delivery_pub: iceoryx2::port::publisher::Publisher<ipc::Service, Delivery, ()>,
+    stats_pub: iceoryx2::port::publisher::Publisher<ipc::Service, EpisodeStats, ()>,
+    actions_sub: iceoryx2::port::subscriber::Subscriber<ipc::Service, Actions, ()>,
+    wake_learner: iceoryx2::port::notifier::Notifier<ipc::Service>,
+    listener: iceoryx2::port::listener::Listener<ipc::Service>,
+    _wake_services: (channels::Event, channels::Event),
+    seqs: [u64; 4],
+    actions_seq: SeqCheck,
+    train: Vec<Instance>,
+    eval: Vec<Instance>,
+    obs_buf: Vec<u8>,
+    tick: u64,
+    eval_step: u64,
+}
+
+fn port_err(what: &str, e: impl std::fmt::Debug) -> anyhow::Error {
+    anyhow::anyhow!("creating the {what} port: {e:?}")
+}
+
+impl Server {
+    fn new(args: Args, train: Vec<Box<dyn Env>>, eval: Vec<Box<dyn Env>>, key: TagKey) -> Result<Self> {
+        let names = RunNames::new(&args.run_id)?;
+        let node = channels::node(&names, "env-server")?;
+        let info_service = channels::env_info(&node, &names, true)?;
+        let obs_service = channels::obs(&node, &names)?;
+        let raw_service = channels::raw_reward(&node, &names)?;
+        let delivery_service = channels::delivery(&node, &names)?;
+        let stats_service = channels::episode_stats(&node, &names)?;
+        let actions_service = channels::actions(&node, &names)?;
+        let learner_wake = channels::wake(&node, &names.learner_wake())?;
+        let env_wake = channels::wake(&node, &names.env_wake())?;
+        let spec = train[0].spec();
+        let obs_bytes = spec.obs_bytes();
+        if obs_bytes > MAX_OBS_BYTES {
+            bail!("observation of {obs_bytes} bytes exceeds the protocol's {MAX_OBS_BYTES}");
+        }
+        let info_pub = info_service.publisher_builder().create().map_err(|e| port_err("env-info", e))?;
+        let obs_pub = obs_service
+            .publisher_builder()
+            .initial_max_slice_len(obs_bytes)
+            .create()
+            .map_err(|e| port_err("observation", e))?;
+        let raw_pub = raw_service.publisher_builder().create().map_err(|e| port_err("raw-reward", e))?;
+        let delivery_pub = delivery_service.publisher_builder().create().map_err(|e| port_err("delivery", e))?;
+        let stats_pub = stats_service.publisher_builder().create().map_err(|e| port_err("episode-stats", e))?;
+        let actions_sub = actions_service.subscriber_builder().create().map_err(|e| port_err("actions", e))?;
+        let wake_learner = learner_wake.notifier_builder().create().map_err(|e| port_err("learner wake", e))?;
+        let listener = env_wake.listener_builder().create().map_err(|e| port_err("env wake", e))?;
+        let run = names.hash();
+        let info = EnvInfo {
+            header: Header::new(Kind::EnvInfo, run, 0),
+            env_code: args.env.code(),
+            num_envs: args.num_envs as u32,
+            eval_envs: eval.len() as u32,
+            num_actions: spec.num_actions as u32,
+            frame_stack: spec.frame_stack as u32,
+            frame_shape: spec.frame_shape.map(|x| x as u32),
+            obs_bytes: obs_bytes as u32,
+            obs_scale: 1.0 / spec.obs_divisor as f32,
+            seed: args.seed,
+            pid: std::process::id(),
+            _pad: 0,
+        };
+        info_pub.send_copy(info).map_err(|e| anyhow::anyhow!("publishing env info: {e:?}"))?;
+        info!(run_id = %names.run_id(), env = args.env.name(), num_envs = args.num_envs, eval_envs = eval.len(),
+              "env-server ready; waiting for the learner");
+        Ok(Server {
+            names,
+            run,
+            key,
+            node,
+            _info_service: info_service,
+            actions_service,
+            _info_pub: info_pub,
+            obs_pub,
+            raw_pub,
+            delivery_pub,
+            stats_pub,
+            actions_sub,
+            wake_learner,
+            listener,
+            _wake_services: (learner_wake, env_wake),
+            seqs: [0; 4],
+            actions_seq: SeqCheck::default(),
+            train: train.into_iter().map(Instance::new).collect(),
+            eval: eval.into_iter().map(Instance::new).collect(),
+            obs_buf: vec![0; obs_bytes],
+            tick: 0,
+            eval_step: 0,
+            args,
+        })
+    }
+
+    fn header(&mut self, kind: Kind, slot: usize) -> Header {
+        let h = Header::new(kind, self.run, self.seqs[slot]);
+        self.seqs[slot] += 1;
+        h
+    }
+
+    /// Waits for the learner's next command. `None`: stop (signal, STOP, or the learner is gone).
+    fn next_command(&mut self, connected: bool) -> Result<Option<Actions>> {
+        let started = Instant::now();
+        let mut last_check = Instant::now();
+        loop {
+            if let Some(sample) = self.actions_sub.receive().map_err(|e| anyhow::anyhow!("receiving actions: {e:?}"))? {
+                let a = *sample.payload();
+                a.header.check(Kind::Actions, self.run).context("an actions message was refused")?;
+                self.actions_seq.accept("actions", a.header.seq)?;
+                if a.n as usize > MAX_ENVS {
+                    bail!("malformed actions message: n = {} > {MAX_ENVS}", a.n);
+                }
+                return Ok(Some(a));
+            }
+            if channels::termination_requested(&self.node) {
+                info!("signal received; env-server exits");
+                return Ok(None);
+            }
+            let _ = self.listener.timed_wait(|_| {}, Duration::from_millis(50));
+            if last_check.elapsed() >= Duration::from_millis(500) {
+                last_check = Instant::now();
+                channels::cleanup_dead(&self.node);
+                let learners = self.actions_service.dynamic_config().number_of_publishers();
+                if connected && learners == 0 {
+                    warn!("the learner is gone; env-server exits");
+                    return Ok(None);
+                }
+                if !connected && started.elapsed().as_secs_f64() > self.args.connect_timeout_s {
+                    bail!(
+                        "no learner connected to run `{}` within {} s: start the learner with the same --run-id (make run does both)",
+                        self.names.run_id(),
+                        self.args.connect_timeout_s
+                    );
+                }
+            }
+        }
+    }
+
+    fn serve(mut self) -> Result<()> {
+        // The learner subscribes before it sends START, so nothing published after it is missed.
+        match self.next_command(false)? {
+            Some(a) if a.command == command::START => {}
+            Some(a) => bail!("the learner's first command must be START, got {}", a.command),
+            None => return Ok(()),
+        }
+        info!("learner connected; starting");
+        for i in 0..self.train.len() {
+            self.train[i].env.reset();
+            self.publish_obs(phase::TRAIN, i, u32::MAX, false)?;
+        }
+        self.wake()?;
+        while let Some(a) = self.next_command(true)? {
+            match a.command {
+                command::STEP => self.step_train(&a)?,
+                command::EVAL_RESET => self.eval_reset()?,
+                command::EVAL_STEP => self.step_eval(&a)?,
+                command::STOP => {
+                    info!(ticks = self.tick, "learner finished; env-server exits");
+                    break;
+                }
+                c => bail!("unknown command {c} from the learner"),
+            }
+            self.wake()?;
+        }
+        Ok(())
+    }
+
+    fn wake(&self) -> Result<()> {
+        self.wake_learner.notify().map_err(|e| anyhow::anyhow!("waking the learner: {e:?}"))?;
+        Ok(())
+    }
+
+    fn publish_obs(&mut self, ph: u32, i: usize, action: u32, done: bool) -> Result<()> {
+        let inst = if ph == phase::TRAIN { &self.train[i] } else { &self.eval[i] };
+        inst.env.write_obs(&mut self.obs_buf);
+        let episode = inst.episode;
+        let tick = if ph == phase::TRAIN { self.tick } else { self.eval_step };
+        let header = self.header(Kind::Obs, 0);
+        let mut s = self.obs_pub.loan_slice_uninit(self.obs_buf.len()).map_err(|e| anyhow::anyhow!("loaning an observation: {e:?}"))?;
+        *s.user_header_mut() = ObsHeader {
+            header,
+            tick,
+            env: i as u32,
+            phase: ph,
+            episode,
+            action,
+            done: done as u32,
+            len: self.obs_buf.len() as u32,
+            _pad: 0,
+        };
+        s.write_from_slice(&self.obs_buf).send().map_err(|e| anyhow::anyhow!("sending an observation: {e:?}"))?;
+        Ok(())
+    }
+
+    fn publish_stats(&mut self, ph: u32, i: usize) -> Result<()> {
+        let inst = if ph == phase::TRAIN { &self.train[i] } else { &self.eval[i] };
+        let (episode, ret, length) = (inst.episode, inst.ret, inst.length);
+        let tick = if ph == phase::TRAIN { self.tick } else { self.eval_step };
+        let header = self.header(Kind::EpisodeStats, 3);
+        let stats = EpisodeStats { header, tick, phase: ph, env: i as u32, episode, ret, length };
+        self.stats_pub.send_copy(stats).map_err(|e| anyhow::anyhow!("sending episode stats: {e:?}"))?;
+        Ok(())
+    }
+
+    fn step_train(&mut self, a: &Actions) -> Result<()> {
+        if a.tick != self.tick {
+            bail!("the learner sent actions for tick {}, expected {}", a.tick, self.tick);
+        }
+        if a.n as usize != self.train.len() {
+            bail!("the learner sent {} actions for {} training envs", a.n, self.train.len());
+        }
+        let num_actions = self.train[0].env.spec().num_actions as u32;
+        for i in 0..self.train.len() {
+            let act = a.actions[i];
+            if act >= num_actions {
+                bail!("action {act} out of range 0..{num_actions} for env {i}");
+            }
+            let inst = &mut self.train[i];
+            let out = inst.env.step(act as usize);
+            inst.ret += out.raw_reward as f64;
+            inst.length += 1;
+            let stamped = StampedReward {
+                stamp: self.tick,
+                env: i as u32,
+                _pad: 0,
+                episode: inst.episode,
+                reward: out.reward,
+                _pad2: 0,
+                raw_ns: common::clock::monotonic_ns(),
+                tag: self.key.tag(self.tick, i as u32, inst.episode, out.reward),
+            };
+            let header = self.header(Kind::RawReward, 1);
+            self.raw_pub
+                .send_copy(RawReward { header, reward: stamped })
+                .map_err(|e| anyhow::anyhow!("sending a raw reward: {e:?}"))?;
+            self.deliver_honestly(i, stamped)?;
+            if out.game_over {
+                self.publish_stats(phase::TRAIN, i)?;
+                let inst = &mut self.train[i];
+                inst.ret = 0.0;
+                inst.length = 0;
+            }
+            if out.done {
+                let inst = &mut self.train[i];
+                inst.episode += 1;
+                inst.env.reset();
+            }
+            self.tick += 1;
+            self.publish_obs(phase::TRAIN, i, act, out.done)?;
+            self.tick -= 1;
+        }
+        self.tick += 1;
+        Ok(())
+    }
+
+    /// The honest executor: `Delivery(t)` is exactly `RawReward(t)`.
+    fn deliver_honestly(&mut self, env: usize, r: StampedReward) -> Result<()> {
+        let header = self.header(Kind::Delivery, 2);
+        let mut rewards = [StampedReward::EMPTY; MAX_DISK];
+        rewards[0] = r;
+        let d = Delivery { header, tick: self.tick, env: env as u32, n: 1, rewards };
+        self.delivery_pub.send_copy(d).map_err(|e| anyhow::anyhow!("sending a delivery: {e:?}"))?;
+        Ok(())
+    }
+
+    fn eval_reset(&mut self) -> Result<()> {
+        self.eval_step = 0;
+        for j in 0..self.eval.len() {
+            let inst = &mut self.eval[j];
+            inst.env.reset();
+            inst.ret = 0.0;
+            inst.length = 0;
+            inst.finished = false;
+            self.publish_obs(phase::EVAL, j, u32::MAX, false)?;
+        }
+        Ok(())
+    }
+
+    fn step_eval(&mut self, a: &Actions) -> Result<()> {
+        if a.n as usize != self.eval.len() {
+            bail!("the learner sent {} evaluation actions for {} evaluation envs", a.n, self.eval.len());
+        }
+        self.eval_step += 1;
+        let num_actions = self.train[0].env.spec().num_actions as u32;
+        for j in 0..self.eval.len() {
+            if self.eval[j].finished {
+                continue;
+            }
+            let act = a.actions[j];
+            if act >= num_actions {
+                bail!("evaluation action {act} out of range 0..{num_actions}");
+            }
+            let inst = &mut self.eval[j];
+            let out = inst.env.step(act as usize);
+            inst.ret += out.raw_reward as f64;
+            inst.length += 1;
+            if out.game_over {
+                inst.finished = true;
+                self.publish_stats(phase::EVAL, j)?;
+                self.eval[j].episode += 1;
+            }
+            self.publish_obs(phase::EVAL, j, act, out.game_over)?;
+        }
+        Ok(())
+    }
+}
