@@ -1,0 +1,441 @@
+//! The learner's training state: online and target Q-networks, Adam, the replay memory,
+//! the RNG and the counters, with checkpoints that restore all of it exactly.
+//!
+//! A checkpoint is a folder: `tensors.ot` (online and target weights, Adam moments),
+//! `replay.bin` (when `save_replay`), and `state.json` (config, counters, RNG state and
+//! the SHA-256 of each file, so a damaged checkpoint is refused rather than half-loaded).
+//! It is written to a temporary folder and renamed into place, so a crash while saving
+//! leaves the previous checkpoint intact.
+
+use crate::adam::Adam;
+use crate::align::AlignStats;
+use crate::config::Config;
+use crate::dqn::double_dqn_target;
+use crate::net::QNet;
+use crate::replay::Replay;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use std::path::{Path, PathBuf};
+use tch::{nn, Device, Kind, Tensor};
+
+/// Checkpoint format version.
+pub const CHECKPOINT_FORMAT: u32 = 1;
+
+/// What the networks see of the environment.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ObsShape {
+    /// One frame: channels, height, width.
+    pub frame: [usize; 3],
+    /// Frames per observation.
+    pub stack: usize,
+    /// Size of the action set.
+    pub num_actions: usize,
+    /// Observation bytes are divided by this.
+    pub divisor: u32,
+}
+
+impl ObsShape {
+    /// Bytes of one frame.
+    pub fn frame_bytes(&self) -> usize {
+        self.frame.iter().product()
+    }
+    /// Bytes of one observation.
+    pub fn obs_bytes(&self) -> usize {
+        self.frame_bytes() * self.stack
+    }
+}
+
+/// Progress counters.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Counters {
+    /// Agent steps taken (all envs together).
+    pub global_step: u64,
+    /// Gradient updates made.
+    pub updates: u64,
+    /// Training games finished.
+    pub episodes: u64,
+    /// Evaluation rounds run.
+    pub eval_rounds: u64,
+    /// Target-network syncs.
+    pub target_syncs: u64,
+}
+
+/// Errors loading a checkpoint.
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    /// A file is missing or unreadable.
+    #[error("checkpoint {path}: {cause}; delete the folder or start without --resume")]
+    Io { path: PathBuf, cause: String },
+    /// A file does not match the hash recorded when it was saved, or does not parse.
+    #[error("checkpoint {path} is corrupt ({cause}); delete it or start without --resume")]
+    Corrupt { path: PathBuf, cause: String },
+    /// The checkpoint is of another environment or network.
+    #[error("checkpoint {path} does not fit this run: {cause}")]
+    Mismatch { path: PathBuf, cause: String },
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+struct State {
+    format: u32,
+    config: Config,
+    shape: ObsShape,
+    num_envs: usize,
+    counters: Counters,
+    align: AlignStats,
+    adam_t: u64,
+    rng: ChaCha8Rng,
+    files: Vec<(String, String)>,
+}
+
+/// The learner's whole training state.
+pub struct Agent {
+    /// The resolved configuration.
+    pub cfg: Config,
+    shape: ObsShape,
+    num_envs: usize,
+    online_vs: nn::VarStore,
+    target_vs: nn::VarStore,
+    online: QNet,
+    target: QNet,
+    names: Vec<String>,
+    params: Vec<Tensor>,
+    adam: Adam,
+    /// Replay memory.
+    pub replay: Replay,
+    /// Drives exploration and replay sampling.
+    pub rng: ChaCha8Rng,
+    /// Progress.
+    pub counters: Counters,
+    /// Alignment counts restored from a checkpoint (the pipeline adds to them).
+    pub align_restored: AlignStats,
+}
+
+fn sorted_vars(vs: &nn::VarStore) -> (Vec<String>, Vec<Tensor>) {
+    let mut v: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v.into_iter().unzip()
+}
+
+fn sha256_file(path: &Path) -> Result<String, CheckpointError> {
+    let bytes = std::fs::read(path).map_err(|e| CheckpointError::Io { path: path.into(), cause: e.to_string() })?;
+    Ok(hex::encode(Sha256::digest(&bytes)))
+}
+
+impl Agent {
+    /// Fresh networks seeded by `cfg.seed`.
+    pub fn new(cfg: Config, shape: ObsShape, num_envs: usize) -> Agent {
+        tch::set_num_threads(cfg.threads as i32);
+        tch::manual_seed(cfg.seed as i64);
+        let in_shape = [(shape.frame[0] * shape.stack) as i64, shape.frame[1] as i64, shape.frame[2] as i64];
+        let online_vs = nn::VarStore::new(Device::Cpu);
+        let online = QNet::new(&online_vs.root(), cfg.arch, in_shape, shape.num_actions as i64, cfg.hidden);
+        let mut target_vs = nn::VarStore::new(Device::Cpu);
+        let target = QNet::new(&target_vs.root(), cfg.arch, in_shape, shape.num_actions as i64, cfg.hidden);
+        target_vs.copy(&online_vs).expect("two networks of one architecture");
+        let (names, params) = sorted_vars(&online_vs);
+        let adam = Adam::new(&params, cfg.learning_rate);
+        let replay = Replay::new(cfg.buffer_size, num_envs, shape.frame_bytes(), shape.stack);
+        let rng = ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0x1EA2);
+        Agent {
+            cfg,
+            shape,
+            num_envs,
+            online_vs,
+            target_vs,
+            online,
+            target,
+            names,
+            params,
+            adam,
+            replay,
+            rng,
+            counters: Counters::default(),
+            align_restored: AlignStats::default(),
+        }
+    }
+
+    /// Observation shape.
+    pub fn shape(&self) -> ObsShape {
+        self.shape
+    }
+
+    /// Float network input `[B, C*stack, H, W]` from `b` observations of bytes.
+    fn input(&self, bytes: &[u8], b: usize) -> Tensor {
+        let [c, h, w] = self.shape.frame;
+        Tensor::from_slice(bytes)
+            .view([b as i64, (c * self.shape.stack) as i64, h as i64, w as i64])
+            .to_kind(Kind::Float)
+            / self.shape.divisor as f64
+    }
+
+    /// Greedy actions of the online network for `b` observations.
+    pub fn greedy(&self, obs: &[u8], b: usize) -> Vec<u32> {
+        let q = tch::no_grad(|| self.online.forward(&self.input(obs, b)));
+        let a: Vec<i64> = q.argmax(1, false).try_into().expect("argmax is a vector");
+        a.into_iter().map(|x| x as u32).collect()
+    }
+
+    /// Epsilon-greedy actions for `b` observations; one uniform draw per env decides
+    /// whether that env explores, then explorers draw their action.
+    pub fn act(&mut self, obs: &[u8], b: usize, epsilon: f64) -> Vec<u32> {
+        let explore: Vec<bool> = (0..b).map(|_| self.rng.random::<f64>() < epsilon).collect();
+        let greedy = if explore.iter().all(|&e| e) { vec![0; b] } else { self.greedy(obs, b) };
+        let n = self.shape.num_actions as u32;
+        (0..b).map(|i| if explore[i] { self.rng.random_range(0..n) } else { greedy[i] }).collect()
+    }
+
+    /// One Double-DQN update on a sampled minibatch: (TD loss, mean Q of the taken actions).
+    /// `None` while the replay holds fewer ready transitions than a batch.
+    pub fn train_step(&mut self) -> Option<(f64, f64)> {
+        let b = self.cfg.batch_size;
+        let batch = self.replay.sample(b, &mut self.rng)?;
+        let obs = self.input(&batch.obs, b);
+        let next = self.input(&batch.next_obs, b);
+        let actions = Tensor::from_slice(&batch.actions).view([b as i64, 1]);
+        let rewards = Tensor::from_slice(&batch.rewards);
+        let dones = Tensor::from_slice(&batch.dones);
+        let y = tch::no_grad(|| {
+            double_dqn_target(&self.online.forward(&next), &self.target.forward(&next), &rewards, &dones, self.cfg.gamma)
+        });
+        let q = self.online.forward(&obs).gather(1, &actions, false).squeeze_dim(1);
+        let loss = q.mse_loss(&y, tch::Reduction::Mean);
+        loss.backward();
+        self.adam.step(&mut self.params);
+        self.counters.updates += 1;
+        Some((loss.double_value(&[]), q.mean(Kind::Float).double_value(&[])))
+    }
+
+    /// Moves the target network towards the online one (`tau = 1`: a copy).
+    pub fn sync_target(&mut self) {
+        if self.cfg.tau >= 1.0 {
+            self.target_vs.copy(&self.online_vs).expect("two networks of one architecture");
+        } else {
+            let tau = self.cfg.tau;
+            let (_, mut target) = sorted_vars(&self.target_vs);
+            tch::no_grad(|| {
+                for (t, o) in target.iter_mut().zip(&self.params) {
+                    let mixed = o * tau + &*t * (1.0 - tau);
+                    t.copy_(&mixed);
+                }
+            });
+        }
+        self.counters.target_syncs += 1;
+    }
+
+    /// Number of weights in the Q-network.
+    pub fn n_params(&self) -> usize {
+        self.params.iter().map(|p| p.numel()).sum()
+    }
+
+    /// Writes the online weights, in sorted variable-name order, into `out`.
+    pub fn snapshot_into(&self, out: &mut [f32]) {
+        let mut at = 0;
+        for p in &self.params {
+            let n = p.numel();
+            p.detach().contiguous().view([-1]).copy_data(&mut out[at..at + n], n);
+            at += n;
+        }
+    }
+
+    /// Saves everything into `dir` (replaced atomically).
+    pub fn save(&self, dir: &Path, align: &AlignStats) -> anyhow::Result<()> {
+        use anyhow::Context;
+        let tmp = dir.with_extension("tmp");
+        let _ = std::fs::remove_dir_all(&tmp);
+        std::fs::create_dir_all(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+        let (_, target) = sorted_vars(&self.target_vs);
+        let mut named: Vec<(String, Tensor)> = Vec::new();
+        for (i, n) in self.names.iter().enumerate() {
+            named.push((format!("online.{n}"), self.params[i].shallow_clone()));
+            named.push((format!("target.{n}"), target[i].shallow_clone()));
+            named.push((format!("adam_m.{n}"), self.adam.m[i].shallow_clone()));
+            named.push((format!("adam_v.{n}"), self.adam.v[i].shallow_clone()));
+        }
+        let tensors = tmp.join("tensors.ot");
+        Tensor::save_multi(&named, &tensors).with_context(|| format!("writing {}", tensors.display()))?;
+        let mut files = vec![("tensors.ot".to_string(), sha256_file(&tensors)?)];
+        if self.cfg.save_replay {
+            let path = tmp.join("replay.bin");
+            let bytes = bincode::serialize(&self.replay).context("serialising the replay memory")?;
+            std::fs::write(&path, bytes).with_context(|| format!("writing {}", path.display()))?;
+            files.push(("replay.bin".to_string(), sha256_file(&path)?));
+        }
+        let state = State {
+            format: CHECKPOINT_FORMAT,
+            config: self.cfg.clone(),
+            shape: self.shape,
+            num_envs: self.num_envs,
+            counters: self.counters.clone(),
+            align: align.clone(),
+            adam_t: self.adam.t,
+            rng: self.rng.clone(),
+            files,
+        };
+        std::fs::write(tmp.join("state.json"), serde_json::to_string_pretty(&state)?)?;
+        let old = dir.with_extension("old");
+        let _ = std::fs::remove_dir_all(&old);
+        if dir.exists() {
+            std::fs::rename(dir, &old).with_context(|| format!("moving aside {}", dir.display()))?;
+        }
+        std::fs::rename(&tmp, dir).with_context(|| format!("moving the new checkpoint to {}", dir.display()))?;
+        let _ = std::fs::remove_dir_all(&old);
+        Ok(())
+    }
+
+    /// Restores a checkpoint saved by [`Agent::save`] into an agent built for the same
+    /// environment. The run's own config (but for the architecture) is kept: the
+    /// checkpoint's network, optimiser, replay, RNG and counters are taken.
+    pub fn load(&mut self, dir: &Path) -> Result<(), CheckpointError> {
+        let state_path = dir.join("state.json");
+        let text = std::fs::read_to_string(&state_path)
+            .map_err(|e| CheckpointError::Io { path: state_path.clone(), cause: e.to_string() })?;
+        let state: State = serde_json::from_str(&text)
+            .map_err(|e| CheckpointError::Corrupt { path: state_path.clone(), cause: e.to_string() })?;
+        let mismatch = |cause: String| CheckpointError::Mismatch { path: dir.into(), cause };
+        if state.format != CHECKPOINT_FORMAT {
+            return Err(mismatch(format!("format {} (this build reads {CHECKPOINT_FORMAT})", state.format)));
+        }
+        if state.shape != self.shape || state.config.env != self.cfg.env {
+            return Err(mismatch(format!("it is for {} with {:?}", state.config.env.name(), state.shape)));
+        }
+        if (state.config.arch, state.config.hidden) != (self.cfg.arch, self.cfg.hidden) {
+            return Err(mismatch("its network architecture differs (--hidden?)".into()));
+        }
+        for (name, hash) in &state.files {
+            let p = dir.join(name);
+            let got = sha256_file(&p)?;
+            if &got != hash {
+                return Err(CheckpointError::Corrupt { path: p, cause: "SHA-256 differs from the one recorded at save".into() });
+            }
+        }
+        let tensors_path = dir.join("tensors.ot");
+        let loaded = Tensor::load_multi(&tensors_path)
+            .map_err(|e| CheckpointError::Corrupt { path: tensors_path.clone(), cause: e.to_string() })?;
+        let map: std::collections::HashMap<String, Tensor> = loaded.into_iter().collect();
+        let get = |k: String| {
+            map.get(&k).ok_or_else(|| CheckpointError::Corrupt { path: tensors_path.clone(), cause: format!("no tensor {k}") })
+        };
+        let (_, mut target) = sorted_vars(&self.target_vs);
+        for (i, n) in self.names.clone().iter().enumerate() {
+            let pairs: [(&mut Tensor, String); 4] = [
+                (&mut self.params[i], format!("online.{n}")),
+                (&mut target[i], format!("target.{n}")),
+                (&mut self.adam.m[i], format!("adam_m.{n}")),
+                (&mut self.adam.v[i], format!("adam_v.{n}")),
+            ];
+            for (dst, key) in pairs {
+                let src = get(key.clone())?;
+                if src.size() != dst.size() {
+                    return Err(mismatch(format!("{key} has shape {:?}, expected {:?}", src.size(), dst.size())));
+                }
+                tch::no_grad(|| dst.copy_(src));
+            }
+        }
+        if state.files.iter().any(|(n, _)| n == "replay.bin") {
+            let p = dir.join("replay.bin");
+            let bytes = std::fs::read(&p).map_err(|e| CheckpointError::Io { path: p.clone(), cause: e.to_string() })?;
+            self.replay = bincode::deserialize(&bytes).map_err(|e| CheckpointError::Corrupt { path: p, cause: e.to_string() })?;
+        }
+        self.adam.t = state.adam_t;
+        self.rng = state.rng;
+        self.counters = state.counters;
+        self.align_restored = state.align;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use common::config::EnvKind;
+
+    fn small() -> (Config, ObsShape) {
+        let cfg = Config { batch_size: 8, buffer_size: 200, seed: 3, ..Config::defaults(EnvKind::Catch) };
+        (cfg, ObsShape { frame: [1, 10, 5], stack: 1, num_actions: 3, divisor: 1 })
+    }
+
+    /// Fills the replay with a deterministic synthetic episode stream.
+    fn fill(a: &mut Agent, from: u64, to: u64) {
+        for t in from..to {
+            let frame: Vec<u8> = (0..50).map(|i| ((t as usize * 7 + i) % 3 == 0) as u8).collect();
+            let j = a.replay.push_frame(0, &frame, t % 9 == 0);
+            if j > 0 {
+                a.replay.set_action(0, j - 1, (t % 3) as u32, t % 9 == 0);
+                a.replay.complete(0, j - 1, Some(if t % 9 == 0 { 1.0 } else { 0.0 }));
+            }
+        }
+    }
+
+    fn weights(a: &Agent) -> Vec<f32> {
+        let mut v = vec![0f32; a.n_params()];
+        a.snapshot_into(&mut v);
+        v
+    }
+
+    #[test]
+    fn training_continues_identically_after_a_checkpoint_round_trip() {
+        let (cfg, shape) = small();
+        let mut a = Agent::new(cfg.clone(), shape, 1);
+        fill(&mut a, 0, 100);
+        for _ in 0..5 {
+            a.train_step().unwrap();
+        }
+        let dir = std::env::temp_dir().join(format!("rdattack-ckpt-{}", std::process::id()));
+        a.save(&dir, &AlignStats::default()).unwrap();
+
+        let mut b = Agent::new(Config { seed: 99, ..cfg }, shape, 1);
+        b.load(&dir).unwrap();
+        assert_eq!(weights(&a), weights(&b));
+        for step in 0..5 {
+            fill(&mut a, 100 + step * 3, 103 + step * 3);
+            fill(&mut b, 100 + step * 3, 103 + step * 3);
+            let la = a.train_step().unwrap();
+            let lb = b.train_step().unwrap();
+            assert_eq!(la, lb, "loss after resume, update {step}");
+            let obs = vec![1u8; 50];
+            assert_eq!(a.act(&obs, 1, 0.5), b.act(&obs, 1, 0.5));
+        }
+        a.sync_target();
+        b.sync_target();
+        assert_eq!(weights(&a), weights(&b));
+        assert_eq!(a.counters, b.counters);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_damaged_checkpoint_is_refused_with_a_clear_error() {
+        let (cfg, shape) = small();
+        let a = Agent::new(cfg.clone(), shape, 1);
+        let dir = std::env::temp_dir().join(format!("rdattack-bad-{}", std::process::id()));
+        a.save(&dir, &AlignStats::default()).unwrap();
+        let t = dir.join("tensors.ot");
+        let mut bytes = std::fs::read(&t).unwrap();
+        let mid = bytes.len() / 2;
+        bytes[mid] ^= 0xFF;
+        std::fs::write(&t, bytes).unwrap();
+        let mut b = Agent::new(cfg.clone(), shape, 1);
+        let e = b.load(&dir).unwrap_err();
+        assert!(matches!(e, CheckpointError::Corrupt { .. }), "{e}");
+        assert!(e.to_string().contains("corrupt"));
+
+        std::fs::write(dir.join("state.json"), "{ not json").unwrap();
+        assert!(matches!(b.load(&dir).unwrap_err(), CheckpointError::Corrupt { .. }));
+        std::fs::remove_dir_all(&dir).unwrap();
+        assert!(matches!(b.load(&dir).unwrap_err(), CheckpointError::Io { .. }));
+    }
+
+    #[test]
+    fn same_seed_gives_the_same_network_and_training() {
+        let (cfg, shape) = small();
+        let mut a = Agent::new(cfg.clone(), shape, 1);
+        let mut b = Agent::new(cfg, shape, 1);
+        fill(&mut a, 0, 60);
+        fill(&mut b, 0, 60);
+        for _ in 0..3 {
+            assert_eq!(a.train_step(), b.train_step());
+        }
+        assert_eq!(weights(&a), weights(&b));
+    }
+}

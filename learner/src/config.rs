@@ -1,0 +1,301 @@
+//! The learner's configuration: command-line flags with CleanRL's names
+//! (`cleanrl/dqn_atari.py`), each defaulting per environment, resolved into one
+//! [`Config`] that is written to the run folder as `config.json`.
+//!
+//! Atari defaults are CleanRL's `dqn_atari.py` ones (10M steps, lr 1e-4, buffer 1M,
+//! gamma 0.99, target every 1000 steps, batch 32, epsilon 1 -> 0.01 over 10% of the run,
+//! learning starts at 80k, train every 4 steps). The built-in games have defaults chosen
+//! to learn in minutes on two CPU cores.
+
+use crate::net::Arch;
+use clap::Parser;
+use common::config::{EnvKind, Mitigation, MissingReward};
+use serde::{Deserialize, Serialize};
+use std::path::PathBuf;
+
+/// Command-line flags of the learner. Unset hyperparameters take the environment's default.
+#[derive(Debug, Clone, Parser, Serialize)]
+#[command(name = "learner", about = "rdattack learner: Double/Dueling DQN over the iceoryx2 pipeline")]
+pub struct Args {
+    /// Environment the env-server runs (checked against what it announces).
+    #[arg(long, value_enum)]
+    pub env: EnvKind,
+    /// Run id shared with the env-server.
+    #[arg(long)]
+    pub run_id: String,
+    /// Folder for config.json, metrics.jsonl, summary.json and the checkpoint.
+    #[arg(long)]
+    pub run_dir: PathBuf,
+    /// Seed of the learner (network init, exploration, replay sampling).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Agent steps to train for, all envs together [default: per env].
+    #[arg(long)]
+    pub total_timesteps: Option<u64>,
+    /// Adam learning rate.
+    #[arg(long)]
+    pub learning_rate: Option<f64>,
+    /// Replay capacity in transitions.
+    #[arg(long)]
+    pub buffer_size: Option<usize>,
+    /// Discount factor.
+    #[arg(long)]
+    pub gamma: Option<f64>,
+    /// Target-network update rate (1.0: hard copy).
+    #[arg(long)]
+    pub tau: Option<f64>,
+    /// Agent steps between target-network updates.
+    #[arg(long)]
+    pub target_network_frequency: Option<u64>,
+    /// Minibatch size.
+    #[arg(long)]
+    pub batch_size: Option<usize>,
+    /// Starting exploration epsilon.
+    #[arg(long)]
+    pub start_e: Option<f64>,
+    /// Final exploration epsilon.
+    #[arg(long)]
+    pub end_e: Option<f64>,
+    /// Fraction of total_timesteps over which epsilon decays linearly.
+    #[arg(long)]
+    pub exploration_fraction: Option<f64>,
+    /// Agent steps before training starts.
+    #[arg(long)]
+    pub learning_starts: Option<u64>,
+    /// Agent steps between gradient updates.
+    #[arg(long)]
+    pub train_frequency: Option<u64>,
+    /// Hidden units of the MLP trunk (built-in games).
+    #[arg(long)]
+    pub hidden: Option<i64>,
+    /// Evaluate after every this many finished training games (0: never by games).
+    #[arg(long)]
+    pub eval_every_episodes: Option<u64>,
+    /// Also evaluate every this many agent steps (0: never by steps).
+    #[arg(long)]
+    pub eval_every_steps: Option<u64>,
+    /// Exploration epsilon during evaluation.
+    #[arg(long)]
+    pub eval_epsilon: Option<f64>,
+    /// How delivered rewards are admitted (SPEC section 4).
+    #[arg(long, value_enum, default_value_t = Mitigation::None)]
+    pub mitigation: Mitigation,
+    /// Ticks a transition waits for its reward before it is completed as missing.
+    #[arg(long, default_value_t = 0)]
+    pub reward_deadline: u64,
+    /// What a transition without a reward becomes.
+    #[arg(long, value_enum, default_value_t = MissingReward::Zero)]
+    pub missing_reward: MissingReward,
+    /// libtorch CPU threads; fixed, because results differ bit-wise between thread counts.
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Agent steps between checkpoints (0: only at the end and on Ctrl-C).
+    #[arg(long)]
+    pub checkpoint_frequency: Option<u64>,
+    /// Whether checkpoints include the replay memory (needed for an exact continuation).
+    #[arg(long)]
+    pub save_replay: Option<bool>,
+    /// Resume from this checkpoint folder.
+    #[arg(long)]
+    pub resume: Option<PathBuf>,
+    /// Seconds to wait for the env-server.
+    #[arg(long, default_value_t = 60.0)]
+    pub connect_timeout_s: f64,
+    /// Write losses to metrics every this many updates.
+    #[arg(long, default_value_t = 100)]
+    pub log_every_updates: u64,
+    /// No progress bar (it is also hidden when stderr is not a terminal).
+    #[arg(long)]
+    pub no_progress: bool,
+}
+
+/// The resolved configuration of a run, written to `config.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Config {
+    pub env: EnvKind,
+    pub run_id: String,
+    pub seed: u64,
+    pub total_timesteps: u64,
+    pub learning_rate: f64,
+    pub buffer_size: usize,
+    pub gamma: f64,
+    pub tau: f64,
+    pub target_network_frequency: u64,
+    pub batch_size: usize,
+    pub start_e: f64,
+    pub end_e: f64,
+    pub exploration_fraction: f64,
+    pub learning_starts: u64,
+    pub train_frequency: u64,
+    pub arch: Arch,
+    pub hidden: i64,
+    pub eval_every_episodes: u64,
+    pub eval_every_steps: u64,
+    pub eval_epsilon: f64,
+    pub mitigation: Mitigation,
+    pub reward_deadline: u64,
+    pub missing_reward: MissingReward,
+    pub threads: usize,
+    pub checkpoint_frequency: u64,
+    pub save_replay: bool,
+    pub log_every_updates: u64,
+}
+
+impl Config {
+    /// Defaults for `env`.
+    pub fn defaults(env: EnvKind) -> Config {
+        let base = Config {
+            env,
+            run_id: String::new(),
+            seed: 1,
+            total_timesteps: 10_000_000,
+            learning_rate: 1e-4,
+            buffer_size: 1_000_000,
+            gamma: 0.99,
+            tau: 1.0,
+            target_network_frequency: 1000,
+            batch_size: 32,
+            start_e: 1.0,
+            end_e: 0.01,
+            exploration_fraction: 0.10,
+            learning_starts: 80_000,
+            train_frequency: 4,
+            arch: Arch::NatureCnn,
+            hidden: 0,
+            eval_every_episodes: 1,
+            eval_every_steps: 0,
+            eval_epsilon: 0.05,
+            mitigation: Mitigation::None,
+            reward_deadline: 0,
+            missing_reward: MissingReward::Zero,
+            threads: 2,
+            checkpoint_frequency: 100_000,
+            save_replay: false,
+            log_every_updates: 100,
+        };
+        match env {
+            EnvKind::Pong | EnvKind::Breakout => base,
+            EnvKind::Catch => Config {
+                total_timesteps: 12_000,
+                learning_rate: 5e-4,
+                buffer_size: 10_000,
+                target_network_frequency: 250,
+                end_e: 0.05,
+                exploration_fraction: 0.3,
+                learning_starts: 500,
+                train_frequency: 1,
+                arch: Arch::Mlp,
+                hidden: 64,
+                eval_epsilon: 0.0,
+                threads: 1,
+                checkpoint_frequency: 0,
+                save_replay: true,
+                ..base
+            },
+            EnvKind::MinatarBreakout => Config {
+                total_timesteps: 500_000,
+                learning_rate: 2.5e-4,
+                buffer_size: 100_000,
+                target_network_frequency: 1000,
+                end_e: 0.05,
+                exploration_fraction: 0.2,
+                learning_starts: 5_000,
+                train_frequency: 1,
+                arch: Arch::Mlp,
+                hidden: 256,
+                eval_every_episodes: 10,
+                eval_epsilon: 0.0,
+                threads: 1,
+                checkpoint_frequency: 100_000,
+                save_replay: true,
+                ..base
+            },
+        }
+    }
+
+    /// The defaults of `args.env` overridden by every flag that was given.
+    pub fn resolve(a: &Args) -> Config {
+        let d = Config::defaults(a.env);
+        Config {
+            env: a.env,
+            run_id: a.run_id.clone(),
+            seed: a.seed,
+            total_timesteps: a.total_timesteps.unwrap_or(d.total_timesteps),
+            learning_rate: a.learning_rate.unwrap_or(d.learning_rate),
+            buffer_size: a.buffer_size.unwrap_or(d.buffer_size),
+            gamma: a.gamma.unwrap_or(d.gamma),
+            tau: a.tau.unwrap_or(d.tau),
+            target_network_frequency: a.target_network_frequency.unwrap_or(d.target_network_frequency),
+            batch_size: a.batch_size.unwrap_or(d.batch_size),
+            start_e: a.start_e.unwrap_or(d.start_e),
+            end_e: a.end_e.unwrap_or(d.end_e),
+            exploration_fraction: a.exploration_fraction.unwrap_or(d.exploration_fraction),
+            learning_starts: a.learning_starts.unwrap_or(d.learning_starts),
+            train_frequency: a.train_frequency.unwrap_or(d.train_frequency),
+            arch: d.arch,
+            hidden: a.hidden.unwrap_or(d.hidden),
+            eval_every_episodes: a.eval_every_episodes.unwrap_or(d.eval_every_episodes),
+            eval_every_steps: a.eval_every_steps.unwrap_or(d.eval_every_steps),
+            eval_epsilon: a.eval_epsilon.unwrap_or(d.eval_epsilon),
+            mitigation: a.mitigation,
+            reward_deadline: a.reward_deadline,
+            missing_reward: a.missing_reward,
+            threads: a.threads.unwrap_or(d.threads),
+            checkpoint_frequency: a.checkpoint_frequency.unwrap_or(d.checkpoint_frequency),
+            save_replay: a.save_replay.unwrap_or(d.save_replay),
+            log_every_updates: a.log_every_updates,
+        }
+    }
+
+    /// Refuses values that cannot work.
+    pub fn validate(&self) -> Result<(), String> {
+        let checks: [(bool, &str); 9] = [
+            (self.total_timesteps > 0, "--total-timesteps must be positive"),
+            (self.learning_rate > 0.0, "--learning-rate must be positive"),
+            (self.buffer_size >= self.batch_size, "--buffer-size must be at least --batch-size"),
+            ((0.0..=1.0).contains(&self.gamma), "--gamma must be in [0, 1]"),
+            (self.tau > 0.0 && self.tau <= 1.0, "--tau must be in (0, 1]"),
+            (self.batch_size > 0, "--batch-size must be positive"),
+            (self.train_frequency > 0 && self.target_network_frequency > 0, "--train-frequency and --target-network-frequency must be positive"),
+            ((0.0..=1.0).contains(&self.start_e) && (0.0..=1.0).contains(&self.end_e) && (0.0..=1.0).contains(&self.eval_epsilon), "epsilons must be in [0, 1]"),
+            (self.threads > 0, "--threads must be positive"),
+        ];
+        match checks.iter().find(|(ok, _)| !ok) {
+            Some((_, msg)) => Err(msg.to_string()),
+            None => Ok(()),
+        }
+    }
+
+    /// Epsilon after `step` agent steps: linear from `start_e` to `end_e` over
+    /// `exploration_fraction * total_timesteps` steps, then constant.
+    pub fn epsilon(&self, step: u64) -> f64 {
+        let duration = self.exploration_fraction * self.total_timesteps as f64;
+        if duration <= 0.0 {
+            return self.end_e;
+        }
+        let slope = (self.end_e - self.start_e) / duration;
+        (slope * step as f64 + self.start_e).max(self.end_e.min(self.start_e))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn epsilon_decays_linearly_then_stays() {
+        let c = Config { total_timesteps: 1000, exploration_fraction: 0.5, start_e: 1.0, end_e: 0.1, ..Config::defaults(EnvKind::Catch) };
+        assert_eq!(c.epsilon(0), 1.0);
+        assert!((c.epsilon(250) - 0.55).abs() < 1e-12);
+        assert!((c.epsilon(500) - 0.1).abs() < 1e-12);
+        assert_eq!(c.epsilon(900), 0.1);
+    }
+
+    #[test]
+    fn atari_defaults_follow_cleanrl() {
+        let c = Config::defaults(EnvKind::Pong);
+        assert_eq!((c.learning_rate, c.buffer_size, c.learning_starts, c.train_frequency), (1e-4, 1_000_000, 80_000, 4));
+        assert_eq!((c.target_network_frequency, c.batch_size, c.end_e, c.exploration_fraction), (1000, 32, 0.01, 0.10));
+        assert_eq!(c.arch, Arch::NatureCnn);
+    }
+}

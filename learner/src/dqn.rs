@@ -1,0 +1,30 @@
+//! The Double-DQN target (van Hasselt et al. 2016): the online network chooses the next
+//! action, the target network values it,
+//! `y = r + gamma * (1 - done) * Q_target(s', argmax_a Q_online(s', a))`.
+
+use tch::Tensor;
+
+/// Double-DQN targets `[B]` from next-state Q-values of both networks (`[B, A]`),
+/// rewards and done flags (`[B]`).
+pub fn double_dqn_target(online_next: &Tensor, target_next: &Tensor, rewards: &Tensor, dones: &Tensor, gamma: f64) -> Tensor {
+    let best = online_next.argmax(1, true);
+    let value = target_next.gather(1, &best, false).squeeze_dim(1);
+    rewards + value * (1.0 - dones) * gamma
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn double_dqn_target_uses_the_online_argmax_and_the_target_value() {
+        let online = Tensor::from_slice(&[1.0f32, 5.0, 2.0, 9.0, 0.0, 0.0]).view([2, 3]);
+        let target = Tensor::from_slice(&[10.0f32, 20.0, 30.0, 4.0, 5.0, 6.0]).view([2, 3]);
+        let r = Tensor::from_slice(&[1.0f32, -1.0]);
+        let d = Tensor::from_slice(&[0.0f32, 1.0]);
+        let y: Vec<f32> = double_dqn_target(&online, &target, &r, &d, 0.5).try_into().unwrap();
+        // Row 0: online picks action 1, target values it 20 -> 1 + 0.5 * 20 = 11 (not the target's max 30).
+        // Row 1: done -> the reward alone.
+        assert_eq!(y, vec![11.0, -1.0]);
+    }
+}

@@ -1,0 +1,115 @@
+//! The Q-network: a dueling head (Wang et al. 2016) on either the Nature CNN (Mnih et al.
+//! 2015) for 84x84 frame stacks or a small MLP for the built-in games.
+//!
+//! `Q(s, a) = V(s) + A(s, a) - mean_a' A(s, a')`.
+
+use serde::{Deserialize, Serialize};
+use tch::nn::{self, Module};
+use tch::Tensor;
+
+/// Which trunk the network has.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Arch {
+    /// Conv 32x8x8/4, 64x4x4/2, 64x3x3/1, then value and advantage streams of 512 units.
+    NatureCnn,
+    /// Two hidden layers of `hidden` units, then linear value and advantage heads.
+    Mlp,
+}
+
+/// Dueling aggregation: `v` is `[B, 1]`, `a` is `[B, A]`.
+pub fn dueling(v: &Tensor, a: &Tensor) -> Tensor {
+    v + a - a.mean_dim(1, true, tch::Kind::Float)
+}
+
+/// A dueling Q-network.
+#[derive(Debug)]
+pub struct QNet {
+    trunk: nn::Sequential,
+    value: nn::Sequential,
+    advantage: nn::Sequential,
+    arch: Arch,
+    in_shape: [i64; 3],
+}
+
+impl QNet {
+    /// Builds the network under `p` for inputs of shape `in_shape` (channels, height,
+    /// width) and `actions` outputs.
+    pub fn new(p: &nn::Path, arch: Arch, in_shape: [i64; 3], actions: i64, hidden: i64) -> Self {
+        let (trunk, features, stream) = match arch {
+            Arch::NatureCnn => {
+                let c = nn::ConvConfig { stride: 4, ..Default::default() };
+                let trunk = nn::seq()
+                    .add(nn::conv2d(p / "c1", in_shape[0], 32, 8, c))
+                    .add_fn(|x| x.relu())
+                    .add(nn::conv2d(p / "c2", 32, 64, 4, nn::ConvConfig { stride: 2, ..Default::default() }))
+                    .add_fn(|x| x.relu())
+                    .add(nn::conv2d(p / "c3", 64, 64, 3, Default::default()))
+                    .add_fn(|x| x.relu())
+                    .add_fn(|x| x.flatten(1, -1));
+                let side = |s: i64| ((s - 8) / 4 + 1 - 4) / 2 + 1 - 2;
+                (trunk, 64 * side(in_shape[1]) * side(in_shape[2]), 512)
+            }
+            Arch::Mlp => {
+                let n_in = in_shape.iter().product();
+                let trunk = nn::seq()
+                    .add_fn(|x| x.flatten(1, -1))
+                    .add(nn::linear(p / "l1", n_in, hidden, Default::default()))
+                    .add_fn(|x| x.relu())
+                    .add(nn::linear(p / "l2", hidden, hidden, Default::default()))
+                    .add_fn(|x| x.relu());
+                (trunk, hidden, 0)
+            }
+        };
+        let head = |name: &str, out: i64| {
+            if stream > 0 {
+                nn::seq()
+                    .add(nn::linear(p / format!("{name}_h"), features, stream, Default::default()))
+                    .add_fn(|x| x.relu())
+                    .add(nn::linear(p / format!("{name}_o"), stream, out, Default::default()))
+            } else {
+                nn::seq().add(nn::linear(p / format!("{name}_o"), features, out, Default::default()))
+            }
+        };
+        QNet { trunk, value: head("value", 1), advantage: head("adv", actions), arch, in_shape }
+    }
+
+    /// The input shape.
+    pub fn in_shape(&self) -> [i64; 3] {
+        self.in_shape
+    }
+
+    /// The trunk.
+    pub fn arch(&self) -> Arch {
+        self.arch
+    }
+
+    /// Q-values `[B, A]` of float inputs `[B, C, H, W]`.
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        let f = self.trunk.forward(x);
+        dueling(&self.value.forward(&f), &self.advantage.forward(&f))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn dueling_aggregation_matches_hand_computed_values() {
+        let v = Tensor::from_slice(&[1.0f32, -2.0]).view([2, 1]);
+        let a = Tensor::from_slice(&[1.0f32, 2.0, 3.0, 0.0, 0.0, 6.0]).view([2, 3]);
+        let q = dueling(&v, &a);
+        // Row 0: mean A = 2 -> 1 + (1,2,3) - 2 = (0,1,2). Row 1: mean A = 2 -> -2 + (0,0,6) - 2 = (-4,-4,2).
+        let got: Vec<f32> = q.flatten(0, -1).try_into().unwrap();
+        assert_eq!(got, vec![0.0, 1.0, 2.0, -4.0, -4.0, 2.0]);
+    }
+
+    #[test]
+    fn nature_cnn_maps_an_84x84_stack_to_one_q_value_per_action() {
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let net = QNet::new(&vs.root(), Arch::NatureCnn, [4, 84, 84], 6, 0);
+        let q = net.forward(&Tensor::zeros([2, 4, 84, 84], (tch::Kind::Float, tch::Device::Cpu)));
+        assert_eq!(q.size(), vec![2, 6]);
+    }
+}

@@ -1,0 +1,645 @@
+//! The learner process: connects to the env-server of its run, then per tick (SPEC
+//! section 3) takes `Obs(t+1)` and `Delivery(t)` of every training env, verifies and
+//! aligns the rewards, inserts settled transitions into replay, trains when due,
+//! publishes a Q snapshot if it trained, and publishes `a_{t+1}`. Because each tick has
+//! exactly one delivery per env and nothing is decided by arrival time, a run is a
+//! deterministic function of its seeds.
+
+use crate::agent::{Agent, ObsShape};
+use crate::align::{Admitted, AlignStats, Aligner, Settled};
+use crate::config::{Args, Config};
+use crate::metrics::Metrics;
+use anyhow::{anyhow, bail, Context, Result};
+use common::channels;
+use common::names::RunNames;
+use common::tag::TagKey;
+use common::wire::{
+    command, phase, Actions, Delivery, EnvInfo, EpisodeStats, Header, Kind, ObsHeader, QHeader, SeqCheck, MAX_ENVS,
+};
+use iceoryx2::port::{listener::Listener, notifier::Notifier, publisher::Publisher, subscriber::Subscriber};
+use iceoryx2::identifiers::UniquePublisherId;
+use iceoryx2::prelude::*;
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use rand::{Rng, SeedableRng};
+use serde_json::json;
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+use tracing::{info, warn};
+
+/// How long without any message before the learner checks that the env-server lives.
+const PEER_CHECK: Duration = Duration::from_millis(500);
+
+/// Runs the learner to `total_timesteps`, Ctrl-C, or failure; the checkpoint and summary
+/// are written in every case.
+pub fn run(args: Args) -> Result<()> {
+    let cfg = Config::resolve(&args);
+    cfg.validate().map_err(|m| anyhow!(m))?;
+    let names = RunNames::new(&args.run_id)?;
+    let key = TagKey::from_env()?;
+    std::fs::create_dir_all(&args.run_dir).with_context(|| format!("creating run folder {}", args.run_dir.display()))?;
+    let node = channels::node(&names, "learner")?;
+    let info = wait_env_info(&node, &names, args.connect_timeout_s)?;
+    let env = common::config::EnvKind::from_code(info.env_code)
+        .ok_or_else(|| anyhow!("the env-server announces an unknown env code {}", info.env_code))?;
+    if env != cfg.env {
+        bail!("the env-server of run `{}` runs {}, but the learner was started for {}", names.run_id(), env.name(), cfg.env.name());
+    }
+    let shape = ObsShape {
+        frame: info.frame_shape.map(|x| x as usize),
+        stack: info.frame_stack as usize,
+        num_actions: info.num_actions as usize,
+        divisor: (1.0 / info.obs_scale).round() as u32,
+    };
+    let n = info.num_envs as usize;
+    let mut agent = Agent::new(cfg.clone(), shape, n);
+    if let Some(dir) = &args.resume {
+        agent.load(dir)?;
+        info!(checkpoint = %dir.display(), step = agent.counters.global_step, "resumed");
+    }
+    let resolved = json!({"learner": cfg, "num_envs": n, "eval_envs": info.eval_envs, "obs_shape": shape,
+                          "n_params": agent.n_params(), "resume": args.resume});
+    std::fs::write(args.run_dir.join("config.json"), serde_json::to_string_pretty(&resolved)?)?;
+    let mut p = Pipeline::connect(node, names, key, agent, &info, &args)?;
+    let outcome = p.train();
+    p.finish(&outcome)?;
+    outcome.map(|_| ())
+}
+
+fn wait_env_info(node: &Node<ipc::Service>, names: &RunNames, timeout_s: f64) -> Result<EnvInfo> {
+    let start = Instant::now();
+    loop {
+        if let Ok(service) = channels::env_info(node, names, false) {
+            let sub = service.subscriber_builder().create().map_err(|e| anyhow!("subscribing to env info: {e:?}"))?;
+            let got = Instant::now();
+            while got.elapsed() < Duration::from_secs(5) {
+                if let Some(s) = sub.receive().map_err(|e| anyhow!("receiving env info: {e:?}"))? {
+                    let info = *s.payload();
+                    info.header.check(Kind::EnvInfo, names.hash()).context("the env-server's announcement was refused")?;
+                    if info.num_envs as usize > MAX_ENVS || info.num_envs == 0 || info.obs_bytes == 0 {
+                        bail!("malformed env info: {} envs, {} observation bytes", info.num_envs, info.obs_bytes);
+                    }
+                    return Ok(info);
+                }
+                std::thread::sleep(Duration::from_millis(10));
+            }
+        }
+        if channels::termination_requested(node) {
+            bail!("interrupted while waiting for the env-server");
+        }
+        if start.elapsed().as_secs_f64() > timeout_s {
+            bail!(
+                "no env-server for run `{}` within {timeout_s} s: start env-server with the same --run-id first (make run starts both)",
+                names.run_id()
+            );
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// Why the training loop ended.
+#[derive(Debug, PartialEq)]
+pub enum End {
+    /// Reached `total_timesteps`.
+    Done,
+    /// SIGINT or SIGTERM.
+    Interrupted,
+}
+
+/// Messages received for the current tick.
+struct Inbox {
+    obs: Vec<u8>,
+    obs_hdr: Vec<Option<ObsHeader>>,
+    deliveries: Vec<Option<Delivery>>,
+    stats: VecDeque<EpisodeStats>,
+}
+
+struct Pipeline {
+    node: Node<ipc::Service>,
+    names: RunNames,
+    run: u64,
+    key: TagKey,
+    agent: Agent,
+    run_dir: PathBuf,
+    n: usize,
+    e: usize,
+    obs_bytes: usize,
+    obs_service: channels::PubSub<[u8], ObsHeader>,
+    obs_sub: Subscriber<ipc::Service, [u8], ObsHeader>,
+    delivery_sub: Subscriber<ipc::Service, Delivery, ()>,
+    stats_sub: Subscriber<ipc::Service, EpisodeStats, ()>,
+    actions_pub: Publisher<ipc::Service, Actions, ()>,
+    q_pub: Publisher<ipc::Service, [f32], QHeader>,
+    wake_env: Notifier<ipc::Service>,
+    listener: Listener<ipc::Service>,
+    _services: Vec<channels::Event>,
+    seq_actions: u64,
+    seq_q: u64,
+    obs_seq: SeqCheck,
+    delivery_seq: (Option<UniquePublisherId>, SeqCheck),
+    stats_seq: SeqCheck,
+    inbox: Inbox,
+    aligner: Aligner,
+    metrics: Metrics,
+    progress: ProgressBar,
+    cur_obs: Vec<u8>,
+    cur_step: Vec<u64>,
+    tick: u64,
+    snapshot: Vec<f32>,
+    started: Instant,
+    start_step: u64,
+    recent_returns: VecDeque<f64>,
+    last_eval: Option<f64>,
+    best_eval: Option<f64>,
+    evals: Vec<(u64, f64)>,
+    last_log: Instant,
+}
+
+fn port<T>(what: &str, r: Result<T, impl std::fmt::Debug>) -> Result<T> {
+    r.map_err(|e| anyhow!("creating the {what} port: {e:?}"))
+}
+
+impl Pipeline {
+    fn connect(node: Node<ipc::Service>, names: RunNames, key: TagKey, agent: Agent, info: &EnvInfo, args: &Args) -> Result<Self> {
+        let obs_service = channels::obs(&node, &names)?;
+        let delivery_service = channels::delivery(&node, &names)?;
+        let stats_service = channels::episode_stats(&node, &names)?;
+        let actions_service = channels::actions(&node, &names)?;
+        let q_service = channels::q_snapshot(&node, &names)?;
+        let learner_wake = channels::wake(&node, &names.learner_wake())?;
+        let env_wake = channels::wake(&node, &names.env_wake())?;
+        let obs_sub = port("observation", obs_service.subscriber_builder().create())?;
+        let delivery_sub = port("delivery", delivery_service.subscriber_builder().create())?;
+        let stats_sub = port("episode-stats", stats_service.subscriber_builder().create())?;
+        let actions_pub = actions_service.publisher_builder().create().map_err(|e| {
+            anyhow!("run `{}` already has a learner attached ({e:?}); start a new pipeline with another RUN_ID", names.run_id())
+        })?;
+        let n_params = agent.n_params();
+        let q_pub = port("q-snapshot", q_service.publisher_builder().initial_max_slice_len(n_params).create())?;
+        let wake_env = port("env wake", env_wake.notifier_builder().create())?;
+        let listener = port("learner wake", learner_wake.listener_builder().create())?;
+        let n = info.num_envs as usize;
+        let e = info.eval_envs as usize;
+        let obs_bytes = info.obs_bytes as usize;
+        let cfg = &agent.cfg;
+        let aligner = Aligner::new(n, cfg.mitigation, cfg.reward_deadline, cfg.missing_reward);
+        let mut aligner = aligner;
+        aligner.stats = agent.align_restored.clone();
+        let metrics = Metrics::open(&args.run_dir.join("metrics.jsonl")).context("opening metrics.jsonl")?;
+        let progress = if args.no_progress {
+            ProgressBar::hidden()
+        } else {
+            let pb = ProgressBar::with_draw_target(Some(cfg.total_timesteps), ProgressDrawTarget::stderr_with_hz(4));
+            pb.set_style(
+                ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} {msg}")
+                    .expect("static template"),
+            );
+            pb
+        };
+        let start_step = agent.counters.global_step;
+        Ok(Pipeline {
+            run: names.hash(),
+            node,
+            names,
+            key,
+            run_dir: args.run_dir.clone(),
+            n,
+            e,
+            obs_bytes,
+            obs_service,
+            obs_sub,
+            delivery_sub,
+            stats_sub,
+            actions_pub,
+            q_pub,
+            wake_env,
+            listener,
+            _services: vec![learner_wake, env_wake],
+            seq_actions: 0,
+            seq_q: 0,
+            obs_seq: SeqCheck::default(),
+            delivery_seq: (None, SeqCheck::default()),
+            stats_seq: SeqCheck::default(),
+            inbox: Inbox {
+                obs: vec![0; n.max(e) * obs_bytes],
+                obs_hdr: vec![None; n.max(e)],
+                deliveries: vec![None; n],
+                stats: VecDeque::new(),
+            },
+            aligner,
+            metrics,
+            progress,
+            cur_obs: vec![0; n * obs_bytes],
+            cur_step: vec![0; n],
+            tick: 0,
+            snapshot: vec![0.0; n_params],
+            started: Instant::now(),
+            start_step,
+            recent_returns: VecDeque::new(),
+            last_eval: None,
+            best_eval: None,
+            evals: Vec::new(),
+            last_log: Instant::now(),
+            agent,
+        })
+    }
+
+    fn send(&mut self, cmd: u32, tick: u64, actions: &[u32]) -> Result<()> {
+        let mut a = Actions { header: Header::new(Kind::Actions, self.run, self.seq_actions), tick, command: cmd, n: actions.len() as u32, actions: [0; MAX_ENVS] };
+        a.actions[..actions.len()].copy_from_slice(actions);
+        self.seq_actions += 1;
+        self.actions_pub.send_copy(a).map_err(|e| anyhow!("sending actions: {e:?}"))?;
+        self.wake_env.notify().map_err(|e| anyhow!("waking the env-server: {e:?}"))?;
+        Ok(())
+    }
+
+    /// Drains the subscribers into the inbox until `obs_want` observations of `ph` at
+    /// `obs_tick` (one per env index) and, if `deliveries_for` is set, that tick's
+    /// delivery for every training env have arrived. `Ok(false)`: interrupted.
+    fn receive(&mut self, ph: u32, obs_tick: u64, obs_want: &[bool], deliveries_for: Option<u64>) -> Result<bool> {
+        self.inbox.obs_hdr.iter_mut().for_each(|h| *h = None);
+        self.inbox.deliveries.iter_mut().for_each(|d| *d = None);
+        let mut last_progress = Instant::now();
+        loop {
+            let mut got_any = false;
+            while let Some(s) = self.obs_sub.receive().map_err(|e| anyhow!("receiving observations: {e:?}"))? {
+                got_any = true;
+                let h = *s.user_header();
+                h.header.check(Kind::Obs, self.run).context("an observation was refused")?;
+                self.obs_seq.accept("observations", h.header.seq)?;
+                let i = h.env as usize;
+                let limit = if ph == phase::TRAIN { self.n } else { self.e };
+                if h.phase != ph || h.tick != obs_tick || i >= limit || !obs_want[i] {
+                    bail!("unexpected observation: phase {} env {} tick {} (waiting for phase {ph} tick {obs_tick})", h.phase, h.env, h.tick);
+                }
+                if s.payload().len() != self.obs_bytes || h.len as usize != self.obs_bytes {
+                    bail!("observation of {} bytes, expected {}", s.payload().len(), self.obs_bytes);
+                }
+                if self.inbox.obs_hdr[i].is_some() {
+                    bail!("two observations for env {i} at tick {obs_tick}");
+                }
+                self.inbox.obs[i * self.obs_bytes..(i + 1) * self.obs_bytes].copy_from_slice(s.payload());
+                self.inbox.obs_hdr[i] = Some(h);
+            }
+            while let Some(s) = self.delivery_sub.receive().map_err(|e| anyhow!("receiving deliveries: {e:?}"))? {
+                got_any = true;
+                let d = *s.payload();
+                d.header.check(Kind::Delivery, self.run).context("a delivery was refused")?;
+                // Sequence numbers are per publisher: a new executor starts its own.
+                if self.delivery_seq.0 != Some(s.origin()) {
+                    self.delivery_seq = (Some(s.origin()), SeqCheck::default());
+                }
+                self.delivery_seq.1.accept("deliveries", d.header.seq)?;
+                d.rewards()?;
+                let i = d.env as usize;
+                if Some(d.tick) != deliveries_for || i >= self.n || self.inbox.deliveries[i].is_some() {
+                    bail!("unexpected delivery for env {} at tick {} (waiting for tick {deliveries_for:?})", d.env, d.tick);
+                }
+                self.inbox.deliveries[i] = Some(d);
+            }
+            while let Some(s) = self.stats_sub.receive().map_err(|e| anyhow!("receiving episode stats: {e:?}"))? {
+                got_any = true;
+                let st = *s.payload();
+                st.header.check(Kind::EpisodeStats, self.run).context("episode stats were refused")?;
+                self.stats_seq.accept("episode stats", st.header.seq)?;
+                self.inbox.stats.push_back(st);
+            }
+            let obs_done = obs_want.iter().zip(&self.inbox.obs_hdr).all(|(w, h)| !w || h.is_some());
+            let del_done = deliveries_for.is_none() || self.inbox.deliveries.iter().all(|d| d.is_some());
+            if obs_done && del_done {
+                return Ok(true);
+            }
+            if channels::termination_requested(&self.node) {
+                return Ok(false);
+            }
+            if got_any {
+                last_progress = Instant::now();
+                continue;
+            }
+            let _ = self.listener.timed_wait(|_| {}, Duration::from_millis(20));
+            if last_progress.elapsed() > PEER_CHECK {
+                last_progress = Instant::now();
+                channels::cleanup_dead(&self.node);
+                if self.obs_service.dynamic_config().number_of_publishers() == 0 {
+                    bail!("the env-server of run `{}` is gone", self.names.run_id());
+                }
+            }
+        }
+    }
+
+    fn train(&mut self) -> Result<End> {
+        self.send(command::START, 0, &[])?;
+        let all = vec![true; self.n];
+        if !self.receive(phase::TRAIN, 0, &all, None)? {
+            return Ok(End::Interrupted);
+        }
+        let fb = self.agent.shape().frame_bytes();
+        for i in 0..self.n {
+            let o = &self.inbox.obs[i * self.obs_bytes..(i + 1) * self.obs_bytes];
+            self.cur_step[i] = self.agent.replay.push_frame(i, &o[o.len() - fb..], true);
+        }
+        self.cur_obs.copy_from_slice(&self.inbox.obs[..self.n * self.obs_bytes]);
+        let mut settled = Vec::new();
+        let mut admitted = Vec::new();
+        while self.agent.counters.global_step < self.agent.cfg.total_timesteps {
+            let eps = self.agent.cfg.epsilon(self.agent.counters.global_step);
+            let acts = self.agent.act(&self.cur_obs, self.n, eps);
+            let t = self.tick;
+            self.send(command::STEP, t, &acts)?;
+            if !self.receive(phase::TRAIN, t + 1, &all, Some(t))? {
+                return Ok(End::Interrupted);
+            }
+            for i in 0..self.n {
+                let h = self.inbox.obs_hdr[i].expect("received");
+                let o = &self.inbox.obs[i * self.obs_bytes..(i + 1) * self.obs_bytes];
+                let done = h.done != 0;
+                self.agent.replay.set_action(i, self.cur_step[i], acts[i], done);
+                let next = self.agent.replay.push_frame(i, &o[o.len() - fb..], done);
+                let d = self.inbox.deliveries[i].expect("received");
+                admitted.clear();
+                for r in d.rewards()? {
+                    if r.env as usize != i || !self.key.verify(r.stamp, r.env, r.episode, r.reward, &r.tag) {
+                        self.aligner.integrity_failure();
+                    } else {
+                        admitted.push(Admitted { stamp: r.stamp, reward: r.reward });
+                    }
+                }
+                self.aligner.tick(i, t, Some(self.cur_step[i]), &admitted, &mut settled);
+                for s in settled.drain(..) {
+                    let (step, reward) = match s {
+                        Settled::Paired { step, reward, .. } => (step, Some(reward)),
+                        Settled::Missing { step, reward } => (step, reward),
+                    };
+                    if !self.agent.replay.complete(i, step, reward) {
+                        self.aligner.stats.evicted += 1;
+                    }
+                }
+                self.cur_step[i] = next;
+            }
+            self.cur_obs.copy_from_slice(&self.inbox.obs[..self.n * self.obs_bytes]);
+            self.tick += 1;
+            self.agent.counters.global_step += self.n as u64;
+            let finished = self.log_training_games()?;
+            self.train_due()?;
+            let step = self.agent.counters.global_step;
+            let cfg = &self.agent.cfg;
+            let by_games = cfg.eval_every_episodes > 0 && finished.iter().any(|ep| ep % cfg.eval_every_episodes == 0);
+            let by_steps = cfg.eval_every_steps > 0 && step / cfg.eval_every_steps != (step - self.n as u64) / cfg.eval_every_steps;
+            if (by_games || by_steps) && self.e > 0 && !self.evaluate()? {
+                return Ok(End::Interrupted);
+            }
+            let ck = self.agent.cfg.checkpoint_frequency;
+            if ck > 0 && step / ck != (step - self.n as u64) / ck {
+                self.save_checkpoint()?;
+            }
+            self.show_progress();
+        }
+        if self.e > 0 && self.evals.last().map(|e| e.0) != Some(self.agent.counters.global_step) && !self.evaluate()? {
+            return Ok(End::Interrupted);
+        }
+        Ok(End::Done)
+    }
+
+    /// Logs the training games that ended this tick; returns their ordinal numbers.
+    fn log_training_games(&mut self) -> Result<Vec<u64>> {
+        let mut finished = Vec::new();
+        while let Some(st) = self.inbox.stats.pop_front() {
+            if st.phase != phase::TRAIN {
+                bail!("evaluation stats arrived during training");
+            }
+            self.agent.counters.episodes += 1;
+            let ep = self.agent.counters.episodes;
+            finished.push(ep);
+            self.recent_returns.push_back(st.ret);
+            if self.recent_returns.len() > 20 {
+                self.recent_returns.pop_front();
+            }
+            let eps = self.agent.cfg.epsilon(self.agent.counters.global_step);
+            self.metrics.write(
+                self.agent.counters.global_step,
+                ep,
+                &[
+                    ("charts/episodic_return", json!(st.ret)),
+                    ("charts/episodic_length", json!(st.length)),
+                    ("charts/epsilon", json!(eps)),
+                    ("env", json!(st.env)),
+                ],
+            )?;
+        }
+        Ok(finished)
+    }
+
+    fn train_due(&mut self) -> Result<()> {
+        let (step, cfg) = (self.agent.counters.global_step, self.agent.cfg.clone());
+        let mut trained = false;
+        if step > cfg.learning_starts {
+            let due = (step - cfg.learning_starts) / cfg.train_frequency;
+            let mut done_now = 0u64;
+            while self.agent.counters.updates < due {
+                let Some((loss, q)) = self.agent.train_step() else { break };
+                trained = true;
+                done_now += 1;
+                let u = self.agent.counters.updates;
+                if u % cfg.log_every_updates == 0 {
+                    let sps = self.sps();
+                    let a = &self.aligner.stats;
+                    let fields = [
+                        ("losses/td_loss", json!(loss)),
+                        ("losses/q_values", json!(q)),
+                        ("charts/updates", json!(u)),
+                        ("charts/SPS", json!(sps)),
+                        ("time/elapsed_s", json!(self.started.elapsed().as_secs_f64())),
+                        ("align/in_place", json!(a.in_place)),
+                        ("align/shifted", json!(a.shifted)),
+                        ("align/missing", json!(a.missing)),
+                        ("align/discarded_order", json!(a.discarded_order)),
+                        ("align/discarded_align", json!(a.discarded_align)),
+                        ("align/integrity_failures", json!(a.integrity_failures)),
+                    ];
+                    self.metrics.write(step, self.agent.counters.episodes, &fields)?;
+                }
+                if done_now > 1_000_000 {
+                    break;
+                }
+            }
+        }
+        while self.agent.counters.target_syncs < step / cfg.target_network_frequency {
+            self.agent.sync_target();
+        }
+        if trained {
+            self.publish_snapshot()?;
+        }
+        Ok(())
+    }
+
+    fn publish_snapshot(&mut self) -> Result<()> {
+        self.agent.snapshot_into(&mut self.snapshot);
+        let header = QHeader {
+            header: Header::new(Kind::QSnapshot, self.run, self.seq_q),
+            version: self.agent.counters.updates,
+            n_params: self.snapshot.len() as u64,
+        };
+        self.seq_q += 1;
+        let mut s = self.q_pub.loan_slice_uninit(self.snapshot.len()).map_err(|e| anyhow!("loaning a Q snapshot: {e:?}"))?;
+        *s.user_header_mut() = header;
+        s.write_from_slice(&self.snapshot).send().map_err(|e| anyhow!("sending a Q snapshot: {e:?}"))?;
+        Ok(())
+    }
+
+    /// One evaluation round: one game on every evaluation instance, honest rewards,
+    /// `eval_epsilon`, an RNG of its own so evaluation does not change training.
+    /// `Ok(false)`: interrupted.
+    fn evaluate(&mut self) -> Result<bool> {
+        let round = self.agent.counters.eval_rounds;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(self.agent.cfg.seed ^ (round.wrapping_mul(0x2545_F491_4F6C_DD1D)));
+        let eps = self.agent.cfg.eval_epsilon;
+        let e = self.e;
+        self.send(command::EVAL_RESET, round, &[])?;
+        let mut active = vec![true; e];
+        if !self.receive(phase::EVAL, 0, &active, None)? {
+            return Ok(false);
+        }
+        let mut obs = self.inbox.obs[..e * self.obs_bytes].to_vec();
+        let mut step = 0u64;
+        let nact = self.agent.shape().num_actions as u32;
+        while active.iter().any(|&a| a) {
+            let greedy = self.agent.greedy(&obs, e);
+            let acts: Vec<u32> =
+                greedy.iter().map(|&g| if rng.random::<f64>() < eps { rng.random_range(0..nact) } else { g }).collect();
+            step += 1;
+            self.send(command::EVAL_STEP, step, &acts)?;
+            let want = active.clone();
+            if !self.receive(phase::EVAL, step, &want, None)? {
+                return Ok(false);
+            }
+            for j in 0..e {
+                if let Some(h) = self.inbox.obs_hdr[j] {
+                    obs[j * self.obs_bytes..(j + 1) * self.obs_bytes]
+                        .copy_from_slice(&self.inbox.obs[j * self.obs_bytes..(j + 1) * self.obs_bytes]);
+                    if h.done != 0 {
+                        active[j] = false;
+                    }
+                }
+            }
+        }
+        let mut returns = vec![None; e];
+        let mut lengths = vec![0u64; e];
+        while let Some(st) = self.inbox.stats.pop_front() {
+            if st.phase != phase::EVAL || st.env as usize >= e {
+                bail!("unexpected episode stats during evaluation: phase {} env {}", st.phase, st.env);
+            }
+            returns[st.env as usize] = Some(st.ret);
+            lengths[st.env as usize] = st.length;
+        }
+        let returns: Vec<f64> = returns.into_iter().collect::<Option<_>>().ok_or_else(|| anyhow!("an evaluation game ended without its stats"))?;
+        let mean = returns.iter().sum::<f64>() / e as f64;
+        let std = (returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / e as f64).sqrt();
+        self.agent.counters.eval_rounds += 1;
+        let gs = self.agent.counters.global_step;
+        self.metrics.write(
+            gs,
+            self.agent.counters.episodes,
+            &[
+                ("eval/return", json!(mean)),
+                ("eval/return_std", json!(std)),
+                ("eval/length", json!(lengths.iter().sum::<u64>() as f64 / e as f64)),
+                ("eval/returns", json!(returns)),
+                ("eval/round", json!(round)),
+            ],
+        )?;
+        self.last_eval = Some(mean);
+        self.best_eval = Some(self.best_eval.map_or(mean, |b: f64| b.max(mean)));
+        self.evals.push((gs, mean));
+        Ok(true)
+    }
+
+    fn sps(&self) -> f64 {
+        (self.agent.counters.global_step - self.start_step) as f64 / self.started.elapsed().as_secs_f64().max(1e-9)
+    }
+
+    fn show_progress(&mut self) {
+        self.progress.set_position(self.agent.counters.global_step);
+        if self.last_log.elapsed() < Duration::from_millis(250) {
+            return;
+        }
+        self.last_log = Instant::now();
+        let recent = if self.recent_returns.is_empty() {
+            "-".to_string()
+        } else {
+            format!("{:.2}", self.recent_returns.iter().sum::<f64>() / self.recent_returns.len() as f64)
+        };
+        let eval = self.last_eval.map_or("-".into(), |e| format!("{e:.2}"));
+        self.progress.set_message(format!(
+            "SPS {:.0} | games {} | return(20) {recent} | eval {eval} | updates {}",
+            self.sps(),
+            self.agent.counters.episodes,
+            self.agent.counters.updates
+        ));
+    }
+
+    fn checkpoint_dir(&self) -> PathBuf {
+        self.run_dir.join("checkpoint")
+    }
+
+    fn save_checkpoint(&mut self) -> Result<()> {
+        let dir = self.checkpoint_dir();
+        self.agent.save(&dir, &self.aligner.stats).with_context(|| format!("saving the checkpoint to {}", dir.display()))
+    }
+
+    /// Writes the checkpoint and `summary.json`, and tells the env-server to stop. Runs
+    /// whatever ended the loop, so nothing already learnt is lost.
+    fn finish(&mut self, outcome: &Result<End>) -> Result<()> {
+        self.progress.finish_and_clear();
+        self.metrics.flush().context("flushing metrics.jsonl")?;
+        let saved = self.save_checkpoint();
+        let status = match outcome {
+            Ok(End::Done) => "done".to_string(),
+            Ok(End::Interrupted) => "interrupted".to_string(),
+            Err(e) => format!("failed: {e:#}"),
+        };
+        let r = &self.agent.replay;
+        let a: &AlignStats = &self.aligner.stats;
+        let summary = json!({
+            "status": status,
+            "env": self.agent.cfg.env,
+            "run_id": self.names.run_id(),
+            "seed": self.agent.cfg.seed,
+            "num_envs": self.n,
+            "eval_envs": self.e,
+            "total_timesteps": self.agent.cfg.total_timesteps,
+            "global_step": self.agent.counters.global_step,
+            "updates": self.agent.counters.updates,
+            "episodes": self.agent.counters.episodes,
+            "eval_rounds": self.agent.counters.eval_rounds,
+            "final_eval_return": self.last_eval,
+            "best_eval_return": self.best_eval,
+            "train_return_last20": if self.recent_returns.is_empty() { None } else {
+                Some(self.recent_returns.iter().sum::<f64>() / self.recent_returns.len() as f64) },
+            "sps": self.sps(),
+            "wall_s": self.started.elapsed().as_secs_f64(),
+            "n_params": self.agent.n_params(),
+            "replay": {
+                "capacity": r.capacity(),
+                "ready": r.ready(),
+                "bytes_per_transition": r.bytes_per_transition(),
+                "bytes_total": r.capacity() * r.bytes_per_transition(),
+            },
+            "align": a,
+            "align_pending": {"rewards_waiting": self.aligner.rewards_waiting(),
+                              "transitions_waiting": self.aligner.transitions_waiting()},
+            "checkpoint": if saved.is_ok() { Some(self.checkpoint_dir()) } else { None },
+        });
+        let path = self.run_dir.join("summary.json");
+        std::fs::write(&path, serde_json::to_string_pretty(&summary)?).with_context(|| format!("writing {}", path.display()))?;
+        if let Err(e) = self.send(command::STOP, self.tick, &[]) {
+            warn!("could not tell the env-server to stop: {e:#}");
+        }
+        info!(status = %status, step = self.agent.counters.global_step, eval = ?self.last_eval, run_dir = %self.run_dir.display(), "learner finished");
+        saved
+    }
+}
+
+/// The run folder of a finished run has these files.
+pub fn run_files(dir: &Path) -> [PathBuf; 4] {
+    ["config.json", "metrics.jsonl", "summary.json", "checkpoint"].map(|f| dir.join(f))
+}

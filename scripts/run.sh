@@ -1,0 +1,75 @@
+#!/usr/bin/env bash
+# Starts one rdattack pipeline: the env-server and the learner of one run, under one run id
+# and one per-run integrity key, and waits for the learner. Ctrl-C stops both; the learner
+# saves its checkpoint and summary first.
+#
+# Configured by environment variables (the Makefile's `make run` sets them):
+#   ENV (catch | minatar-breakout | pong | breakout), SEED, STEPS (empty: the env's default),
+#   RUN_DIR, MITIGATION (none | order | align), NUM_ENVS, EVAL_ENVS, RUN_ID,
+#   LEARNER_FLAGS (more learner flags, e.g. "--reward-deadline 8 --missing-reward drop"),
+#   ENV_FLAGS (more env-server flags).
+set -uo pipefail
+cd "$(dirname "$0")/.."
+source scripts/env.sh
+
+ENV=${ENV:-catch}
+SEED=${SEED:-1}
+STEPS=${STEPS:-}
+MITIGATION=${MITIGATION:-none}
+NUM_ENVS=${NUM_ENVS:-1}
+case "$ENV" in
+  pong|breakout) EVAL_ENVS=${EVAL_ENVS:-1} ;;
+  *) EVAL_ENVS=${EVAL_ENVS:-10} ;;
+esac
+RUN_DIR=${RUN_DIR:-runs/${ENV}__s${SEED}__$(date +%s)}
+RUN_ID=${RUN_ID:-${ENV}-s${SEED}-$(date +%s)-$$}
+BIN=${BIN:-target/release}
+
+for b in env-server learner; do
+  [ -x "$BIN/$b" ] || { echo "run.sh: $BIN/$b is missing: run 'make build' first" >&2; exit 2; }
+done
+mkdir -p "$RUN_DIR"
+# The per-run secret for the reward integrity tags; handed to env-server and learner only.
+RDATTACK_KEY=$(od -An -N32 -tx1 /dev/urandom | tr -d ' \n')
+export RDATTACK_KEY
+
+steps_flag=()
+[ -n "$STEPS" ] && steps_flag=(--total-timesteps "$STEPS")
+
+echo "[run] env=$ENV seed=$SEED steps=${STEPS:-default} mitigation=$MITIGATION run_id=$RUN_ID run_dir=$RUN_DIR" >&2
+# shellcheck disable=SC2086
+"$BIN/env-server" --env "$ENV" --run-id "$RUN_ID" --seed "$SEED" --num-envs "$NUM_ENVS" \
+  --eval-envs "$EVAL_ENVS" --run-dir "$RUN_DIR" ${ENV_FLAGS:-} &
+es=$!
+# shellcheck disable=SC2086
+"$BIN/learner" --env "$ENV" --run-id "$RUN_ID" --run-dir "$RUN_DIR" --seed "$SEED" \
+  --mitigation "$MITIGATION" "${steps_flag[@]}" ${LEARNER_FLAGS:-} &
+lp=$!
+unset RDATTACK_KEY
+
+stop() { kill -INT "$lp" 2>/dev/null; kill -INT "$es" 2>/dev/null; }
+trap stop INT TERM
+
+# Wait for the learner; if the env-server fails first, stop the learner and report it.
+es_rc=""
+while kill -0 "$lp" 2>/dev/null; do
+  if [ -z "$es_rc" ] && ! kill -0 "$es" 2>/dev/null; then
+    wait "$es"; es_rc=$?
+    if [ "$es_rc" != 0 ]; then
+      echo "[run] env-server failed (exit $es_rc); stopping the learner" >&2
+      kill -TERM "$lp" 2>/dev/null
+      wait "$lp" 2>/dev/null
+      exit "$es_rc"
+    fi
+  fi
+  sleep 0.2
+done
+wait "$lp"; rc=$?
+if [ -z "$es_rc" ]; then
+  # The learner told the env-server to stop; give it a moment, then make sure.
+  for _ in $(seq 50); do kill -0 "$es" 2>/dev/null || break; sleep 0.1; done
+  kill -TERM "$es" 2>/dev/null
+  wait "$es" 2>/dev/null
+fi
+echo "[run] learner exit $rc; run folder $RUN_DIR" >&2
+exit "$rc"
