@@ -152,6 +152,8 @@ pub fn wake(node: &Node<ipc::Service>, name: &str) -> Result<Event, ChannelError
 
 /// A node of role `role` in this run; SIGINT/SIGTERM make its `wait` fail so loops end cleanly.
 pub fn node(names: &RunNames, role: &str) -> Result<Node<ipc::Service>, ChannelError> {
+    // iceoryx2 warns that no config file exists; the defaults are what we want.
+    set_log_level_from_env_or(LogLevel::Error);
     let n = names.node(role);
     let node_name = NodeName::new(&n).map_err(|e| ChannelError::Port { service: n.clone(), cause: format!("{e:?}") })?;
     NodeBuilder::new()

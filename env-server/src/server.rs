@@ -16,6 +16,7 @@ use common::wire::{
     command, phase, Actions, Delivery, EnvInfo, EpisodeStats, Header, Kind, ObsHeader, RawReward, SeqCheck,
     StampedReward, MAX_DISK, MAX_ENVS, MAX_EVAL_ENVS, MAX_OBS_BYTES,
 };
+use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
@@ -143,7 +144,7 @@ struct Server {
     node: Node<ipc::Service>,
     _info_service: channels::PubSub<EnvInfo>,
     actions_service: channels::PubSub<Actions>,
-    _info_pub: iceoryx2::port::publisher::Publisher<ipc::Service, EnvInfo, ()>,
+    info_pub: iceoryx2::port::publisher::Publisher<ipc::Service, EnvInfo, ()>,
     obs_pub: iceoryx2::port::publisher::Publisher<ipc::Service, [u8], ObsHeader>,
     raw_pub: iceoryx2::port::publisher::Publisher<ipc::Service, RawReward, ()>,
     delivery_pub: iceoryx2::port::publisher::Publisher<ipc::Service, Delivery, ()>,
@@ -219,7 +220,7 @@ impl Server {
             node,
             _info_service: info_service,
             actions_service,
-            _info_pub: info_pub,
+            info_pub,
             obs_pub,
             raw_pub,
             delivery_pub,
@@ -263,6 +264,8 @@ impl Server {
                 info!("signal received; env-server exits");
                 return Ok(None);
             }
+            // Hands the env info (history) to subscribers that joined since the last look.
+            let _ = self.info_pub.update_connections();
             let _ = self.listener.timed_wait(|_| {}, Duration::from_millis(50));
             if last_check.elapsed() >= Duration::from_millis(500) {
                 last_check = Instant::now();

@@ -68,8 +68,13 @@ pub fn run(args: Args) -> Result<()> {
 
 fn wait_env_info(node: &Node<ipc::Service>, names: &RunNames, timeout_s: f64) -> Result<EnvInfo> {
     let start = Instant::now();
+    let mut last_err = String::new();
     loop {
-        if let Ok(service) = channels::env_info(node, names, false) {
+        let opened = channels::env_info(node, names, false);
+        if let Err(e) = &opened {
+            last_err = e.to_string();
+        }
+        if let Ok(service) = opened {
             let sub = service.subscriber_builder().create().map_err(|e| anyhow!("subscribing to env info: {e:?}"))?;
             let got = Instant::now();
             while got.elapsed() < Duration::from_secs(5) {
@@ -89,7 +94,7 @@ fn wait_env_info(node: &Node<ipc::Service>, names: &RunNames, timeout_s: f64) ->
         }
         if start.elapsed().as_secs_f64() > timeout_s {
             bail!(
-                "no env-server for run `{}` within {timeout_s} s: start env-server with the same --run-id first (make run starts both)",
+                "no env-server for run `{}` within {timeout_s} s ({last_err}): start env-server with the same --run-id first (make run starts both)",
                 names.run_id()
             );
         }
