@@ -1,1 +1,139 @@
+//! Helpers for the pipeline tests: find the built binaries, start runs under their own
+//! run ids with a watchdog, read run folders.
 
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Output, Stdio};
+use std::time::{Duration, Instant};
+
+/// The repository root.
+pub fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("tests/ has a parent").to_path_buf()
+}
+
+/// A built binary of the workspace; panics with what to do if it is missing.
+pub fn bin(name: &str) -> PathBuf {
+    let p = root().join("target/release").join(name);
+    assert!(p.is_file(), "{} is missing: run the tests with `make test` (it builds first)", p.display());
+    p
+}
+
+/// A fresh, empty folder for one test.
+pub fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("rdattack-test-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).expect("temp dir");
+    d
+}
+
+/// A run id unique to this test process.
+pub fn run_id(name: &str) -> String {
+    format!("t-{name}-{}", std::process::id())
+}
+
+/// A valid per-run key for processes started by hand.
+pub const TEST_KEY: &str = "00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff";
+
+/// Starts `cmd` in its own process group so the watchdog can stop it with its children.
+pub fn spawn(mut cmd: Command) -> Child {
+    use std::os::unix::process::CommandExt;
+    cmd.process_group(0).stdout(Stdio::piped()).stderr(Stdio::piped());
+    cmd.spawn().expect("spawning a test process")
+}
+
+/// A signal to send to a test process group.
+#[derive(Debug, Clone, Copy)]
+pub enum Sig {
+    /// SIGINT (Ctrl-C).
+    Int = 2,
+    /// SIGKILL (`kill -9`).
+    Kill = 9,
+    /// SIGTERM.
+    Term = 15,
+}
+
+extern "C" {
+    fn kill(pid: i32, sig: i32) -> i32;
+}
+
+/// Sends `sig` to the process group of `child` (started by [`spawn`], so it leads its
+/// own group) through kill(2) itself.
+pub fn signal_group(child: &Child, sig: Sig) {
+    let pgid = child.id() as i32;
+    assert!(pgid > 1, "refusing to signal process group {pgid}");
+    // SAFETY: kill(2) with a negative pid signals exactly that process group.
+    unsafe {
+        kill(-pgid, sig as i32);
+    }
+}
+
+/// Waits for `child` at most `limit`; kills its group and panics past it.
+pub fn wait_with_watchdog(mut child: Child, limit: Duration, what: &str) -> Output {
+    let start = Instant::now();
+    loop {
+        match child.try_wait().expect("polling a child") {
+            Some(_) => return child.wait_with_output().expect("collecting output"),
+            None if start.elapsed() > limit => {
+                signal_group(&child, Sig::Kill);
+                let out = child.wait_with_output().expect("collecting output");
+                panic!("{what} ran past its watchdog of {limit:?}; stderr:\n{}", String::from_utf8_lossy(&out.stderr));
+            }
+            None => std::thread::sleep(Duration::from_millis(50)),
+        }
+    }
+}
+
+/// Polls `child` for up to `limit`; `Some(status)` if it exited.
+pub fn exits_within(child: &mut Child, limit: Duration) -> Option<ExitStatus> {
+    let start = Instant::now();
+    while start.elapsed() < limit {
+        if let Some(s) = child.try_wait().expect("polling a child") {
+            return Some(s);
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    None
+}
+
+/// A `scripts/run.sh` invocation (the command behind `make run`).
+pub fn pipeline(env: &str, seed: u64, steps: u64, run_dir: &Path, name: &str) -> Command {
+    let mut c = Command::new("bash");
+    c.arg(root().join("scripts/run.sh"))
+        .env("ENV", env)
+        .env("SEED", seed.to_string())
+        .env("STEPS", steps.to_string())
+        .env("RUN_DIR", run_dir)
+        .env("RUN_ID", run_id(name))
+        .env("LEARNER_FLAGS", "--no-progress");
+    c
+}
+
+/// Runs a pipeline to the end under a watchdog.
+pub fn run_pipeline(cmd: Command, limit: Duration, what: &str) -> Output {
+    wait_with_watchdog(spawn(cmd), limit, what)
+}
+
+/// The lines of a `metrics.jsonl`, without the wall-clock fields.
+pub fn metrics_without_wall_clock(run_dir: &Path) -> Vec<Value> {
+    let text = std::fs::read_to_string(run_dir.join("metrics.jsonl")).expect("metrics.jsonl exists");
+    text.lines()
+        .map(|l| {
+            let mut v: Value = serde_json::from_str(l).expect("each metrics line is JSON");
+            for f in ["charts/SPS", "time/elapsed_s"] {
+                v.as_object_mut().expect("a JSON object").remove(f);
+            }
+            v
+        })
+        .collect()
+}
+
+/// `summary.json` of a run.
+pub fn summary(run_dir: &Path) -> Value {
+    let text = std::fs::read_to_string(run_dir.join("summary.json")).expect("summary.json exists");
+    serde_json::from_str(&text).expect("summary.json is JSON")
+}
+
+/// Stderr of an output as text.
+pub fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}

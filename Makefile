@@ -1,0 +1,54 @@
+# rdattack: reward-delay attacks on deep RL over a zero-copy iceoryx2 pipeline.
+# `make run-pong` trains Pong; `make test` runs the test suite. Every target first runs
+# `make setup`, which installs what is missing and skips what is there.
+
+SHELL := /bin/bash
+.DEFAULT_GOAL := help
+
+ENV        ?= catch
+SEED       ?= 1
+STEPS      ?=
+MITIGATION ?= none
+NUM_ENVS   ?= 1
+EVAL_ENVS  ?=
+RUN_ID     ?=
+RUN_DIR    ?= runs/$(ENV)__s$(SEED)__$(shell date +%s)
+LEARNER_FLAGS ?=
+ENV_FLAGS  ?=
+TORCH      ?= cpu
+
+CARGO := source scripts/env.sh && cargo
+
+.PHONY: help setup build test run run-pong bench-sps clean distclean
+
+help: ## list the targets
+	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | sed 's/:.*## /\t/' | column -t -s $$'\t'
+
+setup: ## install Debian packages, the libtorch venv (TORCH=cpu|cuda) and the ROMs (idempotent)
+	@TORCH=$(TORCH) bash scripts/setup.sh
+
+build: setup ## build every binary (release)
+	@echo "[build] cargo build --release --workspace"
+	@$(CARGO) build --release --workspace
+
+test: build ## run the test suite (unit tests and pipeline tests on the built-in games)
+	@echo "[test] cargo test --release --workspace"
+	@$(CARGO) test --release --workspace
+
+run: build ## train: ENV SEED STEPS RUN_DIR MITIGATION NUM_ENVS EVAL_ENVS RUN_ID LEARNER_FLAGS ENV_FLAGS
+	@ENV=$(ENV) SEED=$(SEED) STEPS=$(STEPS) RUN_DIR=$(RUN_DIR) MITIGATION=$(MITIGATION) \
+	  NUM_ENVS=$(NUM_ENVS) EVAL_ENVS=$(EVAL_ENVS) RUN_ID=$(RUN_ID) \
+	  LEARNER_FLAGS="$(LEARNER_FLAGS)" ENV_FLAGS="$(ENV_FLAGS)" bash scripts/run.sh
+
+run-pong: ## train Pong with its defaults (10M steps) until STEPS or Ctrl-C
+	@$(MAKE) --no-print-directory run ENV=pong
+
+bench-sps: build ## env-only vs full-training steps/s for catch and pong, replay bytes per transition
+	@bash scripts/bench-sps.sh
+
+clean: ## remove build outputs and run folders
+	@$(CARGO) clean
+	rm -rf runs
+
+distclean: clean ## also remove the venv and the ROMs
+	rm -rf .venv data

@@ -1,0 +1,255 @@
+//! Pipeline tests: the real binaries on the built-in games, each under its own run id and
+//! a watchdog. Modules:
+//! - learning: catch learns with a fixed seed; minatar-breakout and pong run end to end.
+//! - determinism: same seed, same metrics.
+//! - resume: a run continues from its checkpoint; a corrupt one is refused.
+//! - bad_input: unknown env or flag, missing ROM, a second pipeline on one run id.
+//! - peers: each process notices when the other is gone.
+
+use rdattack_tests::*;
+use std::process::Command;
+use std::time::Duration;
+
+const LIMIT: Duration = Duration::from_secs(300);
+
+mod learning {
+    use super::*;
+
+    #[test]
+    fn catch_learns_to_catch_every_ball_with_a_fixed_seed() {
+        let dir = scratch("catch-learns");
+        let out = run_pipeline(pipeline("catch", 1, 12_000, &dir, "catch-learns"), LIMIT, "catch run");
+        assert!(out.status.success(), "{}", stderr(&out));
+        let s = summary(&dir);
+        let final_eval = s["final_eval_return"].as_f64().expect("an evaluation ran");
+        assert!(final_eval >= 0.9, "final evaluation return {final_eval} < 0.9");
+        for f in ["config.json", "metrics.jsonl", "summary.json", "env-server.json", "checkpoint/state.json"] {
+            assert!(dir.join(f).exists(), "{f} missing from the run folder");
+        }
+        let m = metrics_without_wall_clock(&dir);
+        assert!(m.iter().any(|l| l.get("charts/episodic_return").is_some()));
+        assert!(m.iter().any(|l| l.get("losses/td_loss").is_some()));
+        assert!(m.iter().all(|l| l.get("step").is_some() && l.get("episode").is_some()));
+        assert_eq!(s["align"]["in_place"], s["align"]["delivered"], "honest rewards are all used in place");
+    }
+
+    #[test]
+    fn minatar_breakout_runs_end_to_end() {
+        let dir = scratch("minatar");
+        let mut cmd = pipeline("minatar-breakout", 2, 3_000, &dir, "minatar");
+        cmd.env("LEARNER_FLAGS", "--no-progress --learning-starts 500 --eval-every-episodes 5");
+        let out = run_pipeline(cmd, LIMIT, "minatar-breakout run");
+        assert!(out.status.success(), "{}", stderr(&out));
+        let s = summary(&dir);
+        assert_eq!(s["global_step"], 3000);
+        assert!(s["updates"].as_u64().unwrap() > 2000);
+        assert!(s["eval_rounds"].as_u64().unwrap() >= 1);
+    }
+
+    #[test]
+    fn pong_trains_through_the_atari_pipeline() {
+        let dir = scratch("pong");
+        let mut cmd = pipeline("pong", 1, 600, &dir, "pong");
+        cmd.env("LEARNER_FLAGS", "--no-progress --learning-starts 200 --buffer-size 2000 --eval-every-episodes 0");
+        cmd.env("EVAL_ENVS", "0");
+        let out = run_pipeline(cmd, LIMIT, "pong run");
+        assert!(out.status.success(), "{}", stderr(&out));
+        let s = summary(&dir);
+        assert_eq!(s["global_step"], 600);
+        assert_eq!(s["updates"], 100, "one update every 4 steps after 200");
+        assert_eq!(s["replay"]["bytes_per_transition"], 84 * 84 + 6);
+    }
+}
+
+mod determinism {
+    use super::*;
+
+    #[test]
+    fn same_seed_same_command_gives_identical_metrics() {
+        let runs: Vec<_> = (0..2)
+            .map(|i| {
+                let dir = scratch(&format!("det{i}"));
+                let mut cmd = pipeline("catch", 7, 3_000, &dir, &format!("det{i}"));
+                cmd.env("NUM_ENVS", "2");
+                let out = run_pipeline(cmd, LIMIT, "determinism run");
+                assert!(out.status.success(), "{}", stderr(&out));
+                metrics_without_wall_clock(&dir)
+            })
+            .collect();
+        assert!(runs[0].len() > 100, "only {} metrics lines", runs[0].len());
+        assert_eq!(runs[0], runs[1]);
+    }
+
+    #[test]
+    fn another_seed_gives_other_metrics() {
+        let a = scratch("seed-a");
+        let b = scratch("seed-b");
+        for (dir, seed, name) in [(&a, 3, "seed-a"), (&b, 4, "seed-b")] {
+            let out = run_pipeline(pipeline("catch", seed, 1_500, dir, name), LIMIT, "seed run");
+            assert!(out.status.success(), "{}", stderr(&out));
+        }
+        assert_ne!(metrics_without_wall_clock(&a), metrics_without_wall_clock(&b));
+    }
+}
+
+mod resume {
+    use super::*;
+
+    #[test]
+    fn a_run_resumes_from_its_checkpoint_and_continues_the_counters() {
+        let first = scratch("resume-1");
+        let out = run_pipeline(pipeline("catch", 5, 1_500, &first, "resume-1"), LIMIT, "first half");
+        assert!(out.status.success(), "{}", stderr(&out));
+        let s1 = summary(&first);
+        let second = scratch("resume-2");
+        let mut cmd = pipeline("catch", 5, 3_000, &second, "resume-2");
+        cmd.env("LEARNER_FLAGS", format!("--no-progress --resume {}", first.join("checkpoint").display()));
+        let out = run_pipeline(cmd, LIMIT, "second half");
+        assert!(out.status.success(), "{}", stderr(&out));
+        let s2 = summary(&second);
+        assert_eq!(s2["global_step"], 3000);
+        let u1 = s1["updates"].as_u64().unwrap();
+        assert_eq!(s2["updates"].as_u64().unwrap(), u1 + 1500, "updates continue from the checkpoint's count");
+        assert!(s2["episodes"].as_u64().unwrap() > s1["episodes"].as_u64().unwrap());
+    }
+
+    #[test]
+    fn a_corrupt_checkpoint_is_refused_and_the_saved_one_is_kept() {
+        let first = scratch("corrupt-1");
+        let out = run_pipeline(pipeline("catch", 6, 800, &first, "corrupt-1"), LIMIT, "run to checkpoint");
+        assert!(out.status.success(), "{}", stderr(&out));
+        let t = first.join("checkpoint/tensors.ot");
+        let mut bytes = std::fs::read(&t).unwrap();
+        let n = bytes.len();
+        bytes[n / 2] ^= 0x5A;
+        std::fs::write(&t, &bytes).unwrap();
+        let second = scratch("corrupt-2");
+        let mut cmd = pipeline("catch", 6, 1_600, &second, "corrupt-2");
+        cmd.env("LEARNER_FLAGS", format!("--no-progress --resume {}", first.join("checkpoint").display()));
+        let out = run_pipeline(cmd, LIMIT, "resume from a corrupt checkpoint");
+        assert!(!out.status.success());
+        let err = stderr(&out);
+        assert!(err.contains("corrupt") && err.contains("--resume"), "{err}");
+        assert_eq!(std::fs::read(&t).unwrap(), bytes, "the refused checkpoint is left as it was");
+    }
+}
+
+mod bad_input {
+    use super::*;
+
+    #[test]
+    fn an_unknown_env_or_flag_is_refused_with_a_non_zero_exit() {
+        for (b, args) in [
+            ("env-server", vec!["--env", "tetris", "--run-id", "x"]),
+            ("learner", vec!["--env", "catch", "--run-id", "x", "--run-dir", "/tmp/x", "--bogus"]),
+            ("learner", vec!["--env", "catch", "--run-id", "x", "--run-dir", "/tmp/x", "--gamma", "2"]),
+        ] {
+            let out = Command::new(bin(b)).args(&args).env("RDATTACK_KEY", TEST_KEY).output().unwrap();
+            assert!(!out.status.success(), "{b} {args:?} succeeded");
+            assert!(!stderr(&out).is_empty());
+        }
+        let out = Command::new("bash").arg(root().join("scripts/run.sh")).env("ENV", "tetris").output().unwrap();
+        assert!(!out.status.success(), "run.sh with an unknown env succeeded");
+    }
+
+    #[test]
+    fn a_missing_rom_says_how_to_get_it() {
+        let out = Command::new(bin("env-server"))
+            .args(["--env", "pong", "--run-id", &run_id("rom"), "--rom-dir", "/nonexistent/roms"])
+            .env("RDATTACK_KEY", TEST_KEY)
+            .output()
+            .unwrap();
+        assert!(!out.status.success());
+        let err = stderr(&out);
+        assert!(err.contains("/nonexistent/roms/pong.bin") && err.contains("make setup"), "{err}");
+    }
+
+    #[test]
+    fn a_second_pipeline_with_the_same_run_id_is_refused() {
+        let id = run_id("twice");
+        let server = |id: &str| {
+            let mut c = Command::new(bin("env-server"));
+            c.args(["--env", "catch", "--run-id", id, "--connect-timeout-s", "30"]).env("RDATTACK_KEY", TEST_KEY);
+            c
+        };
+        let mut first = spawn(server(&id));
+        std::thread::sleep(Duration::from_millis(700));
+        let out = server(&id).output().unwrap();
+        signal_group(&first, Sig::Term);
+        let _ = exits_within(&mut first, Duration::from_secs(10));
+        assert!(!out.status.success());
+        let err = stderr(&out);
+        assert!(err.contains("already in use"), "{err}");
+    }
+
+    #[test]
+    fn a_learner_without_the_run_key_is_refused() {
+        let out = Command::new(bin("learner"))
+            .args(["--env", "catch", "--run-id", &run_id("nokey"), "--run-dir", "/tmp/rdattack-nokey"])
+            .env_remove("RDATTACK_KEY")
+            .output()
+            .unwrap();
+        assert!(!out.status.success());
+        assert!(stderr(&out).contains("RDATTACK_KEY"));
+    }
+}
+
+mod peers {
+    use super::*;
+
+    fn start(name: &str, dir: &std::path::Path) -> (std::process::Child, std::process::Child) {
+        let id = run_id(name);
+        let mut es = Command::new(bin("env-server"));
+        es.args(["--env", "catch", "--run-id", &id, "--eval-envs", "2"]).env("RDATTACK_KEY", TEST_KEY);
+        let mut l = Command::new(bin("learner"));
+        l.args(["--env", "catch", "--run-id", &id, "--no-progress", "--total-timesteps", "100000000"])
+            .arg("--run-dir")
+            .arg(dir)
+            .env("RDATTACK_KEY", TEST_KEY);
+        let es = spawn(es);
+        let l = spawn(l);
+        std::thread::sleep(Duration::from_secs(3));
+        (es, l)
+    }
+
+    #[test]
+    fn the_env_server_exits_cleanly_when_the_learner_is_killed() {
+        let dir = scratch("learner-killed");
+        let (mut es, l) = start("learner-killed", &dir);
+        signal_group(&l, Sig::Kill);
+        let status = exits_within(&mut es, Duration::from_secs(20));
+        if status.is_none() {
+            signal_group(&es, Sig::Kill);
+        }
+        assert_eq!(status.map(|s| s.success()), Some(true), "env-server did not exit cleanly");
+    }
+
+    #[test]
+    fn the_learner_saves_and_fails_when_the_env_server_is_killed() {
+        let dir = scratch("server-killed");
+        let (es, mut l) = start("server-killed", &dir);
+        signal_group(&es, Sig::Kill);
+        let status = exits_within(&mut l, Duration::from_secs(20));
+        if status.is_none() {
+            signal_group(&l, Sig::Kill);
+        }
+        assert_eq!(status.map(|s| s.success()), Some(false), "learner should exit non-zero");
+        let s = summary(&dir);
+        assert!(s["status"].as_str().unwrap().contains("gone"), "{s}");
+        assert!(dir.join("checkpoint/state.json").exists(), "the checkpoint was saved");
+    }
+
+    #[test]
+    fn ctrl_c_stops_a_run_and_keeps_its_checkpoint() {
+        let dir = scratch("ctrl-c");
+        let (mut es, mut l) = start("ctrl-c", &dir);
+        signal_group(&l, Sig::Int);
+        signal_group(&es, Sig::Int);
+        let ls = exits_within(&mut l, Duration::from_secs(20));
+        let ess = exits_within(&mut es, Duration::from_secs(20));
+        assert_eq!(ls.map(|s| s.success()), Some(true));
+        assert_eq!(ess.map(|s| s.success()), Some(true));
+        assert_eq!(summary(&dir)["status"], "interrupted");
+        assert!(dir.join("checkpoint/state.json").exists());
+    }
+}
