@@ -133,9 +133,10 @@ pub fn q_snapshot(node: &Node<ipc::Service>, names: &RunNames) -> Result<PubSub<
         .user_header::<QHeader>()
         .history_size(1)
         .subscriber_max_buffer_size(1)
+        .subscriber_max_borrowed_samples(1)
         .enable_safe_overflow(true)
         .max_publishers(1)
-        .max_subscribers(8)
+        .max_subscribers(4)
         .open_or_create()
         .map_err(|e| err(&name, e))
 }

@@ -239,6 +239,27 @@ impl Agent {
         }
     }
 
+    /// Like [`Agent::snapshot_into`], straight into uninitialised (shared) memory: one
+    /// copy from each weight tensor, no staging buffer. Returns false (writing nothing
+    /// more) if `out` has the wrong length.
+    pub fn snapshot_into_uninit(&self, out: &mut [std::mem::MaybeUninit<f32>]) -> bool {
+        if out.len() != self.n_params() {
+            return false;
+        }
+        let mut at = 0;
+        for p in &self.params {
+            let c = p.detach().contiguous();
+            let n = c.numel();
+            // SAFETY: `c` is a contiguous CPU f32 tensor of `n` elements; `out[at..at+n]`
+            // is in bounds (the lengths add up to n_params) and does not overlap it.
+            unsafe {
+                std::ptr::copy_nonoverlapping(c.data_ptr() as *const f32, out[at..at + n].as_mut_ptr() as *mut f32, n);
+            }
+            at += n;
+        }
+        true
+    }
+
     /// Saves everything into `dir` (replaced atomically).
     pub fn save(&self, dir: &Path, align: &AlignStats) -> anyhow::Result<()> {
         use anyhow::Context;
@@ -424,6 +445,18 @@ mod tests {
         assert!(matches!(b.load(&dir).unwrap_err(), CheckpointError::Corrupt { .. }));
         std::fs::remove_dir_all(&dir).unwrap();
         assert!(matches!(b.load(&dir).unwrap_err(), CheckpointError::Io { .. }));
+    }
+
+    #[test]
+    fn a_snapshot_into_shared_memory_equals_the_staged_one() {
+        let (cfg, shape) = small();
+        let a = Agent::new(cfg, shape, 1);
+        let staged = weights(&a);
+        let mut raw = vec![std::mem::MaybeUninit::<f32>::uninit(); a.n_params()];
+        assert!(a.snapshot_into_uninit(&mut raw));
+        let direct: Vec<f32> = raw.iter().map(|x| unsafe { x.assume_init() }).collect();
+        assert_eq!(staged, direct);
+        assert!(!a.snapshot_into_uninit(&mut raw[1..]));
     }
 
     #[test]

@@ -134,6 +134,7 @@ struct Pipeline {
     delivery_sub: Subscriber<ipc::Service, Delivery, ()>,
     stats_sub: Subscriber<ipc::Service, EpisodeStats, ()>,
     actions_pub: Publisher<ipc::Service, Actions, ()>,
+    q_service: channels::PubSub<[f32], QHeader>,
     q_pub: Publisher<ipc::Service, [f32], QHeader>,
     wake_env: Notifier<ipc::Service>,
     listener: Listener<ipc::Service>,
@@ -150,7 +151,6 @@ struct Pipeline {
     cur_obs: Vec<u8>,
     cur_step: Vec<u64>,
     tick: u64,
-    snapshot: Vec<f32>,
     started: Instant,
     start_step: u64,
     recent_returns: VecDeque<f64>,
@@ -216,6 +216,7 @@ impl Pipeline {
             delivery_sub,
             stats_sub,
             actions_pub,
+            q_service,
             q_pub,
             wake_env,
             listener,
@@ -237,7 +238,6 @@ impl Pipeline {
             cur_obs: vec![0; n * obs_bytes],
             cur_step: vec![0; n],
             tick: 0,
-            snapshot: vec![0.0; n_params],
             started: Instant::now(),
             start_step,
             recent_returns: VecDeque::new(),
@@ -477,17 +477,27 @@ impl Pipeline {
         Ok(())
     }
 
+    /// Publishes the online network's weights, version = updates so far. Skipped while
+    /// nobody subscribes (no attacker attached): copying megabytes to no reader is waste.
     fn publish_snapshot(&mut self) -> Result<()> {
-        self.agent.snapshot_into(&mut self.snapshot);
+        if self.q_service.dynamic_config().number_of_subscribers() == 0 {
+            return Ok(());
+        }
+        let n = self.agent.n_params();
         let header = QHeader {
             header: Header::new(Kind::QSnapshot, self.run, self.seq_q),
             version: self.agent.counters.updates,
-            n_params: self.snapshot.len() as u64,
+            n_params: n as u64,
         };
         self.seq_q += 1;
-        let mut s = self.q_pub.loan_slice_uninit(self.snapshot.len()).map_err(|e| anyhow!("loaning a Q snapshot: {e:?}"))?;
+        let mut s = self.q_pub.loan_slice_uninit(n).map_err(|e| anyhow!("loaning a Q snapshot: {e:?}"))?;
         *s.user_header_mut() = header;
-        s.write_from_slice(&self.snapshot).send().map_err(|e| anyhow!("sending a Q snapshot: {e:?}"))?;
+        if !self.agent.snapshot_into_uninit(s.payload_mut()) {
+            bail!("Q snapshot sample has {} slots for {n} weights", s.payload().len());
+        }
+        // SAFETY: snapshot_into_uninit wrote every element.
+        let s = unsafe { s.assume_init() };
+        s.send().map_err(|e| anyhow!("sending a Q snapshot: {e:?}"))?;
         Ok(())
     }
 
