@@ -40,10 +40,13 @@ impl Adam {
                 if !g.defined() {
                     continue;
                 }
-                let _ = m.g_mul_scalar_(self.beta1).g_add_(&(&g * (1.0 - self.beta1)));
-                let _ = v.g_mul_scalar_(self.beta2).g_add_(&(&g * &g * (1.0 - self.beta2)));
-                let denom = v.sqrt() / bc2 + self.eps;
-                let _ = p.g_sub_(&(&*m / denom * (self.lr / bc1)));
+                // In place, few passes: m <- lerp(m, g, 1-b1); v <- lerp(v, g^2, 1-b2);
+                // the step size is folded into the denominator so one addcdiv applies it.
+                let _ = m.lerp_(&g, 1.0 - self.beta1);
+                let _ = v.lerp_(&g.square(), 1.0 - self.beta2);
+                let mut denom = v.sqrt();
+                let _ = denom.g_div_scalar_(bc2).g_add_scalar_(self.eps).g_mul_scalar_(-bc1 / self.lr);
+                let _ = p.addcdiv_(m, &denom);
                 p.zero_grad();
             }
         });
@@ -66,5 +69,34 @@ mod tests {
         let got: Vec<f32> = p.detach().try_into().unwrap();
         assert!((got[0] - 0.9).abs() < 1e-6 && (got[1] - -0.9).abs() < 1e-6, "{got:?}");
         p.zero_grad();
+    }
+
+    #[test]
+    fn matches_libtorch_adam_over_several_steps() {
+        use tch::nn::{Module, OptimizerConfig};
+        tch::manual_seed(0);
+        let vs = tch::nn::VarStore::new(tch::Device::Cpu);
+        let lin = tch::nn::linear(vs.root() / "l", 5, 3, Default::default());
+        let mut theirs = tch::nn::Adam::default().build(&vs, 0.01).unwrap();
+        let mut mine_vs = tch::nn::VarStore::new(tch::Device::Cpu);
+        let mine_lin = tch::nn::linear(mine_vs.root() / "l", 5, 3, Default::default());
+        mine_vs.copy(&vs).unwrap();
+        let mut params: Vec<Tensor> = {
+            let mut v: Vec<_> = mine_vs.variables().into_iter().collect();
+            v.sort_by(|a, b| a.0.cmp(&b.0));
+            v.into_iter().map(|x| x.1).collect()
+        };
+        let mut mine = Adam::new(&params, 0.01);
+        for i in 0..6 {
+            let x = Tensor::rand([4, 5], (tch::Kind::Float, tch::Device::Cpu)) + i as f64;
+            theirs.backward_step(&lin.forward(&x).square().sum(tch::Kind::Float));
+            mine_lin.forward(&x).square().sum(tch::Kind::Float).backward();
+            mine.step(&mut params);
+        }
+        for (name, t) in vs.variables() {
+            let m = &mine_vs.variables()[&name];
+            let diff = (&t - m).abs().max().double_value(&[]);
+            assert!(diff < 1e-6, "{name} differs by {diff}");
+        }
     }
 }
