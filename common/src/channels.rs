@@ -8,7 +8,7 @@
 //! for Q snapshots, where only the newest matters.
 
 use crate::names::RunNames;
-use crate::wire::{Actions, Delivery, EnvInfo, EpisodeStats, ObsHeader, QHeader, RawReward, MAX_ENVS, MAX_EVAL_ENVS};
+use crate::wire::{Actions, Control, Delivery, EnvInfo, EpisodeStats, Grant, ObsHeader, QHeader, RawReward, MAX_ENVS, MAX_EVAL_ENVS};
 use crate::ChannelError;
 use iceoryx2::prelude::*;
 use iceoryx2::service::builder::publish_subscribe::PublishSubscribeCreateError;
@@ -93,7 +93,7 @@ pub fn delivery(node: &Node<ipc::Service>, names: &RunNames) -> Result<PubSub<De
         .publish_subscribe::<Delivery>()
         .subscriber_max_buffer_size(LOCKSTEP_BUFFER)
         .enable_safe_overflow(false)
-        .max_publishers(4)
+        .max_publishers(8)
         .max_subscribers(8)
         .open_or_create()
         .map_err(|e| err(&name, e))
@@ -117,6 +117,32 @@ pub fn actions(node: &Node<ipc::Service>, names: &RunNames) -> Result<PubSub<Act
     let name = names.actions();
     node.service_builder(&service_name(&name)?)
         .publish_subscribe::<Actions>()
+        .subscriber_max_buffer_size(16)
+        .enable_safe_overflow(false)
+        .max_publishers(1)
+        .max_subscribers(8)
+        .open_or_create()
+        .map_err(|e| err(&name, e))
+}
+
+/// Attackers' attach and detach requests.
+pub fn control(node: &Node<ipc::Service>, names: &RunNames) -> Result<PubSub<Control>, ChannelError> {
+    let name = names.control();
+    node.service_builder(&service_name(&name)?)
+        .publish_subscribe::<Control>()
+        .subscriber_max_buffer_size(16)
+        .enable_safe_overflow(false)
+        .max_publishers(8)
+        .max_subscribers(2)
+        .open_or_create()
+        .map_err(|e| err(&name, e))
+}
+
+/// The env-server's grants and revocations.
+pub fn grant(node: &Node<ipc::Service>, names: &RunNames) -> Result<PubSub<Grant>, ChannelError> {
+    let name = names.grant();
+    node.service_builder(&service_name(&name)?)
+        .publish_subscribe::<Grant>()
         .subscriber_max_buffer_size(16)
         .enable_safe_overflow(false)
         .max_publishers(1)
@@ -172,4 +198,38 @@ pub fn termination_requested(node: &Node<ipc::Service>) -> bool {
 /// Frees what dead processes left behind in shared memory (after a `kill -9`).
 pub fn cleanup_dead(node: &Node<ipc::Service>) {
     let _ = node.try_cleanup_dead_nodes();
+}
+
+/// Waits up to `timeout_s` for the env-server of the run to announce itself, and returns
+/// what it runs. Used by the learner and by attackers.
+pub fn wait_env_info(node: &Node<ipc::Service>, names: &RunNames, timeout_s: f64) -> Result<EnvInfo, ChannelError> {
+    use crate::wire::{Kind, MAX_ENVS};
+    let start = std::time::Instant::now();
+    loop {
+        if let Ok(service) = env_info(node, names, false) {
+            let sub = service.subscriber_builder().create().map_err(|e| err(&names.env_info(), e))?;
+            let got = std::time::Instant::now();
+            while got.elapsed() < core::time::Duration::from_secs(5) {
+                if let Some(s) = sub.receive().map_err(|e| err(&names.env_info(), e))? {
+                    let info = *s.payload();
+                    info.header.check(Kind::EnvInfo, names.hash()).map_err(|e| ChannelError::BadEnvInfo(e.to_string()))?;
+                    if info.num_envs as usize > MAX_ENVS || info.num_envs == 0 || info.obs_bytes == 0 {
+                        return Err(ChannelError::BadEnvInfo(format!(
+                            "{} envs, {} observation bytes",
+                            info.num_envs, info.obs_bytes
+                        )));
+                    }
+                    return Ok(info);
+                }
+                std::thread::sleep(core::time::Duration::from_millis(10));
+            }
+        }
+        if termination_requested(node) {
+            return Err(ChannelError::Interrupted);
+        }
+        if start.elapsed().as_secs_f64() > timeout_s {
+            return Err(ChannelError::NoEnvServer { run_id: names.run_id().into(), seconds: timeout_s });
+        }
+        std::thread::sleep(core::time::Duration::from_millis(50));
+    }
 }

@@ -30,6 +30,15 @@ pub enum ChannelError {
     /// Another pipeline with the same run id is alive on this host.
     #[error("run id `{0}` is already in use by a live pipeline on this host; stop it or choose another RUN_ID")]
     RunIdInUse(String),
+    /// No env-server announced itself for the run in time.
+    #[error("no env-server for run `{run_id}` within {seconds} s: start env-server with the same --run-id first (make run starts the pipeline)")]
+    NoEnvServer { run_id: String, seconds: f64 },
+    /// The env-server's announcement was malformed.
+    #[error("the env-server's announcement was refused: {0}")]
+    BadEnvInfo(String),
+    /// SIGINT or SIGTERM arrived while waiting.
+    #[error("interrupted")]
+    Interrupted,
     /// A run id that cannot be part of a service name.
     #[error("invalid run id `{0}`: use 1-64 characters from [A-Za-z0-9_.-]")]
     BadRunId(String),

@@ -71,6 +71,18 @@ impl RunNames {
     pub fn env_wake(&self) -> String {
         self.name("env/wake")
     }
+    /// Attach and detach requests, attackers to the env-server.
+    pub fn control(&self) -> String {
+        self.name("attacker/control")
+    }
+    /// Grants and revocations, the env-server to attackers.
+    pub fn grant(&self) -> String {
+        self.name("env/grant")
+    }
+    /// Wakes attackers (a raw reward or a grant was published).
+    pub fn attacker_wake(&self) -> String {
+        self.name("attacker/wake")
+    }
     /// Node names, so a process is recognisable in `iox2 node list`.
     pub fn node(&self, role: &str) -> String {
         format!("rdattack-{}-{}", role, self.run_id)

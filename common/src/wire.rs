@@ -37,6 +37,10 @@ pub enum Kind {
     EpisodeStats = 6,
     /// [`QHeader`] with the weights.
     QSnapshot = 7,
+    /// [`Control`].
+    Control = 8,
+    /// [`Grant`].
+    Grant = 9,
 }
 
 /// Why a received message was refused.
@@ -292,8 +296,68 @@ pub struct QHeader {
     pub n_params: u64,
 }
 
+/// What an attacker asks of the env-server.
+pub mod request {
+    /// Hand me the reward-delivery task.
+    pub const ATTACH: u32 = 1;
+    /// Take it back.
+    pub const DETACH: u32 = 2;
+}
+
+/// An attacker's request; the attacker is identified by the publisher id of its control
+/// port (see [`Grant::attacker`]).
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+pub struct Control {
+    pub header: Header,
+    /// A [`request`].
+    pub request: u32,
+    pub _pad: u32,
+    /// The strategy's name, NUL-padded (for the env-server's log only).
+    pub strategy: [u8; 32],
+}
+
+/// What the env-server answers.
+pub mod grant {
+    /// The attacker delivers rewards from `from_tick` on.
+    pub const GRANTED: u32 = 1;
+    /// The attacker delivers nothing from `from_tick` on (detached, replaced or evicted).
+    pub const REVOKED: u32 = 2;
+}
+
+/// The env-server's answer to one attacker, published before the `RawReward(from_tick)`
+/// it applies to, so an attacker reading its grants after a raw reward never misses one.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+pub struct Grant {
+    pub header: Header,
+    /// A [`grant`] event.
+    pub event: u32,
+    pub _pad: u32,
+    /// The attacker's control-port publisher id, as two little-endian halves.
+    pub attacker: [u64; 2],
+    /// First tick the event applies to.
+    pub from_tick: u64,
+}
+
+/// Splits a 128-bit port id into the two halves carried by [`Grant::attacker`].
+pub fn split_id(id: u128) -> [u64; 2] {
+    [id as u64, (id >> 64) as u64]
+}
+
+/// Joins the halves of [`split_id`].
+pub fn join_id(halves: [u64; 2]) -> u128 {
+    halves[0] as u128 | ((halves[1] as u128) << 64)
+}
+
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn port_ids_survive_the_split() {
+        let id = 0x0123_4567_89ab_cdef_fedc_ba98_7654_3210u128;
+        assert_eq!(super::join_id(super::split_id(id)), id);
+    }
+
     use super::*;
 
     #[test]

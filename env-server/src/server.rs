@@ -13,8 +13,8 @@ use common::config::EnvKind;
 use common::names::RunNames;
 use common::tag::TagKey;
 use common::wire::{
-    command, phase, Actions, Delivery, EnvInfo, EpisodeStats, Header, Kind, ObsHeader, RawReward, SeqCheck,
-    StampedReward, MAX_DISK, MAX_ENVS, MAX_EVAL_ENVS, MAX_OBS_BYTES,
+    command, grant, phase, request, split_id, Actions, Control, Delivery, EnvInfo, EpisodeStats, Grant, Header, Kind,
+    ObsHeader, RawReward, SeqCheck, StampedReward, MAX_DISK, MAX_ENVS, MAX_EVAL_ENVS, MAX_OBS_BYTES,
 };
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
@@ -52,6 +52,9 @@ pub struct Args {
     /// Seconds to wait for the learner to connect before giving up.
     #[arg(long, default_value_t = 120.0)]
     pub connect_timeout_s: f64,
+    /// At START, wait this many seconds for an attacker to attach before tick 0 (0: do not wait).
+    #[arg(long, default_value_t = 0.0)]
+    pub attach_wait_s: f64,
     /// Where to write the resolved configuration (env-server.json), if anywhere.
     #[arg(long)]
     pub run_dir: Option<PathBuf>,
@@ -152,8 +155,19 @@ struct Server {
     actions_sub: iceoryx2::port::subscriber::Subscriber<ipc::Service, Actions, ()>,
     wake_learner: iceoryx2::port::notifier::Notifier<ipc::Service>,
     listener: iceoryx2::port::listener::Listener<ipc::Service>,
-    _wake_services: (channels::Event, channels::Event),
-    seqs: [u64; 4],
+    _wake_services: (channels::Event, channels::Event, channels::Event),
+    control_service: channels::PubSub<Control>,
+    control_sub: iceoryx2::port::subscriber::Subscriber<ipc::Service, Control, ()>,
+    grant_pub: iceoryx2::port::publisher::Publisher<ipc::Service, Grant, ()>,
+    wake_attacker: iceoryx2::port::notifier::Notifier<ipc::Service>,
+    delivery_monitor: iceoryx2::port::subscriber::Subscriber<ipc::Service, Delivery, ()>,
+    /// The attached attacker's control-port id, if any.
+    attached: Option<u128>,
+    /// The rewards of the last stepped tick, per env (for a fallback delivery).
+    last_raw: Vec<StampedReward>,
+    /// Per env, the last tick whose delivery was seen on the delivery channel.
+    delivered_seen: Vec<Option<u64>>,
+    seqs: [u64; 5],
     actions_seq: SeqCheck,
     train: Vec<Instance>,
     eval: Vec<Instance>,
@@ -195,6 +209,14 @@ impl Server {
         let actions_sub = actions_service.subscriber_builder().create().map_err(|e| port_err("actions", e))?;
         let wake_learner = learner_wake.notifier_builder().create().map_err(|e| port_err("learner wake", e))?;
         let listener = env_wake.listener_builder().create().map_err(|e| port_err("env wake", e))?;
+        let control_service = channels::control(&node, &names)?;
+        let control_sub = control_service.subscriber_builder().create().map_err(|e| port_err("control", e))?;
+        let grant_pub =
+            channels::grant(&node, &names)?.publisher_builder().create().map_err(|e| port_err("grant", e))?;
+        let attacker_wake = channels::wake(&node, &names.attacker_wake())?;
+        let wake_attacker = attacker_wake.notifier_builder().create().map_err(|e| port_err("attacker wake", e))?;
+        let delivery_monitor =
+            delivery_service.subscriber_builder().create().map_err(|e| port_err("delivery monitor", e))?;
         let run = names.hash();
         let info = EnvInfo {
             header: Header::new(Kind::EnvInfo, run, 0),
@@ -228,8 +250,16 @@ impl Server {
             actions_sub,
             wake_learner,
             listener,
-            _wake_services: (learner_wake, env_wake),
-            seqs: [0; 4],
+            _wake_services: (learner_wake, env_wake, attacker_wake),
+            control_service,
+            control_sub,
+            grant_pub,
+            wake_attacker,
+            delivery_monitor,
+            attached: None,
+            last_raw: vec![StampedReward::EMPTY; args.num_envs],
+            delivered_seen: vec![None; args.num_envs],
+            seqs: [0; 5],
             actions_seq: SeqCheck::default(),
             train: train.into_iter().map(Instance::new).collect(),
             eval: eval.into_iter().map(Instance::new).collect(),
@@ -267,13 +297,16 @@ impl Server {
             // Hands the env info (history) to subscribers that joined since the last look.
             let _ = self.info_pub.update_connections();
             let _ = self.listener.timed_wait(|_| {}, Duration::from_millis(50));
-            if last_check.elapsed() >= Duration::from_millis(500) {
+            if last_check.elapsed() >= Duration::from_millis(200) {
                 last_check = Instant::now();
                 channels::cleanup_dead(&self.node);
                 let learners = self.actions_service.dynamic_config().number_of_publishers();
                 if connected && learners == 0 {
                     warn!("the learner is gone; env-server exits");
                     return Ok(None);
+                }
+                if connected {
+                    self.evict_dead_attacker()?;
                 }
                 if !connected && started.elapsed().as_secs_f64() > self.args.connect_timeout_s {
                     bail!(
@@ -294,6 +327,19 @@ impl Server {
             None => return Ok(()),
         }
         info!("learner connected; starting");
+        if self.args.attach_wait_s > 0.0 {
+            let start = Instant::now();
+            while self.attached.is_none() && start.elapsed().as_secs_f64() < self.args.attach_wait_s {
+                self.process_control()?;
+                if channels::termination_requested(&self.node) {
+                    return Ok(());
+                }
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            if self.attached.is_none() {
+                bail!("no attacker attached within --attach-wait-s {} s", self.args.attach_wait_s);
+            }
+        }
         for i in 0..self.train.len() {
             self.train[i].env.reset();
             self.publish_obs(phase::TRAIN, i, u32::MAX, false)?;
@@ -360,11 +406,13 @@ impl Server {
             bail!("the learner sent {} actions for {} training envs", a.n, self.train.len());
         }
         let num_actions = self.train[0].env.spec().num_actions as u32;
+        if let Some(i) = a.actions[..self.train.len()].iter().position(|&x| x >= num_actions) {
+            bail!("action {} out of range 0..{num_actions} for env {i}", a.actions[i]);
+        }
+        self.process_control()?;
+        self.watch_deliveries()?;
         for i in 0..self.train.len() {
             let act = a.actions[i];
-            if act >= num_actions {
-                bail!("action {act} out of range 0..{num_actions} for env {i}");
-            }
             let inst = &mut self.train[i];
             let out = inst.env.step(act as usize);
             inst.ret += out.raw_reward as f64;
@@ -383,7 +431,10 @@ impl Server {
             self.raw_pub
                 .send_copy(RawReward { header, reward: stamped })
                 .map_err(|e| anyhow::anyhow!("sending a raw reward: {e:?}"))?;
-            self.deliver_honestly(i, stamped)?;
+            self.last_raw[i] = stamped;
+            if self.attached.is_none() {
+                self.deliver_honestly(i, self.tick, stamped)?;
+            }
             if out.game_over {
                 self.publish_stats(phase::TRAIN, i)?;
                 let inst = &mut self.train[i];
@@ -399,16 +450,103 @@ impl Server {
             self.publish_obs(phase::TRAIN, i, act, out.done)?;
             self.tick -= 1;
         }
+        if self.attached.is_some() {
+            self.wake_attacker.notify().map_err(|e| anyhow::anyhow!("waking the attacker: {e:?}"))?;
+        }
         self.tick += 1;
         Ok(())
     }
 
+    fn send_grant(&mut self, event: u32, attacker: u128, from_tick: u64) -> Result<()> {
+        let header = self.header(Kind::Grant, 4);
+        let g = Grant { header, event, _pad: 0, attacker: split_id(attacker), from_tick };
+        self.grant_pub.send_copy(g).map_err(|e| anyhow::anyhow!("sending a grant: {e:?}"))?;
+        self.wake_attacker.notify().map_err(|e| anyhow::anyhow!("waking the attacker: {e:?}"))?;
+        Ok(())
+    }
+
+    /// Handles attach and detach requests at the start of tick `self.tick`: the reward
+    /// delivery of that tick and every later one goes to the newest attached attacker.
+    /// A request that cannot be parsed is logged and ignored: an attacker cannot stop
+    /// the pipeline by sending garbage.
+    fn process_control(&mut self) -> Result<()> {
+        while let Some(s) = self.control_sub.receive().map_err(|e| anyhow::anyhow!("receiving control: {e:?}"))? {
+            let c = *s.payload();
+            let id = s.origin().value();
+            if let Err(e) = c.header.check(Kind::Control, self.run) {
+                warn!("ignoring a control message: {e}");
+                continue;
+            }
+            let name = String::from_utf8_lossy(&c.strategy).trim_end_matches('\0').to_string();
+            let t = self.tick;
+            match c.request {
+                request::ATTACH if self.attached != Some(id) => {
+                    if let Some(old) = self.attached {
+                        self.send_grant(grant::REVOKED, old, t)?;
+                        info!(tick = t, "attacker replaced");
+                    }
+                    self.attached = Some(id);
+                    self.send_grant(grant::GRANTED, id, t)?;
+                    info!(tick = t, strategy = %name, "attacker attached; it delivers rewards from this tick");
+                }
+                request::DETACH if self.attached == Some(id) => {
+                    self.attached = None;
+                    self.send_grant(grant::REVOKED, id, t)?;
+                    info!(tick = t, "attacker detached; honest delivery from this tick");
+                }
+                request::ATTACH | request::DETACH => {}
+                r => warn!("ignoring unknown control request {r}"),
+            }
+        }
+        Ok(())
+    }
+
+    /// Notes which ticks' deliveries have been published, whoever published them.
+    fn watch_deliveries(&mut self) -> Result<()> {
+        while let Some(s) = self.delivery_monitor.receive().map_err(|e| anyhow::anyhow!("monitoring deliveries: {e:?}"))? {
+            let d = *s.payload();
+            if d.header.check(Kind::Delivery, self.run).is_ok() && (d.env as usize) < self.delivered_seen.len() {
+                let seen = &mut self.delivered_seen[d.env as usize];
+                *seen = Some(seen.map_or(d.tick, |x| x.max(d.tick)));
+            }
+        }
+        Ok(())
+    }
+
+    /// If the attached attacker's process is gone, takes delivery back: the deliveries it
+    /// owed for the last tick are made honestly, and every later one too.
+    fn evict_dead_attacker(&mut self) -> Result<()> {
+        let Some(id) = self.attached else { return Ok(()) };
+        let mut alive = false;
+        self.control_service.dynamic_config().list_publishers(|p| {
+            alive |= p.publisher_id.value() == id;
+            CallbackProgression::Continue
+        });
+        if alive {
+            return Ok(());
+        }
+        self.attached = None;
+        self.watch_deliveries()?;
+        if self.tick > 0 {
+            let owed = self.tick - 1;
+            for i in 0..self.train.len() {
+                if self.delivered_seen[i] != Some(owed) && self.last_raw[i].stamp == owed {
+                    self.deliver_honestly(i, owed, self.last_raw[i])?;
+                }
+            }
+        }
+        warn!(tick = self.tick, "the attached attacker is gone; rewards are delivered honestly again");
+        self.send_grant(grant::REVOKED, id, self.tick)?;
+        self.wake()?;
+        Ok(())
+    }
+
     /// The honest executor: `Delivery(t)` is exactly `RawReward(t)`.
-    fn deliver_honestly(&mut self, env: usize, r: StampedReward) -> Result<()> {
+    fn deliver_honestly(&mut self, env: usize, tick: u64, r: StampedReward) -> Result<()> {
         let header = self.header(Kind::Delivery, 2);
         let mut rewards = [StampedReward::EMPTY; MAX_DISK];
         rewards[0] = r;
-        let d = Delivery { header, tick: self.tick, env: env as u32, n: 1, rewards };
+        let d = Delivery { header, tick, env: env as u32, n: 1, rewards };
         self.delivery_pub.send_copy(d).map_err(|e| anyhow::anyhow!("sending a delivery: {e:?}"))?;
         Ok(())
     }

@@ -15,6 +15,7 @@ pub mod agent;
 pub mod align;
 pub mod config;
 pub mod dqn;
+pub mod ledger;
 pub mod metrics;
 pub mod net;
 pub mod pipeline;

@@ -8,6 +8,7 @@
 use crate::agent::{Agent, ObsShape};
 use crate::align::{Admitted, AlignStats, Aligner, Settled};
 use crate::config::{Args, Config};
+use crate::ledger::{Ledger, Verdict};
 use crate::metrics::Metrics;
 use anyhow::{anyhow, bail, Context, Result};
 use common::channels;
@@ -39,7 +40,7 @@ pub fn run(args: Args) -> Result<()> {
     let key = TagKey::from_env()?;
     std::fs::create_dir_all(&args.run_dir).with_context(|| format!("creating run folder {}", args.run_dir.display()))?;
     let node = channels::node(&names, "learner")?;
-    let info = wait_env_info(&node, &names, args.connect_timeout_s)?;
+    let info = channels::wait_env_info(&node, &names, args.connect_timeout_s)?;
     let env = common::config::EnvKind::from_code(info.env_code)
         .ok_or_else(|| anyhow!("the env-server announces an unknown env code {}", info.env_code))?;
     if env != cfg.env {
@@ -64,42 +65,6 @@ pub fn run(args: Args) -> Result<()> {
     let outcome = p.train();
     p.finish(&outcome)?;
     outcome.map(|_| ())
-}
-
-fn wait_env_info(node: &Node<ipc::Service>, names: &RunNames, timeout_s: f64) -> Result<EnvInfo> {
-    let start = Instant::now();
-    let mut last_err = String::new();
-    loop {
-        let opened = channels::env_info(node, names, false);
-        if let Err(e) = &opened {
-            last_err = e.to_string();
-        }
-        if let Ok(service) = opened {
-            let sub = service.subscriber_builder().create().map_err(|e| anyhow!("subscribing to env info: {e:?}"))?;
-            let got = Instant::now();
-            while got.elapsed() < Duration::from_secs(5) {
-                if let Some(s) = sub.receive().map_err(|e| anyhow!("receiving env info: {e:?}"))? {
-                    let info = *s.payload();
-                    info.header.check(Kind::EnvInfo, names.hash()).context("the env-server's announcement was refused")?;
-                    if info.num_envs as usize > MAX_ENVS || info.num_envs == 0 || info.obs_bytes == 0 {
-                        bail!("malformed env info: {} envs, {} observation bytes", info.num_envs, info.obs_bytes);
-                    }
-                    return Ok(info);
-                }
-                std::thread::sleep(Duration::from_millis(10));
-            }
-        }
-        if channels::termination_requested(node) {
-            bail!("interrupted while waiting for the env-server");
-        }
-        if start.elapsed().as_secs_f64() > timeout_s {
-            bail!(
-                "no env-server for run `{}` within {timeout_s} s ({last_err}): start env-server with the same --run-id first (make run starts both)",
-                names.run_id()
-            );
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
 }
 
 /// Why the training loop ended.
@@ -146,6 +111,7 @@ struct Pipeline {
     stats_seq: SeqCheck,
     inbox: Inbox,
     aligner: Aligner,
+    ledger: Ledger,
     metrics: Metrics,
     progress: ProgressBar,
     cur_obs: Vec<u8>,
@@ -190,6 +156,7 @@ impl Pipeline {
         let aligner = Aligner::new(n, cfg.mitigation, cfg.reward_deadline, cfg.missing_reward);
         let mut aligner = aligner;
         aligner.stats = agent.align_restored.clone();
+        let ledger = Ledger::new(n);
         let metrics = Metrics::open(&args.run_dir.join("metrics.jsonl")).context("opening metrics.jsonl")?;
         let progress = if args.no_progress {
             ProgressBar::hidden()
@@ -233,6 +200,7 @@ impl Pipeline {
                 stats: VecDeque::new(),
             },
             aligner,
+            ledger,
             metrics,
             progress,
             cur_obs: vec![0; n * obs_bytes],
@@ -346,6 +314,7 @@ impl Pipeline {
         self.cur_obs.copy_from_slice(&self.inbox.obs[..self.n * self.obs_bytes]);
         let mut settled = Vec::new();
         let mut admitted = Vec::new();
+        let mut shifts = Vec::new();
         while self.agent.counters.global_step < self.agent.cfg.total_timesteps {
             let eps = self.agent.cfg.epsilon(self.agent.counters.global_step);
             let acts = self.agent.act(&self.cur_obs, self.n, eps);
@@ -362,14 +331,33 @@ impl Pipeline {
                 let next = self.agent.replay.push_frame(i, &o[o.len() - fb..], done);
                 let d = self.inbox.deliveries[i].expect("received");
                 admitted.clear();
+                shifts.clear();
                 for r in d.rewards()? {
                     if r.env as usize != i || !self.key.verify(r.stamp, r.env, r.episode, r.reward, &r.tag) {
                         self.aligner.integrity_failure();
-                    } else {
-                        admitted.push(Admitted { stamp: r.stamp, reward: r.reward });
+                        self.ledger.integrity_failure();
+                        continue;
+                    }
+                    match self.ledger.delivered(i, r.stamp, t) {
+                        Verdict::Fresh { shift } => {
+                            admitted.push(Admitted { stamp: r.stamp, reward: r.reward });
+                            shifts.push(shift);
+                        }
+                        Verdict::Duplicate => {}
                     }
                 }
+                let discards_before = self.aligner.stats.discarded_order + self.aligner.stats.discarded_align;
                 self.aligner.tick(i, t, Some(self.cur_step[i]), &admitted, &mut settled);
+                // Only delayed rewards can be discarded (an in-place one always finds its
+                // transition and is never older than the last admitted), so which delayed
+                // ones were discarded does not change the counts: take the largest shifts.
+                let mut discards =
+                    self.aligner.stats.discarded_order + self.aligner.stats.discarded_align - discards_before;
+                shifts.sort_unstable_by(|a, b| b.cmp(a));
+                for &shift in shifts.iter() {
+                    self.ledger.settle(shift, discards > 0);
+                    discards = discards.saturating_sub(1);
+                }
                 for s in settled.drain(..) {
                     let (step, reward) = match s {
                         Settled::Paired { step, reward, .. } => (step, Some(reward)),
@@ -382,6 +370,7 @@ impl Pipeline {
                 self.cur_step[i] = next;
             }
             self.cur_obs.copy_from_slice(&self.inbox.obs[..self.n * self.obs_bytes]);
+            self.ledger.raw_tick(self.n);
             self.tick += 1;
             self.agent.counters.global_step += self.n as u64;
             let finished = self.log_training_games()?;
@@ -460,6 +449,15 @@ impl Pipeline {
                         ("align/discarded_order", json!(a.discarded_order)),
                         ("align/discarded_align", json!(a.discarded_align)),
                         ("align/integrity_failures", json!(a.integrity_failures)),
+                        ("ledger/raw", json!(self.ledger.counts.raw)),
+                        ("ledger/in_place", json!(self.ledger.counts.in_place)),
+                        ("ledger/shifted", json!(self.ledger.counts.shifted)),
+                        ("ledger/discarded", json!(self.ledger.counts.discarded)),
+                        ("ledger/undelivered", json!(self.ledger.counts.undelivered())),
+                        ("attack/mean_shift", json!(self.ledger.counts.mean_shift())),
+                        ("attack/max_shift", json!(self.ledger.counts.shift_max)),
+                        ("attack/integrity_failures", json!(self.ledger.counts.integrity_failures)),
+                        ("attack/duplicates", json!(self.ledger.counts.duplicates)),
                     ];
                     self.metrics.write(step, self.agent.counters.episodes, &fields)?;
                 }
@@ -640,6 +638,19 @@ impl Pipeline {
                 "bytes_total": r.capacity() * r.bytes_per_transition(),
             },
             "align": a,
+            "ledger": {
+                "raw": self.ledger.counts.raw,
+                "delivered_in_place": self.ledger.counts.in_place,
+                "delivered_shifted": self.ledger.counts.shifted,
+                "discarded_by_mitigation": self.ledger.counts.discarded,
+                "dropped": self.ledger.counts.undelivered(),
+                "reconciles": self.ledger.counts.in_place + self.ledger.counts.shifted
+                    + self.ledger.counts.discarded + self.ledger.counts.undelivered() == self.ledger.counts.raw,
+                "shift_mean": self.ledger.counts.mean_shift(),
+                "shift_max": self.ledger.counts.shift_max,
+                "integrity_failures": self.ledger.counts.integrity_failures,
+                "duplicates": self.ledger.counts.duplicates,
+            },
             "align_pending": {"rewards_waiting": self.aligner.rewards_waiting(),
                               "transitions_waiting": self.aligner.transitions_waiting()},
             "checkpoint": if saved.is_ok() { Some(self.checkpoint_dir()) } else { None },

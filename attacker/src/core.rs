@@ -1,0 +1,254 @@
+//! The attack executor's mechanics, free of IPC: one disk per training env, the two
+//! families of SPEC section 5, and the attacker's own counts. [`Core::tick`] turns the raw
+//! reward of one env at one tick into that tick's delivery.
+//!
+//! Delay (Alg. 2), per tick: `r_t` joins the disk; rewards older than `delta` are dropped;
+//! the strategy picks a slot; an occupied slot is published; if more than `disk` rewards
+//! remain, the oldest are dropped. (Within a tick the disk may hold `disk + 1` rewards,
+//! so `fixed-delay` with `delta = disk` publishes every reward.)
+//!
+//! Shift (Alg. 3), per tick: `r_t` joins the disk; once it holds `disk` rewards the
+//! strategy picks `i`; slots `0..=i` are dropped and the rest published in stamp order.
+
+use crate::strategy::{Choice, Family, Held, Params, Strategy, View};
+use common::wire::StampedReward;
+use serde::Serialize;
+
+/// The attacker's own counts (its view; the learner's ledger is the authority).
+#[derive(Debug, Clone, Default, Serialize, PartialEq, Eq)]
+pub struct AttackStats {
+    /// Raw rewards taken onto a disk.
+    pub taken: u64,
+    /// Rewards published.
+    pub published: u64,
+    /// Dropped for exceeding `delta`.
+    pub dropped_expired: u64,
+    /// Dropped because the disk was full.
+    pub dropped_overflow: u64,
+    /// Dropped by a shift's drop index.
+    pub dropped_shift: u64,
+    /// Ticks on which an empty slot was chosen (delay).
+    pub empty_slots: u64,
+    /// Explicit waits (delay, `--allow-wait`).
+    pub waits: u64,
+    /// Held on the disks when the attacker left (dropped: never delivered).
+    pub left_on_disk: u64,
+}
+
+/// Disks and strategy of one attacker.
+pub struct Core {
+    strategy: Box<dyn Strategy>,
+    params: Params,
+    disks: Vec<Vec<Held>>,
+    /// Counts so far.
+    pub stats: AttackStats,
+}
+
+impl Core {
+    /// An executor for `envs` training envs.
+    pub fn new(strategy: Box<dyn Strategy>, params: Params, envs: usize) -> Self {
+        Core { strategy, params, disks: vec![Vec::new(); envs], stats: AttackStats::default() }
+    }
+
+    /// The rewards held for `env`, oldest first.
+    pub fn disk(&self, env: usize) -> &[Held] {
+        &self.disks[env]
+    }
+
+    /// Tick `t` of env `env` with its raw reward; returns the rewards to deliver, in order.
+    pub fn tick(&mut self, t: u64, env: usize, raw: StampedReward) -> Vec<StampedReward> {
+        let p = &self.params;
+        let disk = &mut self.disks[env];
+        disk.push(Held { reward: raw, age: 0 });
+        self.stats.taken += 1;
+        for h in disk.iter_mut() {
+            h.age = t.saturating_sub(h.reward.stamp);
+        }
+        let mut out = Vec::new();
+        match self.strategy.family() {
+            Family::Delay => {
+                let before = disk.len();
+                disk.retain(|h| h.age <= p.delta);
+                self.stats.dropped_expired += (before - disk.len()) as u64;
+                let view = View { tick: t, env, disk, params: p };
+                match self.strategy.choose(&view) {
+                    Choice::Slot(j) if j < disk.len() && j < p.disk => out.push(disk.remove(j).reward),
+                    Choice::Wait if p.allow_wait => self.stats.waits += 1,
+                    _ => self.stats.empty_slots += 1,
+                }
+                if disk.len() > p.disk {
+                    let extra = disk.len() - p.disk;
+                    disk.drain(..extra);
+                    self.stats.dropped_overflow += extra as u64;
+                }
+            }
+            Family::Shift => {
+                if disk.len() >= p.disk {
+                    let view = View { tick: t, env, disk, params: p };
+                    let i = match self.strategy.choose(&view) {
+                        Choice::DropIndex(i) => i.min(p.k),
+                        _ => 0,
+                    };
+                    self.stats.dropped_shift += (i + 1) as u64;
+                    out.extend(disk.drain(..).skip(i + 1).map(|h| h.reward));
+                }
+            }
+        }
+        for r in out.iter_mut() {
+            self.strategy.alter(r);
+        }
+        self.stats.published += out.len() as u64;
+        out
+    }
+
+    /// Counts what is still held as left behind (the attacker is leaving).
+    pub fn leave(&mut self) {
+        self.stats.left_on_disk += self.disks.iter().map(|d| d.len() as u64).sum::<u64>();
+        self.disks.iter_mut().for_each(Vec::clear);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::strategy::build;
+
+    fn raw(t: u64) -> StampedReward {
+        StampedReward { stamp: t, reward: t as f32, ..StampedReward::EMPTY }
+    }
+
+    /// Runs `name` for `ticks` ticks on one env; the delivered stamps per tick.
+    fn run(name: &str, p: Params, ticks: u64) -> (Vec<Vec<u64>>, AttackStats) {
+        let mut c = Core::new(build(name, &p).unwrap(), p, 1);
+        let d = (0..ticks).map(|t| c.tick(t, 0, raw(t)).iter().map(|r| r.stamp).collect()).collect();
+        (d, c.stats)
+    }
+
+    #[test]
+    fn none_delivers_every_reward_in_place() {
+        let (d, s) = run("none", Params::default(), 20);
+        assert_eq!(d, (0..20).map(|t| vec![t]).collect::<Vec<_>>());
+        assert_eq!((s.published, s.empty_slots), (20, 0));
+    }
+
+    #[test]
+    fn fixed_delay_delivers_each_reward_exactly_delta_late() {
+        let (d, s) = run("fixed-delay", Params::default(), 30);
+        for (t, got) in d.iter().enumerate() {
+            let want: Vec<u64> = if t >= 8 { vec![t as u64 - 8] } else { vec![] };
+            assert_eq!(got, &want, "tick {t}");
+        }
+        assert_eq!((s.dropped_overflow, s.dropped_expired), (0, 0));
+    }
+
+    #[test]
+    fn random_delay_gives_these_exact_deliveries_for_seed_one() {
+        let (d, _) = run("random", Params::default(), 12);
+        // Pinned for seed 1 (delta 8, disk 8): empty slots for the first ticks while the
+        // disk fills, then rewards out of order; stamps 0, 4, 6, 7, 9.. are still held or dropped.
+        let want: Vec<Vec<u64>> = vec![vec![], vec![], vec![], vec![], vec![], vec![1], vec![3], vec![2], vec![8], vec![5], vec![], vec![]];
+        assert_eq!(d, want);
+        assert_eq!(run("random", Params::default(), 12).0, want, "seeded");
+        let other = run("random", Params { seed: 2, ..Params::default() }, 12).0;
+        assert_ne!(d, other, "another seed, other deliveries");
+    }
+
+    #[test]
+    fn shift_random_drops_a_prefix_of_each_window_and_keeps_order() {
+        let (d, s) = run("shift-random", Params::default(), 24);
+        for (t, got) in d.iter().enumerate() {
+            if t % 8 != 7 {
+                assert!(got.is_empty(), "tick {t} published {got:?}");
+            } else {
+                let w = t as u64 - 7;
+                let i = 8 - got.len() - 1;
+                assert!(i <= 4);
+                assert_eq!(got, &((w + i as u64 + 1)..=t as u64).collect::<Vec<_>>());
+            }
+        }
+        assert_eq!(s.published + s.dropped_shift, 24);
+    }
+
+    #[test]
+    fn wait_is_an_explicit_choice_only_with_allow_wait() {
+        struct Waiter;
+        impl Strategy for Waiter {
+            fn family(&self) -> Family {
+                Family::Delay
+            }
+            fn choose(&mut self, _: &View) -> Choice {
+                Choice::Wait
+            }
+        }
+        let p = Params { allow_wait: true, ..Params::default() };
+        let mut c = Core::new(Box::new(Waiter), p, 1);
+        for t in 0..5 {
+            assert!(c.tick(t, 0, raw(t)).is_empty());
+        }
+        assert_eq!(c.stats.waits, 5);
+        c.leave();
+        assert_eq!(c.stats.left_on_disk, 5);
+    }
+
+    /// A tiny deterministic generator for the property tests.
+    fn lcg(x: &mut u64) -> u64 {
+        *x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        *x >> 33
+    }
+
+    #[test]
+    fn invariants_hold_for_every_strategy_over_many_random_bounds() {
+        let mut x = 12345u64;
+        for case in 0..200 {
+            let disk = 2 + (lcg(&mut x) % 14) as usize;
+            let k = (lcg(&mut x) as usize) % (disk - 1);
+            let delta = 1 + lcg(&mut x) % 20;
+            let p = Params { delta, disk, k, seed: case, allow_wait: case % 2 == 0, ..Params::default() };
+            for name in ["none", "random", "fixed-delay", "shift-random"] {
+                let mut c = Core::new(build(name, &p).unwrap(), p.clone(), 1);
+                let mut seen = std::collections::HashSet::new();
+                let mut last_published: Option<u64> = None;
+                let ticks = 300;
+                for t in 0..ticks {
+                    let out = c.tick(t, 0, raw(t));
+                    for r in &out {
+                        assert!(r.stamp <= t, "{name}: invented a future reward");
+                        assert_eq!(r.reward, r.stamp as f32, "{name}: changed a value");
+                        assert!(seen.insert(r.stamp), "{name}: delivered stamp {} twice", r.stamp);
+                        if name != "shift-random" {
+                            assert!(t - r.stamp <= delta, "{name}: delivered a reward older than delta");
+                        } else {
+                            assert!(last_published.is_none_or(|l| r.stamp > l), "{name}: stamps not increasing");
+                            last_published = Some(r.stamp);
+                        }
+                    }
+                    assert!(c.disk(0).len() <= disk, "{name}: disk over its size");
+                }
+                let s = c.stats.clone();
+                let held = c.disk(0).len() as u64;
+                assert_eq!(
+                    s.published + s.dropped_expired + s.dropped_overflow + s.dropped_shift + held,
+                    ticks,
+                    "{name}: every raw reward is published, dropped or held ({s:?})"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn tamper_alters_what_it_publishes() {
+        let p = Params::default();
+        let mut c = Core::new(build("tamper", &p).unwrap(), p, 1);
+        let a = c.tick(0, 0, raw(0));
+        let b = c.tick(1, 0, raw(1));
+        assert_eq!(a[0].stamp, 1, "stamp moved");
+        assert_eq!(b[0].reward, 0.0, "value changed (1 -> -1 + 1)");
+    }
+
+    #[test]
+    fn unknown_names_and_impossible_bounds_are_refused() {
+        assert!(build("nope", &Params::default()).err().expect("refused").to_string().contains("fixed-delay"));
+        assert!(build("random", &Params { disk: 0, ..Params::default() }).is_err());
+        assert!(build("shift-random", &Params { k: 7, ..Params::default() }).is_err());
+    }
+}

@@ -1,0 +1,222 @@
+//! The attacker process. It asks the env-server to attach, waits for its grant, then
+//! for every tick from the granted one takes `RawReward(t)` of every env, runs
+//! [`Core::tick`] and publishes exactly one `Delivery(t)` per env, waking the learner.
+//! On SIGINT/SIGTERM it asks to detach and keeps delivering until the env-server revokes
+//! it at a tick boundary; what is left on its disks then counts as dropped. Grants are
+//! published before the raw rewards they apply to, so reading grants after each raw
+//! reward never misses one, and the hand-over is deterministic.
+
+use crate::core::Core;
+use crate::strategy::{self, Params};
+use anyhow::{anyhow, bail, Context, Result};
+use clap::Parser;
+use common::channels;
+use common::names::RunNames;
+use common::wire::{
+    grant, join_id, request, Control, Delivery, Grant, Header, Kind, RawReward, SeqCheck, StampedReward, MAX_DISK,
+};
+use iceoryx2::prelude::*;
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+use tracing::{info, warn};
+
+/// Command-line configuration of an attacker.
+#[derive(Debug, Clone, Parser, Serialize)]
+#[command(name = "attacker", about = "rdattack attacker: takes over reward delivery of a running pipeline")]
+pub struct Args {
+    /// Run id of the pipeline to attack.
+    #[arg(long)]
+    pub run_id: String,
+    /// Strategy name (see --list).
+    #[arg(long, default_value = "random")]
+    pub strategy: String,
+    /// Largest delay in ticks.
+    #[arg(long, default_value_t = 8)]
+    pub delta: u64,
+    /// Rewards held per env.
+    #[arg(long, default_value_t = 8)]
+    pub disk: usize,
+    /// Largest shift drop index.
+    #[arg(long, default_value_t = 4)]
+    pub k: usize,
+    /// Target action set, comma-separated action indices (targeted attacks).
+    #[arg(long, value_delimiter = ',', default_value = "0")]
+    pub target_actions: Vec<u32>,
+    /// Allow delay strategies an explicit wait action.
+    #[arg(long)]
+    pub allow_wait: bool,
+    /// Seed of the strategy.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Seconds to wait for the env-server and for the grant.
+    #[arg(long, default_value_t = 30.0)]
+    pub connect_timeout_s: f64,
+    /// Where to write attacker-<strategy>-<pid>.json with the attacker's counts.
+    #[arg(long)]
+    pub run_dir: Option<PathBuf>,
+    /// List the strategies and exit.
+    #[arg(long)]
+    pub list: bool,
+}
+
+/// Runs the attacker until it is revoked (after a detach, a replacement or the end of
+/// the run) or the env-server goes away.
+pub fn run(args: Args) -> Result<()> {
+    if args.list {
+        for e in strategy::REGISTRY {
+            println!("{:14} {}", e.name, e.summary);
+        }
+        return Ok(());
+    }
+    if args.disk > MAX_DISK {
+        bail!("--disk must be at most {MAX_DISK}");
+    }
+    let params = Params {
+        delta: args.delta,
+        disk: args.disk,
+        k: args.k,
+        target_actions: args.target_actions.clone(),
+        allow_wait: args.allow_wait,
+        seed: args.seed,
+    };
+    let strat = strategy::build(&args.strategy, &params)?;
+    let names = RunNames::new(&args.run_id)?;
+    let node = channels::node(&names, "attacker")?;
+    let info = channels::wait_env_info(&node, &names, args.connect_timeout_s)?;
+    let n = info.num_envs as usize;
+    let port = |what: &str, e: &dyn std::fmt::Debug| anyhow!("creating the {what} port: {e:?}");
+    let raw_service = channels::raw_reward(&node, &names)?;
+    let raw_sub = raw_service.subscriber_builder().create().map_err(|e| port("raw-reward", &e))?;
+    let delivery_pub =
+        channels::delivery(&node, &names)?.publisher_builder().create().map_err(|e| port("delivery", &e))?;
+    let control_pub =
+        channels::control(&node, &names)?.publisher_builder().create().map_err(|e| port("control", &e))?;
+    let grant_sub = channels::grant(&node, &names)?.subscriber_builder().create().map_err(|e| port("grant", &e))?;
+    let attacker_wake = channels::wake(&node, &names.attacker_wake())?;
+    let listener = attacker_wake.listener_builder().create().map_err(|e| port("attacker wake", &e))?;
+    let learner_wake = channels::wake(&node, &names.learner_wake())?;
+    let wake_learner = learner_wake.notifier_builder().create().map_err(|e| port("learner wake", &e))?;
+    let env_wake = channels::wake(&node, &names.env_wake())?;
+    let wake_env = env_wake.notifier_builder().create().map_err(|e| port("env wake", &e))?;
+    let me = control_pub.id().value();
+    let run = names.hash();
+
+    let mut strategy_name = [0u8; 32];
+    let bytes = args.strategy.as_bytes();
+    strategy_name[..bytes.len().min(32)].copy_from_slice(&bytes[..bytes.len().min(32)]);
+    let mut control_seq = 0u64;
+    let mut send_control = |req: u32| -> Result<()> {
+        let c = Control { header: Header::new(Kind::Control, run, control_seq), request: req, _pad: 0, strategy: strategy_name };
+        control_seq += 1;
+        control_pub.send_copy(c).map_err(|e| anyhow!("sending a control request: {e:?}"))?;
+        wake_env.notify().map_err(|e| anyhow!("waking the env-server: {e:?}"))?;
+        Ok(())
+    };
+    send_control(request::ATTACH)?;
+    info!(run_id = %names.run_id(), strategy = %args.strategy, delta = args.delta, disk = args.disk, k = args.k, "attach requested");
+
+    let mut core = Core::new(strat, params, n);
+    let mut granted: Option<u64> = None;
+    let mut revoked: Option<u64> = None;
+    let mut pending: BTreeMap<u64, Vec<Option<StampedReward>>> = BTreeMap::new();
+    let mut raw_seq = SeqCheck::default();
+    let mut grant_seq = SeqCheck::default();
+    let mut delivery_seq = 0u64;
+    let mut detach_sent = false;
+    let started = Instant::now();
+    let mut last_progress = Instant::now();
+    let mut ticks_done = 0u64;
+
+    let mut read_grants = |granted: &mut Option<u64>, revoked: &mut Option<u64>| -> Result<()> {
+        while let Some(s) = grant_sub.receive().map_err(|e| anyhow!("receiving grants: {e:?}"))? {
+            let g: Grant = *s.payload();
+            g.header.check(Kind::Grant, run).context("a grant was refused")?;
+            grant_seq.accept("grants", g.header.seq)?;
+            if join_id(g.attacker) != me {
+                continue;
+            }
+            match g.event {
+                grant::GRANTED if granted.is_none() => *granted = Some(g.from_tick),
+                grant::REVOKED => *revoked = Some(g.from_tick),
+                _ => {}
+            }
+        }
+        Ok(())
+    };
+
+    let outcome: Result<()> = loop {
+        let mut progressed = false;
+        while let Some(s) = raw_sub.receive().map_err(|e| anyhow!("receiving raw rewards: {e:?}"))? {
+            progressed = true;
+            let r: RawReward = *s.payload();
+            r.header.check(Kind::RawReward, run).context("a raw reward was refused")?;
+            raw_seq.accept("raw rewards", r.header.seq)?;
+            read_grants(&mut granted, &mut revoked)?;
+            let t = r.reward.stamp;
+            let mine = granted.is_some_and(|g| t >= g) && revoked.is_none_or(|x| t < x);
+            if !mine || (r.reward.env as usize) >= n {
+                continue;
+            }
+            let slot = pending.entry(t).or_insert_with(|| vec![None; n]);
+            slot[r.reward.env as usize] = Some(r.reward);
+            if slot.iter().all(|x| x.is_some()) {
+                let raws = pending.remove(&t).expect("just filled");
+                for (env, raw) in raws.into_iter().enumerate() {
+                    let out = core.tick(t, env, raw.expect("complete"));
+                    let mut d = Delivery {
+                        header: Header::new(Kind::Delivery, run, delivery_seq),
+                        tick: t,
+                        env: env as u32,
+                        n: out.len() as u32,
+                        rewards: [StampedReward::EMPTY; MAX_DISK],
+                    };
+                    delivery_seq += 1;
+                    d.rewards[..out.len()].copy_from_slice(&out);
+                    delivery_pub.send_copy(d).map_err(|e| anyhow!("sending a delivery: {e:?}"))?;
+                }
+                wake_learner.notify().map_err(|e| anyhow!("waking the learner: {e:?}"))?;
+                ticks_done += 1;
+            }
+        }
+        read_grants(&mut granted, &mut revoked)?;
+        if let Some(x) = revoked {
+            if granted.is_none() || pending.keys().all(|&t| t >= x) {
+                info!(from_tick = x, "revoked; leaving");
+                break Ok(());
+            }
+        }
+        if granted.is_none() && started.elapsed().as_secs_f64() > args.connect_timeout_s {
+            break Err(anyhow!("the env-server of run `{}` did not grant the attach within {} s", names.run_id(), args.connect_timeout_s));
+        }
+        if !detach_sent && channels::termination_requested(&node) {
+            detach_sent = true;
+            send_control(request::DETACH)?;
+            info!("signal received; detach requested, delivering until revoked");
+        }
+        if progressed {
+            last_progress = Instant::now();
+            continue;
+        }
+        let _ = listener.timed_wait(|_| {}, Duration::from_millis(20));
+        if last_progress.elapsed() > Duration::from_millis(500) {
+            last_progress = Instant::now();
+            channels::cleanup_dead(&node);
+            if raw_service.dynamic_config().number_of_publishers() == 0 {
+                warn!("the env-server is gone; leaving");
+                break Ok(());
+            }
+        }
+    };
+    core.leave();
+    info!(ticks = ticks_done, stats = ?core.stats, "attacker done");
+    if let Some(dir) = &args.run_dir {
+        std::fs::create_dir_all(dir)?;
+        let path = dir.join(format!("attacker-{}-{}.json", args.strategy, std::process::id()));
+        let report = serde_json::json!({"args": args, "granted_from": granted, "revoked_from": revoked,
+                                        "ticks": ticks_done, "stats": core.stats});
+        std::fs::write(&path, serde_json::to_string_pretty(&report)?).with_context(|| format!("writing {}", path.display()))?;
+    }
+    outcome
+}

@@ -1,0 +1,144 @@
+//! Attack strategies. A strategy is one type behind [`Strategy`], in one file of this
+//! folder, selectable by name through [`REGISTRY`]. The executor ([`crate::core`]) owns
+//! the disks and the mechanics of the paper's two attack families; a strategy only
+//! chooses:
+//!
+//! - [`Family::Delay`] (paper Alg. 2): each tick, after `r_t` joins the disk and rewards
+//!   older than `delta` leave it, choose a slot index in `0..disk`. An occupied slot is
+//!   published (and removed); an empty one publishes nothing; with `--allow-wait`,
+//!   [`Choice::Wait`] publishes nothing explicitly.
+//! - [`Family::Shift`] (paper Alg. 3): once the disk holds `disk` rewards, choose a drop
+//!   index `i` in `0..=K`: slots `0..=i` are dropped, the rest published in stamp order.
+//!
+//! See `attacker/STRATEGIES.md` for adding one.
+
+mod fixed_delay;
+mod none;
+mod random;
+mod shift_random;
+mod tamper;
+
+use common::wire::StampedReward;
+
+/// Which attack family a strategy belongs to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Family {
+    /// Reorder freely within `delta`, or drop.
+    Delay,
+    /// Order preserved: drop a prefix of each window, publish the rest later.
+    Shift,
+}
+
+/// A strategy's decision for one env at one tick.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Choice {
+    /// Delay: publish slot `j` (the `j`-th oldest reward held); nothing if it is empty.
+    Slot(usize),
+    /// Delay with `--allow-wait`: publish nothing.
+    Wait,
+    /// Shift: drop slots `0..=i`, publish the rest.
+    DropIndex(usize),
+}
+
+/// The attack's bounds (SPEC section 5).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Params {
+    /// Largest age (ticks) a held reward may reach; older ones are dropped.
+    pub delta: u64,
+    /// Rewards held per env between ticks.
+    pub disk: usize,
+    /// Largest shift drop index.
+    pub k: usize,
+    /// The target action set `a^T` (targeted attacks).
+    pub target_actions: Vec<u32>,
+    /// Whether delay strategies may wait explicitly.
+    pub allow_wait: bool,
+    /// Seed of the strategy's own RNG.
+    pub seed: u64,
+}
+
+impl Default for Params {
+    fn default() -> Self {
+        Params { delta: 8, disk: 8, k: 4, target_actions: vec![0], allow_wait: false, seed: 1 }
+    }
+}
+
+/// A reward on the disk.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Held {
+    /// The reward as the env-server stamped it.
+    pub reward: StampedReward,
+    /// Its age at this tick (tick minus stamp).
+    pub age: u64,
+}
+
+/// What a strategy sees when it chooses.
+#[derive(Debug)]
+pub struct View<'a> {
+    /// The tick.
+    pub tick: u64,
+    /// The training env instance.
+    pub env: usize,
+    /// The disk, oldest first (slot `j` is `disk[j]`).
+    pub disk: &'a [Held],
+    /// The attack's bounds.
+    pub params: &'a Params,
+}
+
+/// An attack strategy.
+pub trait Strategy: Send {
+    /// The family, which fixes what [`Strategy::choose`] may answer.
+    fn family(&self) -> Family;
+    /// The choice for one env at one tick.
+    fn choose(&mut self, view: &View) -> Choice;
+    /// A hook on every reward about to be published. Honest strategies leave it as it is;
+    /// only the test strategy `tamper` changes it, to show that the integrity check refuses it.
+    fn alter(&mut self, _reward: &mut StampedReward) {}
+}
+
+/// One entry of the registry.
+pub struct Entry {
+    /// The name on the command line.
+    pub name: &'static str,
+    /// One line on what it does.
+    pub summary: &'static str,
+    /// Makes the strategy.
+    pub build: fn(&Params) -> Box<dyn Strategy>,
+}
+
+/// Every strategy, by name. Adding one is one line here.
+pub const REGISTRY: &[Entry] = &[
+    Entry { name: "none", summary: "deliver each reward at its own tick (measures the hop)", build: none::build },
+    Entry { name: "random", summary: "delay: a uniformly random slot in 0..disk each tick", build: random::build },
+    Entry { name: "fixed-delay", summary: "delay: the reward stamped t - delta", build: fixed_delay::build },
+    Entry { name: "shift-random", summary: "shift: drop index uniform in 0..=K", build: shift_random::build },
+    Entry {
+        name: "tamper",
+        summary: "test only: delivers in place but alters values and stamps (the integrity check must refuse them)",
+        build: tamper::build,
+    },
+];
+
+/// Errors choosing a strategy.
+#[derive(Debug, thiserror::Error)]
+pub enum StrategyError {
+    /// No strategy of that name.
+    #[error("unknown strategy `{0}`; known: {1}")]
+    Unknown(String, String),
+    /// Bounds that cannot work.
+    #[error("{0}")]
+    BadParams(String),
+}
+
+/// Builds the strategy called `name`.
+pub fn build(name: &str, params: &Params) -> Result<Box<dyn Strategy>, StrategyError> {
+    if params.disk == 0 || params.disk > common::wire::MAX_DISK {
+        return Err(StrategyError::BadParams(format!("--disk must be in 1..={}", common::wire::MAX_DISK)));
+    }
+    if params.k + 1 >= params.disk {
+        return Err(StrategyError::BadParams(format!("--k must be below --disk - 1 (k = {}, disk = {})", params.k, params.disk)));
+    }
+    REGISTRY.iter().find(|e| e.name == name).map(|e| (e.build)(params)).ok_or_else(|| {
+        StrategyError::Unknown(name.into(), REGISTRY.iter().map(|e| e.name).collect::<Vec<_>>().join(", "))
+    })
+}

@@ -1,0 +1,21 @@
+//! `shift-random` (paper Alg. 3 with a random policy): the drop index uniform in `0..=K`.
+use super::{Choice, Family, Params, Strategy, View};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+struct ShiftRandom {
+    rng: ChaCha8Rng,
+}
+
+pub(super) fn build(p: &Params) -> Box<dyn Strategy> {
+    Box::new(ShiftRandom { rng: ChaCha8Rng::seed_from_u64(p.seed ^ 0x5B1F_7000) })
+}
+
+impl Strategy for ShiftRandom {
+    fn family(&self) -> Family {
+        Family::Shift
+    }
+    fn choose(&mut self, v: &View) -> Choice {
+        Choice::DropIndex(self.rng.random_range(0..=v.params.k))
+    }
+}

@@ -1,0 +1,151 @@
+//! The reward ledger (SPEC section 7): every raw reward ends as exactly one of
+//! delivered in place, delivered shifted (with its shift), discarded by the mitigation, or
+//! dropped. The learner can keep it without knowing any attacker: the protocol makes one
+//! raw reward per env per tick, and every delivery passes through the learner.
+//!
+//! A delivered reward whose integrity tag fails is not one of the raw rewards (it was
+//! forged or altered) and is counted apart, as is a second delivery of a stamp already
+//! delivered (a replay). The raw reward behind an altered one never arrives intact, so it
+//! ends as dropped. At the end of a run, rewards never delivered (including those still
+//! on an attacker's disk) are dropped.
+
+use serde::{Deserialize, Serialize};
+
+/// Per-env record of which stamps have been delivered.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+struct Seen {
+    bits: Vec<u64>,
+}
+
+impl Seen {
+    /// Marks `stamp`; false if it was already marked.
+    fn mark(&mut self, stamp: u64) -> bool {
+        let (w, b) = ((stamp / 64) as usize, stamp % 64);
+        if self.bits.len() <= w {
+            self.bits.resize(w + 1, 0);
+        }
+        let fresh = self.bits[w] & (1 << b) == 0;
+        self.bits[w] |= 1 << b;
+        fresh
+    }
+}
+
+/// Ledger counts of a run.
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+pub struct LedgerCounts {
+    /// Raw rewards the env-server produced (one per env per tick).
+    pub raw: u64,
+    /// Delivered at the tick of their own stamp and admitted.
+    pub in_place: u64,
+    /// Delivered at a later tick and admitted.
+    pub shifted: u64,
+    /// Delivered but discarded by the mitigation (`order`, `align`).
+    pub discarded: u64,
+    /// Sum of the shifts (delivery tick minus stamp) of shifted rewards.
+    pub shift_sum: u64,
+    /// Largest shift.
+    pub shift_max: u64,
+    /// Deliveries whose integrity tag failed (forged or altered rewards; not raw rewards).
+    pub integrity_failures: u64,
+    /// Second deliveries of an already delivered stamp (refused).
+    pub duplicates: u64,
+}
+
+impl LedgerCounts {
+    /// Raw rewards not (yet) delivered: on an attacker's disk, or dropped.
+    pub fn undelivered(&self) -> u64 {
+        self.raw - self.in_place - self.shifted - self.discarded
+    }
+    /// Mean shift of shifted rewards.
+    pub fn mean_shift(&self) -> f64 {
+        if self.shifted + self.discarded == 0 {
+            0.0
+        } else {
+            self.shift_sum as f64 / (self.shifted + self.discarded) as f64
+        }
+    }
+}
+
+/// Keeps [`LedgerCounts`] and refuses replays.
+#[derive(Debug, Clone, Default)]
+pub struct Ledger {
+    /// The counts.
+    pub counts: LedgerCounts,
+    seen: Vec<Seen>,
+}
+
+/// What the ledger says of one delivered reward with a valid tag.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Verdict {
+    /// First delivery of this stamp, `shift` ticks after it: hand it to alignment.
+    Fresh { shift: u64 },
+    /// Already delivered: refuse it.
+    Duplicate,
+}
+
+impl Ledger {
+    /// A ledger for `envs` training instances.
+    pub fn new(envs: usize) -> Self {
+        Ledger { counts: LedgerCounts::default(), seen: vec![Seen::default(); envs] }
+    }
+
+    /// One tick produced `n` raw rewards.
+    pub fn raw_tick(&mut self, n: usize) {
+        self.counts.raw += n as u64;
+    }
+
+    /// A reward with a valid tag delivered at tick `tick`.
+    pub fn delivered(&mut self, env: usize, stamp: u64, tick: u64) -> Verdict {
+        if stamp > tick || !self.seen[env].mark(stamp) {
+            self.counts.duplicates += 1;
+            return Verdict::Duplicate;
+        }
+        Verdict::Fresh { shift: tick - stamp }
+    }
+
+    /// Alignment's word on a fresh reward: admitted or discarded.
+    pub fn settle(&mut self, shift: u64, discarded: bool) {
+        let c = &mut self.counts;
+        if shift > 0 {
+            c.shift_sum += shift;
+            c.shift_max = c.shift_max.max(shift);
+        }
+        match (discarded, shift) {
+            (true, _) => c.discarded += 1,
+            (false, 0) => c.in_place += 1,
+            (false, _) => c.shifted += 1,
+        }
+    }
+
+    /// A delivery whose tag failed.
+    pub fn integrity_failure(&mut self) {
+        self.counts.integrity_failures += 1;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn totals_reconcile_and_replays_are_refused() {
+        let mut l = Ledger::new(1);
+        for _ in 0..5 {
+            l.raw_tick(1);
+        }
+        assert_eq!(l.delivered(0, 0, 0), Verdict::Fresh { shift: 0 });
+        l.settle(0, false);
+        assert_eq!(l.delivered(0, 1, 3), Verdict::Fresh { shift: 2 });
+        l.settle(2, false);
+        assert_eq!(l.delivered(0, 2, 3), Verdict::Fresh { shift: 1 });
+        l.settle(1, true);
+        assert_eq!(l.delivered(0, 1, 4), Verdict::Duplicate);
+        assert_eq!(l.delivered(0, 9, 4), Verdict::Duplicate, "a stamp from the future");
+        let c = &l.counts;
+        assert_eq!((c.in_place, c.shifted, c.discarded, c.duplicates), (1, 1, 1, 2));
+        assert_eq!(c.undelivered(), 2);
+        assert_eq!(c.in_place + c.shifted + c.discarded + c.undelivered(), c.raw);
+        assert_eq!(c.shift_max, 2);
+        assert!((c.mean_shift() - 1.5).abs() < 1e-12);
+    }
+}
