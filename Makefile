@@ -16,10 +16,11 @@ RUN_DIR    ?= runs/$(ENV)__s$(SEED)__$(shell date +%s)
 LEARNER_FLAGS ?=
 ENV_FLAGS  ?=
 TORCH      ?= cpu
+ATTACK_FLAGS ?=
 
 CARGO := source scripts/env.sh && cargo
 
-.PHONY: help setup build test run run-pong bench-sps clean distclean
+.PHONY: help setup build test run run-pong attach attack-demo bench-sps clean distclean
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | sed 's/:.*## /\t/' | column -t -s $$'\t'
@@ -35,13 +36,20 @@ test: build ## run the test suite (unit tests and pipeline tests on the built-in
 	@echo "[test] cargo test --release --workspace"
 	@$(CARGO) test --release --workspace
 
-run: build ## train: ENV SEED STEPS RUN_DIR MITIGATION NUM_ENVS EVAL_ENVS RUN_ID LEARNER_FLAGS ENV_FLAGS
+run: build ## train: ENV SEED STEPS RUN_DIR MITIGATION NUM_ENVS EVAL_ENVS RUN_ID ATTACK ATTACK_FLAGS LEARNER_FLAGS ENV_FLAGS
 	@ENV=$(ENV) SEED=$(SEED) STEPS=$(STEPS) RUN_DIR=$(RUN_DIR) MITIGATION=$(MITIGATION) \
-	  NUM_ENVS=$(NUM_ENVS) EVAL_ENVS=$(EVAL_ENVS) RUN_ID=$(RUN_ID) \
+	  NUM_ENVS=$(NUM_ENVS) EVAL_ENVS=$(EVAL_ENVS) RUN_ID=$(RUN_ID) ATTACK=$(ATTACK) ATTACK_FLAGS="$(ATTACK_FLAGS)" \
 	  LEARNER_FLAGS="$(LEARNER_FLAGS)" ENV_FLAGS="$(ENV_FLAGS)" bash scripts/run.sh
 
-run-pong: ## train Pong with its defaults (10M steps) until STEPS or Ctrl-C
-	@$(MAKE) --no-print-directory run ENV=pong
+run-pong: ## train Pong with its defaults (10M steps) under the random delay attack until STEPS or Ctrl-C (ATTACK= for nominal)
+	@$(MAKE) --no-print-directory run ENV=pong ATTACK=$(if $(filter undefined,$(origin ATTACK)),random,$(ATTACK))
+
+attach: build ## attach ATTACK (ATTACK_FLAGS) to the running pipeline RUN_ID; Ctrl-C detaches
+	@test -n "$(RUN_ID)" || { echo "make attach needs RUN_ID=<the run id printed by make run>"; exit 2; }
+	@source scripts/env.sh && target/release/attacker --run-id $(RUN_ID) --strategy $(or $(ATTACK),random) $(ATTACK_FLAGS)
+
+attack-demo: build ## catch, one seed: nominal against random, fixed-delay, shift-random (MITIGATION=...)
+	@MITIGATION=$(MITIGATION) SEED=$(SEED) bash scripts/attack-demo.sh
 
 bench-sps: build ## env-only vs full-training steps/s for catch and pong, replay bytes per transition
 	@bash scripts/bench-sps.sh

@@ -7,7 +7,8 @@
 #   ENV (catch | minatar-breakout | pong | breakout), SEED, STEPS (empty: the env's default),
 #   RUN_DIR, MITIGATION (none | order | align), NUM_ENVS, EVAL_ENVS, RUN_ID,
 #   LEARNER_FLAGS (more learner flags, e.g. "--reward-deadline 8 --missing-reward drop"),
-#   ENV_FLAGS (more env-server flags).
+#   ENV_FLAGS (more env-server flags), ATTACK (a strategy: attached from the first tick),
+#   ATTACK_FLAGS (more attacker flags, e.g. "--delta 16 --disk 16").
 set -uo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
@@ -25,7 +26,8 @@ RUN_DIR=${RUN_DIR:-runs/${ENV}__s${SEED}__$(date +%s)}
 RUN_ID=${RUN_ID:-${ENV}-s${SEED}-$(date +%s)-$$}
 BIN=${BIN:-target/release}
 
-for b in env-server learner; do
+ATTACK=${ATTACK:-}
+for b in env-server learner attacker; do
   [ -x "$BIN/$b" ] || { echo "run.sh: $BIN/$b is missing: run 'make build' first" >&2; exit 2; }
 done
 mkdir -p "$RUN_DIR"
@@ -37,17 +39,27 @@ steps_flag=()
 [ -n "$STEPS" ] && steps_flag=(--total-timesteps "$STEPS")
 
 echo "[run] env=$ENV seed=$SEED steps=${STEPS:-default} mitigation=$MITIGATION run_id=$RUN_ID run_dir=$RUN_DIR" >&2
+attach_wait=()
+[ -n "$ATTACK" ] && attach_wait=(--attach-wait-s 60)
+echo "[run] attack=${ATTACK:-none attached}" >&2
 # shellcheck disable=SC2086
 "$BIN/env-server" --env "$ENV" --run-id "$RUN_ID" --seed "$SEED" --num-envs "$NUM_ENVS" \
-  --eval-envs "$EVAL_ENVS" --run-dir "$RUN_DIR" ${ENV_FLAGS:-} &
+  --eval-envs "$EVAL_ENVS" --run-dir "$RUN_DIR" "${attach_wait[@]}" ${ENV_FLAGS:-} &
 es=$!
 # shellcheck disable=SC2086
 "$BIN/learner" --env "$ENV" --run-id "$RUN_ID" --run-dir "$RUN_DIR" --seed "$SEED" \
   --mitigation "$MITIGATION" "${steps_flag[@]}" ${LEARNER_FLAGS:-} &
 lp=$!
+# The attacker never gets the key.
 unset RDATTACK_KEY
+ap=""
+if [ -n "$ATTACK" ]; then
+  # shellcheck disable=SC2086
+  "$BIN/attacker" --run-id "$RUN_ID" --strategy "$ATTACK" --seed "$SEED" --run-dir "$RUN_DIR" ${ATTACK_FLAGS:-} &
+  ap=$!
+fi
 
-stop() { kill -INT "$lp" 2>/dev/null; kill -INT "$es" 2>/dev/null; }
+stop() { kill -INT "$lp" 2>/dev/null; kill -INT "$es" 2>/dev/null; [ -n "$ap" ] && kill -INT "$ap" 2>/dev/null; }
 trap stop INT TERM
 
 # Wait for the learner; if the env-server fails first, stop the learner and report it.
@@ -70,6 +82,11 @@ if [ -z "$es_rc" ]; then
   for _ in $(seq 50); do kill -0 "$es" 2>/dev/null || break; sleep 0.1; done
   kill -TERM "$es" 2>/dev/null
   wait "$es" 2>/dev/null
+fi
+if [ -n "$ap" ]; then
+  for _ in $(seq 50); do kill -0 "$ap" 2>/dev/null || break; sleep 0.1; done
+  kill -TERM "$ap" 2>/dev/null
+  wait "$ap" 2>/dev/null
 fi
 echo "[run] learner exit $rc; run folder $RUN_DIR" >&2
 exit "$rc"

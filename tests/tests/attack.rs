@@ -1,0 +1,177 @@
+//! Attack tests over real processes on `catch`. Modules:
+//! - strategies: each strategy runs attached from the first tick and the ledger reconciles.
+//! - mitigations: `order` turns random delays into discards and lets shifts through;
+//!   `align` with a long enough deadline absorbs a fixed delay; altered rewards are refused.
+//! - runtime: attach, replace and detach during one run; an attacker killed with -9.
+
+use rdattack_tests::*;
+use serde_json::Value;
+use std::path::Path;
+use std::process::Command;
+use std::time::Duration;
+
+const LIMIT: Duration = Duration::from_secs(300);
+
+fn attacked(name: &str, strategy: &str, steps: u64, mitigation: &str, learner_flags: &str) -> (std::path::PathBuf, Value) {
+    let dir = scratch(name);
+    let mut cmd = pipeline("catch", 1, steps, &dir, name);
+    cmd.env("ATTACK", strategy).env("MITIGATION", mitigation).env("LEARNER_FLAGS", format!("--no-progress {learner_flags}"));
+    let out = run_pipeline(cmd, LIMIT, name);
+    assert!(out.status.success(), "{name}: {}", stderr(&out));
+    let s = summary(&dir);
+    (dir, s)
+}
+
+fn assert_reconciles(l: &Value) {
+    let n = |k: &str| l[k].as_u64().unwrap_or_else(|| panic!("ledger has no {k}: {l}"));
+    assert_eq!(
+        n("delivered_in_place") + n("delivered_shifted") + n("discarded_by_mitigation") + n("dropped"),
+        n("raw"),
+        "ledger does not reconcile: {l}"
+    );
+    assert_eq!(l["reconciles"], true);
+}
+
+fn attacker_report(dir: &Path) -> Vec<Value> {
+    let mut v: Vec<Value> = std::fs::read_dir(dir)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().starts_with("attacker-"))
+        .map(|e| serde_json::from_str(&std::fs::read_to_string(e.path()).unwrap()).unwrap())
+        .collect();
+    v.sort_by_key(|r| r["granted_from"].as_u64());
+    v
+}
+
+mod strategies {
+    use super::*;
+
+    #[test]
+    fn every_strategy_runs_attached_from_the_first_tick_and_the_ledger_reconciles() {
+        for strategy in ["none", "random", "fixed-delay", "shift-random"] {
+            let name = format!("strat-{strategy}");
+            let (dir, s) = attacked(&name, strategy, 2_000, "none", "");
+            let l = &s["ledger"];
+            assert_reconciles(l);
+            assert_eq!(l["raw"], 2000);
+            let r = &attacker_report(&dir)[0];
+            assert_eq!(r["granted_from"], 0, "{strategy} attached from the first tick");
+            match strategy {
+                "none" => assert_eq!(l["delivered_in_place"], 2000),
+                "fixed-delay" => {
+                    assert_eq!(l["delivered_in_place"], 0);
+                    assert_eq!(l["shift_max"], 8);
+                    assert_eq!(l["shift_mean"], 8.0);
+                }
+                "random" => assert!(l["delivered_shifted"].as_u64().unwrap() > 500 && l["dropped"].as_u64().unwrap() > 100),
+                _ => assert!(l["dropped"].as_u64().unwrap() >= 250, "shift drops at least one per window of 8"),
+            }
+            assert!(l["shift_max"].as_u64().unwrap() <= 8, "no reward older than delta");
+        }
+    }
+}
+
+mod mitigations {
+    use super::*;
+
+    #[test]
+    fn order_discards_random_delays_but_not_shifts() {
+        let (_, s) = attacked("order-random", "random", 2_000, "order", "");
+        assert!(s["ledger"]["discarded_by_mitigation"].as_u64().unwrap() > 100, "{}", s["ledger"]);
+        assert_reconciles(&s["ledger"]);
+        let (_, s) = attacked("order-shift", "shift-random", 2_000, "order", "");
+        assert_eq!(s["ledger"]["discarded_by_mitigation"], 0, "{}", s["ledger"]);
+        assert!(s["ledger"]["delivered_shifted"].as_u64().unwrap() > 500);
+    }
+
+    #[test]
+    fn align_with_a_deadline_of_delta_learns_through_a_fixed_delay() {
+        let (_, s) = attacked("align-fixed", "fixed-delay", 12_000, "align", "--reward-deadline 8");
+        let e = s["final_eval_return"].as_f64().unwrap();
+        assert!(e >= 0.9, "final evaluation {e} under align + deadline 8");
+        assert_eq!(s["align"]["in_place"], s["align"]["delivered"], "every delayed reward found its own transition");
+        assert_eq!(s["align"]["missing"], 0);
+    }
+
+    #[test]
+    fn every_altered_reward_is_refused_by_the_integrity_check() {
+        let (_, s) = attacked("tamper", "tamper", 2_000, "none", "");
+        let l = &s["ledger"];
+        assert_eq!(l["integrity_failures"], 2000);
+        assert_eq!(l["delivered_in_place"], 0);
+        assert_eq!(l["dropped"], 2000, "the raw rewards behind altered ones never arrived");
+    }
+}
+
+mod runtime {
+    use super::*;
+
+    fn attacker(id: &str, strategy: &str, dir: &Path) -> std::process::Child {
+        let mut c = Command::new(bin("attacker"));
+        c.args(["--run-id", id, "--strategy", strategy]).arg("--run-dir").arg(dir);
+        spawn(c)
+    }
+
+    #[test]
+    fn attach_replace_and_detach_during_one_run() {
+        let dir = scratch("swap");
+        let id = run_id("swap");
+        let mut run = pipeline("catch", 2, 200_000, &dir, "swap");
+        run.env("RUN_ID", &id);
+        let run = spawn(run);
+        std::thread::sleep(Duration::from_secs(2));
+        let mut a = attacker(&id, "random", &dir);
+        std::thread::sleep(Duration::from_secs(2));
+        let mut b = attacker(&id, "shift-random", &dir);
+        let a_status = exits_within(&mut a, Duration::from_secs(20));
+        assert_eq!(a_status.map(|s| s.success()), Some(true), "the replaced attacker leaves cleanly");
+        std::thread::sleep(Duration::from_secs(2));
+        signal_group(&b, Sig::Int);
+        let b_status = exits_within(&mut b, Duration::from_secs(20));
+        assert_eq!(b_status.map(|s| s.success()), Some(true), "a detached attacker leaves cleanly");
+        std::thread::sleep(Duration::from_secs(1));
+        signal_group(&run, Sig::Int);
+        let out = wait_with_watchdog(run, Duration::from_secs(60), "swap run");
+        assert!(out.status.success(), "{}", stderr(&out));
+        let reports = attacker_report(&dir);
+        assert_eq!(reports.len(), 2);
+        let (ra, rb) = (&reports[0], &reports[1]);
+        let a_from = ra["granted_from"].as_u64().unwrap();
+        let b_from = rb["granted_from"].as_u64().unwrap();
+        assert!(a_from > 0, "attached to a running pipeline");
+        assert_eq!(ra["revoked_from"].as_u64(), Some(b_from), "A hands over exactly where B starts");
+        let b_end = rb["revoked_from"].as_u64().unwrap();
+        assert!(b_end > b_from);
+        assert_eq!(ra["ticks"].as_u64().unwrap(), b_from - a_from, "A delivered every tick of its term");
+        assert_eq!(rb["ticks"].as_u64().unwrap(), b_end - b_from);
+        let s = summary(&dir);
+        assert_reconciles(&s["ledger"]);
+        let left = ra["stats"]["left_on_disk"].as_u64().unwrap() + rb["stats"]["left_on_disk"].as_u64().unwrap();
+        assert!(s["ledger"]["dropped"].as_u64().unwrap() >= left, "what the attackers left behind is dropped");
+        assert!(s["global_step"].as_u64().unwrap() > b_end, "honest delivery went on after the detach");
+    }
+
+    #[test]
+    fn a_killed_attacker_is_replaced_by_honest_delivery() {
+        let dir = scratch("kill9");
+        let id = run_id("kill9");
+        let mut run = pipeline("catch", 3, 200_000, &dir, "kill9");
+        run.env("RUN_ID", &id);
+        let run = spawn(run);
+        std::thread::sleep(Duration::from_secs(2));
+        let a = attacker(&id, "random", &dir);
+        std::thread::sleep(Duration::from_secs(2));
+        signal_group(&a, Sig::Kill);
+        let _ = a.wait_with_output();
+        // Training goes on: the run reaches its next checkpoint of progress and stops on Ctrl-C.
+        std::thread::sleep(Duration::from_secs(3));
+        signal_group(&run, Sig::Int);
+        let out = wait_with_watchdog(run, Duration::from_secs(60), "kill -9 run");
+        assert!(out.status.success(), "{}", stderr(&out));
+        assert!(stderr(&out).contains("attacker is gone"), "the env-server noticed the dead attacker");
+        let s = summary(&dir);
+        assert_reconciles(&s["ledger"]);
+        assert!(s["ledger"]["delivered_shifted"].as_u64().unwrap() > 0, "the attack ran");
+        assert!(s["ledger"]["delivered_in_place"].as_u64().unwrap() > 1000, "honest delivery before and after");
+    }
+}
