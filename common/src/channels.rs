@@ -59,6 +59,24 @@ pub fn env_info(node: &Node<ipc::Service>, names: &RunNames, create: bool) -> Re
     }
 }
 
+/// A fixed-size message channel: no history, no safe overflow (a full buffer refuses a
+/// sample, which its receiver then sees as a sequence gap), `buffer` samples per subscriber.
+fn fixed<P: std::fmt::Debug + ZeroCopySend + 'static>(
+    node: &Node<ipc::Service>,
+    name: &str,
+    buffer: usize,
+    publishers: usize,
+) -> Result<PubSub<P>, ChannelError> {
+    node.service_builder(&service_name(name)?)
+        .publish_subscribe::<P>()
+        .subscriber_max_buffer_size(buffer)
+        .enable_safe_overflow(false)
+        .max_publishers(publishers)
+        .max_subscribers(8)
+        .open_or_create()
+        .map_err(|e| err(name, e))
+}
+
 /// Observations: `[u8]` frames under an [`ObsHeader`].
 pub fn obs(node: &Node<ipc::Service>, names: &RunNames) -> Result<PubSub<[u8], ObsHeader>, ChannelError> {
     let name = names.obs();
@@ -75,80 +93,32 @@ pub fn obs(node: &Node<ipc::Service>, names: &RunNames) -> Result<PubSub<[u8], O
 
 /// Raw stamped rewards.
 pub fn raw_reward(node: &Node<ipc::Service>, names: &RunNames) -> Result<PubSub<RawReward>, ChannelError> {
-    let name = names.raw_reward();
-    node.service_builder(&service_name(&name)?)
-        .publish_subscribe::<RawReward>()
-        .subscriber_max_buffer_size(LOCKSTEP_BUFFER)
-        .enable_safe_overflow(false)
-        .max_publishers(1)
-        .max_subscribers(8)
-        .open_or_create()
-        .map_err(|e| err(&name, e))
+    fixed(node, &names.raw_reward(), LOCKSTEP_BUFFER, 1)
 }
 
 /// Reward deliveries (the honest executor or an attacker publishes).
 pub fn delivery(node: &Node<ipc::Service>, names: &RunNames) -> Result<PubSub<Delivery>, ChannelError> {
-    let name = names.delivery();
-    node.service_builder(&service_name(&name)?)
-        .publish_subscribe::<Delivery>()
-        .subscriber_max_buffer_size(LOCKSTEP_BUFFER)
-        .enable_safe_overflow(false)
-        .max_publishers(8)
-        .max_subscribers(8)
-        .open_or_create()
-        .map_err(|e| err(&name, e))
+    fixed(node, &names.delivery(), LOCKSTEP_BUFFER, 8)
 }
 
 /// Honest episode returns.
 pub fn episode_stats(node: &Node<ipc::Service>, names: &RunNames) -> Result<PubSub<EpisodeStats>, ChannelError> {
-    let name = names.episode_stats();
-    node.service_builder(&service_name(&name)?)
-        .publish_subscribe::<EpisodeStats>()
-        .subscriber_max_buffer_size(LOCKSTEP_BUFFER)
-        .enable_safe_overflow(false)
-        .max_publishers(1)
-        .max_subscribers(8)
-        .open_or_create()
-        .map_err(|e| err(&name, e))
+    fixed(node, &names.episode_stats(), LOCKSTEP_BUFFER, 1)
 }
 
 /// The learner's actions and commands.
 pub fn actions(node: &Node<ipc::Service>, names: &RunNames) -> Result<PubSub<Actions>, ChannelError> {
-    let name = names.actions();
-    node.service_builder(&service_name(&name)?)
-        .publish_subscribe::<Actions>()
-        .subscriber_max_buffer_size(16)
-        .enable_safe_overflow(false)
-        .max_publishers(1)
-        .max_subscribers(8)
-        .open_or_create()
-        .map_err(|e| err(&name, e))
+    fixed(node, &names.actions(), 16, 1)
 }
 
 /// Attackers' attach and detach requests.
 pub fn control(node: &Node<ipc::Service>, names: &RunNames) -> Result<PubSub<Control>, ChannelError> {
-    let name = names.control();
-    node.service_builder(&service_name(&name)?)
-        .publish_subscribe::<Control>()
-        .subscriber_max_buffer_size(16)
-        .enable_safe_overflow(false)
-        .max_publishers(8)
-        .max_subscribers(2)
-        .open_or_create()
-        .map_err(|e| err(&name, e))
+    fixed(node, &names.control(), 16, 8)
 }
 
 /// The env-server's grants and revocations.
 pub fn grant(node: &Node<ipc::Service>, names: &RunNames) -> Result<PubSub<Grant>, ChannelError> {
-    let name = names.grant();
-    node.service_builder(&service_name(&name)?)
-        .publish_subscribe::<Grant>()
-        .subscriber_max_buffer_size(16)
-        .enable_safe_overflow(false)
-        .max_publishers(1)
-        .max_subscribers(8)
-        .open_or_create()
-        .map_err(|e| err(&name, e))
+    fixed(node, &names.grant(), 16, 1)
 }
 
 /// Q snapshots: `[f32]` weights under a [`QHeader`]; a late joiner gets the newest.
