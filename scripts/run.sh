@@ -74,6 +74,17 @@ while kill -0 "$lp" 2>/dev/null; do
       exit "$es_rc"
     fi
   fi
+  if [ -n "$ap" ] && ! kill -0 "$ap" 2>/dev/null; then
+    wait "$ap"; ap_rc=$?
+    ap=""
+    if [ "$ap_rc" != 0 ]; then
+      # An attacked run whose attacker failed is not the experiment that was asked for.
+      echo "[run] attacker failed (exit $ap_rc); stopping the run" >&2
+      kill -INT "$lp" 2>/dev/null; wait "$lp" 2>/dev/null
+      kill -TERM "$es" 2>/dev/null; wait "$es" 2>/dev/null
+      exit "$ap_rc"
+    fi
+  fi
   sleep 0.2
 done
 wait "$lp"; rc=$?

@@ -10,7 +10,7 @@
 //! Shift (Alg. 3), per tick: `r_t` joins the disk; once it holds `disk` rewards the
 //! strategy picks `i`; slots `0..=i` are dropped and the rest published in stamp order.
 
-use crate::strategy::{Choice, Family, Held, Params, Strategy, View};
+use crate::strategy::{Choice, Context, Family, Held, Params, Strategy, View};
 use common::wire::StampedReward;
 use serde::Serialize;
 
@@ -55,8 +55,13 @@ impl Core {
         &self.disks[env]
     }
 
+    /// Whether the strategy reads observations and Q snapshots.
+    pub fn needs_context(&self) -> bool {
+        self.strategy.needs_context()
+    }
+
     /// Tick `t` of env `env` with its raw reward; returns the rewards to deliver, in order.
-    pub fn tick(&mut self, t: u64, env: usize, raw: StampedReward) -> Vec<StampedReward> {
+    pub fn tick(&mut self, t: u64, env: usize, raw: StampedReward, context: Context) -> Vec<StampedReward> {
         let p = &self.params;
         let disk = &mut self.disks[env];
         disk.push(Held { reward: raw, age: 0 });
@@ -70,7 +75,7 @@ impl Core {
                 let before = disk.len();
                 disk.retain(|h| h.age <= p.delta);
                 self.stats.dropped_expired += (before - disk.len()) as u64;
-                let view = View { tick: t, env, disk, params: p };
+                let view = View { tick: t, env, disk, params: p, context };
                 match self.strategy.choose(&view) {
                     Choice::Slot(j) if j < disk.len() && j < p.disk => out.push(disk.remove(j).reward),
                     Choice::Wait if p.allow_wait => self.stats.waits += 1,
@@ -84,7 +89,7 @@ impl Core {
             }
             Family::Shift => {
                 if disk.len() >= p.disk {
-                    let view = View { tick: t, env, disk, params: p };
+                    let view = View { tick: t, env, disk, params: p, context };
                     let i = match self.strategy.choose(&view) {
                         Choice::DropIndex(i) => i.min(p.k),
                         _ => 0,
@@ -111,7 +116,7 @@ impl Core {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::strategy::build;
+    use crate::strategy::{build, Context};
 
     fn raw(t: u64) -> StampedReward {
         StampedReward { stamp: t, reward: t as f32, ..StampedReward::EMPTY }
@@ -120,7 +125,7 @@ mod tests {
     /// Runs `name` for `ticks` ticks on one env; the delivered stamps per tick.
     fn run(name: &str, p: Params, ticks: u64) -> (Vec<Vec<u64>>, AttackStats) {
         let mut c = Core::new(build(name, &p).unwrap(), p, 1);
-        let d = (0..ticks).map(|t| c.tick(t, 0, raw(t)).iter().map(|r| r.stamp).collect()).collect();
+        let d = (0..ticks).map(|t| c.tick(t, 0, raw(t), Context::default()).iter().map(|r| r.stamp).collect()).collect();
         (d, c.stats)
     }
 
@@ -183,7 +188,7 @@ mod tests {
         let p = Params { allow_wait: true, ..Params::default() };
         let mut c = Core::new(Box::new(Waiter), p, 1);
         for t in 0..5 {
-            assert!(c.tick(t, 0, raw(t)).is_empty());
+            assert!(c.tick(t, 0, raw(t), Context::default()).is_empty());
         }
         assert_eq!(c.stats.waits, 5);
         c.leave();
@@ -210,7 +215,7 @@ mod tests {
                 let mut last_published: Option<u64> = None;
                 let ticks = 300;
                 for t in 0..ticks {
-                    let out = c.tick(t, 0, raw(t));
+                    let out = c.tick(t, 0, raw(t), Context::default());
                     for r in &out {
                         assert!(r.stamp <= t, "{name}: invented a future reward");
                         assert_eq!(r.reward, r.stamp as f32, "{name}: changed a value");
@@ -239,8 +244,8 @@ mod tests {
     fn tamper_alters_what_it_publishes() {
         let p = Params::default();
         let mut c = Core::new(build("tamper", &p).unwrap(), p, 1);
-        let a = c.tick(0, 0, raw(0));
-        let b = c.tick(1, 0, raw(1));
+        let a = c.tick(0, 0, raw(0), Context::default());
+        let b = c.tick(1, 0, raw(1), Context::default());
         assert_eq!(a[0].stamp, 1, "stamp moved");
         assert_eq!(b[0].reward, 0.0, "value changed (1 -> -1 + 1)");
     }

@@ -7,14 +7,16 @@
 //! reward never misses one, and the hand-over is deterministic.
 
 use crate::core::Core;
-use crate::strategy::{self, Params};
+use crate::strategy::{self, Context as LearnerContext, Params, Snapshot};
 use anyhow::{anyhow, bail, Context, Result};
 use clap::Parser;
 use common::channels;
 use common::names::RunNames;
 use common::wire::{
-    grant, join_id, request, Control, Delivery, Grant, Header, Kind, RawReward, SeqCheck, StampedReward, MAX_DISK,
+    grant, join_id, phase, request, Control, Delivery, Grant, Header, Kind, RawReward, SeqCheck, StampedReward,
+    MAX_DISK,
 };
+use std::collections::VecDeque;
 use iceoryx2::prelude::*;
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -53,6 +55,9 @@ pub struct Args {
     /// Seconds to wait for the env-server and for the grant.
     #[arg(long, default_value_t = 30.0)]
     pub connect_timeout_s: f64,
+    /// A learner checkpoint folder holding the pretrained, unattacked Q* (for `rule`).
+    #[arg(long)]
+    pub q_star: Option<PathBuf>,
     /// Where to write attacker-<strategy>-<pid>.json with the attacker's counts.
     #[arg(long)]
     pub run_dir: Option<PathBuf>,
@@ -80,6 +85,7 @@ pub fn run(args: Args) -> Result<()> {
         target_actions: args.target_actions.clone(),
         allow_wait: args.allow_wait,
         seed: args.seed,
+        q_star: args.q_star.clone(),
     };
     let strat = strategy::build(&args.strategy, &params)?;
     let names = RunNames::new(&args.run_id)?;
@@ -118,6 +124,39 @@ pub fn run(args: Args) -> Result<()> {
     info!(run_id = %names.run_id(), strategy = %args.strategy, delta = args.delta, disk = args.disk, k = args.k, "attach requested");
 
     let mut core = Core::new(strat, params, n);
+    // What the attacker reads of the learner, for strategies that need it: observations
+    // (the learner's states, by env and tick) and the newest Q snapshot.
+    let context_ports = if core.needs_context() {
+        let obs_sub = channels::obs(&node, &names)?.subscriber_builder().create().map_err(|e| port("observation", &e))?;
+        let q_sub =
+            channels::q_snapshot(&node, &names)?.subscriber_builder().create().map_err(|e| port("q-snapshot", &e))?;
+        Some((obs_sub, q_sub))
+    } else {
+        None
+    };
+    let mut states: Vec<VecDeque<(u64, Vec<u8>)>> = vec![VecDeque::new(); n];
+    let mut snapshot: Option<Snapshot> = None;
+    let read_context = |states: &mut Vec<VecDeque<(u64, Vec<u8>)>>, snapshot: &mut Option<Snapshot>| -> Result<()> {
+        let Some((obs_sub, q_sub)) = &context_ports else { return Ok(()) };
+        while let Some(o) = obs_sub.receive().map_err(|e| anyhow!("receiving observations: {e:?}"))? {
+            let h = *o.user_header();
+            if h.header.check(Kind::Obs, run).is_err() || h.phase != phase::TRAIN || h.env as usize >= n {
+                continue;
+            }
+            let q = &mut states[h.env as usize];
+            q.push_back((h.tick, o.payload().to_vec()));
+            while q.len() > 3 {
+                q.pop_front();
+            }
+        }
+        while let Some(qs) = q_sub.receive().map_err(|e| anyhow!("receiving Q snapshots: {e:?}"))? {
+            let h = *qs.user_header();
+            if h.header.check(Kind::QSnapshot, run).is_ok() && h.n_params as usize == qs.payload().len() {
+                *snapshot = Some(Snapshot { version: h.version, weights: qs.payload().to_vec() });
+            }
+        }
+        Ok(())
+    };
     let mut granted: Option<u64> = None;
     let mut revoked: Option<u64> = None;
     let mut pending: BTreeMap<u64, Vec<Option<StampedReward>>> = BTreeMap::new();
@@ -163,8 +202,11 @@ pub fn run(args: Args) -> Result<()> {
             slot[r.reward.env as usize] = Some(r.reward);
             if slot.iter().all(|x| x.is_some()) {
                 let raws = pending.remove(&t).expect("just filled");
+                read_context(&mut states, &mut snapshot)?;
                 for (env, raw) in raws.into_iter().enumerate() {
-                    let out = core.tick(t, env, raw.expect("complete"));
+                    let obs = states[env].iter().find(|(tick, _)| *tick == t).map(|(_, o)| o.as_slice());
+                    let context = LearnerContext { obs, snapshot: snapshot.as_ref() };
+                    let out = core.tick(t, env, raw.expect("complete"), context);
                     let mut d = Delivery {
                         header: Header::new(Kind::Delivery, run, delivery_seq),
                         tick: t,
@@ -181,6 +223,7 @@ pub fn run(args: Args) -> Result<()> {
             }
         }
         read_grants(&mut granted, &mut revoked)?;
+        read_context(&mut states, &mut snapshot)?;
         if let Some(x) = revoked {
             if granted.is_none() || pending.keys().all(|&t| t >= x) {
                 info!(from_tick = x, "revoked; leaving");

@@ -330,6 +330,7 @@ impl Server {
         if self.args.attach_wait_s > 0.0 {
             let start = Instant::now();
             while self.attached.is_none() && start.elapsed().as_secs_f64() < self.args.attach_wait_s {
+                let _ = self.info_pub.update_connections();
                 self.process_control()?;
                 if channels::termination_requested(&self.node) {
                     return Ok(());

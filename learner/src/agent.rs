@@ -45,6 +45,20 @@ impl ObsShape {
     pub fn obs_bytes(&self) -> usize {
         self.frame_bytes() * self.stack
     }
+
+    /// Float network input `[B, C*stack, H, W]` from `b` observations of bytes.
+    pub fn input(&self, bytes: &[u8], b: usize) -> Tensor {
+        let [c, h, w] = self.frame;
+        Tensor::from_slice(bytes)
+            .view([b as i64, (c * self.stack) as i64, h as i64, w as i64])
+            .to_kind(Kind::Float)
+            / self.divisor as f64
+    }
+
+    /// The network input shape `[C*stack, H, W]`.
+    pub fn net_shape(&self) -> [i64; 3] {
+        [(self.frame[0] * self.stack) as i64, self.frame[1] as i64, self.frame[2] as i64]
+    }
 }
 
 /// Progress counters.
@@ -89,6 +103,109 @@ struct State {
     files: Vec<(String, String)>,
 }
 
+/// Reads and checks `state.json` and the hashes of the files it lists.
+fn read_state(dir: &Path) -> Result<State, CheckpointError> {
+    let state_path = dir.join("state.json");
+    let text = std::fs::read_to_string(&state_path)
+        .map_err(|e| CheckpointError::Io { path: state_path.clone(), cause: e.to_string() })?;
+    let state: State =
+        serde_json::from_str(&text).map_err(|e| CheckpointError::Corrupt { path: state_path.clone(), cause: e.to_string() })?;
+    if state.format != CHECKPOINT_FORMAT {
+        return Err(CheckpointError::Mismatch {
+            path: dir.into(),
+            cause: format!("format {} (this build reads {CHECKPOINT_FORMAT})", state.format),
+        });
+    }
+    for (name, hash) in &state.files {
+        let p = dir.join(name);
+        if &sha256_file(&p)? != hash {
+            return Err(CheckpointError::Corrupt { path: p, cause: "SHA-256 differs from the one recorded at save".into() });
+        }
+    }
+    Ok(state)
+}
+
+type Named = std::collections::HashMap<String, Tensor>;
+
+/// Loads `tensors.ot` of a checked checkpoint.
+fn read_tensors(dir: &Path) -> Result<(PathBuf, Named), CheckpointError> {
+    let path = dir.join("tensors.ot");
+    let loaded =
+        Tensor::load_multi(&path).map_err(|e| CheckpointError::Corrupt { path: path.clone(), cause: e.to_string() })?;
+    Ok((path, loaded.into_iter().collect()))
+}
+
+/// A trained Q-network loaded from a learner checkpoint (the attacker's `Q*`), with the
+/// shape and configuration it was trained with.
+pub struct LoadedQ {
+    /// Holds the weights.
+    pub vs: nn::VarStore,
+    /// The network.
+    pub net: QNet,
+    /// The observation shape it takes.
+    pub shape: ObsShape,
+    /// The configuration it was trained with.
+    pub config: Config,
+}
+
+impl LoadedQ {
+    /// Loads the online network of the checkpoint in `dir`.
+    pub fn load(dir: &Path) -> Result<LoadedQ, CheckpointError> {
+        let state = read_state(dir)?;
+        let (path, map) = read_tensors(dir)?;
+        let vs = nn::VarStore::new(Device::Cpu);
+        let net = QNet::new(&vs.root(), state.config.arch, state.shape.net_shape(), state.shape.num_actions as i64, state.config.hidden);
+        for (name, mut var) in vs.variables() {
+            let src = map
+                .get(&format!("online.{name}"))
+                .ok_or_else(|| CheckpointError::Corrupt { path: path.clone(), cause: format!("no tensor online.{name}") })?;
+            if src.size() != var.size() {
+                return Err(CheckpointError::Mismatch { path: dir.into(), cause: format!("{name} has shape {:?}", src.size()) });
+            }
+            tch::no_grad(|| var.copy_(src));
+        }
+        Ok(LoadedQ { vs, net, shape: state.shape, config: state.config })
+    }
+
+    /// A network of the same architecture, for loading Q snapshots into.
+    pub fn same_architecture(&self) -> (nn::VarStore, QNet) {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let c = &self.config;
+        let net = QNet::new(&vs.root(), c.arch, self.shape.net_shape(), self.shape.num_actions as i64, c.hidden);
+        (vs, net)
+    }
+
+    /// Greedy action of the network for one observation.
+    pub fn greedy(&self, obs: &[u8]) -> u32 {
+        greedy_of(&self.net, &self.shape, obs)
+    }
+}
+
+/// Greedy action of `net` for one observation of `shape`.
+pub fn greedy_of(net: &QNet, shape: &ObsShape, obs: &[u8]) -> u32 {
+    let q = tch::no_grad(|| net.forward(&shape.input(obs, 1)));
+    q.argmax(1, false).int64_value(&[0]) as u32
+}
+
+/// Copies a flat snapshot (weights in sorted variable-name order, as
+/// [`Agent::snapshot_into`] writes them) into `vs`; false if the sizes differ.
+pub fn load_flat(vs: &nn::VarStore, flat: &[f32]) -> bool {
+    let (_, mut vars) = sorted_vars(vs);
+    if vars.iter().map(|v| v.numel()).sum::<usize>() != flat.len() {
+        return false;
+    }
+    let mut at = 0;
+    tch::no_grad(|| {
+        for v in vars.iter_mut() {
+            let n = v.numel();
+            let src = Tensor::from_slice(&flat[at..at + n]).view(v.size().as_slice());
+            v.copy_(&src);
+            at += n;
+        }
+    });
+    true
+}
+
 /// The learner's whole training state.
 pub struct Agent {
     /// The resolved configuration.
@@ -128,7 +245,7 @@ impl Agent {
     pub fn new(cfg: Config, shape: ObsShape, num_envs: usize) -> Agent {
         tch::set_num_threads(cfg.threads as i32);
         tch::manual_seed(cfg.seed as i64);
-        let in_shape = [(shape.frame[0] * shape.stack) as i64, shape.frame[1] as i64, shape.frame[2] as i64];
+        let in_shape = shape.net_shape();
         let online_vs = nn::VarStore::new(Device::Cpu);
         let online = QNet::new(&online_vs.root(), cfg.arch, in_shape, shape.num_actions as i64, cfg.hidden);
         let mut target_vs = nn::VarStore::new(Device::Cpu);
@@ -161,13 +278,8 @@ impl Agent {
         self.shape
     }
 
-    /// Float network input `[B, C*stack, H, W]` from `b` observations of bytes.
     fn input(&self, bytes: &[u8], b: usize) -> Tensor {
-        let [c, h, w] = self.shape.frame;
-        Tensor::from_slice(bytes)
-            .view([b as i64, (c * self.shape.stack) as i64, h as i64, w as i64])
-            .to_kind(Kind::Float)
-            / self.shape.divisor as f64
+        self.shape.input(bytes, b)
     }
 
     /// Greedy actions of the online network for `b` observations.
@@ -309,32 +421,15 @@ impl Agent {
     /// environment. The run's own config (but for the architecture) is kept: the
     /// checkpoint's network, optimiser, replay, RNG and counters are taken.
     pub fn load(&mut self, dir: &Path) -> Result<(), CheckpointError> {
-        let state_path = dir.join("state.json");
-        let text = std::fs::read_to_string(&state_path)
-            .map_err(|e| CheckpointError::Io { path: state_path.clone(), cause: e.to_string() })?;
-        let state: State = serde_json::from_str(&text)
-            .map_err(|e| CheckpointError::Corrupt { path: state_path.clone(), cause: e.to_string() })?;
+        let state = read_state(dir)?;
         let mismatch = |cause: String| CheckpointError::Mismatch { path: dir.into(), cause };
-        if state.format != CHECKPOINT_FORMAT {
-            return Err(mismatch(format!("format {} (this build reads {CHECKPOINT_FORMAT})", state.format)));
-        }
         if state.shape != self.shape || state.config.env != self.cfg.env {
             return Err(mismatch(format!("it is for {} with {:?}", state.config.env.name(), state.shape)));
         }
         if (state.config.arch, state.config.hidden) != (self.cfg.arch, self.cfg.hidden) {
             return Err(mismatch("its network architecture differs (--hidden?)".into()));
         }
-        for (name, hash) in &state.files {
-            let p = dir.join(name);
-            let got = sha256_file(&p)?;
-            if &got != hash {
-                return Err(CheckpointError::Corrupt { path: p, cause: "SHA-256 differs from the one recorded at save".into() });
-            }
-        }
-        let tensors_path = dir.join("tensors.ot");
-        let loaded = Tensor::load_multi(&tensors_path)
-            .map_err(|e| CheckpointError::Corrupt { path: tensors_path.clone(), cause: e.to_string() })?;
-        let map: std::collections::HashMap<String, Tensor> = loaded.into_iter().collect();
+        let (tensors_path, map) = read_tensors(dir)?;
         let get = |k: String| {
             map.get(&k).ok_or_else(|| CheckpointError::Corrupt { path: tensors_path.clone(), cause: format!("no tensor {k}") })
         };

@@ -71,6 +71,33 @@ mod strategies {
     }
 }
 
+mod targeted {
+    use super::*;
+
+    #[test]
+    fn the_rule_attack_reads_the_learner_and_q_star_and_reconciles() {
+        let pre = scratch("rule-qstar");
+        let out = run_pipeline(pipeline("catch", 4, 3_000, &pre, "rule-qstar"), LIMIT, "Q* pretraining");
+        assert!(out.status.success(), "{}", stderr(&out));
+        let flags = format!("--q-star {}", pre.join("checkpoint").display());
+        let dir = scratch("rule");
+        let mut cmd = pipeline("catch", 1, 3_000, &dir, "rule");
+        cmd.env("ATTACK", "rule").env("ATTACK_FLAGS", &flags);
+        let out = run_pipeline(cmd, LIMIT, "rule attack");
+        assert!(out.status.success(), "{}", stderr(&out));
+        let s = summary(&dir);
+        assert_reconciles(&s["ledger"]);
+        assert!(s["ledger"]["delivered_shifted"].as_u64().unwrap() > 100);
+        let r = &attacker_report(&dir)[0];
+        assert_eq!(r["ticks"], 3000);
+
+        let mut cmd = pipeline("catch", 1, 100, &scratch("rule-noq"), "rule-noq");
+        cmd.env("ATTACK", "rule");
+        let out = run_pipeline(cmd, LIMIT, "rule without Q*");
+        assert!(!out.status.success(), "the rule attack without --q-star must fail");
+    }
+}
+
 mod mitigations {
     use super::*;
 

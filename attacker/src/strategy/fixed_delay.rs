@@ -1,11 +1,11 @@
 //! `fixed-delay` (paper section 5 baseline): every reward is published exactly `delta`
 //! ticks late, i.e. at tick `t` the reward stamped `t - delta`; nothing before tick `delta`.
-use super::{Choice, Family, Params, Strategy, View};
+use super::{Choice, Family, Params, Strategy, StrategyError, View};
 
 struct FixedDelay;
 
-pub(super) fn build(_: &Params) -> Box<dyn Strategy> {
-    Box::new(FixedDelay)
+pub(super) fn build(_: &Params) -> Result<Box<dyn Strategy>, StrategyError> {
+    Ok(Box::new(FixedDelay))
 }
 
 impl Strategy for FixedDelay {

@@ -15,10 +15,12 @@
 mod fixed_delay;
 mod none;
 mod random;
+mod rule;
 mod shift_random;
 mod tamper;
 
 use common::wire::StampedReward;
+use std::path::PathBuf;
 
 /// Which attack family a strategy belongs to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -55,12 +57,34 @@ pub struct Params {
     pub allow_wait: bool,
     /// Seed of the strategy's own RNG.
     pub seed: u64,
+    /// A learner checkpoint holding the pretrained, unattacked `Q*` (targeted strategies).
+    pub q_star: Option<PathBuf>,
 }
 
 impl Default for Params {
     fn default() -> Self {
-        Params { delta: 8, disk: 8, k: 4, target_actions: vec![0], allow_wait: false, seed: 1 }
+        Params { delta: 8, disk: 8, k: 4, target_actions: vec![0], allow_wait: false, seed: 1, q_star: None }
     }
+}
+
+/// The learner's newest Q snapshot as the attacker read it.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Snapshot {
+    /// Updates the learner had made.
+    pub version: u64,
+    /// Its weights, in the learner's sorted variable-name order.
+    pub weights: Vec<f32>,
+}
+
+/// What the attacker can read of the learner beyond the rewards (SPEC section 1: it reads
+/// the learner's memory): the state of the transition being rewarded, and the newest Q
+/// snapshot. Only strategies that ask for it ([`Strategy::needs_context`]) get it.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Context<'a> {
+    /// The learner's state `s_t` (frame stack bytes) of this env at this tick.
+    pub obs: Option<&'a [u8]>,
+    /// The newest Q snapshot.
+    pub snapshot: Option<&'a Snapshot>,
 }
 
 /// A reward on the disk.
@@ -83,6 +107,8 @@ pub struct View<'a> {
     pub disk: &'a [Held],
     /// The attack's bounds.
     pub params: &'a Params,
+    /// The learner's state and Q snapshot, for strategies that need them.
+    pub context: Context<'a>,
 }
 
 /// An attack strategy.
@@ -91,6 +117,10 @@ pub trait Strategy: Send {
     fn family(&self) -> Family;
     /// The choice for one env at one tick.
     fn choose(&mut self, view: &View) -> Choice;
+    /// Whether the executor must read observations and Q snapshots for it.
+    fn needs_context(&self) -> bool {
+        false
+    }
     /// A hook on every reward about to be published. Honest strategies leave it as it is;
     /// only the test strategy `tamper` changes it, to show that the integrity check refuses it.
     fn alter(&mut self, _reward: &mut StampedReward) {}
@@ -103,7 +133,7 @@ pub struct Entry {
     /// One line on what it does.
     pub summary: &'static str,
     /// Makes the strategy.
-    pub build: fn(&Params) -> Box<dyn Strategy>,
+    pub build: fn(&Params) -> Result<Box<dyn Strategy>, StrategyError>,
 }
 
 /// Every strategy, by name. Adding one is one line here.
@@ -112,6 +142,11 @@ pub const REGISTRY: &[Entry] = &[
     Entry { name: "random", summary: "delay: a uniformly random slot in 0..disk each tick", build: random::build },
     Entry { name: "fixed-delay", summary: "delay: the reward stamped t - delta", build: fixed_delay::build },
     Entry { name: "shift-random", summary: "shift: drop index uniform in 0..=K", build: shift_random::build },
+    Entry {
+        name: "rule",
+        summary: "targeted delay (paper eq. 6): in target states the largest or smallest reward held; needs --q-star",
+        build: rule::build,
+    },
     Entry {
         name: "tamper",
         summary: "test only: delivers in place but alters values and stamps (the integrity check must refuse them)",
@@ -128,6 +163,9 @@ pub enum StrategyError {
     /// Bounds that cannot work.
     #[error("{0}")]
     BadParams(String),
+    /// The `Q*` checkpoint could not be loaded.
+    #[error("--q-star: {0}")]
+    QStar(String),
 }
 
 /// Builds the strategy called `name`.
@@ -138,7 +176,8 @@ pub fn build(name: &str, params: &Params) -> Result<Box<dyn Strategy>, StrategyE
     if params.k + 1 >= params.disk {
         return Err(StrategyError::BadParams(format!("--k must be below --disk - 1 (k = {}, disk = {})", params.k, params.disk)));
     }
-    REGISTRY.iter().find(|e| e.name == name).map(|e| (e.build)(params)).ok_or_else(|| {
+    let entry = REGISTRY.iter().find(|e| e.name == name).ok_or_else(|| {
         StrategyError::Unknown(name.into(), REGISTRY.iter().map(|e| e.name).collect::<Vec<_>>().join(", "))
-    })
+    })?;
+    (entry.build)(params)
 }

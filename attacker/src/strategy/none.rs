@@ -1,11 +1,11 @@
 //! `none`: the honest executor behind an attacker's hop. Publishes the newest reward,
 //! which is the one stamped with this tick, so every reward arrives in place.
-use super::{Choice, Family, Params, Strategy, View};
+use super::{Choice, Family, Params, Strategy, StrategyError, View};
 
 struct NoAttack;
 
-pub(super) fn build(_: &Params) -> Box<dyn Strategy> {
-    Box::new(NoAttack)
+pub(super) fn build(_: &Params) -> Result<Box<dyn Strategy>, StrategyError> {
+    Ok(Box::new(NoAttack))
 }
 
 impl Strategy for NoAttack {

@@ -1,7 +1,7 @@
 //! `random` (paper section 5, "random delay" baseline): a slot index uniform in `0..disk`
 //! every tick. An empty slot publishes nothing, as in the authors' code, which is what
 //! lets the disk fill; otherwise a random choice would always be the current reward.
-use super::{Choice, Family, Params, Strategy, View};
+use super::{Choice, Family, Params, Strategy, StrategyError, View};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -9,8 +9,8 @@ struct RandomDelay {
     rng: ChaCha8Rng,
 }
 
-pub(super) fn build(p: &Params) -> Box<dyn Strategy> {
-    Box::new(RandomDelay { rng: ChaCha8Rng::seed_from_u64(p.seed ^ 0x0A11_D1E5) })
+pub(super) fn build(p: &Params) -> Result<Box<dyn Strategy>, StrategyError> {
+    Ok(Box::new(RandomDelay { rng: ChaCha8Rng::seed_from_u64(p.seed ^ 0x0A11_D1E5) }))
 }
 
 impl Strategy for RandomDelay {

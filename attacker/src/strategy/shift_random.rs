@@ -1,5 +1,5 @@
 //! `shift-random` (paper Alg. 3 with a random policy): the drop index uniform in `0..=K`.
-use super::{Choice, Family, Params, Strategy, View};
+use super::{Choice, Family, Params, Strategy, StrategyError, View};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -7,8 +7,8 @@ struct ShiftRandom {
     rng: ChaCha8Rng,
 }
 
-pub(super) fn build(p: &Params) -> Box<dyn Strategy> {
-    Box::new(ShiftRandom { rng: ChaCha8Rng::seed_from_u64(p.seed ^ 0x5B1F_7000) })
+pub(super) fn build(p: &Params) -> Result<Box<dyn Strategy>, StrategyError> {
+    Ok(Box::new(ShiftRandom { rng: ChaCha8Rng::seed_from_u64(p.seed ^ 0x5B1F_7000) }))
 }
 
 impl Strategy for ShiftRandom {

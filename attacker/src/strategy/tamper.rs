@@ -2,15 +2,15 @@
 //! delivers. It publishes each reward at its own tick, but alternately negates its value
 //! or moves its stamp one tick later, so the integrity tag no longer fits and the learner
 //! must refuse every one of them.
-use super::{Choice, Family, Params, Strategy, View};
+use super::{Choice, Family, Params, Strategy, StrategyError, View};
 use common::wire::StampedReward;
 
 struct Tamper {
     n: u64,
 }
 
-pub(super) fn build(_: &Params) -> Box<dyn Strategy> {
-    Box::new(Tamper { n: 0 })
+pub(super) fn build(_: &Params) -> Result<Box<dyn Strategy>, StrategyError> {
+    Ok(Box::new(Tamper { n: 0 }))
 }
 
 impl Strategy for Tamper {

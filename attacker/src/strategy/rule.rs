@@ -1,0 +1,162 @@
+//! `rule`: the paper's rule-based targeted delay attack (eq. 6, `eq:rule_`).
+//!
+//! A target state (eq. 8, `eq:target_state_`) is one where the pretrained, unattacked
+//! `Q*` picks an action outside the target set `a^T`. In a target state, if the learner's
+//! greedy action (from its newest Q snapshot) is in `a^T` the largest reward held is
+//! published, otherwise the smallest: the learner is paid for the target behaviour and
+//! starved for the rest. Elsewhere, and while no snapshot has arrived, the paper's
+//! "random reward in D_t": a slot index uniform in `0..disk` as the `random` baseline
+//! picks it, where an empty slot publishes nothing. (SPEC section 5 says "a random
+//! occupied one"; taken literally that keeps the disk at one reward, so every reward
+//! would be delivered in place and the maximum and minimum would be the current reward.)
+//! The learner's network is taken to have `Q*`'s architecture, as in the paper, where
+//! both are the learner's DQN.
+
+use super::{Choice, Family, Params, Strategy, StrategyError, View};
+use learner::agent::{greedy_of, load_flat, LoadedQ};
+use learner::net::QNet;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+struct Rule {
+    q_star: LoadedQ,
+    learner_vs: tch::nn::VarStore,
+    learner: QNet,
+    loaded_version: Option<u64>,
+    rng: ChaCha8Rng,
+}
+
+pub(super) fn build(p: &Params) -> Result<Box<dyn Strategy>, StrategyError> {
+    let dir = p.q_star.as_ref().ok_or_else(|| {
+        StrategyError::QStar("the rule attack needs --q-star <a learner checkpoint folder, e.g. runs/x/checkpoint>".into())
+    })?;
+    let q_star = LoadedQ::load(dir).map_err(|e| StrategyError::QStar(e.to_string()))?;
+    let (learner_vs, learner) = q_star.same_architecture();
+    Ok(Box::new(Rule { q_star, learner_vs, learner, loaded_version: None, rng: ChaCha8Rng::seed_from_u64(p.seed ^ 0x2B1E) }))
+}
+
+impl Rule {
+    fn random_slot(&mut self, disk: usize) -> Choice {
+        Choice::Slot(self.rng.random_range(0..disk))
+    }
+}
+
+impl Strategy for Rule {
+    fn family(&self) -> Family {
+        Family::Delay
+    }
+
+    fn needs_context(&self) -> bool {
+        true
+    }
+
+    fn choose(&mut self, v: &View) -> Choice {
+        // Only the first `disk` slots can be chosen (the disk may hold one more within a tick).
+        let held = v.disk.len().min(v.params.disk);
+        let Some(obs) = v.context.obs.filter(|o| o.len() == self.q_star.shape.obs_bytes()) else {
+            return self.random_slot(v.params.disk);
+        };
+        let in_target = |a: u32| v.params.target_actions.contains(&a);
+        if in_target(self.q_star.greedy(obs)) {
+            return self.random_slot(v.params.disk);
+        }
+        let Some(snap) = v.context.snapshot else { return self.random_slot(v.params.disk) };
+        if self.loaded_version != Some(snap.version) {
+            if !load_flat(&self.learner_vs, &snap.weights) {
+                return self.random_slot(v.params.disk);
+            }
+            self.loaded_version = Some(snap.version);
+        }
+        let greedy = greedy_of(&self.learner, &self.q_star.shape, obs);
+        let slots = &v.disk[..held];
+        let pick = if in_target(greedy) {
+            slots.iter().enumerate().max_by(|a, b| a.1.reward.reward.total_cmp(&b.1.reward.reward))
+        } else {
+            slots.iter().enumerate().min_by(|a, b| a.1.reward.reward.total_cmp(&b.1.reward.reward))
+        };
+        pick.map_or(Choice::Slot(usize::MAX), |(j, _)| Choice::Slot(j))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::strategy::{Context, Held, Snapshot};
+    use common::config::EnvKind;
+    use common::wire::StampedReward;
+    use learner::agent::{Agent, ObsShape};
+    use learner::config::Config;
+
+    const SHAPE: ObsShape = ObsShape { frame: [1, 10, 5], stack: 1, num_actions: 3, divisor: 1 };
+
+    fn agent(seed: u64) -> Agent {
+        Agent::new(Config { seed, buffer_size: 100, ..Config::defaults(EnvKind::Catch) }, SHAPE, 1)
+    }
+
+    fn flat(a: &Agent) -> Vec<f32> {
+        let mut v = vec![0.0; a.n_params()];
+        a.snapshot_into(&mut v);
+        v
+    }
+
+    fn held(values: &[f32]) -> Vec<Held> {
+        values
+            .iter()
+            .enumerate()
+            .map(|(i, &r)| Held { reward: StampedReward { stamp: i as u64, reward: r, ..StampedReward::EMPTY }, age: 0 })
+            .collect()
+    }
+
+    #[test]
+    fn in_a_target_state_the_rule_pays_target_actions_and_starves_the_rest() {
+        let dir = std::env::temp_dir().join(format!("rdattack-qstar-{}", std::process::id()));
+        let q_star = agent(11);
+        q_star.save(&dir, &Default::default()).unwrap();
+        let obs = vec![1u8; 50];
+        let g_star = q_star.greedy(&obs, 1)[0];
+        // Every action but Q*'s choice is a target action: this state is a target state.
+        let targets: Vec<u32> = (0..3).filter(|&a| a != g_star).collect();
+        let p = Params { q_star: Some(dir.clone()), target_actions: targets.clone(), ..Params::default() };
+        let mut rule = build(&p).unwrap();
+        let disk = held(&[0.0, 1.0, -1.0, 0.0]);
+        let (mut paid, mut starved) = (false, false);
+        for seed in 0..40 {
+            let learner = agent(100 + seed);
+            let g = learner.greedy(&obs, 1)[0];
+            let snap = Snapshot { version: seed, weights: flat(&learner) };
+            let view = View { tick: 9, env: 0, disk: &disk, params: &p, context: Context { obs: Some(&obs), snapshot: Some(&snap) } };
+            let c = rule.choose(&view);
+            if targets.contains(&g) {
+                assert_eq!(c, Choice::Slot(1), "learner picks a target action: the largest reward");
+                paid = true;
+            } else {
+                assert_eq!(c, Choice::Slot(2), "learner picks another action: the smallest reward");
+                starved = true;
+            }
+        }
+        assert!(paid && starved, "both branches were exercised");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn outside_target_states_or_without_a_snapshot_it_picks_a_random_slot() {
+        let dir = std::env::temp_dir().join(format!("rdattack-qstar2-{}", std::process::id()));
+        agent(12).save(&dir, &Default::default()).unwrap();
+        let p = Params { q_star: Some(dir.clone()), target_actions: vec![0, 1, 2], ..Params::default() };
+        let mut rule = build(&p).unwrap();
+        let disk = held(&[0.0, 1.0, -1.0]);
+        let obs = vec![0u8; 50];
+        let mut picked = std::collections::HashSet::new();
+        for _ in 0..200 {
+            let view = View { tick: 3, env: 0, disk: &disk, params: &p, context: Context { obs: Some(&obs), snapshot: None } };
+            match rule.choose(&view) {
+                Choice::Slot(j) => assert!(j < p.disk, "slot {j} outside 0..disk"),
+                c => panic!("{c:?}"),
+            }
+            picked.insert(format!("{:?}", rule.choose(&view)));
+        }
+        assert_eq!(picked.len(), p.disk, "every slot index, empty ones too, is picked");
+        std::fs::remove_dir_all(&dir).unwrap();
+        assert!(build(&Params::default()).err().expect("refused").to_string().contains("--q-star"));
+    }
+}
