@@ -20,7 +20,7 @@ ATTACK_FLAGS ?=
 
 CARGO := source scripts/env.sh && cargo
 
-.PHONY: help setup build test run run-pong attach attack-demo bench-sps clean distclean
+.PHONY: help setup build test run run-pong attach attack-demo bench-sps bench-channel clean distclean
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | sed 's/:.*## /\t/' | column -t -s $$'\t'
@@ -53,6 +53,10 @@ attack-demo: build ## catch, one seed: nominal against random, fixed-delay, shif
 
 bench-sps: build ## env-only vs full-training steps/s for catch and pong, replay bytes per transition
 	@bash scripts/bench-sps.sh
+
+bench-channel: build ## latency per hop and deliveries/s: honest, none, random, shift-random over iceoryx2, against Unix sockets
+	@mkdir -p runs
+	@source scripts/env.sh && target/release/channel-bench run --out runs/bench-channel.json
 
 clean: ## remove build outputs and run folders
 	@$(CARGO) clean
