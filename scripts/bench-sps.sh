@@ -2,7 +2,9 @@
 # Steps per second, side by side in one run: env-only (the env-server stepping its games
 # with random actions, no IPC, no learning) against full training (env-server + learner
 # over iceoryx2, with gradient updates), for catch and pong; and the replay memory per
-# stored transition against a replay that stores whole (s, s') stacks.
+# stored transition against a replay that stores whole (s, s') stacks; and the pipeline's
+# training SPS against the same learner, env, schedule and seed in one process without
+# IPC (`inprocess-sps`): the cost of being three processes.
 # Knobs: CATCH_STEPS, PONG_STEPS, SEED.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -16,7 +18,7 @@ trap 'rm -rf "$out"' EXIT
 env_only() { target/release/env-server --env "$1" --run-id "bench-$1-$$" --seed "$SEED" --bench-steps "$2" 2>/dev/null; }
 train() { # env steps learner-flags...
   local env=$1 steps=$2; shift 2
-  ENV=$env SEED=$SEED STEPS=$steps RUN_DIR="$out/$env" RUN_ID="bench-$env-$$" \
+  ENV=$env SEED=$SEED STEPS=$steps RUN_DIR="$out/$env" RUN_ID="bench-$env-$$" EVAL_ENVS=0 \
     LEARNER_FLAGS="--no-progress $*" bash scripts/run.sh >/dev/null 2>"$out/$env.log" \
     || { echo "bench-sps: the $env training run failed:" >&2; tail -5 "$out/$env.log" >&2; exit 1; }
   cat "$out/$env/summary.json"
@@ -26,19 +28,23 @@ echo "[bench-sps] machine: $(nproc) cores, $(grep -m1 'model name' /proc/cpuinfo
 echo "[bench-sps] catch: env-only 1,000,000 steps; training $CATCH_STEPS steps (learning starts at 500, one update per step)"
 c_env=$(env_only catch 1000000)
 c_train=$(train catch "$CATCH_STEPS" --learning-starts 500 --eval-every-episodes 0)
+c_inproc=$(target/release/inprocess-sps --env catch --seed "$SEED" --total-timesteps "$CATCH_STEPS" --learning-starts 500)
 echo "[bench-sps] pong: env-only 5,000 steps; training $PONG_STEPS steps (learning starts at 500, one update per 4 steps)"
 p_env=$(env_only pong 5000)
 p_train=$(train pong "$PONG_STEPS" --learning-starts 500 --buffer-size 20000 --eval-every-episodes 0)
+p_inproc=$(target/release/inprocess-sps --env pong --seed "$SEED" --total-timesteps "$PONG_STEPS" --learning-starts 500 --buffer-size 20000)
 
-python3 - "$c_env" "$c_train" "$p_env" "$p_train" <<'PY'
+python3 - "$c_env" "$c_train" "$p_env" "$p_train" "$c_inproc" "$p_inproc" <<'PY'
 import json, sys
-c_env, c_train, p_env, p_train = (json.loads(a) for a in sys.argv[1:])
+c_env, c_train, p_env, p_train, c_in, p_in = (json.loads(a) for a in sys.argv[1:])
 def naive(obs_bytes):  # a replay storing s and s' stacks, action, reward, done
     return 2 * obs_bytes + 4 + 4 + 1
-rows = [("catch", c_env, c_train, 1 * 10 * 5), ("pong", p_env, p_train, 4 * 84 * 84)]
+rows = [("catch", c_env, c_train, c_in, 1 * 10 * 5), ("pong", p_env, p_train, p_in, 4 * 84 * 84)]
 print()
-print(f"{'env':8} {'env-only steps/s':>18} {'training steps/s':>18} {'updates':>8} {'replay B/transition':>20} {'stack-storing B/transition':>27}")
-for name, e, t, obs in rows:
-    print(f"{name:8} {e['env_steps_per_s']:>18,.0f} {t['sps']:>18,.1f} {t['updates']:>8} "
-          f"{t['replay']['bytes_per_transition']:>20,} {naive(obs):>27,}")
+print(f"{'env':6} {'env-only steps/s':>17} {'pipeline training':>18} {'in-process':>11} {'overhead':>9} {'updates':>8} {'replay B/tr.':>13} {'stack-storing B/tr.':>20}")
+for name, e, t, i, obs in rows:
+    over = 100.0 * (i['sps'] - t['sps']) / i['sps']
+    print(f"{name:6} {e['env_steps_per_s']:>17,.0f} {t['sps']:>18,.1f} {i['sps']:>11,.1f} {over:>8.1f}% {t['updates']:>8} "
+          f"{t['replay']['bytes_per_transition']:>13,} {naive(obs):>20,}")
+print("overhead: how much slower the three-process pipeline trains than the same loop in one process (goal on pong: at most 5%)")
 PY

@@ -266,6 +266,18 @@ impl Config {
         }
     }
 
+    /// Gradient updates owed after `step` agent steps: one every `train_frequency` steps
+    /// past `learning_starts` (CleanRL's schedule, counted so that several envs per tick
+    /// owe the same updates as one env).
+    pub fn updates_due(&self, step: u64) -> u64 {
+        step.saturating_sub(self.learning_starts) / self.train_frequency
+    }
+
+    /// Target-network syncs owed after `step` agent steps.
+    pub fn target_syncs_due(&self, step: u64) -> u64 {
+        step / self.target_network_frequency
+    }
+
     /// Epsilon after `step` agent steps: linear from `start_e` to `end_e` over
     /// `exploration_fraction * total_timesteps` steps, then constant.
     pub fn epsilon(&self, step: u64) -> f64 {

@@ -426,8 +426,8 @@ impl Pipeline {
     fn train_due(&mut self) -> Result<()> {
         let (step, cfg) = (self.agent.counters.global_step, self.agent.cfg.clone());
         let mut trained = false;
-        if step > cfg.learning_starts {
-            let due = (step - cfg.learning_starts) / cfg.train_frequency;
+        {
+            let due = cfg.updates_due(step);
             let mut done_now = 0u64;
             while self.agent.counters.updates < due {
                 let Some((loss, q)) = self.agent.train_step() else { break };
@@ -466,7 +466,7 @@ impl Pipeline {
                 }
             }
         }
-        while self.agent.counters.target_syncs < step / cfg.target_network_frequency {
+        while self.agent.counters.target_syncs < cfg.target_syncs_due(step) {
             self.agent.sync_target();
         }
         if trained {
