@@ -243,6 +243,10 @@ fn sha256_file(path: &Path) -> Result<String, CheckpointError> {
 impl Agent {
     /// Fresh networks seeded by `cfg.seed`.
     pub fn new(cfg: Config, shape: ObsShape, num_envs: usize) -> Agent {
+        // libtorch's generator is global: seeding and drawing the initial weights happen
+        // under one lock, so agents built on several threads still get their seed's weights.
+        static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
+        let _init = INIT.lock().unwrap_or_else(|e| e.into_inner());
         tch::set_num_threads(cfg.threads as i32);
         tch::manual_seed(cfg.seed as i64);
         let in_shape = shape.net_shape();
