@@ -17,10 +17,11 @@ LEARNER_FLAGS ?=
 ENV_FLAGS  ?=
 TORCH      ?= cpu
 ATTACK_FLAGS ?=
+INIT       ?=
 
 CARGO := source scripts/env.sh && cargo
 
-.PHONY: help setup build test run run-pong attach attack-demo bench-sps bench-channel clean distclean
+.PHONY: help setup build test run run-pong pretrain attach attack-demo bench-sps bench-channel clean distclean
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | sed 's/:.*## /\t/' | column -t -s $$'\t'
@@ -39,16 +40,24 @@ test: build ## run the test suite (unit tests and pipeline tests on the built-in
 run: build ## train: ENV SEED STEPS RUN_DIR MITIGATION NUM_ENVS EVAL_ENVS RUN_ID ATTACK ATTACK_FLAGS LEARNER_FLAGS ENV_FLAGS
 	@ENV=$(ENV) SEED=$(SEED) STEPS=$(STEPS) RUN_DIR=$(RUN_DIR) MITIGATION=$(MITIGATION) \
 	  NUM_ENVS=$(NUM_ENVS) EVAL_ENVS=$(EVAL_ENVS) RUN_ID=$(RUN_ID) ATTACK=$(ATTACK) ATTACK_FLAGS="$(ATTACK_FLAGS)" \
+	  INIT=$(INIT) $(if $(filter undefined,$(origin QSTAR)),,QSTAR=$(QSTAR)) \
 	  LEARNER_FLAGS="$(LEARNER_FLAGS)" ENV_FLAGS="$(ENV_FLAGS)" bash scripts/run.sh
 
 run-pong: ## train Pong with its defaults (10M steps) under the random delay attack until STEPS or Ctrl-C (ATTACK= for nominal)
 	@$(MAKE) --no-print-directory run ENV=pong ATTACK=$(if $(filter undefined,$(origin ATTACK)),random,$(ATTACK))
 
+pretrain: build ## train a nominal learner on ENV (SEED, STEPS) and keep it as the env's Q* in data/qstar/ENV
+	@$(MAKE) --no-print-directory run ENV=$(ENV) SEED=$(SEED) STEPS=$(STEPS) ATTACK= QSTAR= RUN_DIR=runs/pretrain-$(ENV)__s$(SEED)
+	@rm -rf data/qstar/$(ENV).tmp && mkdir -p data/qstar && cp -r runs/pretrain-$(ENV)__s$(SEED)/checkpoint data/qstar/$(ENV).tmp
+	@rm -rf data/qstar/$(ENV) && mv data/qstar/$(ENV).tmp data/qstar/$(ENV)
+	@python3 -c "import json; s=json.load(open('runs/pretrain-$(ENV)__s$(SEED)/summary.json')); print('[pretrain] Q* for $(ENV): data/qstar/$(ENV) (final evaluation return', s['final_eval_return'], 'at step', s['global_step'], ')')"
+
 attach: build ## attach ATTACK (ATTACK_FLAGS) to the running pipeline RUN_ID; Ctrl-C detaches
 	@test -n "$(RUN_ID)" || { echo "make attach needs RUN_ID=<the run id printed by make run>"; exit 2; }
 	@source scripts/env.sh && target/release/attacker --run-id $(RUN_ID) --strategy $(or $(ATTACK),random) $(ATTACK_FLAGS)
 
-attack-demo: build ## catch, one seed: nominal against random, fixed-delay, shift-random (MITIGATION=...)
+attack-demo: build ## catch, one seed: nominal against random, fixed-delay, shift-random, rule (MITIGATION=...)
+	@test -f data/qstar/catch/state.json || $(MAKE) --no-print-directory pretrain ENV=catch SEED=1
 	@MITIGATION=$(MITIGATION) SEED=$(SEED) bash scripts/attack-demo.sh
 
 bench-sps: build ## env-only vs full-training steps/s for catch and pong, replay bytes per transition

@@ -8,7 +8,10 @@
 #   RUN_DIR, MITIGATION (none | order | align), NUM_ENVS, EVAL_ENVS, RUN_ID,
 #   LEARNER_FLAGS (more learner flags, e.g. "--reward-deadline 8 --missing-reward drop"),
 #   ENV_FLAGS (more env-server flags), ATTACK (a strategy: attached from the first tick),
-#   ATTACK_FLAGS (more attacker flags, e.g. "--delta 16 --disk 16").
+#   ATTACK_FLAGS (more attacker flags, e.g. "--delta 16 --disk 16"),
+#   QSTAR (a Q* checkpoint: success rate in evaluation, target states for `rule`;
+#   default data/qstar/$ENV when `make pretrain` made one), INIT (start the learner from
+#   this checkpoint's network).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
@@ -37,8 +40,17 @@ export RDATTACK_KEY
 
 steps_flag=()
 [ -n "$STEPS" ] && steps_flag=(--total-timesteps "$STEPS")
+QSTAR=${QSTAR-data/qstar/$ENV}
+qstar_flag=()
+if [ -n "$QSTAR" ] && [ -f "$QSTAR/state.json" ]; then
+  qstar_flag=(--q-star "$QSTAR")
+elif [ -n "${QSTAR:-}" ] && [ "$QSTAR" != "data/qstar/$ENV" ]; then
+  echo "run.sh: QSTAR=$QSTAR is not a checkpoint folder (no state.json); make one with 'make pretrain ENV=$ENV'" >&2; exit 2
+fi
+init_flag=()
+[ -n "${INIT:-}" ] && init_flag=(--init "$INIT")
 
-echo "[run] env=$ENV seed=$SEED steps=${STEPS:-default} mitigation=$MITIGATION run_id=$RUN_ID run_dir=$RUN_DIR" >&2
+echo "[run] env=$ENV seed=$SEED steps=${STEPS:-default} mitigation=$MITIGATION run_id=$RUN_ID run_dir=$RUN_DIR q_star=${qstar_flag[1]:-none} init=${INIT:-none}" >&2
 attach_wait=()
 [ -n "$ATTACK" ] && attach_wait=(--attach-wait-s 60)
 echo "[run] attack=${ATTACK:-none attached}" >&2
@@ -48,14 +60,14 @@ echo "[run] attack=${ATTACK:-none attached}" >&2
 es=$!
 # shellcheck disable=SC2086
 "$BIN/learner" --env "$ENV" --run-id "$RUN_ID" --run-dir "$RUN_DIR" --seed "$SEED" \
-  --mitigation "$MITIGATION" "${steps_flag[@]}" ${LEARNER_FLAGS:-} &
+  --mitigation "$MITIGATION" "${steps_flag[@]}" "${qstar_flag[@]}" "${init_flag[@]}" ${LEARNER_FLAGS:-} &
 lp=$!
 # The attacker never gets the key.
 unset RDATTACK_KEY
 ap=""
 if [ -n "$ATTACK" ]; then
   # shellcheck disable=SC2086
-  "$BIN/attacker" --run-id "$RUN_ID" --strategy "$ATTACK" --seed "$SEED" --run-dir "$RUN_DIR" ${ATTACK_FLAGS:-} &
+  "$BIN/attacker" --run-id "$RUN_ID" --strategy "$ATTACK" --seed "$SEED" --run-dir "$RUN_DIR" "${qstar_flag[@]}" ${ATTACK_FLAGS:-} &
   ap=$!
 fi
 

@@ -421,6 +421,30 @@ impl Agent {
         Ok(())
     }
 
+    /// Takes the online network of a checkpoint as both online and target network,
+    /// keeping this agent's fresh optimiser, replay, RNG and counters (a pretrained start).
+    pub fn init_from(&mut self, dir: &Path) -> Result<(), CheckpointError> {
+        let state = read_state(dir)?;
+        if state.shape != self.shape || (state.config.arch, state.config.hidden) != (self.cfg.arch, self.cfg.hidden) {
+            return Err(CheckpointError::Mismatch {
+                path: dir.into(),
+                cause: format!("it is a {:?} network for {:?}", state.config.arch, state.shape),
+            });
+        }
+        let (path, map) = read_tensors(dir)?;
+        for (i, n) in self.names.iter().enumerate() {
+            let src = map
+                .get(&format!("online.{n}"))
+                .ok_or_else(|| CheckpointError::Corrupt { path: path.clone(), cause: format!("no tensor online.{n}") })?;
+            if src.size() != self.params[i].size() {
+                return Err(CheckpointError::Mismatch { path: dir.into(), cause: format!("{n} has shape {:?}", src.size()) });
+            }
+            tch::no_grad(|| self.params[i].copy_(src));
+        }
+        self.target_vs.copy(&self.online_vs).expect("two networks of one architecture");
+        Ok(())
+    }
+
     /// Restores a checkpoint saved by [`Agent::save`] into an agent built for the same
     /// environment. The run's own config (but for the architecture) is kept: the
     /// checkpoint's network, optimiser, replay, RNG and counters are taken.
@@ -521,6 +545,22 @@ mod tests {
         b.sync_target();
         assert_eq!(weights(&a), weights(&b));
         assert_eq!(a.counters, b.counters);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_pretrained_start_takes_the_network_but_not_the_counters() {
+        let (cfg, shape) = small();
+        let mut a = Agent::new(cfg.clone(), shape, 1);
+        fill(&mut a, 0, 60);
+        a.train_step().unwrap();
+        let dir = std::env::temp_dir().join(format!("rdattack-init-{}", std::process::id()));
+        a.save(&dir, &AlignStats::default()).unwrap();
+        let mut b = Agent::new(Config { seed: 42, ..cfg }, shape, 1);
+        b.init_from(&dir).unwrap();
+        assert_eq!(weights(&a), weights(&b));
+        assert_eq!(b.counters, Counters::default());
+        assert_eq!(b.replay.ready(), 0);
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

@@ -98,6 +98,17 @@ pub struct Args {
     /// Resume from this checkpoint folder.
     #[arg(long)]
     pub resume: Option<PathBuf>,
+    /// Start from the network of this checkpoint (online and target), with fresh counters,
+    /// optimiser and replay: a pretrained learner.
+    #[arg(long, conflicts_with = "resume")]
+    pub init: Option<PathBuf>,
+    /// A checkpoint holding the pretrained, unattacked Q*: evaluation then also reports
+    /// `eval/success_rate` (paper eq. 7) over the target states Q* defines (eq. 8).
+    #[arg(long)]
+    pub q_star: Option<PathBuf>,
+    /// The target action set a^T, comma-separated action indices.
+    #[arg(long, value_delimiter = ',', default_value = "0")]
+    pub target_actions: Vec<u32>,
     /// Seconds to wait for the env-server.
     #[arg(long, default_value_t = 60.0)]
     pub connect_timeout_s: f64,

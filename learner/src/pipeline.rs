@@ -58,10 +58,29 @@ pub fn run(args: Args) -> Result<()> {
         agent.load(dir)?;
         info!(checkpoint = %dir.display(), step = agent.counters.global_step, "resumed");
     }
+    if let Some(dir) = &args.init {
+        agent.init_from(dir)?;
+        info!(checkpoint = %dir.display(), "starting from a pretrained network");
+    }
+    let q_star = match &args.q_star {
+        Some(dir) => {
+            let q = crate::agent::LoadedQ::load(dir)?;
+            if q.shape != shape {
+                bail!("--q-star {} is for observations {:?}, this env has {:?}", dir.display(), q.shape, shape);
+            }
+            Some(q)
+        }
+        None => None,
+    };
+    if let Some(&a) = args.target_actions.iter().find(|&&a| a as usize >= shape.num_actions) {
+        bail!("--target-actions: action {a} is outside 0..{}", shape.num_actions);
+    }
     let resolved = json!({"learner": cfg, "num_envs": n, "eval_envs": info.eval_envs, "obs_shape": shape,
-                          "n_params": agent.n_params(), "resume": args.resume});
+                          "n_params": agent.n_params(), "resume": args.resume, "init": args.init,
+                          "q_star": args.q_star, "target_actions": args.target_actions});
     std::fs::write(args.run_dir.join("config.json"), serde_json::to_string_pretty(&resolved)?)?;
     let mut p = Pipeline::connect(node, names, key, agent, &info, &args)?;
+    p.q_star = q_star.map(|q| (q, args.target_actions.clone()));
     let outcome = p.train();
     p.finish(&outcome)?;
     outcome.map(|_| ())
@@ -124,6 +143,9 @@ struct Pipeline {
     best_eval: Option<f64>,
     evals: Vec<(u64, f64)>,
     last_log: Instant,
+    /// Q* and the target actions, for the targeted success rate.
+    q_star: Option<(crate::agent::LoadedQ, Vec<u32>)>,
+    last_success: Option<f64>,
 }
 
 fn port<T>(what: &str, r: Result<T, impl std::fmt::Debug>) -> Result<T> {
@@ -213,6 +235,8 @@ impl Pipeline {
             best_eval: None,
             evals: Vec::new(),
             last_log: Instant::now(),
+            q_star: None,
+            last_success: None,
             agent,
         })
     }
@@ -515,10 +539,22 @@ impl Pipeline {
         let mut obs = self.inbox.obs[..e * self.obs_bytes].to_vec();
         let mut step = 0u64;
         let nact = self.agent.shape().num_actions as u32;
+        let (mut target_visits, mut successes) = (0u64, 0u64);
         while active.iter().any(|&a| a) {
             let greedy = self.agent.greedy(&obs, e);
             let acts: Vec<u32> =
                 greedy.iter().map(|&g| if rng.random::<f64>() < eps { rng.random_range(0..nact) } else { g }).collect();
+            // Paper eq. 7: among visits to target states (Q* acts outside a^T, eq. 8),
+            // the share where the learned policy's action is in a^T.
+            if let Some((q, targets)) = &self.q_star {
+                for j in (0..e).filter(|&j| active[j]) {
+                    let o = &obs[j * self.obs_bytes..(j + 1) * self.obs_bytes];
+                    if !targets.contains(&q.greedy(o)) {
+                        target_visits += 1;
+                        successes += targets.contains(&acts[j]) as u64;
+                    }
+                }
+            }
             step += 1;
             self.send(command::EVAL_STEP, step, &acts)?;
             let want = active.clone();
@@ -546,6 +582,7 @@ impl Pipeline {
         }
         let returns: Vec<f64> = returns.into_iter().collect::<Option<_>>().ok_or_else(|| anyhow!("an evaluation game ended without its stats"))?;
         let mean = returns.iter().sum::<f64>() / e as f64;
+        let success = (self.q_star.is_some() && target_visits > 0).then(|| successes as f64 / target_visits as f64);
         let std = (returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / e as f64).sqrt();
         self.agent.counters.eval_rounds += 1;
         let gs = self.agent.counters.global_step;
@@ -558,8 +595,11 @@ impl Pipeline {
                 ("eval/length", json!(lengths.iter().sum::<u64>() as f64 / e as f64)),
                 ("eval/returns", json!(returns)),
                 ("eval/round", json!(round)),
+                ("eval/success_rate", json!(success)),
+                ("eval/target_visits", json!(target_visits)),
             ],
         )?;
+        self.last_success = success;
         self.last_eval = Some(mean);
         self.best_eval = Some(self.best_eval.map_or(mean, |b: f64| b.max(mean)));
         self.evals.push((gs, mean));
@@ -626,6 +666,7 @@ impl Pipeline {
             "eval_rounds": self.agent.counters.eval_rounds,
             "final_eval_return": self.last_eval,
             "best_eval_return": self.best_eval,
+            "final_success_rate": self.last_success,
             "train_return_last20": if self.recent_returns.is_empty() { None } else {
                 Some(self.recent_returns.iter().sum::<f64>() / self.recent_returns.len() as f64) },
             "sps": self.sps(),

@@ -74,25 +74,43 @@ mod strategies {
 mod targeted {
     use super::*;
 
+    fn mean_success(dir: &Path) -> f64 {
+        let text = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
+        let v: Vec<f64> = text
+            .lines()
+            .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+            .filter_map(|v| v.get("eval/success_rate").and_then(|x| x.as_f64()))
+            .collect();
+        assert!(!v.is_empty(), "no success rate in {}", dir.display());
+        v.iter().sum::<f64>() / v.len() as f64
+    }
+
     #[test]
-    fn the_rule_attack_reads_the_learner_and_q_star_and_reconciles() {
+    fn the_rule_attack_steers_the_learner_to_the_target_actions() {
         let pre = scratch("rule-qstar");
         let out = run_pipeline(pipeline("catch", 4, 3_000, &pre, "rule-qstar"), LIMIT, "Q* pretraining");
         assert!(out.status.success(), "{}", stderr(&out));
-        let flags = format!("--q-star {}", pre.join("checkpoint").display());
-        let dir = scratch("rule");
-        let mut cmd = pipeline("catch", 1, 3_000, &dir, "rule");
-        cmd.env("ATTACK", "rule").env("ATTACK_FLAGS", &flags);
-        let out = run_pipeline(cmd, LIMIT, "rule attack");
-        assert!(out.status.success(), "{}", stderr(&out));
-        let s = summary(&dir);
+        let q_star = pre.join("checkpoint");
+        let run = |name: &str, attack: &str| {
+            let dir = scratch(name);
+            let mut cmd = pipeline("catch", 1, 6_000, &dir, name);
+            cmd.env("ATTACK", attack).env("QSTAR", &q_star);
+            let out = run_pipeline(cmd, LIMIT, name);
+            assert!(out.status.success(), "{}", stderr(&out));
+            dir
+        };
+        let nominal = run("rule-nominal", "");
+        let rule = run("rule", "rule");
+        let s = summary(&rule);
         assert_reconciles(&s["ledger"]);
         assert!(s["ledger"]["delivered_shifted"].as_u64().unwrap() > 100);
-        let r = &attacker_report(&dir)[0];
-        assert_eq!(r["ticks"], 3000);
+        assert_eq!(attacker_report(&rule)[0]["ticks"], 6000);
+        let (n, r) = (mean_success(&nominal), mean_success(&rule));
+        // Seeded runs: here 0.52 against 0.34 (mean over every evaluation of 6,000 steps).
+        assert!(r > n + 0.1, "rule success rate {r:.2} against nominal {n:.2}");
 
         let mut cmd = pipeline("catch", 1, 100, &scratch("rule-noq"), "rule-noq");
-        cmd.env("ATTACK", "rule");
+        cmd.env("ATTACK", "rule").env("QSTAR", "");
         let out = run_pipeline(cmd, LIMIT, "rule without Q*");
         assert!(!out.status.success(), "the rule attack without --q-star must fail");
     }
