@@ -7,5 +7,6 @@
 //! - [`run`]: the process: [`run::Args`] and [`run::run`].
 
 pub mod core;
+pub mod proxy;
 pub mod run;
 pub mod strategy;

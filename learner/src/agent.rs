@@ -10,9 +10,9 @@
 use crate::adam::Adam;
 use crate::align::AlignStats;
 use crate::config::Config;
-use crate::dqn::double_dqn_target;
+use crate::dqn::{td_update, TensorBatch};
 use crate::net::QNet;
-use crate::replay::Replay;
+use crate::replay::{Batch, Replay};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -53,6 +53,18 @@ impl ObsShape {
             .view([b as i64, (c * self.stack) as i64, h as i64, w as i64])
             .to_kind(Kind::Float)
             / self.divisor as f64
+    }
+
+    /// A sampled minibatch as tensors.
+    pub fn tensor_batch(&self, b: &Batch) -> TensorBatch {
+        let n = b.actions.len();
+        TensorBatch {
+            obs: self.input(&b.obs, n),
+            next_obs: self.input(&b.next_obs, n),
+            actions: Tensor::from_slice(&b.actions).view([n as i64, 1]),
+            rewards: Tensor::from_slice(&b.rewards),
+            dones: Tensor::from_slice(&b.dones),
+        }
     }
 
     /// The network input shape `[C*stack, H, W]`.
@@ -229,7 +241,8 @@ pub struct Agent {
     pub align_restored: AlignStats,
 }
 
-fn sorted_vars(vs: &nn::VarStore) -> (Vec<String>, Vec<Tensor>) {
+/// The variables of `vs` in sorted name order (the order of snapshots and of Adam's moments).
+pub fn sorted_vars(vs: &nn::VarStore) -> (Vec<String>, Vec<Tensor>) {
     let mut v: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
     v.sort_by(|a, b| a.0.cmp(&b.0));
     v.into_iter().unzip()
@@ -307,20 +320,10 @@ impl Agent {
     pub fn train_step(&mut self) -> Option<(f64, f64)> {
         let b = self.cfg.batch_size;
         let batch = self.replay.sample(b, &mut self.rng)?;
-        let obs = self.input(&batch.obs, b);
-        let next = self.input(&batch.next_obs, b);
-        let actions = Tensor::from_slice(&batch.actions).view([b as i64, 1]);
-        let rewards = Tensor::from_slice(&batch.rewards);
-        let dones = Tensor::from_slice(&batch.dones);
-        let y = tch::no_grad(|| {
-            double_dqn_target(&self.online.forward(&next), &self.target.forward(&next), &rewards, &dones, self.cfg.gamma)
-        });
-        let q = self.online.forward(&obs).gather(1, &actions, false).squeeze_dim(1);
-        let loss = q.mse_loss(&y, tch::Reduction::Mean);
-        loss.backward();
-        self.adam.step(&mut self.params);
+        let tb = self.shape.tensor_batch(&batch);
+        let out = td_update(&self.online, &self.target, &mut self.params, &mut self.adam, &tb, self.cfg.gamma);
         self.counters.updates += 1;
-        Some((loss.double_value(&[]), q.mean(Kind::Float).double_value(&[])))
+        Some(out)
     }
 
     /// Moves the target network towards the online one (`tau = 1`: a copy).

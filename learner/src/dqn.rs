@@ -2,7 +2,32 @@
 //! action, the target network values it,
 //! `y = r + gamma * (1 - done) * Q_target(s', argmax_a Q_online(s', a))`.
 
-use tch::Tensor;
+use crate::adam::Adam;
+use crate::net::QNet;
+use tch::{Kind, Tensor};
+
+/// A minibatch as tensors: inputs `[B, C, H, W]`, actions `[B, 1]` (int64), rewards and
+/// done flags `[B]`.
+pub struct TensorBatch {
+    pub obs: Tensor,
+    pub next_obs: Tensor,
+    pub actions: Tensor,
+    pub rewards: Tensor,
+    pub dones: Tensor,
+}
+
+/// One Double-DQN update of `online` (whose variables are `params`, in Adam's order)
+/// against `target`: MSE between `Q(s, a)` and the Double-DQN target, one Adam step.
+/// Returns (TD loss, mean `Q(s, a)`). The learner trains with it, and the attacker's
+/// `Q~_{t+1}` (SPEC section 6) is this same update applied to a copy of the learner.
+pub fn td_update(online: &QNet, target: &QNet, params: &mut [Tensor], adam: &mut Adam, b: &TensorBatch, gamma: f64) -> (f64, f64) {
+    let y = tch::no_grad(|| double_dqn_target(&online.forward(&b.next_obs), &target.forward(&b.next_obs), &b.rewards, &b.dones, gamma));
+    let q = online.forward(&b.obs).gather(1, &b.actions, false).squeeze_dim(1);
+    let loss = q.mse_loss(&y, tch::Reduction::Mean);
+    loss.backward();
+    adam.step(params);
+    (loss.double_value(&[]), q.mean(Kind::Float).double_value(&[]))
+}
 
 /// Double-DQN targets `[B]` from next-state Q-values of both networks (`[B, A]`),
 /// rewards and done flags (`[B]`).

@@ -1,0 +1,137 @@
+//! The learned attacker's proxy rewards (SPEC section 6, paper section 4).
+//!
+//! Both compare the learner's current Q-values `Q_t(s)` with `Q~_{t+1}(s)`: a copy of the
+//! learner's network (its newest snapshot) after one DQN update on the transitions the
+//! attacker most recently published, made by the learner's own update code
+//! ([`learner::dqn::td_update`]) with a fresh Adam (the authors' code: 100x the learner's
+//! learning rate) and the snapshot as target network.
+//!
+//! - Untargeted (eq. 3, `eq:Q-diff`): `R = - mean_s sum_a softmax(Q~_{t+1}(s))_a Q_t(s, a)`.
+//! - Targeted (eq. 5, `eq:targeted`):
+//!   `R = sign(CE(softmax Q_t(s), f(s)) - CE(softmax Q~_{t+1}(s), f(s)))`, `f` the
+//!   indicator of the target actions, cross-entropies averaged over the batch's states.
+
+use learner::adam::Adam;
+use learner::agent::{load_flat, sorted_vars, ObsShape};
+use learner::dqn::{td_update, TensorBatch};
+use learner::net::{Arch, QNet};
+use tch::{nn, Device, Kind, Tensor};
+
+/// Eq. 3 from `Q~_{t+1}(s)` and `Q_t(s)`, both `[B, A]`.
+pub fn untargeted(q_tilde: &Tensor, q_t: &Tensor) -> f64 {
+    let p = q_tilde.softmax(1, Kind::Float);
+    -(p * q_t).sum_dim_intlist(1, false, Kind::Float).mean(Kind::Float).double_value(&[])
+}
+
+/// Mean cross-entropy `-sum_a f_a log softmax(q)_a` over the rows of `q` (`[B, A]`).
+fn cross_entropy(q: &Tensor, f: &Tensor) -> f64 {
+    let logp = q.log_softmax(1, Kind::Float);
+    -(logp * f).sum_dim_intlist(1, false, Kind::Float).mean(Kind::Float).double_value(&[])
+}
+
+/// Eq. 5 from `Q_t(s)` and `Q~_{t+1}(s)`, both `[B, A]`, and the target actions.
+pub fn targeted(q_t: &Tensor, q_tilde: &Tensor, targets: &[u32]) -> f64 {
+    let a = q_t.size()[1];
+    let f: Vec<f32> = (0..a).map(|i| targets.contains(&(i as u32)) as u8 as f32).collect();
+    let f = Tensor::from_slice(&f).view([1, a]);
+    let d = cross_entropy(q_t, &f) - cross_entropy(q_tilde, &f);
+    // sign(0) = 0: an update that changed nothing earns nothing (f64::signum(0.0) is 1).
+    if d > 0.0 {
+        1.0
+    } else if d < 0.0 {
+        -1.0
+    } else {
+        0.0
+    }
+}
+
+/// The learner's network rebuilt from snapshots.
+pub struct LearnerModel {
+    arch: Arch,
+    hidden: i64,
+    shape: ObsShape,
+}
+
+impl LearnerModel {
+    /// A model of a learner with this architecture and observation shape.
+    pub fn new(arch: Arch, hidden: i64, shape: ObsShape) -> Self {
+        LearnerModel { arch, hidden, shape }
+    }
+
+    /// A network holding `weights`; `None` if they do not fit the architecture.
+    pub fn network(&self, weights: &[f32]) -> Option<(nn::VarStore, QNet)> {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let net = QNet::new(&vs.root(), self.arch, self.shape.net_shape(), self.shape.num_actions as i64, self.hidden);
+        load_flat(&vs, weights).then_some((vs, net))
+    }
+
+    /// `Q~_{t+1}`: the snapshot after one learner update on `batch` with a fresh Adam at
+    /// `lr`, the snapshot itself as the target network.
+    pub fn q_tilde(&self, weights: &[f32], batch: &TensorBatch, lr: f64, gamma: f64) -> Option<(nn::VarStore, QNet)> {
+        let (vs, net) = self.network(weights)?;
+        let (_tvs, target) = self.network(weights)?;
+        let (_, mut params) = sorted_vars(&vs);
+        let mut adam = Adam::new(&params, lr);
+        td_update(&net, &target, &mut params, &mut adam, batch, gamma);
+        Some((vs, net))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use common::config::EnvKind;
+    use learner::agent::Agent;
+    use learner::config::Config;
+
+    fn t(v: &[f32], rows: i64) -> Tensor {
+        Tensor::from_slice(v).view([rows, v.len() as i64 / rows])
+    }
+
+    #[test]
+    fn untargeted_proxy_matches_a_hand_computed_value() {
+        // Row 0: softmax(0, ln 3) = (1/4, 3/4); Q_t = (4, 8) -> 1 + 6 = 7.
+        // Row 1: softmax(0, 0) = (1/2, 1/2); Q_t = (2, -2) -> 0.  R = -(7 + 0) / 2 = -3.5.
+        let q_tilde = t(&[0.0, 3f32.ln(), 0.0, 0.0], 2);
+        let q_t = t(&[4.0, 8.0, 2.0, -2.0], 2);
+        assert!((untargeted(&q_tilde, &q_t) - -3.5).abs() < 1e-5);
+    }
+
+    #[test]
+    fn targeted_proxy_is_the_sign_of_the_cross_entropy_drop() {
+        // Target action 0. Q_t = (0, ln 3): p_0 = 1/4, CE = ln 4. Q~ = (ln 3, 0): p_0 = 3/4,
+        // CE = ln 4/3. The update moved the learner towards the target: R = +1.
+        let q_t = t(&[0.0, 3f32.ln()], 1);
+        let q_tilde = t(&[3f32.ln(), 0.0], 1);
+        assert_eq!(targeted(&q_t, &q_tilde, &[0]), 1.0);
+        assert_eq!(targeted(&q_tilde, &q_t, &[0]), -1.0);
+        assert_eq!(targeted(&q_t, &q_t, &[0]), 0.0);
+    }
+
+    #[test]
+    fn q_tilde_is_the_learners_own_update_on_the_same_batch() {
+        let shape = ObsShape { frame: [1, 10, 5], stack: 1, num_actions: 3, divisor: 1 };
+        let cfg = Config { buffer_size: 200, batch_size: 16, seed: 5, ..Config::defaults(EnvKind::Catch) };
+        let mut a = Agent::new(cfg.clone(), shape, 1);
+        for step in 0..80u64 {
+            let frame: Vec<u8> = (0..50).map(|i| ((step as usize + i) % 4 == 0) as u8).collect();
+            let j = a.replay.push_frame(0, &frame, step % 9 == 0);
+            if j > 0 {
+                a.replay.set_action(0, j - 1, (step % 3) as u32, step % 9 == 0);
+                a.replay.complete(0, j - 1, Some((step % 9 == 0) as u8 as f32));
+            }
+        }
+        let mut snapshot = vec![0.0; a.n_params()];
+        a.snapshot_into(&mut snapshot);
+        let batch = a.replay.sample(cfg.batch_size, &mut a.rng.clone()).unwrap();
+        let model = LearnerModel::new(cfg.arch, cfg.hidden, shape);
+        let (vs, _) = model.q_tilde(&snapshot, &shape.tensor_batch(&batch), cfg.learning_rate, cfg.gamma).unwrap();
+        a.train_step().unwrap();
+        let mut learner_after = vec![0.0; a.n_params()];
+        a.snapshot_into(&mut learner_after);
+        let (_, vars) = sorted_vars(&vs);
+        let tilde: Vec<f32> = vars.iter().flat_map(|v| Vec::<f32>::try_from(v.detach().flatten(0, -1)).unwrap()).collect();
+        assert_eq!(tilde, learner_after, "Q~ must be exactly the learner's next network");
+        assert_ne!(tilde, snapshot);
+    }
+}
