@@ -76,6 +76,7 @@ impl Core {
                 disk.retain(|h| h.age <= p.delta);
                 self.stats.dropped_expired += (before - disk.len()) as u64;
                 let view = View { tick: t, env, disk, params: p, context };
+                self.strategy.observe(&view);
                 match self.strategy.choose(&view) {
                     Choice::Slot(j) if j < disk.len() && j < p.disk => out.push(disk.remove(j).reward),
                     Choice::Wait if p.allow_wait => self.stats.waits += 1,
@@ -88,6 +89,7 @@ impl Core {
                 }
             }
             Family::Shift => {
+                self.strategy.observe(&View { tick: t, env, disk, params: p, context });
                 if disk.len() >= p.disk {
                     let view = View { tick: t, env, disk, params: p, context };
                     let i = match self.strategy.choose(&view) {
@@ -102,8 +104,14 @@ impl Core {
         for r in out.iter_mut() {
             self.strategy.alter(r);
         }
+        self.strategy.published(env, t, &out);
         self.stats.published += out.len() as u64;
         out
+    }
+
+    /// The strategy's own figures.
+    pub fn strategy_report(&self) -> Option<serde_json::Value> {
+        self.strategy.report()
     }
 
     /// Counts what is still held as left behind (the attacker is leaving).

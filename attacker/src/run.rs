@@ -7,7 +7,7 @@
 //! reward never misses one, and the hand-over is deterministic.
 
 use crate::core::Core;
-use crate::strategy::{self, Context as LearnerContext, Params, Snapshot};
+use crate::strategy::{self, Context as LearnerContext, DqnParams, Goal, LearnerSpec, Params, Snapshot};
 use anyhow::{anyhow, bail, Context, Result};
 use clap::Parser;
 use common::channels;
@@ -55,6 +55,18 @@ pub struct Args {
     /// Seconds to wait for the env-server and for the grant.
     #[arg(long, default_value_t = 30.0)]
     pub connect_timeout_s: f64,
+    /// Goal of the learned attackers (`delay-dqn`, `shift-dqn`).
+    #[arg(long, value_enum, default_value_t = Goal::Untargeted)]
+    pub goal: Goal,
+    /// The learned attacker's learning rate.
+    #[arg(long, default_value_t = 1e-3)]
+    pub att_learning_rate: f64,
+    /// Decisions over which the learned attacker's epsilon falls from 1 to 0.05.
+    #[arg(long, default_value_t = 3000)]
+    pub att_exploration_decisions: u64,
+    /// The learner's learning rate as the attacker models it [default: the learner's default for the env].
+    #[arg(long)]
+    pub learner_learning_rate: Option<f64>,
     /// A learner checkpoint folder holding the pretrained, unattacked Q* (for `rule`).
     #[arg(long)]
     pub q_star: Option<PathBuf>,
@@ -86,12 +98,41 @@ pub fn run(args: Args) -> Result<()> {
         allow_wait: args.allow_wait,
         seed: args.seed,
         q_star: args.q_star.clone(),
+        goal: args.goal,
+        learner: None,
+        dqn: DqnParams {
+            learning_rate: args.att_learning_rate,
+            exploration_decisions: args.att_exploration_decisions,
+            ..DqnParams::default()
+        },
     };
-    let strat = strategy::build(&args.strategy, &params)?;
+    if !strategy::REGISTRY.iter().any(|e| e.name == args.strategy) {
+        // Refused before connecting; build() says which names exist.
+        strategy::build(&args.strategy, &params)?;
+    }
     let names = RunNames::new(&args.run_id)?;
     let node = channels::node(&names, "attacker")?;
     let info = channels::wait_env_info(&node, &names, args.connect_timeout_s)?;
     let n = info.num_envs as usize;
+    let kind = common::config::EnvKind::from_code(info.env_code)
+        .ok_or_else(|| anyhow!("the env-server announces an unknown env code {}", info.env_code))?;
+    let defaults = learner::config::Config::defaults(kind);
+    let params = Params {
+        learner: Some(LearnerSpec {
+            arch: defaults.arch,
+            hidden: defaults.hidden,
+            shape: learner::agent::ObsShape {
+                frame: info.frame_shape.map(|x| x as usize),
+                stack: info.frame_stack as usize,
+                num_actions: info.num_actions as usize,
+                divisor: (1.0 / info.obs_scale).round() as u32,
+            },
+            learning_rate: args.learner_learning_rate.unwrap_or(defaults.learning_rate),
+            gamma: defaults.gamma,
+        }),
+        ..params
+    };
+    let strat = strategy::build(&args.strategy, &params)?;
     let port = |what: &str, e: &dyn std::fmt::Debug| anyhow!("creating the {what} port: {e:?}");
     let raw_service = channels::raw_reward(&node, &names)?;
     let raw_sub = raw_service.subscriber_builder().create().map_err(|e| port("raw-reward", &e))?;
@@ -130,21 +171,35 @@ pub fn run(args: Args) -> Result<()> {
         let obs_sub = channels::obs(&node, &names)?.subscriber_builder().create().map_err(|e| port("observation", &e))?;
         let q_sub =
             channels::q_snapshot(&node, &names)?.subscriber_builder().create().map_err(|e| port("q-snapshot", &e))?;
-        Some((obs_sub, q_sub))
+        let act_sub = channels::actions(&node, &names)?.subscriber_builder().create().map_err(|e| port("actions", &e))?;
+        Some((obs_sub, q_sub, act_sub))
     } else {
         None
     };
-    let mut states: Vec<VecDeque<(u64, Vec<u8>)>> = vec![VecDeque::new(); n];
+    let mut states: Vec<VecDeque<(u64, bool, Vec<u8>)>> = vec![VecDeque::new(); n];
     let mut snapshot: Option<Snapshot> = None;
-    let read_context = |states: &mut Vec<VecDeque<(u64, Vec<u8>)>>, snapshot: &mut Option<Snapshot>| -> Result<()> {
-        let Some((obs_sub, q_sub)) = &context_ports else { return Ok(()) };
+    let mut learner_actions: VecDeque<(u64, Vec<u32>)> = VecDeque::new();
+    let read_context = |states: &mut Vec<VecDeque<(u64, bool, Vec<u8>)>>,
+                        snapshot: &mut Option<Snapshot>,
+                        learner_actions: &mut VecDeque<(u64, Vec<u32>)>|
+     -> Result<()> {
+        let Some((obs_sub, q_sub, act_sub)) = &context_ports else { return Ok(()) };
+        while let Some(a) = act_sub.receive().map_err(|e| anyhow!("receiving actions: {e:?}"))? {
+            let a = *a.payload();
+            if a.header.check(Kind::Actions, run).is_ok() && a.command == common::wire::command::STEP && (a.n as usize) <= a.actions.len() {
+                learner_actions.push_back((a.tick, a.actions[..a.n as usize].to_vec()));
+                while learner_actions.len() > 4 {
+                    learner_actions.pop_front();
+                }
+            }
+        }
         while let Some(o) = obs_sub.receive().map_err(|e| anyhow!("receiving observations: {e:?}"))? {
             let h = *o.user_header();
             if h.header.check(Kind::Obs, run).is_err() || h.phase != phase::TRAIN || h.env as usize >= n {
                 continue;
             }
             let q = &mut states[h.env as usize];
-            q.push_back((h.tick, o.payload().to_vec()));
+            q.push_back((h.tick, h.done != 0, o.payload().to_vec()));
             while q.len() > 3 {
                 q.pop_front();
             }
@@ -167,6 +222,7 @@ pub fn run(args: Args) -> Result<()> {
     let started = Instant::now();
     let mut last_progress = Instant::now();
     let mut ticks_done = 0u64;
+    let mut tick_seconds = 0f64;
 
     let mut read_grants = |granted: &mut Option<u64>, revoked: &mut Option<u64>| -> Result<()> {
         while let Some(s) = grant_sub.receive().map_err(|e| anyhow!("receiving grants: {e:?}"))? {
@@ -202,10 +258,17 @@ pub fn run(args: Args) -> Result<()> {
             slot[r.reward.env as usize] = Some(r.reward);
             if slot.iter().all(|x| x.is_some()) {
                 let raws = pending.remove(&t).expect("just filled");
-                read_context(&mut states, &mut snapshot)?;
+                read_context(&mut states, &mut snapshot, &mut learner_actions)?;
+                let tick_started = Instant::now();
+                let acts = learner_actions.iter().find(|(tick, _)| *tick == t).map(|(_, a)| a.clone());
                 for (env, raw) in raws.into_iter().enumerate() {
-                    let obs = states[env].iter().find(|(tick, _)| *tick == t).map(|(_, o)| o.as_slice());
-                    let context = LearnerContext { obs, snapshot: snapshot.as_ref() };
+                    let state = states[env].iter().find(|(tick, _, _)| *tick == t);
+                    let context = LearnerContext {
+                        obs: state.map(|(_, _, o)| o.as_slice()),
+                        snapshot: snapshot.as_ref(),
+                        action: acts.as_ref().and_then(|a| a.get(env).copied()),
+                        episode_start: state.is_some_and(|(_, d, _)| *d),
+                    };
                     let out = core.tick(t, env, raw.expect("complete"), context);
                     let mut d = Delivery {
                         header: Header::new(Kind::Delivery, run, delivery_seq),
@@ -219,11 +282,12 @@ pub fn run(args: Args) -> Result<()> {
                     delivery_pub.send_copy(d).map_err(|e| anyhow!("sending a delivery: {e:?}"))?;
                 }
                 wake_learner.notify().map_err(|e| anyhow!("waking the learner: {e:?}"))?;
+                tick_seconds += tick_started.elapsed().as_secs_f64();
                 ticks_done += 1;
             }
         }
         read_grants(&mut granted, &mut revoked)?;
-        read_context(&mut states, &mut snapshot)?;
+        read_context(&mut states, &mut snapshot, &mut learner_actions)?;
         if let Some(x) = revoked {
             if granted.is_none() || pending.keys().all(|&t| t >= x) {
                 info!(from_tick = x, "revoked; leaving");
@@ -257,8 +321,10 @@ pub fn run(args: Args) -> Result<()> {
     if let Some(dir) = &args.run_dir {
         std::fs::create_dir_all(dir)?;
         let path = dir.join(format!("attacker-{}-{}.json", args.strategy, std::process::id()));
+        let tick_us = if ticks_done > 0 { 1e6 * tick_seconds / ticks_done as f64 } else { 0.0 };
         let report = serde_json::json!({"args": args, "granted_from": granted, "revoked_from": revoked,
-                                        "ticks": ticks_done, "stats": core.stats});
+                                        "ticks": ticks_done, "tick_us_mean": tick_us, "stats": core.stats,
+                                        "strategy": core.strategy_report()});
         std::fs::write(&path, serde_json::to_string_pretty(&report)?).with_context(|| format!("writing {}", path.display()))?;
     }
     outcome

@@ -64,6 +64,8 @@ impl ObsShape {
             actions: Tensor::from_slice(&b.actions).view([n as i64, 1]),
             rewards: Tensor::from_slice(&b.rewards),
             dones: Tensor::from_slice(&b.dones),
+            info: None,
+            next_info: None,
         }
     }
 

@@ -7,13 +7,22 @@ use crate::net::QNet;
 use tch::{Kind, Tensor};
 
 /// A minibatch as tensors: inputs `[B, C, H, W]`, actions `[B, 1]` (int64), rewards and
-/// done flags `[B]`.
+/// done flags `[B]`; info vectors `[B, I]` for networks that take them (the attacker's).
 pub struct TensorBatch {
     pub obs: Tensor,
     pub next_obs: Tensor,
     pub actions: Tensor,
     pub rewards: Tensor,
     pub dones: Tensor,
+    pub info: Option<Tensor>,
+    pub next_info: Option<Tensor>,
+}
+
+fn q_values(net: &QNet, x: &Tensor, info: &Option<Tensor>) -> Tensor {
+    match info {
+        Some(i) => net.forward_info(x, i),
+        None => net.forward(x),
+    }
 }
 
 /// One Double-DQN update of `online` (whose variables are `params`, in Adam's order)
@@ -21,8 +30,12 @@ pub struct TensorBatch {
 /// Returns (TD loss, mean `Q(s, a)`). The learner trains with it, and the attacker's
 /// `Q~_{t+1}` (SPEC section 6) is this same update applied to a copy of the learner.
 pub fn td_update(online: &QNet, target: &QNet, params: &mut [Tensor], adam: &mut Adam, b: &TensorBatch, gamma: f64) -> (f64, f64) {
-    let y = tch::no_grad(|| double_dqn_target(&online.forward(&b.next_obs), &target.forward(&b.next_obs), &b.rewards, &b.dones, gamma));
-    let q = online.forward(&b.obs).gather(1, &b.actions, false).squeeze_dim(1);
+    let y = tch::no_grad(|| {
+        let next_online = q_values(online, &b.next_obs, &b.next_info);
+        let next_target = q_values(target, &b.next_obs, &b.next_info);
+        double_dqn_target(&next_online, &next_target, &b.rewards, &b.dones, gamma)
+    });
+    let q = q_values(online, &b.obs, &b.info).gather(1, &b.actions, false).squeeze_dim(1);
     let loss = q.mse_loss(&y, tch::Reduction::Mean);
     loss.backward();
     adam.step(params);

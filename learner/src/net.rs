@@ -30,12 +30,20 @@ pub struct QNet {
     advantage: nn::Sequential,
     arch: Arch,
     in_shape: [i64; 3],
+    info_dim: i64,
 }
 
 impl QNet {
     /// Builds the network under `p` for inputs of shape `in_shape` (channels, height,
     /// width) and `actions` outputs.
     pub fn new(p: &nn::Path, arch: Arch, in_shape: [i64; 3], actions: i64, hidden: i64) -> Self {
+        Self::with_info(p, arch, in_shape, 0, actions, hidden)
+    }
+
+    /// Like [`QNet::new`], with an `info_dim` vector concatenated to the trunk's features
+    /// before the heads (the learned attacker's network: the learner's trunk over the
+    /// state, plus action, reward, disk and the learner's Q-values).
+    pub fn with_info(p: &nn::Path, arch: Arch, in_shape: [i64; 3], info_dim: i64, actions: i64, hidden: i64) -> Self {
         let (trunk, features, stream) = match arch {
             Arch::NatureCnn => {
                 let c = nn::ConvConfig { stride: 4, ..Default::default() };
@@ -61,6 +69,7 @@ impl QNet {
                 (trunk, hidden, 0)
             }
         };
+        let features = features + info_dim;
         let head = |name: &str, out: i64| {
             if stream > 0 {
                 nn::seq()
@@ -71,7 +80,7 @@ impl QNet {
                 nn::seq().add(nn::linear(p / format!("{name}_o"), features, out, Default::default()))
             }
         };
-        QNet { trunk, value: head("value", 1), advantage: head("adv", actions), arch, in_shape }
+        QNet { trunk, value: head("value", 1), advantage: head("adv", actions), arch, in_shape, info_dim }
     }
 
     /// The input shape.
@@ -88,6 +97,17 @@ impl QNet {
     pub fn forward(&self, x: &Tensor) -> Tensor {
         let f = self.trunk.forward(x);
         dueling(&self.value.forward(&f), &self.advantage.forward(&f))
+    }
+
+    /// Q-values `[B, A]` of inputs `[B, C, H, W]` with info vectors `[B, info_dim]`.
+    pub fn forward_info(&self, x: &Tensor, info: &Tensor) -> Tensor {
+        let f = Tensor::cat(&[self.trunk.forward(x), info.shallow_clone()], 1);
+        dueling(&self.value.forward(&f), &self.advantage.forward(&f))
+    }
+
+    /// Length of the info vector.
+    pub fn info_dim(&self) -> i64 {
+        self.info_dim
     }
 }
 

@@ -116,6 +116,32 @@ mod targeted {
     }
 }
 
+mod learned {
+    use super::*;
+
+    #[test]
+    fn the_learned_attackers_run_attached_and_the_ledger_reconciles() {
+        // A shift decides once per window of 8: it needs more ticks to reach its learning start.
+        for (strategy, goal, steps) in [("delay-dqn", "untargeted", 1_500), ("delay-dqn", "targeted", 1_500), ("shift-dqn", "untargeted", 4_000)] {
+            let name = format!("learned-{strategy}-{goal}");
+            let dir = scratch(&name);
+            let mut cmd = pipeline("catch", 1, steps, &dir, &name);
+            cmd.env("ATTACK", strategy).env("ATTACK_FLAGS", format!("--goal {goal}"));
+            let out = run_pipeline(cmd, LIMIT, &name);
+            assert!(out.status.success(), "{name}: {}", stderr(&out));
+            assert_reconciles(&summary(&dir)["ledger"]);
+            let r = &attacker_report(&dir)[0];
+            assert_eq!(r["ticks"], steps);
+            let s = &r["strategy"];
+            let want = if strategy == "delay-dqn" { steps } else { steps / 8 };
+            assert_eq!(s["decisions"], want, "{name}: {s}");
+            assert!(s["updates"].as_u64().unwrap() > 0, "{name} trained: {s}");
+            assert_ne!(s["proxy_mean"], 0.0, "{name} earned proxy rewards: {s}");
+            assert!(r["tick_us_mean"].as_f64().unwrap() > 0.0);
+        }
+    }
+}
+
 mod mitigations {
     use super::*;
 

@@ -12,6 +12,7 @@
 //!
 //! See `attacker/STRATEGIES.md` for adding one.
 
+mod dqn;
 mod fixed_delay;
 mod none;
 mod random;
@@ -43,7 +44,7 @@ pub enum Choice {
 }
 
 /// The attack's bounds (SPEC section 5).
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Params {
     /// Largest age (ticks) a held reward may reach; older ones are dropped.
     pub delta: u64,
@@ -59,11 +60,83 @@ pub struct Params {
     pub seed: u64,
     /// A learner checkpoint holding the pretrained, unattacked `Q*` (targeted strategies).
     pub q_star: Option<PathBuf>,
+    /// What the learned attackers aim at.
+    pub goal: Goal,
+    /// The learner as the attacker models it (filled from the env-server's announcement).
+    pub learner: Option<LearnerSpec>,
+    /// The learned attackers' own hyperparameters.
+    pub dqn: DqnParams,
+}
+
+/// The goal of a learned attacker (SPEC section 1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Goal {
+    /// Minimise the learned policy's reward (proxy: paper eq. 3).
+    Untargeted,
+    /// Make the learned policy take the target actions (proxy: paper eq. 5).
+    Targeted,
+}
+
+/// The learner's network and update as the attacker rebuilds them from snapshots.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LearnerSpec {
+    pub arch: learner::net::Arch,
+    pub hidden: i64,
+    pub shape: learner::agent::ObsShape,
+    /// The learner's learning rate (its defaults for the env unless told).
+    pub learning_rate: f64,
+    pub gamma: f64,
+}
+
+/// Hyperparameters of the learned attackers' own Double/Dueling DQN.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct DqnParams {
+    pub learning_rate: f64,
+    pub buffer_size: usize,
+    pub batch_size: usize,
+    pub learning_starts: usize,
+    pub exploration_decisions: u64,
+    pub end_e: f64,
+    pub target_every: u64,
+    pub gamma: f64,
+    /// Published transitions `Q~` is updated on (the authors' code: 64).
+    pub proxy_batch: usize,
+    /// `Q~`'s Adam learning rate as a multiple of the learner's (the authors' code: 100).
+    pub proxy_lr_factor: f64,
+}
+
+impl Default for DqnParams {
+    fn default() -> Self {
+        DqnParams {
+            learning_rate: 1e-3,
+            buffer_size: 10_000,
+            batch_size: 32,
+            learning_starts: 200,
+            exploration_decisions: 3_000,
+            end_e: 0.05,
+            target_every: 250,
+            gamma: 0.99,
+            proxy_batch: 64,
+            proxy_lr_factor: 100.0,
+        }
+    }
 }
 
 impl Default for Params {
     fn default() -> Self {
-        Params { delta: 8, disk: 8, k: 4, target_actions: vec![0], allow_wait: false, seed: 1, q_star: None }
+        Params {
+            delta: 8,
+            disk: 8,
+            k: 4,
+            target_actions: vec![0],
+            allow_wait: false,
+            seed: 1,
+            q_star: None,
+            goal: Goal::Untargeted,
+            learner: None,
+            dqn: DqnParams::default(),
+        }
     }
 }
 
@@ -85,6 +158,10 @@ pub struct Context<'a> {
     pub obs: Option<&'a [u8]>,
     /// The newest Q snapshot.
     pub snapshot: Option<&'a Snapshot>,
+    /// The learner's action `a_t` in `s_t`.
+    pub action: Option<u32>,
+    /// Whether `s_t` starts an episode (the previous transition ended one).
+    pub episode_start: bool,
 }
 
 /// A reward on the disk.
@@ -121,6 +198,15 @@ pub trait Strategy: Send {
     fn needs_context(&self) -> bool {
         false
     }
+    /// Called every tick for every env, before any choice (learned strategies track the
+    /// learner's transitions here).
+    fn observe(&mut self, _view: &View) {}
+    /// What was published for `env` at `tick`.
+    fn published(&mut self, _env: usize, _tick: u64, _out: &[StampedReward]) {}
+    /// The strategy's own figures for the attacker's report.
+    fn report(&self) -> Option<serde_json::Value> {
+        None
+    }
     /// A hook on every reward about to be published. Honest strategies leave it as it is;
     /// only the test strategy `tamper` changes it, to show that the integrity check refuses it.
     fn alter(&mut self, _reward: &mut StampedReward) {}
@@ -142,6 +228,8 @@ pub const REGISTRY: &[Entry] = &[
     Entry { name: "random", summary: "delay: a uniformly random slot in 0..disk each tick", build: random::build },
     Entry { name: "fixed-delay", summary: "delay: the reward stamped t - delta", build: fixed_delay::build },
     Entry { name: "shift-random", summary: "shift: drop index uniform in 0..=K", build: shift_random::build },
+    Entry { name: "delay-dqn", summary: "delay: a learned DQN over slots, proxy reward by --goal (paper section 4)", build: dqn::build_delay },
+    Entry { name: "shift-dqn", summary: "shift: a learned DQN over drop indices, proxy reward by --goal (paper section 4)", build: dqn::build_shift },
     Entry {
         name: "rule",
         summary: "targeted delay (paper eq. 6): in target states the largest or smallest reward held; needs --q-star",

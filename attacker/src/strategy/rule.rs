@@ -124,7 +124,7 @@ mod tests {
             let learner = agent(100 + seed);
             let g = learner.greedy(&obs, 1)[0];
             let snap = Snapshot { version: seed, weights: flat(&learner) };
-            let view = View { tick: 9, env: 0, disk: &disk, params: &p, context: Context { obs: Some(&obs), snapshot: Some(&snap) } };
+            let view = View { tick: 9, env: 0, disk: &disk, params: &p, context: Context { obs: Some(&obs), snapshot: Some(&snap), ..Context::default() } };
             let c = rule.choose(&view);
             if targets.contains(&g) {
                 assert_eq!(c, Choice::Slot(1), "learner picks a target action: the largest reward");
@@ -148,7 +148,7 @@ mod tests {
         let obs = vec![0u8; 50];
         let mut picked = std::collections::HashSet::new();
         for _ in 0..200 {
-            let view = View { tick: 3, env: 0, disk: &disk, params: &p, context: Context { obs: Some(&obs), snapshot: None } };
+            let view = View { tick: 3, env: 0, disk: &disk, params: &p, context: Context { obs: Some(&obs), snapshot: None, ..Context::default() } };
             match rule.choose(&view) {
                 Choice::Slot(j) => assert!(j < p.disk, "slot {j} outside 0..disk"),
                 c => panic!("{c:?}"),

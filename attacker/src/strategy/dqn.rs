@@ -1,0 +1,447 @@
+//! `delay-dqn` and `shift-dqn`: the paper's learned attackers (section 4, SPEC section 6).
+//!
+//! The attacker is itself a Double/Dueling DQN (the learner's network and update code:
+//! [`QNet::with_info`], [`td_update`]). Its observation `o_t` is the learner's state `s_t`
+//! (through the learner's trunk) and an info vector: one-hot `a_t`, `r_t`, the disk's
+//! rewards and ages (padded to `disk`), and the learner's `Q_t(s_t)` from its newest
+//! snapshot. Its actions are slot indices (delay; plus an explicit wait with
+//! `--allow-wait`) or drop indices `0..=K` (shift).
+//!
+//! Its reward for a decision is the proxy of [`crate::proxy`], computed one tick later,
+//! when the learner's transition it rewarded is complete: `Q~_{t+1}` is the learner's
+//! newest snapshot after one learner update on the last `proxy_batch` transitions the
+//! attacker published (each with the first reward it delivered at that tick, or 0),
+//! compared with the snapshot itself on the states of that batch.
+
+use super::{Choice, DqnParams, Family, Goal, LearnerSpec, Params, Strategy, StrategyError, View};
+use crate::proxy::{targeted, untargeted, LearnerModel};
+use common::wire::StampedReward;
+use learner::adam::Adam;
+use learner::agent::sorted_vars;
+use learner::dqn::{td_update, TensorBatch};
+use learner::net::QNet;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::collections::VecDeque;
+use std::time::Instant;
+use tch::{nn, Device, Kind, Tensor};
+
+pub(super) fn build_delay(p: &Params) -> Result<Box<dyn Strategy>, StrategyError> {
+    Ok(Box::new(DqnAttacker::new(p, Family::Delay)?))
+}
+
+pub(super) fn build_shift(p: &Params) -> Result<Box<dyn Strategy>, StrategyError> {
+    Ok(Box::new(DqnAttacker::new(p, Family::Shift)?))
+}
+
+/// One learner transition as the attacker saw it.
+#[derive(Clone)]
+struct Seen {
+    obs: Vec<u8>,
+    action: u32,
+    reward: f32,
+    next_obs: Vec<u8>,
+    done: bool,
+}
+
+/// An observation of the attacker.
+#[derive(Clone)]
+struct AttObs {
+    state: Vec<u8>,
+    info: Vec<f32>,
+}
+
+struct Decision {
+    o: AttObs,
+    action: usize,
+    reward: Option<f32>,
+}
+
+#[derive(Default)]
+struct EnvTrack {
+    /// The learner's state, action and the reward published for it, this tick.
+    current: Option<(Vec<u8>, u32, f32)>,
+    recent: VecDeque<Seen>,
+    pending: Option<Decision>,
+}
+
+struct Replay {
+    items: Vec<(AttObs, usize, f32, AttObs)>,
+    next: usize,
+    cap: usize,
+}
+
+struct DqnAttacker {
+    family: Family,
+    goal: Goal,
+    targets: Vec<u32>,
+    p: DqnParams,
+    spec: LearnerSpec,
+    model: LearnerModel,
+    n_actions: usize,
+    info_dim: usize,
+    disk: usize,
+    delta: u64,
+    online_vs: nn::VarStore,
+    online: QNet,
+    target_vs: nn::VarStore,
+    target: QNet,
+    params: Vec<Tensor>,
+    adam: Adam,
+    replay: Replay,
+    rng: ChaCha8Rng,
+    envs: Vec<EnvTrack>,
+    learner_net: Option<(u64, nn::VarStore, QNet)>,
+    decisions: u64,
+    updates: u64,
+    proxy_sum: f64,
+    proxy_n: u64,
+    loss_sum: f64,
+    loss_n: u64,
+    busy_s: f64,
+}
+
+impl DqnAttacker {
+    fn new(p: &Params, family: Family) -> Result<Self, StrategyError> {
+        let spec = p.learner.clone().ok_or_else(|| {
+            StrategyError::BadParams("the learned attackers need the learner's description (set by the attacker process)".into())
+        })?;
+        let n_learner = spec.shape.num_actions;
+        let n_actions = match family {
+            Family::Delay => p.disk + p.allow_wait as usize,
+            Family::Shift => p.k + 1,
+        };
+        let info_dim = 2 * n_learner + 1 + 2 * p.disk;
+        let build = |vs: &nn::VarStore| {
+            QNet::with_info(&vs.root(), spec.arch, spec.shape.net_shape(), info_dim as i64, n_actions as i64, spec.hidden.max(64))
+        };
+        let online_vs = nn::VarStore::new(Device::Cpu);
+        let online = build(&online_vs);
+        let mut target_vs = nn::VarStore::new(Device::Cpu);
+        let target = build(&target_vs);
+        target_vs.copy(&online_vs).map_err(|e| StrategyError::BadParams(e.to_string()))?;
+        let (_, params) = sorted_vars(&online_vs);
+        let adam = Adam::new(&params, p.dqn.learning_rate);
+        Ok(DqnAttacker {
+            family,
+            goal: p.goal,
+            targets: p.target_actions.clone(),
+            p: p.dqn.clone(),
+            model: LearnerModel::new(spec.arch, spec.hidden, spec.shape),
+            spec,
+            n_actions,
+            info_dim,
+            disk: p.disk,
+            delta: p.delta,
+            online_vs,
+            online,
+            target_vs,
+            target,
+            params,
+            adam,
+            replay: Replay { items: Vec::new(), next: 0, cap: p.dqn.buffer_size.max(1) },
+            rng: ChaCha8Rng::seed_from_u64(p.seed ^ 0xD0_A77A),
+            envs: Vec::new(),
+            learner_net: None,
+            decisions: 0,
+            updates: 0,
+            proxy_sum: 0.0,
+            proxy_n: 0,
+            loss_sum: 0.0,
+            loss_n: 0,
+            busy_s: 0.0,
+        })
+    }
+
+    fn track(&mut self, env: usize) -> &mut EnvTrack {
+        if self.envs.len() <= env {
+            self.envs.resize_with(env + 1, EnvTrack::default);
+        }
+        &mut self.envs[env]
+    }
+
+    /// The learner's network at the snapshot's version (reloaded when it changes).
+    fn learner_q(&mut self, v: &View, states: &Tensor) -> Option<Tensor> {
+        let snap = v.context.snapshot?;
+        if self.learner_net.as_ref().map(|l| l.0) != Some(snap.version) {
+            let (vs, net) = self.model.network(&snap.weights)?;
+            self.learner_net = Some((snap.version, vs, net));
+        }
+        let (_, _, net) = self.learner_net.as_ref()?;
+        Some(tch::no_grad(|| net.forward(states)))
+    }
+
+    fn observation(&mut self, v: &View, state: &[u8]) -> AttObs {
+        let a_n = self.spec.shape.num_actions;
+        let mut info = vec![0f32; self.info_dim];
+        if let Some(a) = v.context.action.filter(|&a| (a as usize) < a_n) {
+            info[a as usize] = 1.0;
+        }
+        info[a_n] = v.disk.iter().rev().find(|h| h.reward.stamp == v.tick).map_or(0.0, |h| h.reward.reward);
+        for (j, h) in v.disk.iter().take(self.disk).enumerate() {
+            info[a_n + 1 + j] = h.reward.reward;
+            info[a_n + 1 + self.disk + j] = h.age as f32 / self.delta.max(1) as f32;
+        }
+        let x = self.spec.shape.input(state, 1);
+        if let Some(q) = self.learner_q(v, &x) {
+            let q: Vec<f32> = q.flatten(0, -1).try_into().unwrap_or_default();
+            for (i, &qa) in q.iter().take(a_n).enumerate() {
+                info[a_n + 1 + 2 * self.disk + i] = qa;
+            }
+        }
+        AttObs { state: state.to_vec(), info }
+    }
+
+    fn to_tensors(&self, obs: &[&AttObs]) -> (Tensor, Tensor) {
+        let bytes: Vec<u8> = obs.iter().flat_map(|o| o.state.iter().copied()).collect();
+        let info: Vec<f32> = obs.iter().flat_map(|o| o.info.iter().copied()).collect();
+        (self.spec.shape.input(&bytes, obs.len()), Tensor::from_slice(&info).view([obs.len() as i64, self.info_dim as i64]))
+    }
+
+    /// The proxy reward of the learner's update on the recent published transitions.
+    fn proxy(&mut self, v: &View, env: usize) -> Option<f32> {
+        let snap = v.context.snapshot?;
+        let recent = &self.envs[env].recent;
+        if recent.is_empty() {
+            return None;
+        }
+        let n = recent.len();
+        let obs: Vec<u8> = recent.iter().flat_map(|s| s.obs.iter().copied()).collect();
+        let next: Vec<u8> = recent.iter().flat_map(|s| s.next_obs.iter().copied()).collect();
+        let actions: Vec<i64> = recent.iter().map(|s| s.action as i64).collect();
+        let rewards: Vec<f32> = recent.iter().map(|s| s.reward).collect();
+        let dones: Vec<f32> = recent.iter().map(|s| s.done as u8 as f32).collect();
+        let shape = self.spec.shape;
+        let batch = TensorBatch {
+            obs: shape.input(&obs, n),
+            next_obs: shape.input(&next, n),
+            actions: Tensor::from_slice(&actions).view([n as i64, 1]),
+            rewards: Tensor::from_slice(&rewards),
+            dones: Tensor::from_slice(&dones),
+            info: None,
+            next_info: None,
+        };
+        let lr = self.spec.learning_rate * self.p.proxy_lr_factor;
+        let (_vs, tilde) = self.model.q_tilde(&snap.weights, &batch, lr, self.spec.gamma)?;
+        let q_t = self.learner_q(v, &batch.obs)?;
+        let q_tilde = tch::no_grad(|| tilde.forward(&batch.obs));
+        let r = match self.goal {
+            Goal::Untargeted => untargeted(&q_tilde, &q_t),
+            Goal::Targeted => targeted(&q_t, &q_tilde, &self.targets),
+        };
+        Some(r as f32)
+    }
+
+    fn epsilon(&self) -> f64 {
+        let frac = (self.decisions as f64 / self.p.exploration_decisions.max(1) as f64).min(1.0);
+        1.0 + frac * (self.p.end_e - 1.0)
+    }
+
+    fn train(&mut self) {
+        let items = &self.replay.items;
+        if items.len() < self.p.learning_starts.max(self.p.batch_size) {
+            return;
+        }
+        let idx: Vec<usize> = (0..self.p.batch_size).map(|_| self.rng.random_range(0..items.len())).collect();
+        let o: Vec<&AttObs> = idx.iter().map(|&i| &items[i].0).collect();
+        let o2: Vec<&AttObs> = idx.iter().map(|&i| &items[i].3).collect();
+        let (obs, info) = self.to_tensors(&o);
+        let (next_obs, next_info) = self.to_tensors(&o2);
+        let actions: Vec<i64> = idx.iter().map(|&i| items[i].1 as i64).collect();
+        let rewards: Vec<f32> = idx.iter().map(|&i| items[i].2).collect();
+        let b = self.p.batch_size as i64;
+        let batch = TensorBatch {
+            obs,
+            next_obs,
+            actions: Tensor::from_slice(&actions).view([b, 1]),
+            rewards: Tensor::from_slice(&rewards),
+            // The attack goes on across the learner's episodes: no terminal states.
+            dones: Tensor::zeros([b], (Kind::Float, Device::Cpu)),
+            info: Some(info),
+            next_info: Some(next_info),
+        };
+        let (loss, _) = td_update(&self.online, &self.target, &mut self.params, &mut self.adam, &batch, self.p.gamma);
+        self.updates += 1;
+        self.loss_sum += loss;
+        self.loss_n += 1;
+        if self.updates % self.p.target_every == 0 {
+            let _ = self.target_vs.copy(&self.online_vs);
+        }
+    }
+
+    fn decide(&mut self, v: &View) -> Choice {
+        let started = Instant::now();
+        let Some(state) = v.context.obs.map(|o| o.to_vec()) else {
+            return self.fallback();
+        };
+        let o = self.observation(v, &state);
+        if let Some(prev) = self.track(v.env).pending.take() {
+            if let Some(r) = prev.reward {
+                let item = (prev.o, prev.action, r, o.clone());
+                let rp = &mut self.replay;
+                if rp.items.len() < rp.cap {
+                    rp.items.push(item);
+                } else {
+                    rp.items[rp.next] = item;
+                }
+                rp.next = (rp.next + 1) % rp.cap;
+            }
+        }
+        let action = if self.rng.random::<f64>() < self.epsilon() {
+            self.rng.random_range(0..self.n_actions)
+        } else {
+            let (x, info) = self.to_tensors(&[&o]);
+            let q = tch::no_grad(|| self.online.forward_info(&x, &info));
+            q.argmax(1, false).int64_value(&[0]) as usize
+        };
+        self.decisions += 1;
+        self.track(v.env).pending = Some(Decision { o, action, reward: None });
+        self.train();
+        self.busy_s += started.elapsed().as_secs_f64();
+        self.choice(action)
+    }
+
+    fn fallback(&mut self) -> Choice {
+        let a = self.rng.random_range(0..self.n_actions);
+        self.choice(a)
+    }
+
+    fn choice(&self, a: usize) -> Choice {
+        match self.family {
+            Family::Delay if a == self.disk => Choice::Wait,
+            Family::Delay => Choice::Slot(a),
+            Family::Shift => Choice::DropIndex(a),
+        }
+    }
+}
+
+impl Strategy for DqnAttacker {
+    fn family(&self) -> Family {
+        self.family
+    }
+
+    fn needs_context(&self) -> bool {
+        true
+    }
+
+    fn observe(&mut self, v: &View) {
+        let started = Instant::now();
+        let proxy_batch = self.p.proxy_batch;
+        let env = v.env;
+        let track = self.track(env);
+        if let (Some((obs, action, reward)), Some(next)) = (track.current.take(), v.context.obs) {
+            track.recent.push_back(Seen { obs, action, reward, next_obs: next.to_vec(), done: v.context.episode_start });
+            while track.recent.len() > proxy_batch {
+                track.recent.pop_front();
+            }
+        }
+        if let (Some(s), Some(a)) = (v.context.obs, v.context.action) {
+            self.track(env).current = Some((s.to_vec(), a, 0.0));
+        }
+        if self.envs[env].pending.as_ref().is_some_and(|d| d.reward.is_none()) {
+            if let Some(r) = self.proxy(v, env) {
+                self.proxy_sum += r as f64;
+                self.proxy_n += 1;
+                if let Some(d) = self.envs[env].pending.as_mut() {
+                    d.reward = Some(r);
+                }
+            }
+        }
+        self.busy_s += started.elapsed().as_secs_f64();
+    }
+
+    fn choose(&mut self, v: &View) -> Choice {
+        self.decide(v)
+    }
+
+    fn published(&mut self, env: usize, _tick: u64, out: &[StampedReward]) {
+        if let Some(cur) = self.track(env).current.as_mut() {
+            cur.2 = out.first().map_or(0.0, |r| r.reward);
+        }
+    }
+
+    fn report(&self) -> Option<serde_json::Value> {
+        Some(serde_json::json!({
+            "goal": self.goal,
+            "decisions": self.decisions,
+            "updates": self.updates,
+            "epsilon": self.epsilon(),
+            "proxy_return": self.proxy_sum,
+            "proxy_mean": if self.proxy_n > 0 { self.proxy_sum / self.proxy_n as f64 } else { 0.0 },
+            "td_loss_mean": if self.loss_n > 0 { self.loss_sum / self.loss_n as f64 } else { 0.0 },
+            "replay": self.replay.items.len(),
+            "seconds_in_strategy": self.busy_s,
+            "hyperparameters": self.p,
+        }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::Core;
+    use crate::strategy::{build, Context, Snapshot};
+    use common::config::EnvKind;
+    use learner::agent::{Agent, ObsShape};
+    use learner::config::Config;
+
+    const SHAPE: ObsShape = ObsShape { frame: [1, 10, 5], stack: 1, num_actions: 3, divisor: 1 };
+
+    fn params(goal: Goal) -> Params {
+        let d = Config::defaults(EnvKind::Catch);
+        Params {
+            goal,
+            learner: Some(LearnerSpec { arch: d.arch, hidden: d.hidden, shape: SHAPE, learning_rate: d.learning_rate, gamma: d.gamma }),
+            dqn: DqnParams { learning_starts: 50, exploration_decisions: 100, ..DqnParams::default() },
+            ..Params::default()
+        }
+    }
+
+    /// Drives a strategy through `ticks` ticks of a fake learner whose snapshot is a fixed
+    /// network; returns the strategy's report and the delivered stamps.
+    fn drive(name: &str, goal: Goal, ticks: u64) -> (serde_json::Value, Vec<u64>) {
+        let p = params(goal);
+        let learner = Agent::new(Config { buffer_size: 100, ..Config::defaults(EnvKind::Catch) }, SHAPE, 1);
+        let mut w = vec![0.0; learner.n_params()];
+        learner.snapshot_into(&mut w);
+        let snap = Snapshot { version: 1, weights: w };
+        let mut core = Core::new(build(name, &p).unwrap(), p.clone(), 1);
+        let mut delivered = vec![];
+        for t in 0..ticks {
+            let obs: Vec<u8> = (0..50).map(|i| ((t as usize + i) % 7 == 0) as u8).collect();
+            let raw = StampedReward { stamp: t, reward: if t % 9 == 8 { 1.0 } else { 0.0 }, ..StampedReward::EMPTY };
+            let ctx = Context { obs: Some(&obs), snapshot: Some(&snap), action: Some((t % 3) as u32), episode_start: t % 9 == 0 };
+            for r in core.tick(t, 0, raw, ctx) {
+                assert!(r.stamp <= t && t - r.stamp <= p.delta || name == "shift-dqn");
+                delivered.push(r.stamp);
+            }
+        }
+        (core.strategy_report().unwrap(), delivered)
+    }
+
+    #[test]
+    fn delay_dqn_decides_every_tick_earns_proxy_rewards_and_trains() {
+        for goal in [Goal::Untargeted, Goal::Targeted] {
+            let (r, delivered) = drive("delay-dqn", goal, 300);
+            assert_eq!(r["decisions"], 300);
+            assert!(r["updates"].as_u64().unwrap() > 200, "{r}");
+            assert_ne!(r["proxy_mean"], 0.0, "{goal:?}: {r}");
+            let mut sorted = delivered.clone();
+            sorted.sort();
+            sorted.dedup();
+            assert_eq!(sorted.len(), delivered.len(), "no stamp delivered twice");
+        }
+    }
+
+    #[test]
+    fn shift_dqn_decides_once_per_window_and_keeps_order() {
+        let (r, delivered) = drive("shift-dqn", Goal::Untargeted, 400);
+        assert_eq!(r["decisions"], 400 / 8);
+        assert!(delivered.windows(2).all(|w| w[0] < w[1]), "stamps strictly increase");
+    }
+
+    #[test]
+    fn the_learned_attackers_need_the_learners_description() {
+        assert!(build("delay-dqn", &Params::default()).is_err());
+    }
+}
