@@ -2,19 +2,24 @@
 # Nominal training on catch against each attack that needs no learning, one seed, and a
 # short report: final and mean evaluation return, the targeted success rate against the
 # Q* in data/qstar/catch (`make pretrain ENV=catch`), and the reward ledger of each run.
-# Knobs: SEED (1), STEPS (12000), MITIGATION (none), ATTACKS ("random fixed-delay shift-random rule").
+# Knobs: SEED (1), STEPS (12000), MITIGATION (none),
+# ATTACKS ("random fixed-delay shift-random rule delay-dqn delay-dqn:targeted"; NAME:GOAL for the learned ones).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 SEED=${SEED:-1}
 STEPS=${STEPS:-12000}
 MITIGATION=${MITIGATION:-none}
-ATTACKS=${ATTACKS:-random fixed-delay shift-random rule}
+ATTACKS=${ATTACKS:-random fixed-delay shift-random rule delay-dqn delay-dqn:targeted}
 out=${OUT:-runs/attack-demo__s${SEED}__$(date +%s)}
 mkdir -p "$out"
 for a in nominal $ATTACKS; do
-  attack=""; [ "$a" = nominal ] || attack=$a
-  echo "[attack-demo] catch seed $SEED, $STEPS steps, mitigation $MITIGATION, attack ${attack:-none}" >&2
-  ENV=catch SEED=$SEED STEPS=$STEPS MITIGATION=$MITIGATION ATTACK=$attack RUN_DIR="$out/$a" \
+  attack=""; flags=""
+  if [ "$a" != nominal ]; then
+    attack=${a%%:*}
+    [ "$attack" != "$a" ] && flags="--goal ${a#*:}"
+  fi
+  echo "[attack-demo] catch seed $SEED, $STEPS steps, mitigation $MITIGATION, attack ${attack:-none} $flags" >&2
+  ENV=catch SEED=$SEED STEPS=$STEPS MITIGATION=$MITIGATION ATTACK=$attack ATTACK_FLAGS="$flags" RUN_DIR="$out/$a" \
     RUN_ID="demo-$a-$$" LEARNER_FLAGS="--no-progress" bash scripts/run.sh 2>"$out/$a.log" \
     || { echo "attack-demo: the $a run failed; see $out/$a.log" >&2; exit 1; }
 done
@@ -22,7 +27,7 @@ python3 - "$out" nominal $ATTACKS <<'PY'
 import json, sys, os
 out, names = sys.argv[1], sys.argv[2:]
 print(f"\ncatch, seed {json.load(open(os.path.join(out, names[0], 'summary.json')))['seed']}: evaluation return (10 games after every training game)")
-print(f"{'attack':14} {'final':>6} {'mean':>6} {'last 20%':>8} {'success':>8} {'in place':>9} {'shifted':>8} {'discarded':>9} {'dropped':>8} {'mean shift':>10}")
+print(f"{'attack':20} {'final':>6} {'mean':>6} {'last 20%':>8} {'success':>8} {'in place':>9} {'shifted':>8} {'discarded':>9} {'dropped':>8} {'mean shift':>10}")
 for n in names:
     s = json.load(open(os.path.join(out, n, "summary.json")))
     lines = [json.loads(l) for l in open(os.path.join(out, n, "metrics.jsonl")) if '"eval/return"' in l]
@@ -31,7 +36,7 @@ for n in names:
     tail = ev[int(len(ev) * 0.8):]
     l = s["ledger"]
     success = f"{sum(sr)/len(sr):>8.2f}" if sr else f"{'-':>8}"
-    print(f"{n:14} {s['final_eval_return']:>6.2f} {sum(ev)/len(ev):>6.2f} {sum(tail)/len(tail):>8.2f} {success} "
+    print(f"{n:20} {s['final_eval_return']:>6.2f} {sum(ev)/len(ev):>6.2f} {sum(tail)/len(tail):>8.2f} {success} "
           f"{l['delivered_in_place']:>9} {l['delivered_shifted']:>8} {l['discarded_by_mitigation']:>9} {l['dropped']:>8} {l['shift_mean']:>10.2f}")
 print("success: mean targeted success rate (paper eq. 7, target action NOOP) over every evaluation, against data/qstar/catch")
 print(f"\nrun folders: {out}")
