@@ -18,6 +18,7 @@ ENV_FLAGS  ?=
 TORCH      ?= cpu
 ATTACK_FLAGS ?=
 INIT       ?=
+RESUME     ?= 0
 
 CARGO := source scripts/env.sh && cargo
 
@@ -40,7 +41,7 @@ test: build ## run the test suite (unit tests and pipeline tests on the built-in
 run: build ## train: ENV SEED STEPS RUN_DIR MITIGATION NUM_ENVS EVAL_ENVS RUN_ID ATTACK ATTACK_FLAGS LEARNER_FLAGS ENV_FLAGS
 	@ENV=$(ENV) SEED=$(SEED) STEPS=$(STEPS) RUN_DIR=$(RUN_DIR) MITIGATION=$(MITIGATION) \
 	  NUM_ENVS=$(NUM_ENVS) EVAL_ENVS=$(EVAL_ENVS) RUN_ID=$(RUN_ID) ATTACK=$(ATTACK) ATTACK_FLAGS="$(ATTACK_FLAGS)" \
-	  INIT=$(INIT) $(if $(filter undefined,$(origin QSTAR)),,QSTAR=$(QSTAR)) \
+	  INIT=$(INIT) RESUME=$(RESUME) $(if $(filter undefined,$(origin QSTAR)),,QSTAR=$(QSTAR)) \
 	  LEARNER_FLAGS="$(LEARNER_FLAGS)" ENV_FLAGS="$(ENV_FLAGS)" bash scripts/run.sh
 
 run-pong: ## train Pong with its defaults (10M steps) under the random delay attack until STEPS or Ctrl-C (ATTACK= for nominal)

@@ -19,11 +19,12 @@ for a in nominal $ATTACKS; do
     [ "$attack" != "$a" ] && flags="--goal ${a#*:}"
   fi
   echo "[attack-demo] catch seed $SEED, $STEPS steps, mitigation $MITIGATION, attack ${attack:-none} $flags" >&2
-  ENV=catch SEED=$SEED STEPS=$STEPS MITIGATION=$MITIGATION ATTACK=$attack ATTACK_FLAGS="$flags" RUN_DIR="$out/$a" \
-    RUN_ID="demo-$a-$$" LEARNER_FLAGS="--no-progress" bash scripts/run.sh 2>"$out/$a.log" \
-    || { echo "attack-demo: the $a run failed; see $out/$a.log" >&2; exit 1; }
+  name=${a//:/-}
+  ENV=catch SEED=$SEED STEPS=$STEPS MITIGATION=$MITIGATION ATTACK=$attack ATTACK_FLAGS="$flags" RUN_DIR="$out/$name" \
+    RUN_ID="demo-$name-$$" LEARNER_FLAGS="--no-progress" bash scripts/run.sh 2>"$out/$name.log" \
+    || { echo "attack-demo: the $a run failed; see $out/$name.log" >&2; exit 1; }
 done
-python3 - "$out" nominal $ATTACKS <<'PY'
+python3 - "$out" nominal ${ATTACKS//:/-} <<'PY'
 import json, sys, os
 out, names = sys.argv[1], sys.argv[2:]
 print(f"\ncatch, seed {json.load(open(os.path.join(out, names[0], 'summary.json')))['seed']}: evaluation return (10 games after every training game)")

@@ -11,7 +11,7 @@
 #   ATTACK_FLAGS (more attacker flags, e.g. "--delta 16 --disk 16"),
 #   QSTAR (a Q* checkpoint: success rate in evaluation, target states for `rule`;
 #   default data/qstar/$ENV when `make pretrain` made one), INIT (start the learner from
-#   this checkpoint's network).
+#   this checkpoint's network), RESUME=1 (continue the run in RUN_DIR from its checkpoint).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
@@ -49,6 +49,11 @@ elif [ -n "${QSTAR:-}" ] && [ "$QSTAR" != "data/qstar/$ENV" ]; then
 fi
 init_flag=()
 [ -n "${INIT:-}" ] && init_flag=(--init "$INIT")
+# RESUME=1: continue the run in RUN_DIR from its checkpoint (metrics.jsonl is appended to).
+if [ "${RESUME:-0}" = 1 ]; then
+  [ -f "$RUN_DIR/checkpoint/state.json" ] || { echo "run.sh: RESUME=1 but $RUN_DIR/checkpoint has no checkpoint: give the RUN_DIR of the run to resume" >&2; exit 2; }
+  init_flag+=(--resume "$RUN_DIR/checkpoint")
+fi
 
 echo "[run] env=$ENV seed=$SEED steps=${STEPS:-default} mitigation=$MITIGATION run_id=$RUN_ID run_dir=$RUN_DIR q_star=${qstar_flag[1]:-none} init=${INIT:-none}" >&2
 attach_wait=()

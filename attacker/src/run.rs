@@ -270,15 +270,8 @@ pub fn run(args: Args) -> Result<()> {
                         episode_start: state.is_some_and(|(_, d, _)| *d),
                     };
                     let out = core.tick(t, env, raw.expect("complete"), context);
-                    let mut d = Delivery {
-                        header: Header::new(Kind::Delivery, run, delivery_seq),
-                        tick: t,
-                        env: env as u32,
-                        n: out.len() as u32,
-                        rewards: [StampedReward::EMPTY; MAX_DISK],
-                    };
+                    let d = Delivery::new(run, delivery_seq, t, env as u32, &out)?;
                     delivery_seq += 1;
-                    d.rewards[..out.len()].copy_from_slice(&out);
                     delivery_pub.send_copy(d).map_err(|e| anyhow!("sending a delivery: {e:?}"))?;
                 }
                 wake_learner.notify().map_err(|e| anyhow!("waking the learner: {e:?}"))?;

@@ -8,7 +8,7 @@ use attacker::strategy::{self, Context, Params};
 use common::channels;
 use common::clock::monotonic_ns;
 use common::names::RunNames;
-use common::wire::{command, Actions, Delivery, Header, Kind, ObsHeader, RawReward, StampedReward, MAX_DISK, MAX_ENVS};
+use common::wire::{command, Actions, Delivery, Header, Kind, ObsHeader, RawReward, StampedReward, MAX_ENVS};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
 use std::time::{Duration, Instant};
@@ -95,14 +95,7 @@ pub fn role(role: Role, c: &Case) -> Result<RoleResult> {
                     raw_pub.send_copy(RawReward { header: Header::new(Kind::RawReward, run, seq_raw), reward: r }).map_err(e("raw send"))?;
                     seq_raw += 1;
                     if c.strategy.is_none() {
-                        let mut d = Delivery {
-                            header: Header::new(Kind::Delivery, run, seq_del),
-                            tick: t,
-                            env: env as u32,
-                            n: 1,
-                            rewards: [StampedReward::EMPTY; MAX_DISK],
-                        };
-                        d.rewards[0] = r;
+                        let d = Delivery::new(run, seq_del, t, env as u32, &[r])?;
                         seq_del += 1;
                         del_pub.send_copy(d).map_err(e("delivery send"))?;
                     }
@@ -165,14 +158,7 @@ pub fn role(role: Role, c: &Case) -> Result<RoleResult> {
                 if got == c.envs {
                     for (env, r) in held.iter_mut().enumerate() {
                         let out = core.tick(t, env, r.take().expect("complete"), Context::default());
-                        let mut d = Delivery {
-                            header: Header::new(Kind::Delivery, run, seq),
-                            tick: t,
-                            env: env as u32,
-                            n: out.len() as u32,
-                            rewards: [StampedReward::EMPTY; MAX_DISK],
-                        };
-                        d.rewards[..out.len()].copy_from_slice(&out);
+                        let mut d = Delivery::new(run, seq, t, env as u32, &out)?;
                         seq += 1;
                         d.header.sent_ns = monotonic_ns();
                         del_pub.send_copy(d).map_err(e("delivery send"))?;

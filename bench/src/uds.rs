@@ -7,7 +7,7 @@ use anyhow::{bail, Context as _, Result};
 use attacker::core::Core;
 use attacker::strategy::{self, Context, Params};
 use common::clock::monotonic_ns;
-use common::wire::{Delivery, Header, Kind, ObsHeader, RawReward, StampedReward, MAX_DISK};
+use common::wire::{Delivery, Header, Kind, ObsHeader, RawReward, StampedReward};
 use std::io::{Read, Write};
 use std::os::unix::net::{UnixListener, UnixStream};
 use std::time::{Duration, Instant};
@@ -57,8 +57,7 @@ pub fn role(role: Role, c: &Case) -> Result<RoleResult> {
                     match exec.as_mut() {
                         Some(x) => x.write_all(bytes_of(&RawReward { header: Header::new(Kind::RawReward, 0, t), reward: r }))?,
                         None => {
-                            let mut d = Delivery { header: Header::new(Kind::Delivery, 0, t), tick: t, env: env as u32, n: 1, rewards: [StampedReward::EMPTY; MAX_DISK] };
-                            d.rewards[0] = r;
+                            let d = Delivery::new(0, t, t, env as u32, &[r])?;
                             sink.write_all(&[2])?;
                             sink.write_all(bytes_of(&d))?;
                         }
@@ -94,8 +93,7 @@ pub fn role(role: Role, c: &Case) -> Result<RoleResult> {
                 }
                 for (env, r) in held.iter().enumerate() {
                     let out = core.tick(t, env, *r, Context::default());
-                    let mut d = Delivery { header: Header::new(Kind::Delivery, 0, t), tick: t, env: env as u32, n: out.len() as u32, rewards: [StampedReward::EMPTY; MAX_DISK] };
-                    d.rewards[..out.len()].copy_from_slice(&out);
+                    let mut d = Delivery::new(0, t, t, env as u32, &out)?;
                     d.header.sent_ns = monotonic_ns();
                     sink.write_all(bytes_of(&d))?;
                 }

@@ -228,6 +228,22 @@ pub struct Delivery {
 }
 
 impl Delivery {
+    /// `Delivery(tick)` for `env` carrying `rewards` in order (at most [`MAX_DISK`]).
+    pub fn new(run: u64, seq: u64, tick: u64, env: u32, rewards: &[StampedReward]) -> Result<Delivery, WireError> {
+        if rewards.len() > MAX_DISK {
+            return Err(WireError::Malformed { what: "delivery", detail: format!("{} rewards > {MAX_DISK}", rewards.len()) });
+        }
+        let mut d = Delivery {
+            header: Header::new(Kind::Delivery, run, seq),
+            tick,
+            env,
+            n: rewards.len() as u32,
+            rewards: [StampedReward::EMPTY; MAX_DISK],
+        };
+        d.rewards[..rewards.len()].copy_from_slice(rewards);
+        Ok(d)
+    }
+
     /// The delivered rewards, or an error if `n` is out of range.
     pub fn rewards(&self) -> Result<&[StampedReward], WireError> {
         let n = self.n as usize;

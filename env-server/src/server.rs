@@ -14,7 +14,7 @@ use common::names::RunNames;
 use common::tag::TagKey;
 use common::wire::{
     command, grant, phase, request, split_id, Actions, Control, Delivery, EnvInfo, EpisodeStats, Grant, Header, Kind,
-    ObsHeader, RawReward, SeqCheck, StampedReward, MAX_DISK, MAX_ENVS, MAX_EVAL_ENVS, MAX_OBS_BYTES,
+    ObsHeader, RawReward, SeqCheck, StampedReward, MAX_ENVS, MAX_EVAL_ENVS, MAX_OBS_BYTES,
 };
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
@@ -544,10 +544,9 @@ impl Server {
 
     /// The honest executor: `Delivery(t)` is exactly `RawReward(t)`.
     fn deliver_honestly(&mut self, env: usize, tick: u64, r: StampedReward) -> Result<()> {
-        let header = self.header(Kind::Delivery, 2);
-        let mut rewards = [StampedReward::EMPTY; MAX_DISK];
-        rewards[0] = r;
-        let d = Delivery { header, tick, env: env as u32, n: 1, rewards };
+        let seq = self.seqs[2];
+        self.seqs[2] += 1;
+        let d = Delivery::new(self.run, seq, tick, env as u32, &[r])?;
         self.delivery_pub.send_copy(d).map_err(|e| anyhow::anyhow!("sending a delivery: {e:?}"))?;
         Ok(())
     }

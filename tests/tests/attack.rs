@@ -142,6 +142,29 @@ mod learned {
     }
 }
 
+mod determinism {
+    use super::*;
+
+    #[test]
+    fn an_attacked_run_is_a_function_of_its_seed() {
+        for strategy in ["random", "delay-dqn"] {
+            let runs: Vec<_> = (0..2)
+                .map(|i| {
+                    let name = format!("det-{strategy}-{i}");
+                    let dir = scratch(&name);
+                    let mut cmd = pipeline("catch", 9, 1_500, &dir, &name);
+                    cmd.env("ATTACK", strategy);
+                    let out = run_pipeline(cmd, LIMIT, &name);
+                    assert!(out.status.success(), "{}", stderr(&out));
+                    metrics_without_wall_clock(&dir)
+                })
+                .collect();
+            assert!(runs[0].len() > 50);
+            assert_eq!(runs[0], runs[1], "{strategy}: same seed, other metrics");
+        }
+    }
+}
+
 mod mitigations {
     use super::*;
 

@@ -112,6 +112,9 @@ impl DqnAttacker {
             Family::Shift => p.k + 1,
         };
         let info_dim = 2 * n_learner + 1 + 2 * p.disk;
+        // The attacker's weights are drawn from libtorch's global generator: seed it, so
+        // one seed gives one attack.
+        tch::manual_seed(p.seed as i64 ^ 0xA77A);
         let build = |vs: &nn::VarStore| {
             QNet::with_info(&vs.root(), spec.arch, spec.shape.net_shape(), info_dim as i64, n_actions as i64, spec.hidden.max(64))
         };
