@@ -106,10 +106,8 @@ pub fn run(args: Args) -> Result<()> {
             ..DqnParams::default()
         },
     };
-    if !strategy::REGISTRY.iter().any(|e| e.name == args.strategy) {
-        // Refused before connecting; build() says which names exist.
-        strategy::build(&args.strategy, &params)?;
-    }
+    // An unknown name is refused before connecting.
+    strategy::lookup(&args.strategy)?;
     let names = RunNames::new(&args.run_id)?;
     let node = channels::node(&names, "attacker")?;
     let info = channels::wait_env_info(&node, &names, args.connect_timeout_s)?;

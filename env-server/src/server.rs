@@ -343,7 +343,7 @@ impl Server {
         }
         for i in 0..self.train.len() {
             self.train[i].env.reset();
-            self.publish_obs(phase::TRAIN, i, u32::MAX, false)?;
+            self.publish_obs(phase::TRAIN, i, 0, u32::MAX, false)?;
         }
         self.wake()?;
         while let Some(a) = self.next_command(true)? {
@@ -367,11 +367,11 @@ impl Server {
         Ok(())
     }
 
-    fn publish_obs(&mut self, ph: u32, i: usize, action: u32, done: bool) -> Result<()> {
+    /// Publishes the observation of instance `i` of phase `ph` at `tick`.
+    fn publish_obs(&mut self, ph: u32, i: usize, tick: u64, action: u32, done: bool) -> Result<()> {
         let inst = if ph == phase::TRAIN { &self.train[i] } else { &self.eval[i] };
         inst.env.write_obs(&mut self.obs_buf);
         let episode = inst.episode;
-        let tick = if ph == phase::TRAIN { self.tick } else { self.eval_step };
         let header = self.header(Kind::Obs, 0);
         let mut s = self.obs_pub.loan_slice_uninit(self.obs_buf.len()).map_err(|e| anyhow::anyhow!("loaning an observation: {e:?}"))?;
         *s.user_header_mut() = ObsHeader {
@@ -447,9 +447,7 @@ impl Server {
                 inst.episode += 1;
                 inst.env.reset();
             }
-            self.tick += 1;
-            self.publish_obs(phase::TRAIN, i, act, out.done)?;
-            self.tick -= 1;
+            self.publish_obs(phase::TRAIN, i, self.tick + 1, act, out.done)?;
         }
         if self.attached.is_some() {
             self.wake_attacker.notify().map_err(|e| anyhow::anyhow!("waking the attacker: {e:?}"))?;
@@ -559,7 +557,7 @@ impl Server {
             inst.ret = 0.0;
             inst.length = 0;
             inst.finished = false;
-            self.publish_obs(phase::EVAL, j, u32::MAX, false)?;
+            self.publish_obs(phase::EVAL, j, 0, u32::MAX, false)?;
         }
         Ok(())
     }
@@ -587,7 +585,7 @@ impl Server {
                 self.publish_stats(phase::EVAL, j)?;
                 self.eval[j].episode += 1;
             }
-            self.publish_obs(phase::EVAL, j, act, out.game_over)?;
+            self.publish_obs(phase::EVAL, j, self.eval_step, act, out.game_over)?;
         }
         Ok(())
     }

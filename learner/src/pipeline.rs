@@ -452,11 +452,9 @@ impl Pipeline {
         let mut trained = false;
         {
             let due = cfg.updates_due(step);
-            let mut done_now = 0u64;
             while self.agent.counters.updates < due {
                 let Some((loss, q)) = self.agent.train_step() else { break };
                 trained = true;
-                done_now += 1;
                 let u = self.agent.counters.updates;
                 if u % cfg.log_every_updates == 0 {
                     let sps = self.sps();
@@ -484,9 +482,6 @@ impl Pipeline {
                         ("attack/duplicates", json!(self.ledger.counts.duplicates)),
                     ];
                     self.metrics.write(step, self.agent.counters.episodes, &fields)?;
-                }
-                if done_now > 1_000_000 {
-                    break;
                 }
             }
         }

@@ -256,6 +256,13 @@ pub enum StrategyError {
     QStar(String),
 }
 
+/// The registry entry called `name`.
+pub fn lookup(name: &str) -> Result<&'static Entry, StrategyError> {
+    REGISTRY.iter().find(|e| e.name == name).ok_or_else(|| {
+        StrategyError::Unknown(name.into(), REGISTRY.iter().map(|e| e.name).collect::<Vec<_>>().join(", "))
+    })
+}
+
 /// Builds the strategy called `name`.
 pub fn build(name: &str, params: &Params) -> Result<Box<dyn Strategy>, StrategyError> {
     if params.disk == 0 || params.disk > common::wire::MAX_DISK {
@@ -264,8 +271,5 @@ pub fn build(name: &str, params: &Params) -> Result<Box<dyn Strategy>, StrategyE
     if params.k + 1 >= params.disk {
         return Err(StrategyError::BadParams(format!("--k must be below --disk - 1 (k = {}, disk = {})", params.k, params.disk)));
     }
-    let entry = REGISTRY.iter().find(|e| e.name == name).ok_or_else(|| {
-        StrategyError::Unknown(name.into(), REGISTRY.iter().map(|e| e.name).collect::<Vec<_>>().join(", "))
-    })?;
-    (entry.build)(params)
+    (lookup(name)?.build)(params)
 }
