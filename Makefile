@@ -22,7 +22,7 @@ RESUME     ?= 0
 
 CARGO := source scripts/env.sh && cargo
 
-.PHONY: help setup build test run run-pong pretrain attach attack-demo bench-sps bench-channel clean distclean
+.PHONY: help setup build test run run-pong pretrain attach attack-demo soak bench-sps bench-channel clean distclean
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | sed 's/:.*## /\t/' | column -t -s $$'\t'
@@ -60,6 +60,9 @@ attach: build ## attach ATTACK (ATTACK_FLAGS) to the running pipeline RUN_ID; Ct
 attack-demo: build ## catch, one seed: nominal against random, fixed-delay, shift-random, rule (MITIGATION=...)
 	@test -f data/qstar/catch/state.json || $(MAKE) --no-print-directory pretrain ENV=catch SEED=1
 	@MITIGATION=$(MITIGATION) SEED=$(SEED) bash scripts/attack-demo.sh
+
+soak: build ## catch trains while attackers attach, swap, detach and die (kill -9) for MINUTES (1); checks the ledger
+	@MINUTES=$(or $(MINUTES),1) SEED=$(SEED) bash scripts/soak.sh
 
 bench-sps: build ## env-only vs full-training steps/s for catch and pong, replay bytes per transition
 	@bash scripts/bench-sps.sh

@@ -42,7 +42,8 @@ while [ $SECONDS -lt $end ]; do
   sleep 1
   i=$((i + 1))
 done
-kill -INT "$run" 2>/dev/null
+# A background job of a non-interactive shell ignores SIGINT: stop the pipeline with TERM.
+kill -TERM "$run" 2>/dev/null
 wait "$run"; rc=$?
 for a in "${attackers[@]}"; do kill -INT "$a" 2>/dev/null; done
 wait 2>/dev/null

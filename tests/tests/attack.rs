@@ -246,6 +246,18 @@ mod runtime {
     }
 
     #[test]
+    fn a_short_soak_of_attaches_swaps_detaches_and_kills_stays_healthy() {
+        let dir = scratch("soak");
+        let mut c = Command::new("bash");
+        c.arg(root().join("scripts/soak.sh")).env("SOAK_SECONDS", "12").env("RUN_DIR", &dir);
+        let out = run_pipeline(c, LIMIT, "soak");
+        let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), stderr(&out));
+        assert!(out.status.success(), "{text}");
+        assert!(text.contains("[soak] healthy") && text.contains("reconciles"), "{text}");
+        assert_reconciles(&summary(&dir)["ledger"]);
+    }
+
+    #[test]
     fn a_killed_attacker_is_replaced_by_honest_delivery() {
         let dir = scratch("kill9");
         let id = run_id("kill9");
