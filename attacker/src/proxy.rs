@@ -15,6 +15,7 @@ use learner::adam::Adam;
 use learner::agent::{load_flat, sorted_vars, ObsShape};
 use learner::dqn::{td_update, TensorBatch};
 use learner::net::{Arch, QNet};
+use crate::strategy::Snapshot;
 use tch::{nn, Device, Kind, Tensor};
 
 /// Eq. 3 from `Q~_{t+1}(s)` and `Q_t(s)`, both `[B, A]`.
@@ -74,6 +75,35 @@ impl LearnerModel {
         let mut adam = Adam::new(&params, lr);
         td_update(&net, &target, &mut params, &mut adam, batch, gamma);
         Some((vs, net))
+    }
+}
+
+/// The learner's network as of its newest Q snapshot: built once, its weights reloaded
+/// in place only when the snapshot's version changes.
+pub struct SnapshotNet {
+    vs: nn::VarStore,
+    net: QNet,
+    version: Option<u64>,
+}
+
+impl SnapshotNet {
+    /// An empty network of the learner's architecture.
+    pub fn new(model: &LearnerModel) -> Self {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let net = QNet::new(&vs.root(), model.arch, model.shape.net_shape(), model.shape.num_actions as i64, model.hidden);
+        SnapshotNet { vs, net, version: None }
+    }
+
+    /// `Q_t` of `states` under `snapshot`; `None` if its weights do not fit the architecture.
+    pub fn q(&mut self, snapshot: &Snapshot, states: &Tensor) -> Option<Tensor> {
+        if self.version != Some(snapshot.version) {
+            if !load_flat(&self.vs, &snapshot.weights) {
+                self.version = None;
+                return None;
+            }
+            self.version = Some(snapshot.version);
+        }
+        Some(tch::no_grad(|| self.net.forward(states)))
     }
 }
 

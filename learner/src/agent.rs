@@ -181,24 +181,11 @@ impl LoadedQ {
         Ok(LoadedQ { vs, net, shape: state.shape, config: state.config })
     }
 
-    /// A network of the same architecture, for loading Q snapshots into.
-    pub fn same_architecture(&self) -> (nn::VarStore, QNet) {
-        let vs = nn::VarStore::new(Device::Cpu);
-        let c = &self.config;
-        let net = QNet::new(&vs.root(), c.arch, self.shape.net_shape(), self.shape.num_actions as i64, c.hidden);
-        (vs, net)
-    }
-
     /// Greedy action of the network for one observation.
     pub fn greedy(&self, obs: &[u8]) -> u32 {
-        greedy_of(&self.net, &self.shape, obs)
+        let q = tch::no_grad(|| self.net.forward(&self.shape.input(obs, 1)));
+        q.argmax(1, false).int64_value(&[0]) as u32
     }
-}
-
-/// Greedy action of `net` for one observation of `shape`.
-pub fn greedy_of(net: &QNet, shape: &ObsShape, obs: &[u8]) -> u32 {
-    let q = tch::no_grad(|| net.forward(&shape.input(obs, 1)));
-    q.argmax(1, false).int64_value(&[0]) as u32
 }
 
 /// Copies a flat snapshot (weights in sorted variable-name order, as

@@ -200,6 +200,17 @@ mod mitigations {
 mod runtime {
     use super::*;
 
+    /// A long catch run with nothing attached, started 2 s ago: (run, run id, run folder).
+    fn running(name: &str, seed: u64) -> (std::process::Child, String, std::path::PathBuf) {
+        let dir = scratch(name);
+        let id = run_id(name);
+        let mut run = pipeline("catch", seed, 200_000, &dir, name);
+        run.env("RUN_ID", &id);
+        let run = spawn(run);
+        std::thread::sleep(Duration::from_secs(2));
+        (run, id, dir)
+    }
+
     fn attacker(id: &str, strategy: &str, dir: &Path) -> std::process::Child {
         let mut c = Command::new(bin("attacker"));
         c.args(["--run-id", id, "--strategy", strategy]).arg("--run-dir").arg(dir);
@@ -208,12 +219,7 @@ mod runtime {
 
     #[test]
     fn attach_replace_and_detach_during_one_run() {
-        let dir = scratch("swap");
-        let id = run_id("swap");
-        let mut run = pipeline("catch", 2, 200_000, &dir, "swap");
-        run.env("RUN_ID", &id);
-        let run = spawn(run);
-        std::thread::sleep(Duration::from_secs(2));
+        let (run, id, dir) = running("swap", 2);
         let mut a = attacker(&id, "random", &dir);
         std::thread::sleep(Duration::from_secs(2));
         let mut b = attacker(&id, "shift-random", &dir);
@@ -259,12 +265,7 @@ mod runtime {
 
     #[test]
     fn a_killed_attacker_is_replaced_by_honest_delivery() {
-        let dir = scratch("kill9");
-        let id = run_id("kill9");
-        let mut run = pipeline("catch", 3, 200_000, &dir, "kill9");
-        run.env("RUN_ID", &id);
-        let run = spawn(run);
-        std::thread::sleep(Duration::from_secs(2));
+        let (run, id, dir) = running("kill9", 3);
         let a = attacker(&id, "random", &dir);
         std::thread::sleep(Duration::from_secs(2));
         signal_group(&a, Sig::Kill);

@@ -14,7 +14,7 @@
 //! compared with the snapshot itself on the states of that batch.
 
 use super::{Choice, DqnParams, Family, Goal, LearnerSpec, Params, Strategy, StrategyError, View};
-use crate::proxy::{targeted, untargeted, LearnerModel};
+use crate::proxy::{targeted, untargeted, LearnerModel, SnapshotNet};
 use common::wire::StampedReward;
 use learner::adam::Adam;
 use learner::agent::sorted_vars;
@@ -91,7 +91,7 @@ struct DqnAttacker {
     replay: Replay,
     rng: ChaCha8Rng,
     envs: Vec<EnvTrack>,
-    learner_net: Option<(u64, nn::VarStore, QNet)>,
+    learner_net: SnapshotNet,
     decisions: u64,
     updates: u64,
     proxy_sum: f64,
@@ -130,6 +130,7 @@ impl DqnAttacker {
             goal: p.goal,
             targets: p.target_actions.clone(),
             p: p.dqn.clone(),
+            learner_net: SnapshotNet::new(&LearnerModel::new(spec.arch, spec.hidden, spec.shape)),
             model: LearnerModel::new(spec.arch, spec.hidden, spec.shape),
             spec,
             n_actions,
@@ -145,7 +146,6 @@ impl DqnAttacker {
             replay: Replay { items: Vec::new(), next: 0, cap: p.dqn.buffer_size.max(1) },
             rng: ChaCha8Rng::seed_from_u64(p.seed ^ 0xD0_A77A),
             envs: Vec::new(),
-            learner_net: None,
             decisions: 0,
             updates: 0,
             proxy_sum: 0.0,
@@ -163,15 +163,9 @@ impl DqnAttacker {
         &mut self.envs[env]
     }
 
-    /// The learner's network at the snapshot's version (reloaded when it changes).
+    /// The learner's `Q_t` of `states`, from the newest snapshot.
     fn learner_q(&mut self, v: &View, states: &Tensor) -> Option<Tensor> {
-        let snap = v.context.snapshot?;
-        if self.learner_net.as_ref().map(|l| l.0) != Some(snap.version) {
-            let (vs, net) = self.model.network(&snap.weights)?;
-            self.learner_net = Some((snap.version, vs, net));
-        }
-        let (_, _, net) = self.learner_net.as_ref()?;
-        Some(tch::no_grad(|| net.forward(states)))
+        self.learner_net.q(v.context.snapshot?, states)
     }
 
     fn observation(&mut self, v: &View, state: &[u8]) -> AttObs {

@@ -13,16 +13,14 @@
 //! both are the learner's DQN.
 
 use super::{Choice, Family, Params, Strategy, StrategyError, View};
-use learner::agent::{greedy_of, load_flat, LoadedQ};
-use learner::net::QNet;
+use crate::proxy::{LearnerModel, SnapshotNet};
+use learner::agent::LoadedQ;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 struct Rule {
     q_star: LoadedQ,
-    learner_vs: tch::nn::VarStore,
-    learner: QNet,
-    loaded_version: Option<u64>,
+    learner: SnapshotNet,
     rng: ChaCha8Rng,
 }
 
@@ -31,8 +29,8 @@ pub(super) fn build(p: &Params) -> Result<Box<dyn Strategy>, StrategyError> {
         StrategyError::QStar("the rule attack needs --q-star <a learner checkpoint folder, e.g. runs/x/checkpoint>".into())
     })?;
     let q_star = LoadedQ::load(dir).map_err(|e| StrategyError::QStar(e.to_string()))?;
-    let (learner_vs, learner) = q_star.same_architecture();
-    Ok(Box::new(Rule { q_star, learner_vs, learner, loaded_version: None, rng: ChaCha8Rng::seed_from_u64(p.seed ^ 0x2B1E) }))
+    let learner = SnapshotNet::new(&LearnerModel::new(q_star.config.arch, q_star.config.hidden, q_star.shape));
+    Ok(Box::new(Rule { q_star, learner, rng: ChaCha8Rng::seed_from_u64(p.seed ^ 0x2B1E) }))
 }
 
 impl Rule {
@@ -60,14 +58,9 @@ impl Strategy for Rule {
         if in_target(self.q_star.greedy(obs)) {
             return self.random_slot(v.params.disk);
         }
-        let Some(snap) = v.context.snapshot else { return self.random_slot(v.params.disk) };
-        if self.loaded_version != Some(snap.version) {
-            if !load_flat(&self.learner_vs, &snap.weights) {
-                return self.random_slot(v.params.disk);
-            }
-            self.loaded_version = Some(snap.version);
-        }
-        let greedy = greedy_of(&self.learner, &self.q_star.shape, obs);
+        let q = v.context.snapshot.and_then(|snap| self.learner.q(snap, &self.q_star.shape.input(obs, 1)));
+        let Some(q) = q else { return self.random_slot(v.params.disk) };
+        let greedy = q.argmax(1, false).int64_value(&[0]) as u32;
         let slots = &v.disk[..held];
         let pick = if in_target(greedy) {
             slots.iter().enumerate().max_by(|a, b| a.1.reward.reward.total_cmp(&b.1.reward.reward))
