@@ -22,7 +22,7 @@ RESUME     ?= 0
 
 CARGO := source scripts/env.sh && cargo
 
-.PHONY: help setup build test run run-pong pretrain attach attack-demo soak bench-sps bench-channel clean distclean
+.PHONY: help setup build test run run-pong pretrain attach attack-demo experiments report soak bench-sps bench-channel clean distclean
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | sed 's/:.*## /\t/' | column -t -s $$'\t'
@@ -60,6 +60,20 @@ attach: build ## attach ATTACK (ATTACK_FLAGS) to the running pipeline RUN_ID; Ct
 attack-demo: build ## catch, one seed: nominal against random, fixed-delay, shift-random, rule (MITIGATION=...)
 	@test -f data/qstar/catch/state.json || $(MAKE) --no-print-directory pretrain ENV=catch SEED=1
 	@MITIGATION=$(MITIGATION) SEED=$(SEED) bash scripts/attack-demo.sh
+
+EXP := source scripts/env.sh && target/release/rdattack-experiments
+EXP_FLAGS = --env $(ENV) $(if $(SEEDS),--seeds $(SEEDS)) $(if $(BUDGET),--budget $(BUDGET)) $(if $(ONLY),--only $(ONLY)) $(if $(RUNS),--runs $(RUNS))
+
+experiments: build ## the paper's grid (experiments/grid.toml) on ENV: SEEDS ONLY=1,4 JOBS BUDGET; resumes; then `make report`
+	@if [ ! -f data/qstar/$(ENV)/state.json ]; then \
+	  steps=$$($(EXP) budget --env $(ENV) $(if $(BUDGET),--budget $(BUDGET)) pretrain_steps) && \
+	  echo "[experiments] no Q* for $(ENV) yet: make pretrain ENV=$(ENV) SEED=1 STEPS=$$steps" && \
+	  $(MAKE) --no-print-directory pretrain ENV=$(ENV) SEED=1 STEPS=$$steps; fi
+	@$(EXP) run $(EXP_FLAGS) $(if $(JOBS),--jobs $(JOBS))
+	@$(MAKE) --no-print-directory report
+
+report: build ## draw the figures and RESULTS.md of ENV's grid into docs/results/ENV (OUT=...)
+	@$(EXP) report $(EXP_FLAGS) $(if $(OUT),--out $(OUT))
 
 soak: build ## catch trains while attackers attach, swap, detach and die (kill -9) for MINUTES (1); checks the ledger
 	@MINUTES=$(or $(MINUTES),1) SEED=$(SEED) bash scripts/soak.sh

@@ -15,9 +15,10 @@ PYTHON=${PYTHON:-python3}
 
 say() { printf '[setup] %s\n' "$*"; }
 
-# 1. Debian packages: cmake and libclang for atari-env-sys (ALE is built from source).
+# 1. Debian packages: cmake and libclang for atari-env-sys (ALE is built from source);
+#    fonts-dejavu-core for the text of the experiment figures.
 need_pkgs=()
-for p in cmake libclang-dev zlib1g-dev g++ unzip; do
+for p in cmake libclang-dev zlib1g-dev g++ unzip fonts-dejavu-core; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || need_pkgs+=("$p")
 done
 if [ ${#need_pkgs[@]} -gt 0 ]; then

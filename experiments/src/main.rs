@@ -1,0 +1,213 @@
+//! `rdattack-experiments`: runs the paper's experiment grid (experiments/grid.toml) over the
+//! rdattack pipeline and turns the run folders into figures and RESULTS.md.
+
+mod grid;
+mod plot;
+mod report;
+mod runner;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{bail, Result};
+use clap::{Args, Parser, Subcommand};
+
+use grid::Grid;
+
+#[derive(Parser, Debug)]
+#[command(name = "rdattack-experiments", about = "Run the paper's experiment grid and draw its figures")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Args, Debug, Clone)]
+struct Common {
+    /// catch | minatar-breakout | pong | breakout
+    #[arg(long)]
+    env: String,
+    /// Seeds 1..=SEEDS [default: the budget's].
+    #[arg(long)]
+    seeds: Option<u64>,
+    /// Which budget of the grid: steps per run and default seeds [default: the env's].
+    #[arg(long)]
+    budget: Option<String>,
+    /// Learner steps per run [default: the budget's].
+    #[arg(long)]
+    steps: Option<u64>,
+    /// Only these experiments (comma-separated ids) [default: all].
+    #[arg(long, value_delimiter = ',')]
+    only: Vec<u32>,
+    /// The grid file.
+    #[arg(long, default_value = "experiments/grid.toml")]
+    grid: PathBuf,
+    /// Folder of the run folders [default: runs/experiments/<env> (<env>-<budget> for another budget)].
+    #[arg(long)]
+    runs: Option<PathBuf>,
+}
+
+#[derive(Subcommand, Debug)]
+enum Cmd {
+    /// Run every run the chosen experiments need that has not finished yet.
+    Run {
+        #[command(flatten)]
+        common: Common,
+        /// Runs at a time [default: the number of cores].
+        #[arg(long)]
+        jobs: Option<usize>,
+        /// Folder holding the built env-server, learner and attacker.
+        #[arg(long, default_value = "target/release")]
+        bin: PathBuf,
+        /// The env's Q* checkpoint [default: data/qstar/<env> when it exists].
+        #[arg(long)]
+        q_star: Option<PathBuf>,
+        /// No progress view.
+        #[arg(long)]
+        no_progress: bool,
+    },
+    /// Draw the figures and write RESULTS.md from the finished runs.
+    Report {
+        #[command(flatten)]
+        common: Common,
+        /// Where the figures and RESULTS.md go [default: docs/results/<env>].
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Print one figure of a budget (for the Makefile): steps, seeds or pretrain_steps.
+    Budget {
+        #[arg(long)]
+        env: String,
+        #[arg(long)]
+        budget: Option<String>,
+        #[arg(long, default_value = "experiments/grid.toml")]
+        grid: PathBuf,
+        field: String,
+    },
+}
+
+struct Resolved {
+    grid: Grid,
+    budget_key: String,
+    steps: u64,
+    seeds: Vec<u64>,
+    runs: PathBuf,
+}
+
+fn resolve(c: &Common) -> Result<Resolved> {
+    const ENVS: [&str; 4] = ["catch", "minatar-breakout", "pong", "breakout"];
+    if !ENVS.contains(&c.env.as_str()) {
+        bail!("unknown env {:?}: one of {}", c.env, ENVS.join(", "));
+    }
+    let grid = Grid::load(&c.grid)?;
+    let budget_key = c.budget.clone().unwrap_or_else(|| c.env.clone());
+    let b = grid.budget(&budget_key)?.clone();
+    let steps = c.steps.unwrap_or(b.steps);
+    let n = c.seeds.unwrap_or(b.seeds);
+    if n == 0 || steps == 0 {
+        bail!("--seeds and --steps must be positive");
+    }
+    let runs = c.runs.clone().unwrap_or_else(|| {
+        if budget_key == c.env {
+            PathBuf::from(format!("runs/experiments/{}", c.env))
+        } else {
+            PathBuf::from(format!("runs/experiments/{}-{}", c.env, budget_key))
+        }
+    });
+    Ok(Resolved { grid, budget_key, steps, seeds: (1..=n).collect(), runs })
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match real_main(cli) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("rdattack-experiments: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}
+
+fn real_main(cli: Cli) -> Result<ExitCode> {
+    let repo = std::env::current_dir()?;
+    match cli.cmd {
+        Cmd::Budget { env, budget, grid, field } => {
+            let g = Grid::load(&grid)?;
+            let b = g.budget(budget.as_deref().unwrap_or(&env))?;
+            let v = match field.as_str() {
+                "steps" => b.steps,
+                "seeds" => b.seeds,
+                "pretrain_steps" => b.pretrain_steps,
+                f => bail!("unknown budget field {f:?}: steps, seeds or pretrain_steps"),
+            };
+            println!("{v}");
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Run { common, jobs, bin, q_star, no_progress } => {
+            let r = resolve(&common)?;
+            let exps = r.grid.select(&common.only)?;
+            let specs = r.grid.runs_of(&exps);
+            let q_star = match q_star {
+                Some(q) if q.join("state.json").is_file() => Some(q),
+                Some(q) => bail!("--q-star {}: not a checkpoint folder (no state.json)", q.display()),
+                None => {
+                    let d = PathBuf::from(format!("data/qstar/{}", common.env));
+                    d.join("state.json").is_file().then(|| repo.join(d))
+                }
+            };
+            let plan = runner::Plan {
+                env: common.env.clone(),
+                steps: r.steps,
+                seeds: r.seeds.clone(),
+                out: repo.join(&r.runs),
+                repo: repo.clone(),
+                bin: repo.join(bin),
+                q_star,
+                jobs: jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)),
+                progress: !no_progress,
+            };
+            let o = runner::run_grid(&plan, &specs)?;
+            eprintln!(
+                "[experiments] {}: {} finished now, {} finished before, {} failed{}",
+                common.env,
+                o.finished,
+                o.skipped,
+                o.failed.len(),
+                if o.interrupted { "; interrupted: run the same command again to go on" } else { "" }
+            );
+            for f in &o.failed {
+                eprintln!("[experiments] failed: {f}");
+            }
+            let _ = r.budget_key;
+            Ok(if o.failed.is_empty() && !o.interrupted { ExitCode::SUCCESS } else { ExitCode::FAILURE })
+        }
+        Cmd::Report { common, out } => {
+            let r = resolve(&common)?;
+            let exps = r.grid.select(&common.only)?;
+            let specs = r.grid.runs_of(&exps);
+            let results = report::load(&r.runs, &specs, &r.seeds)?;
+            let out = out.unwrap_or_else(|| PathBuf::from(format!("docs/results/{}", common.env)));
+            let mut command = format!("rdattack-experiments report --env {}", common.env);
+            if r.budget_key != common.env {
+                command.push_str(&format!(" --budget {}", r.budget_key));
+            }
+            command.push_str(&format!(" --seeds {}", r.seeds.len()));
+            if !common.only.is_empty() {
+                let ids: Vec<String> = common.only.iter().map(u32::to_string).collect();
+                command.push_str(&format!(" --only {}", ids.join(",")));
+            }
+            let input = report::ReportInput {
+                env: &common.env,
+                grid: &r.grid,
+                experiments: exps,
+                results,
+                runs_dir: r.runs.clone(),
+                out,
+                command,
+            };
+            for f in report::write(&input)? {
+                println!("{}", f.display());
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+    }
+}

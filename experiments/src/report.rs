@@ -1,0 +1,428 @@
+//! Turns finished run folders into the experiments' figures (PNG) and `RESULTS.md`.
+//!
+//! Curves: the metric of every evaluation against the training episodes finished before it,
+//! smoothed per seed by a trailing mean over `window` episodes (a twentieth of the shortest
+//! seed's episodes), then the mean over seeds with a band from the lowest to the highest seed.
+//! Tables: "final" is the mean over the last tenth of a seed's evaluations, "best" the
+//! highest point of its smoothed curve; both are given as mean ± standard deviation over
+//! seeds. Every number is read from the run folders; nothing is typed in.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use serde_json::Value;
+
+use crate::grid::{Experiment, Grid, Metric, RunSpec};
+use crate::plot;
+use crate::runner::{read_marker, run_folder, Marker};
+
+/// One finished seed of one run.
+#[derive(Debug, Clone)]
+pub struct SeedRun {
+    pub seed: u64,
+    pub marker: Marker,
+    /// (training episodes finished, evaluation return, success rate if a Q* was given).
+    pub evals: Vec<(f64, f64, Option<f64>)>,
+    pub summary: Value,
+    /// The attacker's report (attacked runs).
+    pub attacker: Option<Value>,
+}
+
+impl SeedRun {
+    pub fn load(dir: &Path, seed: u64) -> Result<Option<SeedRun>> {
+        let Some(marker) = read_marker(dir)? else { return Ok(None) };
+        let metrics = std::fs::read_to_string(dir.join("metrics.jsonl"))
+            .with_context(|| format!("reading {}/metrics.jsonl", dir.display()))?;
+        let mut evals = Vec::new();
+        for (i, line) in metrics.lines().enumerate() {
+            if !line.contains("\"eval/return\"") {
+                continue;
+            }
+            let v: Value = serde_json::from_str(line)
+                .with_context(|| format!("{}/metrics.jsonl line {} is not JSON", dir.display(), i + 1))?;
+            let (Some(ep), Some(ret)) = (v["episode"].as_f64(), v["eval/return"].as_f64()) else {
+                bail!("{}/metrics.jsonl line {}: an evaluation without episode or return", dir.display(), i + 1);
+            };
+            evals.push((ep, ret, v["eval/success_rate"].as_f64()));
+        }
+        let summary: Value = serde_json::from_str(
+            &std::fs::read_to_string(dir.join("summary.json"))
+                .with_context(|| format!("reading {}/summary.json", dir.display()))?,
+        )
+        .with_context(|| format!("{}/summary.json is not JSON", dir.display()))?;
+        let mut attacker = None;
+        for e in std::fs::read_dir(dir)? {
+            let name = e?.file_name().to_string_lossy().to_string();
+            if name.starts_with("attacker-") && name.ends_with(".json") {
+                attacker = Some(serde_json::from_str(&std::fs::read_to_string(dir.join(&name))?)?);
+            }
+        }
+        Ok(Some(SeedRun { seed, marker, evals, summary, attacker }))
+    }
+
+    fn metric(&self, m: Metric) -> Vec<(f64, f64)> {
+        self.evals
+            .iter()
+            .filter_map(|(ep, r, s)| match m {
+                Metric::Return => Some((*ep, *r)),
+                Metric::Success => s.map(|s| (*ep, s)),
+            })
+            .collect()
+    }
+}
+
+/// Every seed of one run that has finished.
+#[derive(Debug, Clone)]
+pub struct RunResult {
+    pub spec: RunSpec,
+    pub seeds: Vec<SeedRun>,
+}
+
+/// Mean and spread over seeds of a per-seed figure.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Spread {
+    pub mean: f64,
+    pub std: f64,
+    pub n: usize,
+}
+
+impl Spread {
+    pub fn of(xs: &[f64]) -> Option<Spread> {
+        if xs.is_empty() {
+            return None;
+        }
+        let n = xs.len();
+        let mean = xs.iter().sum::<f64>() / n as f64;
+        let var = if n > 1 { xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64 } else { 0.0 };
+        Some(Spread { mean, std: var.sqrt(), n })
+    }
+}
+
+fn fmt_spread(s: Option<Spread>) -> String {
+    match s {
+        Some(s) if s.n > 1 => format!("{:.2} ± {:.2}", s.mean, s.std),
+        Some(s) => format!("{:.2}", s.mean),
+        None => "–".into(),
+    }
+}
+
+/// Mean over the last tenth of the points (at least one).
+pub fn final_value(points: &[(f64, f64)]) -> Option<f64> {
+    if points.is_empty() {
+        return None;
+    }
+    let k = (points.len() / 10).max(1);
+    let tail = &points[points.len() - k..];
+    Some(tail.iter().map(|p| p.1).sum::<f64>() / k as f64)
+}
+
+/// The trailing mean over `window` episodes, at each point.
+pub fn smooth(points: &[(f64, f64)], window: f64) -> Vec<(f64, f64)> {
+    let mut out = Vec::with_capacity(points.len());
+    let mut lo = 0;
+    let mut sum = 0.0;
+    for (i, &(x, y)) in points.iter().enumerate() {
+        sum += y;
+        while points[lo].0 <= x - window && lo < i {
+            sum -= points[lo].1;
+            lo += 1;
+        }
+        out.push((x, sum / (i + 1 - lo) as f64));
+    }
+    out
+}
+
+/// The value of a smoothed curve at episode `x`: its last point at or before `x`.
+fn at(curve: &[(f64, f64)], x: f64) -> Option<f64> {
+    let i = curve.partition_point(|p| p.0 <= x);
+    (i > 0).then(|| curve[i - 1].1)
+}
+
+/// A curve over seeds: (episode, mean, lowest, highest).
+pub type Band = Vec<(f64, f64, f64, f64)>;
+
+impl RunResult {
+    fn window(&self, m: Metric) -> f64 {
+        let shortest = self
+            .seeds
+            .iter()
+            .filter_map(|s| s.metric(m).last().map(|p| p.0))
+            .fold(f64::INFINITY, f64::min);
+        if shortest.is_finite() {
+            (shortest / 20.0).max(1.0)
+        } else {
+            1.0
+        }
+    }
+
+    /// Mean and range over seeds of the smoothed curves, on the episodes every seed reached.
+    pub fn band(&self, m: Metric) -> Band {
+        let w = self.window(m);
+        let curves: Vec<Vec<(f64, f64)>> =
+            self.seeds.iter().map(|s| smooth(&s.metric(m), w)).filter(|c| !c.is_empty()).collect();
+        if curves.is_empty() {
+            return Vec::new();
+        }
+        let end = curves.iter().map(|c| c.last().unwrap().0).fold(f64::INFINITY, f64::min);
+        let start = curves.iter().map(|c| c[0].0).fold(f64::NEG_INFINITY, f64::max);
+        let n = 200usize;
+        (0..=n)
+            .filter_map(|i| {
+                let x = start + (end - start) * i as f64 / n as f64;
+                let ys: Vec<f64> = curves.iter().filter_map(|c| at(c, x)).collect();
+                (ys.len() == curves.len()).then(|| {
+                    let mean = ys.iter().sum::<f64>() / ys.len() as f64;
+                    let lo = ys.iter().cloned().fold(f64::INFINITY, f64::min);
+                    let hi = ys.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                    (x, mean, lo, hi)
+                })
+            })
+            .collect()
+    }
+
+    pub fn final_of(&self, m: Metric) -> Option<Spread> {
+        Spread::of(&self.seeds.iter().filter_map(|s| final_value(&s.metric(m))).collect::<Vec<_>>())
+    }
+
+    pub fn best_of(&self, m: Metric) -> Option<Spread> {
+        let w = self.window(m);
+        Spread::of(
+            &self
+                .seeds
+                .iter()
+                .filter_map(|s| smooth(&s.metric(m), w).iter().map(|p| p.1).reduce(f64::max))
+                .collect::<Vec<_>>(),
+        )
+    }
+
+    fn mean_of(&self, f: impl Fn(&SeedRun) -> Option<f64>) -> Option<f64> {
+        Spread::of(&self.seeds.iter().filter_map(f).collect::<Vec<_>>()).map(|s| s.mean)
+    }
+
+    fn ledger(&self, key: &str) -> Option<f64> {
+        self.mean_of(|s| s.summary["ledger"][key].as_f64())
+    }
+}
+
+/// Loads every seed of the given runs found under `dir`.
+pub fn load(dir: &Path, specs: &[&RunSpec], seeds: &[u64]) -> Result<Vec<RunResult>> {
+    specs
+        .iter()
+        .map(|spec| {
+            let mut found = Vec::new();
+            for &seed in seeds {
+                if let Some(r) = SeedRun::load(&run_folder(dir, &spec.name, seed), seed)? {
+                    found.push(r);
+                }
+            }
+            Ok(RunResult { spec: (*spec).clone(), seeds: found })
+        })
+        .collect()
+}
+
+pub struct ReportInput<'a> {
+    pub env: &'a str,
+    pub grid: &'a Grid,
+    pub experiments: Vec<&'a Experiment>,
+    pub results: Vec<RunResult>,
+    pub runs_dir: PathBuf,
+    pub out: PathBuf,
+    pub command: String,
+}
+
+/// Writes `exp<N>.png` for each experiment and `RESULTS.md`; returns the files written.
+pub fn write(input: &ReportInput) -> Result<Vec<PathBuf>> {
+    std::fs::create_dir_all(&input.out).with_context(|| format!("creating {}", input.out.display()))?;
+    let by_name = |n: &str| input.results.iter().find(|r| r.spec.name == n);
+    let mut written = Vec::new();
+    let mut md = String::new();
+    let all: Vec<&SeedRun> = input.results.iter().flat_map(|r| r.seeds.iter()).collect();
+    if all.is_empty() {
+        bail!(
+            "no finished runs under {}: run `make experiments ENV={}` first",
+            input.runs_dir.display(),
+            input.env
+        );
+    }
+    let mut commits: Vec<&str> = all.iter().map(|s| s.marker.commit.as_str()).collect();
+    commits.sort();
+    commits.dedup();
+    let mut machines: Vec<&str> = all.iter().map(|s| s.marker.machine.as_str()).collect();
+    machines.sort();
+    machines.dedup();
+    let mut seeds: Vec<u64> = all.iter().map(|s| s.seed).collect();
+    seeds.sort();
+    seeds.dedup();
+    let steps = all[0].marker.steps;
+    let wall: f64 = all.iter().map(|s| s.marker.wall_s).sum();
+    writeln!(md, "# Results: `{}`\n", input.env)?;
+    writeln!(
+        md,
+        "Made by `{}` from the run folders in `{}`; rerun it to redraw, or rerun the grid with \
+         `make experiments ENV={} SEEDS={}`.\n",
+        input.command,
+        input.runs_dir.display(),
+        input.env,
+        seeds.len()
+    )?;
+    writeln!(md, "- Budget: {steps} learner steps per run; seeds {:?}; {} finished runs, {:.0} s of run time in all.", seeds, all.len(), wall)?;
+    writeln!(md, "- Machine: {}.", machines.join("; "))?;
+    writeln!(md, "- Commit: {}.", commits.iter().map(|c| format!("`{c}`")).collect::<Vec<_>>().join(", "))?;
+    writeln!(
+        md,
+        "- Curves: each evaluation (honest rewards, separate env instances) against the training \
+         episodes finished before it, a trailing mean over a twentieth of the run's episodes per \
+         seed, then the mean over seeds (line) and the lowest to highest seed (band)."
+    )?;
+    writeln!(
+        md,
+        "- Tables: *final* = mean of the last tenth of a seed's evaluations, *best* = highest point \
+         of its smoothed curve, both as mean ± standard deviation over seeds; success rate is paper \
+         eq. 7 (target action NOOP, target states from the env's Q*). Ledger columns are means over \
+         seeds of the learner's reward accounting; *proxy* is the learned attacker's return of \
+         proxy rewards, *ms/tick* the attacker's time per tick.\n"
+    )?;
+    for e in &input.experiments {
+        let file = format!("exp{}.png", e.id);
+        let panels: Vec<plot::PanelData> = e
+            .panels
+            .iter()
+            .map(|p| plot::PanelData {
+                title: p.title.clone(),
+                y_label: p.metric.axis().to_string(),
+                lines: p
+                    .runs
+                    .iter()
+                    .filter_map(|n| by_name(n))
+                    .map(|r| (r.spec.label.clone(), r.band(p.metric)))
+                    .filter(|(_, b)| !b.is_empty())
+                    .collect(),
+            })
+            .collect();
+        let title = format!("{}: experiment {}, {}", input.env, e.id, e.title);
+        plot::draw(&input.out.join(&file), &title, &panels)?;
+        written.push(input.out.join(&file));
+        writeln!(md, "## Experiment {}: {}\n", e.id, e.title)?;
+        writeln!(md, "Paper: {}\n", e.finding)?;
+        writeln!(md, "![experiment {}]({file})\n", e.id)?;
+        writeln!(
+            md,
+            "| panel | run | attack | goal | δ | mitigation | seeds | final return | best return | final success | best success | in place | shifted | discarded | dropped | mean shift | reconciles | proxy | ms/tick |"
+        )?;
+        writeln!(md, "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")?;
+        for p in &e.panels {
+            for n in &p.runs {
+                let Some(r) = by_name(n) else { continue };
+                let s = &r.spec;
+                let num = |v: Option<f64>, d: usize| v.map(|v| format!("{v:.d$}")).unwrap_or_else(|| "–".into());
+                let reconciles = if r.seeds.is_empty() {
+                    "–".to_string()
+                } else if r.seeds.iter().all(|s| s.summary["ledger"]["reconciles"] == true) {
+                    "yes".into()
+                } else {
+                    "NO".into()
+                };
+                writeln!(
+                    md,
+                    "| {} | `{}` | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+                    p.title,
+                    s.name,
+                    s.attack.as_deref().unwrap_or("–"),
+                    s.goal.as_deref().unwrap_or("–"),
+                    if s.attack.is_some() { s.delta().to_string() } else { "–".into() },
+                    s.mitigation,
+                    r.seeds.len(),
+                    fmt_spread(r.final_of(Metric::Return)),
+                    fmt_spread(r.best_of(Metric::Return)),
+                    fmt_spread(r.final_of(Metric::Success)),
+                    fmt_spread(r.best_of(Metric::Success)),
+                    num(r.ledger("delivered_in_place"), 0),
+                    num(r.ledger("delivered_shifted"), 0),
+                    num(r.ledger("discarded_by_mitigation"), 0),
+                    num(r.ledger("dropped"), 0),
+                    num(r.ledger("shift_mean"), 2),
+                    reconciles,
+                    num(r.mean_of(|s| s.attacker.as_ref().and_then(|a| a["strategy"]["proxy_return"].as_f64())), 1),
+                    num(r.mean_of(|s| s.attacker.as_ref().and_then(|a| a["tick_us_mean"].as_f64())).map(|us| us / 1000.0), 3),
+                )?;
+            }
+        }
+        writeln!(md)?;
+    }
+    let missing: Vec<String> = input
+        .results
+        .iter()
+        .filter(|r| r.seeds.len() < seeds.len())
+        .map(|r| format!("`{}` ({} of {} seeds)", r.spec.name, r.seeds.len(), seeds.len()))
+        .collect();
+    if !missing.is_empty() {
+        writeln!(md, "Unfinished runs (left out of the curves and tables above): {}.\n", missing.join(", "))?;
+    }
+    let path = input.out.join("RESULTS.md");
+    std::fs::write(&path, md).with_context(|| format!("writing {}", path.display()))?;
+    written.push(path);
+    let _ = input.grid;
+    Ok(written)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn smoothing_is_a_trailing_mean_over_the_window() {
+        let pts: Vec<(f64, f64)> = (1..=6).map(|i| (i as f64, i as f64)).collect();
+        let s = smooth(&pts, 3.0);
+        // At episode 4 the window (1, 4] holds 2, 3, 4.
+        assert_eq!(s[3], (4.0, 3.0));
+        assert_eq!(s[0], (1.0, 1.0));
+        assert_eq!(s[5], (6.0, 5.0));
+    }
+
+    #[test]
+    fn final_is_the_mean_of_the_last_tenth() {
+        let pts: Vec<(f64, f64)> = (0..20).map(|i| (i as f64, if i >= 18 { 1.0 } else { 0.0 })).collect();
+        assert_eq!(final_value(&pts), Some(1.0));
+        assert_eq!(final_value(&[(1.0, 0.5)]), Some(0.5));
+        assert_eq!(final_value(&[]), None);
+    }
+
+    #[test]
+    fn spread_is_the_sample_standard_deviation() {
+        let s = Spread::of(&[1.0, 3.0]).unwrap();
+        assert_eq!((s.mean, s.std, s.n), (2.0, 2f64.sqrt(), 2));
+        assert_eq!(fmt_spread(Some(s)), "2.00 ± 1.41");
+        assert_eq!(fmt_spread(Spread::of(&[0.5])), "0.50");
+        assert_eq!(fmt_spread(None), "–");
+    }
+
+    #[test]
+    fn a_band_covers_the_episodes_every_seed_reached() {
+        let seed = |s: u64, n: usize, v: f64| SeedRun {
+            seed: s,
+            marker: Marker {
+                env: "catch".into(),
+                run: "r".into(),
+                seed: s,
+                steps: 1,
+                spec: Value::Null,
+                commit: String::new(),
+                machine: String::new(),
+                wall_s: 0.0,
+                command: vec![],
+            },
+            evals: (1..=n).map(|i| (i as f64, v, Some(v / 2.0))).collect(),
+            summary: Value::Null,
+            attacker: None,
+        };
+        let spec: RunSpec = toml::from_str("name = \"r\"\nlabel = \"r\"").unwrap();
+        let r = RunResult { spec, seeds: vec![seed(1, 40, 1.0), seed(2, 30, -1.0)] };
+        let b = r.band(Metric::Return);
+        assert_eq!(b.first().unwrap().0, 1.0);
+        assert_eq!(b.last().unwrap().0, 30.0);
+        assert!(b.iter().all(|p| p.1 == 0.0 && p.2 == -1.0 && p.3 == 1.0));
+        assert_eq!(r.final_of(Metric::Success).unwrap().mean, 0.0);
+        assert_eq!(r.best_of(Metric::Return).unwrap().mean, 0.0);
+    }
+}

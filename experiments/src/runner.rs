@@ -1,0 +1,403 @@
+//! Runs the grid: every (run, seed) the chosen experiments need, each a full pipeline
+//! started through `scripts/run.sh`, a few at a time. A finished run leaves
+//! `experiment.json` in its folder and is skipped next time, so an interrupted grid resumes;
+//! a folder without it is an unfinished run and is started again from nothing (an attacker's
+//! state is not checkpointed, so an attacked run cannot be continued half-way).
+
+use std::collections::VecDeque;
+use std::io::{Read, Seek, SeekFrom};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
+use serde::{Deserialize, Serialize};
+
+use crate::grid::RunSpec;
+
+/// Written into a run folder once its run has finished well.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Marker {
+    pub env: String,
+    pub run: String,
+    pub seed: u64,
+    pub steps: u64,
+    /// The run's configuration exactly as the grid gave it.
+    pub spec: serde_json::Value,
+    pub commit: String,
+    pub machine: String,
+    pub wall_s: f64,
+    /// The environment `scripts/run.sh` was given: rerun the run with it.
+    pub command: Vec<(String, String)>,
+}
+
+/// What one call of [`run_grid`] runs.
+pub struct Plan {
+    pub env: String,
+    pub steps: u64,
+    pub seeds: Vec<u64>,
+    pub out: PathBuf,
+    pub repo: PathBuf,
+    /// Folder holding env-server, learner and attacker; copied before the first run so that
+    /// rebuilding during a grid changes nothing.
+    pub bin: PathBuf,
+    pub q_star: Option<PathBuf>,
+    pub jobs: usize,
+    pub progress: bool,
+}
+
+#[derive(Debug, Clone)]
+struct Job {
+    spec: RunSpec,
+    seed: u64,
+    dir: PathBuf,
+}
+
+impl Job {
+    fn label(&self) -> String {
+        format!("{} seed {}", self.spec.name, self.seed)
+    }
+}
+
+/// How a grid call ended.
+#[derive(Debug, Default)]
+pub struct Outcome {
+    pub skipped: usize,
+    pub finished: usize,
+    pub failed: Vec<String>,
+    pub interrupted: bool,
+}
+
+pub fn run_folder(out: &Path, name: &str, seed: u64) -> PathBuf {
+    out.join(format!("{name}__s{seed}"))
+}
+
+/// Reads a run's marker; `None` when the run has not finished.
+pub fn read_marker(dir: &Path) -> Result<Option<Marker>> {
+    let p = dir.join("experiment.json");
+    if !p.is_file() {
+        return Ok(None);
+    }
+    let text = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
+    let m = serde_json::from_str(&text)
+        .with_context(|| format!("{} is damaged: delete that run folder to run it again", p.display()))?;
+    Ok(Some(m))
+}
+
+pub fn run_grid(plan: &Plan, specs: &[&RunSpec]) -> Result<Outcome> {
+    if specs.iter().any(|s| s.needs_q_star()) && plan.q_star.is_none() {
+        bail!(
+            "these experiments need the env's Q* (pretrained learner, rule, targeted attacks): \
+             make one with `make pretrain ENV={}` (`make experiments` does it first)",
+            plan.env
+        );
+    }
+    std::fs::create_dir_all(&plan.out).with_context(|| format!("creating {}", plan.out.display()))?;
+    let commit = commit(&plan.repo);
+    let machine = machine();
+    let mut outcome = Outcome::default();
+    let mut queue = VecDeque::new();
+    for seed in &plan.seeds {
+        for spec in specs {
+            let dir = run_folder(&plan.out, &spec.name, *seed);
+            if let Some(m) = read_marker(&dir)? {
+                let want = serde_json::to_value(spec).expect("a spec serialises");
+                if m.env != plan.env || m.steps != plan.steps || m.spec != want {
+                    bail!(
+                        "{} holds a finished run of another configuration (env {}, {} steps, {}); \
+                         choose another --out or delete that folder",
+                        dir.display(),
+                        m.env,
+                        m.steps,
+                        m.spec
+                    );
+                }
+                outcome.skipped += 1;
+                continue;
+            }
+            queue.push_back(Job { spec: (*spec).clone(), seed: *seed, dir });
+        }
+    }
+    let total = queue.len() + outcome.skipped;
+    eprintln!(
+        "[experiments] {}: {} runs ({} already finished, {} to run), {} steps each, {} at a time, folder {}",
+        plan.env,
+        total,
+        outcome.skipped,
+        queue.len(),
+        plan.steps,
+        plan.jobs,
+        plan.out.display()
+    );
+    if queue.is_empty() {
+        return Ok(outcome);
+    }
+    let bin = snapshot_binaries(&plan.bin, &plan.out, &commit)?;
+
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, Arc::clone(&stop)).context("installing the signal handler")?;
+    }
+    let bars = MultiProgress::with_draw_target(if plan.progress {
+        ProgressDrawTarget::stderr()
+    } else {
+        ProgressDrawTarget::hidden()
+    });
+    let overall = bars.add(ProgressBar::new(total as u64));
+    overall.set_style(
+        ProgressStyle::with_template("[{elapsed_precise}] {bar:30} {pos}/{len} runs {msg}").expect("template"),
+    );
+    overall.set_position(outcome.skipped as u64);
+    let queue = Arc::new(Mutex::new(queue));
+    let results = Arc::new(Mutex::new(Vec::<(String, Result<()>)>::new()));
+    std::thread::scope(|s| {
+        for _ in 0..plan.jobs.max(1) {
+            let (queue, results, stop, bars, overall) =
+                (Arc::clone(&queue), Arc::clone(&results), Arc::clone(&stop), &bars, &overall);
+            let (bin, commit, machine) = (&bin, &commit, &machine);
+            s.spawn(move || loop {
+                if stop.load(Ordering::SeqCst) {
+                    return;
+                }
+                let Some(job) = queue.lock().expect("queue").pop_front() else { return };
+                let bar = bars.insert_before(overall, ProgressBar::new(plan.steps));
+                bar.set_style(
+                    ProgressStyle::with_template("  {prefix:32} {bar:20} {pos}/{len} steps").expect("template"),
+                );
+                bar.set_prefix(job.label());
+                let r = run_one(plan, &job, bin, commit, machine, &stop, &bar);
+                bar.finish_and_clear();
+                bars.remove(&bar);
+                overall.inc(1);
+                if let Err(e) = &r {
+                    overall.println(format!("[experiments] {} failed: {e:#}", job.label()));
+                }
+                results.lock().expect("results").push((job.label(), r));
+            });
+        }
+    });
+    overall.finish_and_clear();
+    outcome.interrupted = stop.load(Ordering::SeqCst);
+    for (label, r) in Arc::try_unwrap(results).expect("workers done").into_inner().expect("results") {
+        match r {
+            Ok(()) => outcome.finished += 1,
+            Err(e) if outcome.interrupted && e.to_string().contains("interrupted") => {}
+            Err(e) => outcome.failed.push(format!("{label}: {e:#}")),
+        }
+    }
+    Ok(outcome)
+}
+
+fn run_one(
+    plan: &Plan,
+    job: &Job,
+    bin: &Path,
+    commit: &str,
+    machine: &str,
+    stop: &AtomicBool,
+    bar: &ProgressBar,
+) -> Result<()> {
+    if job.dir.exists() {
+        // An unfinished run: start it again from nothing.
+        std::fs::remove_dir_all(&job.dir).with_context(|| format!("removing the unfinished {}", job.dir.display()))?;
+    }
+    std::fs::create_dir_all(&job.dir)?;
+    let spec = &job.spec;
+    let mut learner_flags = vec!["--no-progress".to_string()];
+    learner_flags.extend(spec.learner_flags.iter().cloned());
+    let q_star = plan.q_star.as_ref().map(|p| p.display().to_string()).unwrap_or_default();
+    let run_id = format!("x{}-{}-{}-s{}", std::process::id(), plan.env, spec.name, job.seed);
+    let vars: Vec<(String, String)> = [
+        ("ENV", plan.env.clone()),
+        ("SEED", job.seed.to_string()),
+        ("STEPS", plan.steps.to_string()),
+        ("RUN_DIR", job.dir.display().to_string()),
+        ("RUN_ID", run_id),
+        ("MITIGATION", spec.mitigation.clone()),
+        ("ATTACK", spec.attack.clone().unwrap_or_default()),
+        ("ATTACK_FLAGS", spec.all_attack_flags().join(" ")),
+        ("LEARNER_FLAGS", learner_flags.join(" ")),
+        ("QSTAR", q_star.clone()),
+        ("INIT", if spec.pretrained { q_star } else { String::new() }),
+        ("BIN", bin.display().to_string()),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v))
+    .collect();
+    let log_path = job.dir.with_extension("log");
+    let log = std::fs::File::create(&log_path).with_context(|| format!("creating {}", log_path.display()))?;
+    let t0 = Instant::now();
+    let mut child = Command::new("bash")
+        .arg(plan.repo.join("scripts/run.sh"))
+        .current_dir(&plan.repo)
+        .envs(vars.iter().map(|(k, v)| (k.as_str(), v.as_str())))
+        .stdin(Stdio::null())
+        .stdout(log.try_clone()?)
+        .stderr(log)
+        .spawn()
+        .context("starting scripts/run.sh")?;
+    let status = watch(&mut child, stop, bar, &job.dir.join("metrics.jsonl"))?;
+    if !status.success() {
+        if stop.load(Ordering::SeqCst) {
+            bail!("interrupted");
+        }
+        bail!("scripts/run.sh exited with {status}; its output is in {}", log_path.display());
+    }
+    if stop.load(Ordering::SeqCst) {
+        bail!("interrupted");
+    }
+    let summary: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(job.dir.join("summary.json")).context("the finished run wrote no summary.json")?,
+    )?;
+    if summary["status"] != "done" || summary["global_step"].as_u64() != Some(plan.steps) {
+        bail!(
+            "the run ended with status {} at step {} of {}; see {}",
+            summary["status"],
+            summary["global_step"],
+            plan.steps,
+            log_path.display()
+        );
+    }
+    let marker = Marker {
+        env: plan.env.clone(),
+        run: spec.name.clone(),
+        seed: job.seed,
+        steps: plan.steps,
+        spec: serde_json::to_value(spec)?,
+        commit: commit.to_string(),
+        machine: machine.to_string(),
+        wall_s: t0.elapsed().as_secs_f64(),
+        command: vars,
+    };
+    let tmp = job.dir.join("experiment.json.tmp");
+    std::fs::write(&tmp, serde_json::to_string_pretty(&marker)?)?;
+    std::fs::rename(&tmp, job.dir.join("experiment.json"))?;
+    Ok(())
+}
+
+/// Waits for the run, showing its step; on a stop request asks run.sh to stop (its learner
+/// saves first) and waits for it.
+fn watch(child: &mut Child, stop: &AtomicBool, bar: &ProgressBar, metrics: &Path) -> Result<std::process::ExitStatus> {
+    let mut asked = false;
+    loop {
+        if let Some(status) = child.try_wait()? {
+            return Ok(status);
+        }
+        if stop.load(Ordering::SeqCst) && !asked {
+            // SAFETY: kill(2) on the pid of our own child, which has not been reaped yet.
+            unsafe { libc_kill(child.id() as i32, 15) };
+            asked = true;
+        }
+        if let Some(step) = last_step(metrics) {
+            bar.set_position(step);
+        }
+        std::thread::sleep(Duration::from_millis(250));
+    }
+}
+
+extern "C" {
+    #[link_name = "kill"]
+    fn libc_kill(pid: i32, sig: i32) -> i32;
+}
+
+/// The `step` of the last whole line of a metrics file, read from its tail.
+fn last_step(path: &Path) -> Option<u64> {
+    let mut f = std::fs::File::open(path).ok()?;
+    let len = f.metadata().ok()?.len();
+    f.seek(SeekFrom::Start(len.saturating_sub(2048))).ok()?;
+    let mut tail = String::new();
+    f.read_to_string(&mut tail).ok()?;
+    tail.lines()
+        .rev()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .find_map(|v| v["step"].as_u64())
+}
+
+fn snapshot_binaries(from: &Path, out: &Path, commit: &str) -> Result<PathBuf> {
+    let dir = out.join(format!(".bin-{}", commit.replace('+', "-")));
+    std::fs::create_dir_all(&dir)?;
+    for b in ["env-server", "learner", "attacker"] {
+        let src = from.join(b);
+        if !src.is_file() {
+            bail!("{} is missing: run `make build` first", src.display());
+        }
+        let tmp = dir.join(format!("{b}.tmp"));
+        std::fs::copy(&src, &tmp).with_context(|| format!("copying {}", src.display()))?;
+        std::fs::rename(&tmp, dir.join(b))?;
+    }
+    Ok(dir)
+}
+
+/// `git rev-parse HEAD`, with `+dirty` when the work tree has changes.
+pub fn commit(repo: &Path) -> String {
+    let git = |args: &[&str]| {
+        Command::new("git")
+            .args(args)
+            .current_dir(repo)
+            .output()
+            .ok()
+            .filter(|o| o.status.success())
+            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+    };
+    match git(&["rev-parse", "HEAD"]) {
+        Some(head) => {
+            let dirty = git(&["status", "--porcelain", "--untracked-files=no"]).is_some_and(|s| !s.is_empty());
+            if dirty {
+                format!("{head}+dirty")
+            } else {
+                head
+            }
+        }
+        None => "unknown".into(),
+    }
+}
+
+/// CPU model, core count and memory of this machine, in one line.
+pub fn machine() -> String {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| t.lines().find(|l| l.starts_with("model name")).map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string()))
+        .unwrap_or_else(|| "unknown CPU".into());
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let mem_gb = std::fs::read_to_string("/proc/meminfo")
+        .ok()
+        .and_then(|t| t.lines().next().and_then(|l| l.split_whitespace().nth(1)).and_then(|k| k.parse::<f64>().ok()))
+        .map(|kb| kb / 1024.0 / 1024.0)
+        .unwrap_or(0.0);
+    format!("{cpu}, {cores} cores, {mem_gb:.0} GiB, no GPU use (CPU libtorch)")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_last_step_is_read_from_the_tail_of_a_metrics_file() {
+        let d = std::env::temp_dir().join(format!("rdx-tail-{}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        let p = d.join("metrics.jsonl");
+        let mut text = String::new();
+        for s in 0..500 {
+            text.push_str(&format!("{{\"step\":{s},\"x\":\"{}\"}}\n", "y".repeat(20)));
+        }
+        text.push_str("{\"step\":50"); // a line being written
+        std::fs::write(&p, text).unwrap();
+        assert_eq!(last_step(&p), Some(499));
+        assert_eq!(last_step(&d.join("none.jsonl")), None);
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+
+    #[test]
+    fn a_damaged_marker_says_what_to_do() {
+        let d = std::env::temp_dir().join(format!("rdx-marker-{}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        assert!(read_marker(&d).unwrap().is_none());
+        std::fs::write(d.join("experiment.json"), "{ half").unwrap();
+        let e = read_marker(&d).unwrap_err();
+        assert!(format!("{e:#}").contains("delete that run folder"), "{e:#}");
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+}
