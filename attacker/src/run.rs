@@ -73,6 +73,10 @@ pub struct Args {
     /// Where to write attacker-<strategy>-<pid>.json with the attacker's counts.
     #[arg(long)]
     pub run_dir: Option<PathBuf>,
+    /// libtorch threads of the learned attackers and `rule` (one: the pipeline's processes
+    /// share the cores, and several libtorch pools on few cores slow every process down).
+    #[arg(long, default_value_t = 1)]
+    pub threads: i32,
     /// List the strategies and exit.
     #[arg(long)]
     pub list: bool,
@@ -90,6 +94,10 @@ pub fn run(args: Args) -> Result<()> {
     if args.disk > MAX_DISK {
         bail!("--disk must be at most {MAX_DISK}");
     }
+    if args.threads < 1 {
+        bail!("--threads must be at least 1");
+    }
+    tch::set_num_threads(args.threads);
     let params = Params {
         delta: args.delta,
         disk: args.disk,

@@ -107,15 +107,15 @@ pub struct SeqCheck {
 }
 
 impl SeqCheck {
-    /// Accepts `seq` if it follows the previous one (the first is taken as it comes).
+    /// Accepts `seq` if it follows the previous one (the first is taken as it comes). After
+    /// a refused one it follows the new numbering, so one gap is reported once.
     pub fn accept(&mut self, channel: &'static str, seq: u64) -> Result<(), WireError> {
-        if let Some(expected) = self.next {
-            if seq != expected {
-                return Err(WireError::Sequence { channel, got: seq, expected });
-            }
+        let expected = self.next;
+        self.next = Some(seq.wrapping_add(1));
+        match expected {
+            Some(expected) if seq != expected => Err(WireError::Sequence { channel, got: seq, expected }),
+            _ => Ok(()),
         }
-        self.next = Some(seq + 1);
-        Ok(())
     }
 }
 

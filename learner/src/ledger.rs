@@ -9,6 +9,7 @@
 //! ends as dropped. At the end of a run, rewards never delivered (including those still
 //! on an attacker's disk) are dropped.
 
+use common::wire::WireError;
 use serde::{Deserialize, Serialize};
 
 /// Per-env record of which stamps have been delivered.
@@ -49,6 +50,12 @@ pub struct LedgerCounts {
     pub integrity_failures: u64,
     /// Second deliveries of an already delivered stamp (refused).
     pub duplicates: u64,
+    /// Rewards stamped with a tick that has not happened yet (refused).
+    #[serde(default)]
+    pub future_stamps: u64,
+    /// Rewards that are NaN or infinite (refused before the tag is checked).
+    #[serde(default)]
+    pub non_finite: u64,
 }
 
 impl LedgerCounts {
@@ -79,8 +86,8 @@ pub struct Ledger {
 pub enum Verdict {
     /// First delivery of this stamp, `shift` ticks after it: hand it to alignment.
     Fresh { shift: u64 },
-    /// Already delivered: refuse it.
-    Duplicate,
+    /// Already delivered, or stamped in the future: refuse it.
+    Refused,
 }
 
 impl Ledger {
@@ -96,11 +103,20 @@ impl Ledger {
 
     /// A reward with a valid tag delivered at tick `tick`.
     pub fn delivered(&mut self, env: usize, stamp: u64, tick: u64) -> Verdict {
-        if stamp > tick || !self.seen[env].mark(stamp) {
+        if stamp > tick {
+            self.counts.future_stamps += 1;
+            return Verdict::Refused;
+        }
+        if !self.seen[env].mark(stamp) {
             self.counts.duplicates += 1;
-            return Verdict::Duplicate;
+            return Verdict::Refused;
         }
         Verdict::Fresh { shift: tick - stamp }
+    }
+
+    /// A delivered reward that is NaN or infinite.
+    pub fn non_finite(&mut self) {
+        self.counts.non_finite += 1;
     }
 
     /// Alignment's word on a fresh reward: admitted or discarded.
@@ -123,6 +139,48 @@ impl Ledger {
     }
 }
 
+/// Delivery messages the learner refused, by reason. The deliveries channel is the one an
+/// attacker publishes on, so anything may arrive there: none of these stops the run.
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+pub struct Refusals {
+    /// Another protocol version or message kind.
+    pub wrong_protocol: u64,
+    /// Another run's id hash.
+    pub wrong_run: u64,
+    /// A sequence number skipped or repeated (a message lost or replayed).
+    pub sequence: u64,
+    /// A field out of range (reward count).
+    pub malformed: u64,
+    /// Well formed but not awaited: another tick, an env index out of range, or a second
+    /// delivery for an env at this tick.
+    pub unexpected: u64,
+}
+
+impl Refusals {
+    /// Counts a refused message; true when it is worth a log line (the first few of each
+    /// reason, then every thousandth), so a flood cannot fill the log.
+    pub fn count(&mut self, why: &WireError) -> bool {
+        let c = match why {
+            WireError::Protocol { .. } | WireError::Kind { .. } => &mut self.wrong_protocol,
+            WireError::Run { .. } => &mut self.wrong_run,
+            WireError::Sequence { .. } => &mut self.sequence,
+            WireError::Malformed { .. } => &mut self.malformed,
+        };
+        *c += 1;
+        *c <= 5 || *c % 1000 == 0
+    }
+
+    /// Counts a delivery that is well formed but not awaited.
+    pub fn unexpected(&mut self) -> bool {
+        self.unexpected += 1;
+        self.unexpected <= 5 || self.unexpected % 1000 == 0
+    }
+
+    pub fn total(&self) -> u64 {
+        self.wrong_protocol + self.wrong_run + self.sequence + self.malformed + self.unexpected
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -139,10 +197,11 @@ mod tests {
         l.settle(2, false);
         assert_eq!(l.delivered(0, 2, 3), Verdict::Fresh { shift: 1 });
         l.settle(1, true);
-        assert_eq!(l.delivered(0, 1, 4), Verdict::Duplicate);
-        assert_eq!(l.delivered(0, 9, 4), Verdict::Duplicate, "a stamp from the future");
+        assert_eq!(l.delivered(0, 1, 4), Verdict::Refused);
+        assert_eq!(l.delivered(0, 9, 4), Verdict::Refused, "a stamp from the future");
+        assert_eq!(l.delivered(0, u64::MAX, 4), Verdict::Refused, "far in the future, and no memory for it");
         let c = &l.counts;
-        assert_eq!((c.in_place, c.shifted, c.discarded, c.duplicates), (1, 1, 1, 2));
+        assert_eq!((c.in_place, c.shifted, c.discarded, c.duplicates, c.future_stamps), (1, 1, 1, 1, 2));
         assert_eq!(c.undelivered(), 2);
         assert_eq!(c.in_place + c.shifted + c.discarded + c.undelivered(), c.raw);
         assert_eq!(c.shift_max, 2);

@@ -8,14 +8,15 @@
 use crate::agent::{Agent, ObsShape};
 use crate::align::{Admitted, AlignStats, Aligner, Settled};
 use crate::config::{Args, Config};
-use crate::ledger::{Ledger, Verdict};
+use crate::ledger::{Ledger, Refusals, Verdict};
 use crate::metrics::Metrics;
 use anyhow::{anyhow, bail, Context, Result};
 use common::channels;
 use common::names::RunNames;
 use common::tag::TagKey;
 use common::wire::{
-    command, phase, Actions, Delivery, EnvInfo, EpisodeStats, Header, Kind, ObsHeader, QHeader, SeqCheck, MAX_ENVS,
+    command, phase, Actions, Delivery, EnvInfo, EpisodeStats, Header, Kind, ObsHeader, QHeader, SeqCheck, WireError,
+    MAX_ENVS,
 };
 use iceoryx2::port::{listener::Listener, notifier::Notifier, publisher::Publisher, subscriber::Subscriber};
 use iceoryx2::identifiers::UniquePublisherId;
@@ -126,7 +127,9 @@ struct Pipeline {
     seq_actions: u64,
     seq_q: u64,
     obs_seq: SeqCheck,
-    delivery_seq: (Option<UniquePublisherId>, SeqCheck),
+    /// Sequence checks of each publisher seen on the deliveries channel.
+    delivery_seq: Vec<(UniquePublisherId, SeqCheck)>,
+    refused: Refusals,
     stats_seq: SeqCheck,
     inbox: Inbox,
     aligner: Aligner,
@@ -213,7 +216,8 @@ impl Pipeline {
             seq_actions: 0,
             seq_q: 0,
             obs_seq: SeqCheck::default(),
-            delivery_seq: (None, SeqCheck::default()),
+            delivery_seq: Vec::new(),
+            refused: Refusals::default(),
             stats_seq: SeqCheck::default(),
             inbox: Inbox {
                 obs: vec![0; n.max(e) * obs_bytes],
@@ -281,18 +285,11 @@ impl Pipeline {
             while let Some(s) = self.delivery_sub.receive().map_err(|e| anyhow!("receiving deliveries: {e:?}"))? {
                 got_any = true;
                 let d = *s.payload();
-                d.header.check(Kind::Delivery, self.run).context("a delivery was refused")?;
-                // Sequence numbers are per publisher: a new executor starts its own.
-                if self.delivery_seq.0 != Some(s.origin()) {
-                    self.delivery_seq = (Some(s.origin()), SeqCheck::default());
+                let origin = s.origin();
+                drop(s);
+                if let Some(d) = self.admit_delivery(d, origin, deliveries_for) {
+                    self.inbox.deliveries[d.env as usize] = Some(d);
                 }
-                self.delivery_seq.1.accept("deliveries", d.header.seq)?;
-                d.rewards()?;
-                let i = d.env as usize;
-                if Some(d.tick) != deliveries_for || i >= self.n || self.inbox.deliveries[i].is_some() {
-                    bail!("unexpected delivery for env {} at tick {} (waiting for tick {deliveries_for:?})", d.env, d.tick);
-                }
-                self.inbox.deliveries[i] = Some(d);
             }
             while let Some(s) = self.stats_sub.receive().map_err(|e| anyhow!("receiving episode stats: {e:?}"))? {
                 got_any = true;
@@ -322,6 +319,48 @@ impl Pipeline {
                 }
             }
         }
+    }
+
+    /// Checks one message of the deliveries channel, where an attacker publishes and so
+    /// anything may arrive: a message that is not the awaited delivery of one env is
+    /// refused, counted in [`Refusals`] and logged (rate-limited), never fatal.
+    fn admit_delivery(&mut self, d: Delivery, origin: UniquePublisherId, want: Option<u64>) -> Option<Delivery> {
+        let refuse = |r: &mut Refusals, e: WireError| {
+            if r.count(&e) {
+                warn!(refused = r.total(), "a delivery was refused: {e}");
+            }
+        };
+        if let Err(e) = d.header.check(Kind::Delivery, self.run) {
+            refuse(&mut self.refused, e);
+            return None;
+        }
+        // Sequence numbers are per publisher: each executor (env-server, attacker) has its own.
+        let k = match self.delivery_seq.iter().position(|(o, _)| *o == origin) {
+            Some(k) => k,
+            None => {
+                if self.delivery_seq.len() >= 64 {
+                    self.delivery_seq.remove(0);
+                }
+                self.delivery_seq.push((origin, SeqCheck::default()));
+                self.delivery_seq.len() - 1
+            }
+        };
+        if let Err(e) = self.delivery_seq[k].1.accept("deliveries", d.header.seq) {
+            // Counted, then judged on its own: a lost message must not stall the run.
+            refuse(&mut self.refused, e);
+        }
+        if let Err(e) = d.rewards() {
+            refuse(&mut self.refused, e);
+            return None;
+        }
+        let i = d.env as usize;
+        if Some(d.tick) != want || i >= self.n || self.inbox.deliveries[i].is_some() {
+            if self.refused.unexpected() {
+                warn!(refused = self.refused.total(), "unexpected delivery for env {} at tick {} (waiting for tick {want:?})", d.env, d.tick);
+            }
+            return None;
+        }
+        Some(d)
     }
 
     fn train(&mut self) -> Result<End> {
@@ -357,6 +396,10 @@ impl Pipeline {
                 admitted.clear();
                 shifts.clear();
                 for r in d.rewards()? {
+                    if !r.reward.is_finite() {
+                        self.ledger.non_finite();
+                        continue;
+                    }
                     if r.env as usize != i || !self.key.verify(r.stamp, r.env, r.episode, r.reward, &r.tag) {
                         self.aligner.integrity_failure();
                         self.ledger.integrity_failure();
@@ -367,7 +410,7 @@ impl Pipeline {
                             admitted.push(Admitted { stamp: r.stamp, reward: r.reward });
                             shifts.push(shift);
                         }
-                        Verdict::Duplicate => {}
+                        Verdict::Refused => {}
                     }
                 }
                 let discards_before = self.aligner.stats.discarded_order + self.aligner.stats.discarded_align;
@@ -480,6 +523,9 @@ impl Pipeline {
                         ("attack/max_shift", json!(self.ledger.counts.shift_max)),
                         ("attack/integrity_failures", json!(self.ledger.counts.integrity_failures)),
                         ("attack/duplicates", json!(self.ledger.counts.duplicates)),
+                        ("attack/future_stamps", json!(self.ledger.counts.future_stamps)),
+                        ("attack/non_finite", json!(self.ledger.counts.non_finite)),
+                        ("attack/refused_messages", json!(self.refused.total())),
                     ];
                     self.metrics.write(step, self.agent.counters.episodes, &fields)?;
                 }
@@ -686,7 +732,10 @@ impl Pipeline {
                 "shift_max": self.ledger.counts.shift_max,
                 "integrity_failures": self.ledger.counts.integrity_failures,
                 "duplicates": self.ledger.counts.duplicates,
+                "future_stamps": self.ledger.counts.future_stamps,
+                "non_finite": self.ledger.counts.non_finite,
             },
+            "refused_messages": self.refused,
             "align_pending": {"rewards_waiting": self.aligner.rewards_waiting(),
                               "transitions_waiting": self.aligner.transitions_waiting()},
             "checkpoint": if saved.is_ok() { Some(self.checkpoint_dir()) } else { None },
