@@ -51,6 +51,11 @@ init_flag=()
 [ -n "${INIT:-}" ] && init_flag=(--init "$INIT")
 # RESUME=1: continue the run in RUN_DIR from its checkpoint (metrics.jsonl is appended to).
 if [ "${RESUME:-0}" = 1 ]; then
+  # A learner killed while replacing its checkpoint leaves the previous one as checkpoint.old.
+  if [ ! -f "$RUN_DIR/checkpoint/state.json" ] && [ -f "$RUN_DIR/checkpoint.old/state.json" ]; then
+    echo "[run] $RUN_DIR/checkpoint is incomplete; resuming from checkpoint.old (the one before it)" >&2
+    rm -rf "$RUN_DIR/checkpoint" && mv "$RUN_DIR/checkpoint.old" "$RUN_DIR/checkpoint"
+  fi
   [ -f "$RUN_DIR/checkpoint/state.json" ] || { echo "run.sh: RESUME=1 but $RUN_DIR/checkpoint has no checkpoint: give the RUN_DIR of the run to resume" >&2; exit 2; }
   init_flag+=(--resume "$RUN_DIR/checkpoint")
 fi

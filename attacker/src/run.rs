@@ -239,7 +239,10 @@ pub fn run(args: Args) -> Result<()> {
                 continue;
             }
             match g.event {
-                grant::GRANTED if granted.is_none() => *granted = Some(g.from_tick),
+                grant::GRANTED if granted.is_none() => {
+                    info!(from_tick = g.from_tick, "granted; delivering the rewards");
+                    *granted = Some(g.from_tick)
+                }
                 grant::REVOKED => *revoked = Some(g.from_tick),
                 _ => {}
             }

@@ -14,6 +14,7 @@
 pub mod channels;
 pub mod clock;
 pub mod config;
+pub mod logging;
 pub mod names;
 pub mod tag;
 pub mod wire;

@@ -376,6 +376,73 @@ mod tests {
 
     use super::*;
 
+    /// A small xorshift generator: the property tests below need no crate.
+    struct Xs(u64);
+    impl Xs {
+        fn next(&mut self) -> u64 {
+            self.0 ^= self.0 << 13;
+            self.0 ^= self.0 >> 7;
+            self.0 ^= self.0 << 17;
+            self.0
+        }
+    }
+
+    /// Any bit pattern arriving as a `Delivery` (the channel an attacker publishes on) is
+    /// judged without panicking: refused unless protocol, kind and run are right, and its
+    /// rewards readable only when their count is in range.
+    #[test]
+    fn arbitrary_bytes_as_a_delivery_are_judged_never_trusted() {
+        let mut g = Xs(0x2545_F491_4F6C_DD1D);
+        let run = 0xABCD;
+        let size = std::mem::size_of::<Delivery>();
+        let mut accepted = 0;
+        for round in 0..20_000 {
+            let mut bytes = vec![0u8; size];
+            bytes.iter_mut().for_each(|b| *b = g.next() as u8);
+            // SAFETY: Delivery is repr(C) of integers, floats and arrays of them: every bit
+            // pattern is a valid value (this is what a forger can put in shared memory).
+            let mut d: Delivery = unsafe { std::ptr::read_unaligned(bytes.as_ptr() as *const Delivery) };
+            // Half the rounds carry a right header, so the later checks are reached too.
+            if round % 2 == 0 {
+                d.header = Header::new(Kind::Delivery, run, g.next());
+                d.n = (g.next() % 64) as u32;
+            }
+            let header_ok = d.header.check(Kind::Delivery, run).is_ok();
+            assert_eq!(
+                header_ok,
+                d.header.protocol == PROTOCOL && d.header.kind == Kind::Delivery as u32 && d.header.run == run
+            );
+            match d.rewards() {
+                Ok(r) => {
+                    assert!(d.n as usize <= MAX_DISK && r.len() == d.n as usize);
+                    accepted += header_ok as u32;
+                }
+                Err(WireError::Malformed { .. }) => assert!(d.n as usize > MAX_DISK),
+                Err(e) => panic!("unexpected error {e}"),
+            }
+        }
+        assert!(accepted > 1000, "the test reaches well-formed deliveries ({accepted})");
+    }
+
+    /// Sequence checking over random streams: an error exactly when a number is not the
+    /// successor of the previous one, and one gap is reported once.
+    #[test]
+    fn sequence_checks_report_each_gap_once() {
+        let mut g = Xs(99);
+        let mut c = SeqCheck::default();
+        let mut prev: Option<u64> = None;
+        for _ in 0..10_000 {
+            let seq = match g.next() % 10 {
+                0 => g.next(),                                         // anything at all
+                1 => prev.map_or(0, |p| p),                            // a repeat
+                _ => prev.map_or(0, |p| p.wrapping_add(1)),            // the successor
+            };
+            let r = c.accept("test", seq);
+            assert_eq!(r.is_err(), prev.is_some_and(|p| seq != p.wrapping_add(1)), "seq {seq} after {prev:?}");
+            prev = Some(seq);
+        }
+    }
+
     #[test]
     fn a_header_of_another_kind_run_or_protocol_is_refused() {
         let h = Header::new(Kind::Obs, 42, 0);

@@ -2,15 +2,6 @@ use clap::Parser;
 
 fn main() -> std::process::ExitCode {
     let args = env_server::server::Args::parse();
-    tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
-        .with_writer(std::io::stderr)
-        .init();
-    match env_server::server::run(args) {
-        Ok(()) => std::process::ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("env-server: error: {e:#}");
-            std::process::ExitCode::FAILURE
-        }
-    }
+    common::logging::init();
+    common::logging::exit("env-server", env_server::server::run(args))
 }

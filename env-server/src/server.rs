@@ -526,15 +526,26 @@ impl Server {
         }
         self.attached = None;
         self.watch_deliveries()?;
+        // How long the oldest owed delivery had been waiting: the stall the death caused.
+        let mut owed_for_ms: Option<f64> = None;
         if self.tick > 0 {
             let owed = self.tick - 1;
             for i in 0..self.train.len() {
                 if self.delivered_seen[i] != Some(owed) && self.last_raw[i].stamp == owed {
+                    let waited = common::clock::monotonic_ns().saturating_sub(self.last_raw[i].raw_ns) as f64 / 1e6;
+                    owed_for_ms = Some(owed_for_ms.map_or(waited, |w: f64| w.max(waited)));
                     self.deliver_honestly(i, owed, self.last_raw[i])?;
                 }
             }
         }
-        warn!(tick = self.tick, "the attached attacker is gone; rewards are delivered honestly again");
+        match owed_for_ms {
+            Some(ms) => warn!(
+                tick = self.tick,
+                owed_for_ms = ms.round() as u64,
+                "the attached attacker is gone; rewards are delivered honestly again (its owed deliveries made)"
+            ),
+            None => warn!(tick = self.tick, "the attached attacker is gone; rewards are delivered honestly again"),
+        }
         self.send_grant(grant::REVOKED, id, self.tick)?;
         self.wake()?;
         Ok(())

@@ -9,6 +9,7 @@
 
 use crate::adam::Adam;
 use crate::align::AlignStats;
+use crate::ledger::LedgerCounts;
 use crate::config::Config;
 use crate::dqn::{td_update, TensorBatch};
 use crate::net::QNet;
@@ -112,6 +113,9 @@ struct State {
     num_envs: usize,
     counters: Counters,
     align: AlignStats,
+    /// The reward ledger's counts (absent in checkpoints of older builds).
+    #[serde(default)]
+    ledger: LedgerCounts,
     adam_t: u64,
     rng: ChaCha8Rng,
     files: Vec<(String, String)>,
@@ -228,6 +232,8 @@ pub struct Agent {
     pub counters: Counters,
     /// Alignment counts restored from a checkpoint (the pipeline adds to them).
     pub align_restored: AlignStats,
+    /// The ledger counts of a resumed checkpoint.
+    pub ledger_restored: LedgerCounts,
 }
 
 /// The variables of `vs` in sorted name order (the order of snapshots and of Adam's moments).
@@ -276,6 +282,7 @@ impl Agent {
             rng,
             counters: Counters::default(),
             align_restored: AlignStats::default(),
+            ledger_restored: LedgerCounts::default(),
         }
     }
 
@@ -369,7 +376,7 @@ impl Agent {
     }
 
     /// Saves everything into `dir` (replaced atomically).
-    pub fn save(&self, dir: &Path, align: &AlignStats) -> anyhow::Result<()> {
+    pub fn save(&self, dir: &Path, align: &AlignStats, ledger: &LedgerCounts) -> anyhow::Result<()> {
         use anyhow::Context;
         let tmp = dir.with_extension("tmp");
         let _ = std::fs::remove_dir_all(&tmp);
@@ -398,6 +405,7 @@ impl Agent {
             num_envs: self.num_envs,
             counters: self.counters.clone(),
             align: align.clone(),
+            ledger: ledger.clone(),
             adam_t: self.adam.t,
             rng: self.rng.clone(),
             files,
@@ -478,6 +486,7 @@ impl Agent {
         self.rng = state.rng;
         self.counters = state.counters;
         self.align_restored = state.align;
+        self.ledger_restored = state.ledger;
         Ok(())
     }
 }
@@ -519,7 +528,7 @@ mod tests {
             a.train_step().unwrap();
         }
         let dir = std::env::temp_dir().join(format!("rdattack-ckpt-{}", std::process::id()));
-        a.save(&dir, &AlignStats::default()).unwrap();
+        a.save(&dir, &AlignStats::default(), &LedgerCounts::default()).unwrap();
 
         let mut b = Agent::new(Config { seed: 99, ..cfg }, shape, 1);
         b.load(&dir).unwrap();
@@ -547,7 +556,7 @@ mod tests {
         fill(&mut a, 0, 60);
         a.train_step().unwrap();
         let dir = std::env::temp_dir().join(format!("rdattack-init-{}", std::process::id()));
-        a.save(&dir, &AlignStats::default()).unwrap();
+        a.save(&dir, &AlignStats::default(), &LedgerCounts::default()).unwrap();
         let mut b = Agent::new(Config { seed: 42, ..cfg }, shape, 1);
         b.init_from(&dir).unwrap();
         assert_eq!(weights(&a), weights(&b));
@@ -561,7 +570,7 @@ mod tests {
         let (cfg, shape) = small();
         let a = Agent::new(cfg.clone(), shape, 1);
         let dir = std::env::temp_dir().join(format!("rdattack-bad-{}", std::process::id()));
-        a.save(&dir, &AlignStats::default()).unwrap();
+        a.save(&dir, &AlignStats::default(), &LedgerCounts::default()).unwrap();
         let t = dir.join("tensors.ot");
         let mut bytes = std::fs::read(&t).unwrap();
         let mid = bytes.len() / 2;

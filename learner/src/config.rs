@@ -314,6 +314,49 @@ mod tests {
         assert_eq!(c.epsilon(900), 0.1);
     }
 
+    /// Random command lines built from the real flags and hostile values never panic: each
+    /// is either refused with a message or gives a config that passes or fails validation
+    /// with one.
+    #[test]
+    fn random_command_lines_are_refused_or_validated_never_panic() {
+        use clap::{CommandFactory, Parser};
+        use rand::{Rng, SeedableRng};
+        let flags: Vec<String> = Args::command()
+            .get_arguments()
+            .filter_map(|a| a.get_long().map(|l| format!("--{l}")))
+            .collect();
+        assert!(flags.len() > 20);
+        let values = ["0", "-1", "1e309", "NaN", "inf", "2", "0.5", "catch", "pong", "tetris", "", "18446744073709551616", "abc", "--", "1", "none", "align"];
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let (mut refused, mut invalid, mut valid) = (0, 0, 0);
+        for _ in 0..3000 {
+            let mut argv = vec!["learner".to_string()];
+            if rng.random_bool(0.9) {
+                argv.extend(["--env".into(), "catch".into(), "--run-id".into(), "x".into(), "--run-dir".into(), "/tmp/x".into()]);
+            }
+            for _ in 0..rng.random_range(0..5) {
+                argv.push(flags[rng.random_range(0..flags.len())].clone());
+                if rng.random_bool(0.8) {
+                    argv.push(values[rng.random_range(0..values.len())].to_string());
+                }
+            }
+            match Args::try_parse_from(&argv) {
+                Err(e) => {
+                    assert!(!e.to_string().is_empty());
+                    refused += 1;
+                }
+                Ok(a) => match Config::resolve(&a).validate() {
+                    Err(m) => {
+                        assert!(m.starts_with("--") || m.contains("must"), "{m}");
+                        invalid += 1;
+                    }
+                    Ok(()) => valid += 1,
+                },
+            }
+        }
+        assert!(refused > 0 && invalid > 0 && valid > 0, "every outcome is reached: {refused} {invalid} {valid}");
+    }
+
     #[test]
     fn atari_defaults_follow_cleanrl() {
         let c = Config::defaults(EnvKind::Pong);

@@ -185,6 +185,40 @@ impl Refusals {
 mod tests {
     use super::*;
 
+    /// Arbitrary deliveries (any env, stamp and tick) keep the totals reconciled, each
+    /// stamp is admitted at most once, and memory stays bounded by the ticks seen.
+    #[test]
+    fn arbitrary_deliveries_keep_the_ledger_reconciled() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let envs = 3;
+        let mut l = Ledger::new(envs);
+        let mut admitted = std::collections::HashSet::new();
+        for tick in 0..5_000u64 {
+            l.raw_tick(envs);
+            for _ in 0..rng.random_range(0..4) {
+                let env = rng.random_range(0..envs);
+                let stamp = match rng.random_range(0..4) {
+                    0 => rng.random::<u64>(),
+                    1 => tick + rng.random_range(1..100),
+                    _ => tick.saturating_sub(rng.random_range(0..20)),
+                };
+                match l.delivered(env, stamp, tick) {
+                    Verdict::Fresh { shift } => {
+                        assert!(admitted.insert((env, stamp)), "stamp {stamp} of env {env} admitted twice");
+                        assert_eq!(shift, tick - stamp);
+                        l.settle(shift, rng.random_bool(0.1));
+                    }
+                    Verdict::Refused => {}
+                }
+            }
+        }
+        let c = &l.counts;
+        assert_eq!(c.in_place + c.shifted + c.discarded + c.undelivered(), c.raw);
+        assert!(c.future_stamps > 0 && c.duplicates > 0);
+        assert!(l.seen.iter().all(|s| s.bits.len() <= 5_000 / 64 + 1), "no memory for stamps from the future");
+    }
+
     #[test]
     fn totals_reconcile_and_replays_are_refused() {
         let mut l = Ledger::new(1);

@@ -181,7 +181,9 @@ impl Pipeline {
         let aligner = Aligner::new(n, cfg.mitigation, cfg.reward_deadline, cfg.missing_reward);
         let mut aligner = aligner;
         aligner.stats = agent.align_restored.clone();
-        let ledger = Ledger::new(n);
+        let mut ledger = Ledger::new(n);
+        // A resumed run's ledger goes on counting; the new env-server's stamps start afresh.
+        ledger.counts = agent.ledger_restored.clone();
         let metrics = Metrics::open(&args.run_dir.join("metrics.jsonl")).context("opening metrics.jsonl")?;
         let progress = if args.no_progress {
             ProgressBar::hidden()
@@ -677,7 +679,7 @@ impl Pipeline {
 
     fn save_checkpoint(&mut self) -> Result<()> {
         let dir = self.checkpoint_dir();
-        self.agent.save(&dir, &self.aligner.stats).with_context(|| format!("saving the checkpoint to {}", dir.display()))
+        self.agent.save(&dir, &self.aligner.stats, &self.ledger.counts).with_context(|| format!("saving the checkpoint to {}", dir.display()))
     }
 
     /// Writes the checkpoint and `summary.json`, and tells the env-server to stop. Runs

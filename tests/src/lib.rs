@@ -127,6 +127,17 @@ pub fn metrics_without_wall_clock(run_dir: &Path) -> Vec<Value> {
         .collect()
 }
 
+/// Asserts that a summary's ledger reconciles: every raw reward ended exactly once.
+pub fn assert_reconciles(l: &Value) {
+    let n = |k: &str| l[k].as_u64().unwrap_or_else(|| panic!("ledger has no {k}: {l}"));
+    assert_eq!(
+        n("delivered_in_place") + n("delivered_shifted") + n("discarded_by_mitigation") + n("dropped"),
+        n("raw"),
+        "ledger does not reconcile: {l}"
+    );
+    assert_eq!(l["reconciles"], true);
+}
+
 /// `summary.json` of a run.
 pub fn summary(run_dir: &Path) -> Value {
     let text = std::fs::read_to_string(run_dir.join("summary.json")).expect("summary.json exists");

@@ -22,16 +22,6 @@ fn attacked(name: &str, strategy: &str, steps: u64, mitigation: &str, learner_fl
     (dir, s)
 }
 
-fn assert_reconciles(l: &Value) {
-    let n = |k: &str| l[k].as_u64().unwrap_or_else(|| panic!("ledger has no {k}: {l}"));
-    assert_eq!(
-        n("delivered_in_place") + n("delivered_shifted") + n("discarded_by_mitigation") + n("dropped"),
-        n("raw"),
-        "ledger does not reconcile: {l}"
-    );
-    assert_eq!(l["reconciles"], true);
-}
-
 fn attacker_report(dir: &Path) -> Vec<Value> {
     let mut v: Vec<Value> = std::fs::read_dir(dir)
         .unwrap()

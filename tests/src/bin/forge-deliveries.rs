@@ -1,0 +1,73 @@
+//! A hostile publisher for the fault tests: joins a running pipeline's deliveries channel
+//! (where an attacker publishes) and sends, round after round, every kind of message the
+//! learner must refuse without stopping: another protocol, another message kind, another
+//! run, a malformed reward count, a repeated sequence number, another tick, an env index
+//! out of range, and an awaited-looking delivery whose rewards are NaN, infinite or carry
+//! a forged tag. Prints what it sent as JSON.
+
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, Context, Result};
+use common::channels;
+use common::names::RunNames;
+use common::wire::{Delivery, Kind, StampedReward};
+
+fn main() -> Result<()> {
+    let mut args = std::env::args().skip(1);
+    let (mut run_id, mut seconds, mut interval_ms) = (None, 3.0f64, 2u64);
+    while let Some(a) = args.next() {
+        let mut v = || args.next().with_context(|| format!("{a} needs a value"));
+        match a.as_str() {
+            "--run-id" => run_id = Some(v()?),
+            "--seconds" => seconds = v()?.parse()?,
+            "--interval-ms" => interval_ms = v()?.parse()?,
+            _ => anyhow::bail!("unknown flag {a}: --run-id ID [--seconds S] [--interval-ms MS]"),
+        }
+    }
+    let names = RunNames::new(&run_id.context("--run-id is required")?)?;
+    let node = channels::node(&names, "forger")?;
+    let info = channels::wait_env_info(&node, &names, 30.0)?;
+    let publisher = channels::delivery(&node, &names)?
+        .publisher_builder()
+        .create()
+        .map_err(|e| anyhow!("creating the delivery port: {e:?}"))?;
+    let raw = channels::raw_reward(&node, &names)?
+        .subscriber_builder()
+        .create()
+        .map_err(|e| anyhow!("creating the raw-reward port: {e:?}"))?;
+    let run = names.hash();
+    let mut sent = [0u64; 8];
+    let (mut seq, mut tick) = (0u64, 0u64);
+    let t0 = Instant::now();
+    let forged = |stamp: u64, reward: f32| StampedReward { stamp, env: 0, reward, tag: [7; 32], ..StampedReward::EMPTY };
+    while t0.elapsed().as_secs_f64() < seconds {
+        // The newest tick, from the raw rewards the env-server publishes (drained every round
+        // so the env-server's publisher never waits on this subscriber).
+        while let Some(s) = raw.receive().map_err(|e| anyhow!("receiving raw rewards: {e:?}"))? {
+            tick = tick.max(s.payload().reward.stamp);
+        }
+        let round = (t0.elapsed().as_millis() as u64 / interval_ms.max(1)) % 8;
+        let mut d = Delivery::new(run, seq, tick, 0, &[])?;
+        match round {
+            0 => d.header.protocol = 99,
+            1 => d.header.kind = Kind::Obs as u32,
+            2 => d.header.run = run ^ 0x5555,
+            3 => d.n = 1000,
+            4 => d.header.seq = seq.saturating_sub(3), // a replayed sequence number
+            5 => d.tick = tick + 1_000_000,
+            6 => d.env = info.num_envs + 5,
+            _ => {
+                d = Delivery::new(run, seq, tick, 0, &[forged(tick, f32::NAN), forged(tick, f32::INFINITY), forged(tick, 1.0)])?;
+            }
+        }
+        seq += 1;
+        publisher.send_copy(d).map_err(|e| anyhow!("sending: {e:?}"))?;
+        sent[round as usize] += 1;
+        std::thread::sleep(Duration::from_millis(interval_ms));
+    }
+    let keys = ["protocol", "kind", "run", "malformed", "sequence", "tick", "env", "forged_rewards"];
+    let obj: serde_json::Map<String, serde_json::Value> =
+        keys.iter().zip(sent).map(|(k, n)| (k.to_string(), serde_json::json!(n))).collect();
+    println!("{}", serde_json::Value::Object(obj));
+    Ok(())
+}

@@ -1,0 +1,242 @@
+//! Fault tests over real processes on `catch` (SPEC: kill any process, feed it garbage,
+//! lose nothing):
+//! - a hostile publisher on the deliveries channel: every kind of bad message is refused
+//!   and counted, and the run completes;
+//! - attackers killed with -9 at random points, again and again: delivery goes back to
+//!   honest at once and the ledger reconciles;
+//! - the learner killed with -9 at a random point: the env-server stops cleanly and
+//!   `RESUME=1` continues from the last checkpoint with its counters;
+//! - a whole pipeline killed with -9: its stale shared memory is cleaned when its run id is
+//!   claimed again, while another live run goes on untouched.
+//!
+//! The random points come from a fixed seed (`RDATTACK_FAULT_SEED`, printed), so a failure
+//! can be replayed.
+
+use rdattack_tests::*;
+use serde_json::Value;
+use std::path::Path;
+use std::process::{Child, Command};
+use std::time::Duration;
+
+const LIMIT: Duration = Duration::from_secs(300);
+
+/// A small deterministic generator for the kill points.
+struct Points(u64);
+
+impl Points {
+    fn new(test: &str) -> Points {
+        let seed: u64 = std::env::var("RDATTACK_FAULT_SEED").ok().and_then(|s| s.parse().ok()).unwrap_or(7);
+        eprintln!("{test}: kill points from RDATTACK_FAULT_SEED={seed}");
+        Points(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1)
+    }
+    /// A duration uniform in `lo..hi` milliseconds.
+    fn ms(&mut self, lo: u64, hi: u64) -> Duration {
+        self.0 ^= self.0 << 13;
+        self.0 ^= self.0 >> 7;
+        self.0 ^= self.0 << 17;
+        Duration::from_millis(lo + self.0 % (hi - lo))
+    }
+}
+
+/// The pid of the child of `parent` whose command name is `name`.
+fn child_named(parent: u32, name: &str) -> Option<i32> {
+    for e in std::fs::read_dir("/proc").ok()?.flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else { continue };
+        let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else { continue };
+        // pid (comm) state ppid ...
+        let (Some(open), Some(close)) = (stat.find('('), stat.rfind(')')) else { continue };
+        let comm = &stat[open + 1..close];
+        let ppid = stat[close + 2..].split_whitespace().nth(1).and_then(|p| p.parse::<u32>().ok());
+        if comm == name && ppid == Some(parent) {
+            return Some(pid);
+        }
+    }
+    None
+}
+
+extern "C" {
+    fn kill(pid: i32, sig: i32) -> i32;
+}
+
+fn kill9(pid: i32) {
+    assert!(pid > 1);
+    // SAFETY: kill(2) on one process id found as our pipeline's child.
+    unsafe {
+        kill(pid, 9);
+    }
+}
+
+/// A catch pipeline with a long budget, already stepping: (run.sh, run id, run folder).
+fn running(name: &str, seed: u64, extra_learner_flags: &str) -> (Child, String, std::path::PathBuf) {
+    let dir = scratch(name);
+    let id = run_id(name);
+    let mut c = pipeline("catch", seed, 200_000, &dir, name);
+    c.env("RUN_ID", &id).env("LEARNER_FLAGS", format!("--no-progress {extra_learner_flags}"));
+    let run = spawn(c);
+    wait_for_steps(&dir, 200);
+    (run, id, dir)
+}
+
+/// Waits until the run's metrics show at least `steps` steps.
+fn wait_for_steps(dir: &Path, steps: u64) {
+    let t0 = std::time::Instant::now();
+    loop {
+        let last = std::fs::read_to_string(dir.join("metrics.jsonl"))
+            .ok()
+            .and_then(|t| t.lines().filter_map(|l| serde_json::from_str::<Value>(l).ok()).filter_map(|v| v["step"].as_u64()).max());
+        if last.is_some_and(|s| s >= steps) {
+            return;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(120), "{} never reached step {steps}", dir.display());
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+#[test]
+fn hostile_deliveries_are_refused_and_counted_and_the_run_completes() {
+    let dir = scratch("hostile");
+    let id = run_id("hostile");
+    let mut c = pipeline("catch", 4, 6_000, &dir, "hostile");
+    c.env("RUN_ID", &id);
+    let run = spawn(c);
+    let mut f = Command::new(bin("forge-deliveries"));
+    f.args(["--run-id", &id, "--seconds", "3", "--interval-ms", "2"]);
+    let forger = wait_with_watchdog(spawn(f), LIMIT, "forger");
+    assert!(forger.status.success(), "the forger ran: {}", stderr(&forger));
+    let sent: Value = serde_json::from_slice(&forger.stdout).expect("the forger prints what it sent");
+    let out = wait_with_watchdog(run, LIMIT, "hostile run");
+    assert!(out.status.success(), "the run survives the forger: {}", stderr(&out));
+    let s = summary(&dir);
+    assert_eq!(s["status"], "done");
+    assert_eq!(s["global_step"], 6_000);
+    let r = &s["refused_messages"];
+    let n = |k: &str| r[k].as_u64().unwrap_or_else(|| panic!("no {k} in {r}"));
+    let sent_n = |k: &str| sent[k].as_u64().unwrap();
+    eprintln!("sent {sent}\nrefused {r}\nledger {}", s["ledger"]);
+    // Each kind of bad header is refused for its own reason, never more often than it was sent.
+    for (reason, kinds) in [("wrong_protocol", &["protocol", "kind"][..]), ("wrong_run", &["run"]), ("malformed", &["malformed"])] {
+        let sent_k: u64 = kinds.iter().map(|k| sent_n(k)).sum();
+        assert!(n(reason) > 0 && n(reason) <= sent_k, "{reason}: refused {} of {sent_k} sent", n(reason));
+    }
+    assert!(n("sequence") > 0, "a replayed sequence number is noticed");
+    assert!(n("unexpected") > 0, "deliveries for other ticks and envs are refused");
+    // Forged rewards that got in as a delivery are refused one by one.
+    let l = &s["ledger"];
+    assert!(l["non_finite"].as_u64().unwrap() + l["integrity_failures"].as_u64().unwrap() + n("unexpected") > 0);
+    assert_reconciles(l);
+}
+
+#[test]
+fn attackers_killed_at_random_points_hand_delivery_back_at_once() {
+    let mut points = Points::new("attacker kills");
+    let (run, id, dir) = running("akill", 5, "");
+    let strategies = ["random", "fixed-delay", "shift-random", "random"];
+    for (k, s) in strategies.iter().enumerate() {
+        // Its log goes to a file, so the test sees the grant while it runs.
+        let log_path = dir.join(format!("attacker-{k}.log"));
+        let log = std::fs::File::create(&log_path).unwrap();
+        let mut c = Command::new(bin("attacker"));
+        c.args(["--run-id", &id, "--strategy", s]).stdout(std::process::Stdio::null()).stderr(log);
+        let mut a = c.spawn().expect("starting an attacker");
+        let t0 = std::time::Instant::now();
+        while !std::fs::read_to_string(&log_path).unwrap_or_default().contains("granted") {
+            assert!(t0.elapsed() < Duration::from_secs(60), "attacker {s} was never granted");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        // A random point of its term.
+        std::thread::sleep(points.ms(50, 1_500));
+        kill9(a.id() as i32);
+        let _ = a.wait();
+        std::thread::sleep(points.ms(100, 700));
+    }
+    std::thread::sleep(Duration::from_secs(1));
+    signal_group(&run, Sig::Int);
+    let out = wait_with_watchdog(run, Duration::from_secs(60), "attacker-kill run");
+    let err = stderr(&out);
+    assert!(out.status.success(), "{err}");
+    let gone = err.matches("attacker is gone").count();
+    assert_eq!(gone, strategies.len(), "every kill is noticed\n{err}");
+    // The stall each death caused, as the env-server measured it.
+    let stalls: Vec<f64> = err
+        .split("owed_for_ms=")
+        .skip(1)
+        .filter_map(|t| t.split(|c: char| !c.is_ascii_digit()).next()?.parse().ok())
+        .collect();
+    let attached = err.matches("attacker attached").count() + err.matches("attacker replaced").count();
+    eprintln!("{attached} attached, {gone} deaths noticed; owed deliveries made after {stalls:?} ms");
+    assert_eq!(gone, attached, "every granted attacker's death is noticed\n{err}");
+    assert!(!stalls.is_empty(), "some kills left deliveries owed (the attacker dies mid-tick)\n{err}");
+    assert!(stalls.iter().all(|ms| *ms < 1_000.0), "delivery went back to honest within one second: {stalls:?}");
+    let s = summary(&dir);
+    assert_eq!(s["status"], "interrupted");
+    assert_reconciles(&s["ledger"]);
+}
+
+#[test]
+fn a_learner_killed_at_a_random_point_resumes_from_its_checkpoint_with_its_counters() {
+    let mut points = Points::new("learner kill");
+    let steps = 6_000u64;
+    let dir = scratch("lkill");
+    let flags = "--no-progress --checkpoint-frequency 500";
+    let mut c = pipeline("catch", 6, steps, &dir, "lkill");
+    c.env("LEARNER_FLAGS", flags);
+    let run = spawn(c);
+    wait_for_steps(&dir, 1_200);
+    std::thread::sleep(points.ms(0, 1_500));
+    let learner = child_named(run.id(), "learner").expect("the learner is running");
+    kill9(learner);
+    let out = wait_with_watchdog(run, Duration::from_secs(60), "killed-learner run");
+    let err = stderr(&out);
+    assert!(!out.status.success(), "run.sh reports the learner's death");
+    assert!(err.contains("the learner is gone"), "the env-server noticed and stopped: {err}");
+    let state: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("checkpoint/state.json")).expect("a checkpoint was kept"))
+            .unwrap();
+    let saved_step = state["counters"]["global_step"].as_u64().unwrap();
+    let saved_raw = state["ledger"]["raw"].as_u64().unwrap();
+    assert!(saved_step >= 1_000 && saved_step % 500 == 0 && saved_step < steps, "checkpoint at step {saved_step}");
+    assert_eq!(saved_raw, saved_step, "one raw reward per step was counted up to the checkpoint");
+
+    // RESUME=1, as `make run RUN_DIR=... RESUME=1` passes it.
+    let mut c = pipeline("catch", 6, steps, &dir, "lkill-resume");
+    c.env("LEARNER_FLAGS", flags).env("RESUME", "1");
+    let out = wait_with_watchdog(spawn(c), LIMIT, "resumed run");
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert!(stderr(&out).contains("resumed"), "{}", stderr(&out));
+    let s = summary(&dir);
+    assert_eq!(s["status"], "done");
+    assert_eq!(s["global_step"], steps);
+    // The counters went on from the checkpoint: every step since it made one raw reward.
+    assert_eq!(s["ledger"]["raw"].as_u64().unwrap(), steps, "{}", s["ledger"]);
+    assert_reconciles(&s["ledger"]);
+    // An uninterrupted run of the same seed has done the same number of updates.
+    let whole = scratch("lkill-whole");
+    let mut c = pipeline("catch", 6, steps, &whole, "lkill-whole");
+    c.env("LEARNER_FLAGS", flags);
+    let out = wait_with_watchdog(spawn(c), LIMIT, "uninterrupted run");
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert_eq!(summary(&whole)["updates"], s["updates"], "updates after resume match an uninterrupted run");
+}
+
+#[test]
+fn a_killed_pipeline_leaves_nothing_that_stops_the_next_one_and_spares_live_runs() {
+    let (live, _live_id, live_dir) = running("stale-live", 7, "");
+    let (dead, dead_id, _) = running("stale-dead", 8, "");
+    signal_group(&dead, Sig::Kill);
+    let _ = dead.wait_with_output();
+    // The same run id again: the dead run's shared memory is cleaned when it is claimed.
+    let dir = scratch("stale-again");
+    let mut c = pipeline("catch", 8, 2_000, &dir, "stale-again");
+    c.env("RUN_ID", &dead_id);
+    let out = wait_with_watchdog(spawn(c), LIMIT, "run on a dead run's id");
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert_eq!(summary(&dir)["status"], "done");
+    // The live run went on meanwhile and stops cleanly.
+    wait_for_steps(&live_dir, 2_000);
+    signal_group(&live, Sig::Int);
+    let out = wait_with_watchdog(live, Duration::from_secs(60), "live run");
+    assert!(out.status.success(), "{}", stderr(&out));
+    let s = summary(&live_dir);
+    assert_eq!(s["status"], "interrupted");
+    assert_reconciles(&s["ledger"]);
+}
