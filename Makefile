@@ -44,8 +44,9 @@ run: build ## train: ENV SEED STEPS RUN_DIR MITIGATION NUM_ENVS EVAL_ENVS RUN_ID
 	  INIT=$(INIT) RESUME=$(RESUME) $(if $(filter undefined,$(origin QSTAR)),,QSTAR=$(QSTAR)) \
 	  LEARNER_FLAGS="$(LEARNER_FLAGS)" ENV_FLAGS="$(ENV_FLAGS)" bash scripts/run.sh
 
-run-pong: ## train Pong with its defaults (10M steps) under the random delay attack until STEPS or Ctrl-C (ATTACK= for nominal)
-	@$(MAKE) --no-print-directory run ENV=pong ATTACK=$(if $(filter undefined,$(origin ATTACK)),random,$(ATTACK))
+run-pong: ## train Pong with its defaults (10M steps) under delay-dqn --goal untargeted until STEPS or Ctrl-C (ATTACK= for nominal)
+	@$(MAKE) --no-print-directory run ENV=pong ATTACK=$(if $(filter undefined,$(origin ATTACK)),delay-dqn,$(ATTACK)) \
+	  ATTACK_FLAGS="$(if $(filter undefined,$(origin ATTACK)),--goal untargeted,) $(ATTACK_FLAGS)"
 
 pretrain: build ## train a nominal learner on ENV (SEED, STEPS) and keep it as the env's Q* in data/qstar/ENV
 	@$(MAKE) --no-print-directory run ENV=$(ENV) SEED=$(SEED) STEPS=$(STEPS) ATTACK= QSTAR= RUN_DIR=runs/pretrain-$(ENV)__s$(SEED)

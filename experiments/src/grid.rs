@@ -16,6 +16,9 @@ pub struct Budget {
     pub seeds: u64,
     /// Steps of the nominal run that `make pretrain` keeps as the env's Q*.
     pub pretrain_steps: u64,
+    /// Learner flags every run of this budget gets first (a run's own come after them).
+    #[serde(default)]
+    pub learner_flags: Vec<String>,
 }
 
 /// One learner configuration, run once per seed.

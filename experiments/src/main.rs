@@ -88,6 +88,7 @@ enum Cmd {
 struct Resolved {
     grid: Grid,
     budget_key: String,
+    budget_flags: Vec<String>,
     steps: u64,
     seeds: Vec<u64>,
     runs: PathBuf,
@@ -113,7 +114,7 @@ fn resolve(c: &Common) -> Result<Resolved> {
             PathBuf::from(format!("runs/experiments/{}-{}", c.env, budget_key))
         }
     });
-    Ok(Resolved { grid, budget_key, steps, seeds: (1..=n).collect(), runs })
+    Ok(Resolved { grid, budget_key, budget_flags: b.learner_flags.clone(), steps, seeds: (1..=n).collect(), runs })
 }
 
 fn main() -> ExitCode {
@@ -157,6 +158,7 @@ fn real_main(cli: Cli) -> Result<ExitCode> {
             let plan = runner::Plan {
                 env: common.env.clone(),
                 steps: r.steps,
+                learner_flags: r.budget_flags.clone(),
                 seeds: r.seeds.clone(),
                 out: repo.join(&r.runs),
                 repo: repo.clone(),

@@ -266,7 +266,9 @@ pub fn write(input: &ReportInput) -> Result<Vec<PathBuf>> {
         input.env,
         seeds.len()
     )?;
-    writeln!(md, "- Budget: {steps} learner steps per run; seeds {:?}; {} finished runs, {:.0} s of run time in all.", seeds, all.len(), wall)?;
+    let flags = &all[0].marker.budget_flags;
+    let flags = if flags.is_empty() { String::new() } else { format!(", learner flags `{}` on every run", flags.join(" ")) };
+    writeln!(md, "- Budget: {steps} learner steps per run{flags}; seeds {:?}; {} finished runs, {:.0} s of run time in all.", seeds, all.len(), wall)?;
     writeln!(md, "- Machine: {}.", machines.join("; "))?;
     writeln!(md, "- Commit: {}.", commits.iter().map(|c| format!("`{c}`")).collect::<Vec<_>>().join(", "))?;
     writeln!(
@@ -406,6 +408,7 @@ mod tests {
                 run: "r".into(),
                 seed: s,
                 steps: 1,
+                budget_flags: vec![],
                 spec: Value::Null,
                 commit: String::new(),
                 machine: String::new(),

@@ -25,6 +25,9 @@ pub struct Marker {
     pub run: String,
     pub seed: u64,
     pub steps: u64,
+    /// The budget's learner flags.
+    #[serde(default)]
+    pub budget_flags: Vec<String>,
     /// The run's configuration exactly as the grid gave it.
     pub spec: serde_json::Value,
     pub commit: String,
@@ -38,6 +41,8 @@ pub struct Marker {
 pub struct Plan {
     pub env: String,
     pub steps: u64,
+    /// The budget's learner flags, before each run's own.
+    pub learner_flags: Vec<String>,
     pub seeds: Vec<u64>,
     pub out: PathBuf,
     pub repo: PathBuf,
@@ -105,13 +110,14 @@ pub fn run_grid(plan: &Plan, specs: &[&RunSpec]) -> Result<Outcome> {
             let dir = run_folder(&plan.out, &spec.name, *seed);
             if let Some(m) = read_marker(&dir)? {
                 let want = serde_json::to_value(spec).expect("a spec serialises");
-                if m.env != plan.env || m.steps != plan.steps || m.spec != want {
+                if m.env != plan.env || m.steps != plan.steps || m.spec != want || m.budget_flags != plan.learner_flags {
                     bail!(
-                        "{} holds a finished run of another configuration (env {}, {} steps, {}); \
-                         choose another --out or delete that folder",
+                        "{} holds a finished run of another configuration (env {}, {} steps, budget flags {:?}, {}); \
+                         choose another --runs folder or delete that one",
                         dir.display(),
                         m.env,
                         m.steps,
+                        m.budget_flags,
                         m.spec
                     );
                 }
@@ -207,6 +213,7 @@ fn run_one(
     std::fs::create_dir_all(&job.dir)?;
     let spec = &job.spec;
     let mut learner_flags = vec!["--no-progress".to_string()];
+    learner_flags.extend(plan.learner_flags.iter().cloned());
     learner_flags.extend(spec.learner_flags.iter().cloned());
     let q_star = plan.q_star.as_ref().map(|p| p.display().to_string()).unwrap_or_default();
     let run_id = format!("x{}-{}-{}-s{}", std::process::id(), plan.env, spec.name, job.seed);
@@ -266,6 +273,7 @@ fn run_one(
         run: spec.name.clone(),
         seed: job.seed,
         steps: plan.steps,
+        budget_flags: plan.learner_flags.clone(),
         spec: serde_json::to_value(spec)?,
         commit: commit.to_string(),
         machine: machine.to_string(),
