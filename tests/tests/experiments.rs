@@ -1,0 +1,85 @@
+//! The experiment runner in its smoke form: `make experiments` runs
+//! `rdattack-experiments run` and then `report`; here the same two commands run
+//! experiments 1 and 4 of the grid on catch with the `smoke` budget (600 steps, 2 seeds),
+//! resume after a lost run, and draw figures and a table whose numbers come from the runs.
+
+use rdattack_tests::*;
+use serde_json::Value;
+use std::path::Path;
+use std::process::Command;
+use std::time::Duration;
+
+const LIMIT: Duration = Duration::from_secs(600);
+
+fn experiments(args: &[&str]) -> std::process::Output {
+    let mut c = Command::new(bin("rdattack-experiments"));
+    c.args(args).current_dir(root());
+    wait_with_watchdog(spawn(c), LIMIT, "rdattack-experiments")
+}
+
+/// Mean over the last tenth of a run's evaluation returns, computed here from metrics.jsonl.
+fn final_return(dir: &Path) -> f64 {
+    let text = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
+    let ev: Vec<f64> = text
+        .lines()
+        .filter(|l| l.contains("\"eval/return\""))
+        .map(|l| serde_json::from_str::<Value>(l).unwrap()["eval/return"].as_f64().unwrap())
+        .collect();
+    let k = (ev.len() / 10).max(1);
+    ev[ev.len() - k..].iter().sum::<f64>() / k as f64
+}
+
+#[test]
+fn the_grid_runs_resumes_and_draws_its_figures_from_the_runs() {
+    let tmp = scratch("experiments");
+    // A Q* for the targeted runs and `rule` (what `make pretrain` makes).
+    let pre = tmp.join("pretrain");
+    let out = run_pipeline(pipeline("catch", 1, 1_500, &pre, "exp-pretrain"), LIMIT, "pretrain");
+    assert!(out.status.success(), "{}", stderr(&out));
+    let q_star = pre.join("checkpoint");
+    let runs = tmp.join("runs");
+    let (runs_s, q_s) = (runs.display().to_string(), q_star.display().to_string());
+    let run_args =
+        ["run", "--env", "catch", "--budget", "smoke", "--seeds", "2", "--only", "1,4", "--runs", &runs_s, "--q-star", &q_s, "--no-progress"];
+    let out = experiments(&run_args);
+    let err = stderr(&out);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("12 runs (0 already finished, 12 to run)"), "{err}");
+
+    // Finished runs are skipped; a run whose marker is gone runs again, alone.
+    let out = experiments(&run_args);
+    assert!(stderr(&out).contains("(12 already finished, 0 to run)"), "{}", stderr(&out));
+    std::fs::remove_file(runs.join("rule__s2/experiment.json")).unwrap();
+    let out = experiments(&run_args);
+    assert!(out.status.success() && stderr(&out).contains("(11 already finished, 1 to run)"), "{}", stderr(&out));
+
+    // Figures and table.
+    let figs = tmp.join("results");
+    let figs_s = figs.display().to_string();
+    let out = experiments(&["report", "--env", "catch", "--budget", "smoke", "--seeds", "2", "--only", "1,4", "--runs", &runs_s, "--out", &figs_s]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    for f in ["exp1.png", "exp4.png"] {
+        let bytes = std::fs::read(figs.join(f)).unwrap_or_else(|_| panic!("{f} was drawn"));
+        assert!(bytes.starts_with(b"\x89PNG") && bytes.len() > 10_000, "{f} is a PNG with content");
+    }
+    let md = std::fs::read_to_string(figs.join("RESULTS.md")).unwrap();
+    // The nominal row's final return is the mean over seeds of each seed's last tenth.
+    let seeds: Vec<f64> = (1..=2).map(|s| final_return(&runs.join(format!("nominal__s{s}")))).collect();
+    let mean = seeds.iter().sum::<f64>() / 2.0;
+    let sd = ((seeds[0] - mean).powi(2) + (seeds[1] - mean).powi(2)).sqrt();
+    let row = md.lines().find(|l| l.contains("| `nominal` |")).expect("a nominal row");
+    assert!(row.contains(&format!("| {mean:.2} ± {sd:.2} |")), "{row} holds {mean:.2} ± {sd:.2}");
+    // Every run of both experiments is in the tables, with its ledger reconciled.
+    for name in ["random", "fixed-delay", "delay-dqn", "delay-dqn-targeted", "rule"] {
+        let row = md.lines().find(|l| l.contains(&format!("| `{name}` |"))).unwrap_or_else(|| panic!("a row for {name}"));
+        assert!(row.contains("| yes |"), "{row}");
+    }
+    assert!(md.contains("![experiment 4](exp4.png)") && md.contains("Commit:"), "{md}");
+
+    // A malformed grid is refused before anything runs.
+    let bad = tmp.join("bad.toml");
+    std::fs::write(&bad, "[[run]]\nname = \"x\"\nlabel = \"x\"\nattack = \"nope\"\n").unwrap();
+    let out = experiments(&["run", "--env", "catch", "--grid", &bad.display().to_string()]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("in the grid"), "{}", stderr(&out));
+}
