@@ -8,8 +8,12 @@ cd "$(dirname "$0")/.."
 source scripts/env.sh
 SEED=${SEED:-1}
 MINUTES=${MINUTES:-1}
-SOAK_SECONDS=${SOAK_SECONDS:-$((MINUTES * 60))}
 PERIOD=${PERIOD:-2}
+for v in MINUTES PERIOD ${SOAK_SECONDS:+SOAK_SECONDS}; do
+  [[ ${!v} =~ ^[0-9]+$ && ${!v} -gt 0 ]] || { echo "soak: $v=${!v} is not a positive whole number (e.g. make soak MINUTES=5)" >&2; exit 2; }
+done
+[[ $SEED =~ ^[0-9]+$ ]] || { echo "soak: SEED=$SEED is not a whole number" >&2; exit 2; }
+SOAK_SECONDS=${SOAK_SECONDS:-$((MINUTES * 60))}
 RUN_DIR=${RUN_DIR:-runs/soak__s${SEED}__$(date +%s)}
 RUN_ID=soak-$$-$(date +%s)
 mkdir -p "$RUN_DIR"

@@ -94,11 +94,16 @@ struct Resolved {
     runs: PathBuf,
 }
 
-fn resolve(c: &Common) -> Result<Resolved> {
+fn check_env(env: &str) -> Result<()> {
     const ENVS: [&str; 4] = ["catch", "minatar-breakout", "pong", "breakout"];
-    if !ENVS.contains(&c.env.as_str()) {
-        bail!("unknown env {:?}: one of {}", c.env, ENVS.join(", "));
+    if !ENVS.contains(&env) {
+        bail!("unknown env {env:?}: one of {}", ENVS.join(", "));
     }
+    Ok(())
+}
+
+fn resolve(c: &Common) -> Result<Resolved> {
+    check_env(&c.env)?;
     let grid = Grid::load(&c.grid)?;
     let budget_key = c.budget.clone().unwrap_or_else(|| c.env.clone());
     let b = grid.budget(&budget_key)?.clone();
@@ -132,6 +137,7 @@ fn real_main(cli: Cli) -> Result<ExitCode> {
     let repo = std::env::current_dir()?;
     match cli.cmd {
         Cmd::Budget { env, budget, grid, field } => {
+            check_env(&env)?;
             let g = Grid::load(&grid)?;
             let b = g.budget(budget.as_deref().unwrap_or(&env))?;
             let v = match field.as_str() {
