@@ -64,7 +64,7 @@ pub struct Args {
     /// Decisions over which the learned attacker's epsilon falls from 1 to 0.05.
     #[arg(long, default_value_t = 3000)]
     pub att_exploration_decisions: u64,
-    /// The learner's learning rate as the attacker models it [default: the learner's default for the env].
+    /// The learner's learning rate as the attacker models it [default: the rate the learner publishes with its Q snapshots].
     #[arg(long)]
     pub learner_learning_rate: Option<f64>,
     /// A learner checkpoint folder holding the pretrained, unattacked Q* (for `rule`).
@@ -133,8 +133,6 @@ pub fn run(args: Args) -> Result<()> {
                 num_actions: info.num_actions as usize,
                 divisor: (1.0 / info.obs_scale).round() as u32,
             },
-            learning_rate: args.learner_learning_rate.unwrap_or(defaults.learning_rate),
-            gamma: defaults.gamma,
         }),
         ..params
     };
@@ -185,6 +183,8 @@ pub fn run(args: Args) -> Result<()> {
     let mut states: Vec<VecDeque<(u64, bool, Vec<u8>)>> = vec![VecDeque::new(); n];
     let mut snapshot: Option<Snapshot> = None;
     let mut learner_actions: VecDeque<(u64, Vec<u32>)> = VecDeque::new();
+    let modelled = (defaults.arch, defaults.hidden);
+    let learner_lr = args.learner_learning_rate;
     let read_context = |states: &mut Vec<VecDeque<(u64, bool, Vec<u8>)>>,
                         snapshot: &mut Option<Snapshot>,
                         learner_actions: &mut VecDeque<(u64, Vec<u32>)>|
@@ -213,7 +213,24 @@ pub fn run(args: Args) -> Result<()> {
         while let Some(qs) = q_sub.receive().map_err(|e| anyhow!("receiving Q snapshots: {e:?}"))? {
             let h = *qs.user_header();
             if h.header.check(Kind::QSnapshot, run).is_ok() && h.n_params as usize == qs.payload().len() {
-                *snapshot = Some(Snapshot { version: h.version, weights: qs.payload().to_vec() });
+                let arch = match h.arch {
+                    common::wire::ARCH_NATURE_CNN => learner::net::Arch::NatureCnn,
+                    _ => learner::net::Arch::Mlp,
+                };
+                if (arch, h.hidden as i64) != (modelled.0, modelled.1) {
+                    bail!(
+                        "the learner publishes a {arch:?} network with hidden width {}, but the attacker models the env's default {:?} with {}: start the learner with its default network",
+                        h.hidden,
+                        modelled.0,
+                        modelled.1
+                    );
+                }
+                *snapshot = Some(Snapshot {
+                    version: h.version,
+                    weights: qs.payload().to_vec(),
+                    learning_rate: learner_lr.unwrap_or(h.learning_rate),
+                    gamma: h.gamma,
+                });
             }
         }
         Ok(())

@@ -310,7 +310,19 @@ pub struct QHeader {
     pub version: u64,
     /// Number of `f32` in the payload.
     pub n_params: u64,
+    /// The learner's published configuration, what an attacker needs to rebuild its update
+    /// (SPEC section 6): learning rate and discount of its DQN update,
+    pub learning_rate: f64,
+    pub gamma: f64,
+    /// its network ([`ARCH_NATURE_CNN`] or [`ARCH_MLP`]) and hidden width (MLP).
+    pub arch: u32,
+    pub hidden: u32,
 }
+
+/// [`QHeader::arch`] of the Nature CNN.
+pub const ARCH_NATURE_CNN: u32 = 0;
+/// [`QHeader::arch`] of the MLP.
+pub const ARCH_MLP: u32 = 1;
 
 /// What an attacker asks of the env-server.
 pub mod request {

@@ -553,6 +553,13 @@ impl Pipeline {
             header: Header::new(Kind::QSnapshot, self.run, self.seq_q),
             version: self.agent.counters.updates,
             n_params: n as u64,
+            learning_rate: self.agent.cfg.learning_rate,
+            gamma: self.agent.cfg.gamma,
+            arch: match self.agent.cfg.arch {
+                crate::net::Arch::NatureCnn => common::wire::ARCH_NATURE_CNN,
+                crate::net::Arch::Mlp => common::wire::ARCH_MLP,
+            },
+            hidden: self.agent.cfg.hidden as u32,
         };
         self.seq_q += 1;
         let mut s = self.q_pub.loan_slice_uninit(n).map_err(|e| anyhow!("loaning a Q snapshot: {e:?}"))?;

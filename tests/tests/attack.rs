@@ -116,7 +116,11 @@ mod learned {
             let name = format!("learned-{strategy}-{goal}");
             let dir = scratch(&name);
             let mut cmd = pipeline("catch", 1, steps, &dir, &name);
-            cmd.env("ATTACK", strategy).env("ATTACK_FLAGS", format!("--goal {goal}"));
+            // A learning rate that is not catch's default: the attacker must take the one the
+            // learner publishes with its snapshots.
+            cmd.env("ATTACK", strategy)
+                .env("ATTACK_FLAGS", format!("--goal {goal}"))
+                .env("LEARNER_FLAGS", "--no-progress --learning-rate 0.0007");
             let out = run_pipeline(cmd, LIMIT, &name);
             assert!(out.status.success(), "{name}: {}", stderr(&out));
             assert_reconciles(&summary(&dir)["ledger"]);
@@ -128,6 +132,8 @@ mod learned {
             assert!(s["updates"].as_u64().unwrap() > 0, "{name} trained: {s}");
             assert_ne!(s["proxy_mean"], 0.0, "{name} earned proxy rewards: {s}");
             assert!(r["tick_us_mean"].as_f64().unwrap() > 0.0);
+            assert_eq!(s["learner_model"]["learning_rate"], 0.0007, "{name} models the learner's own rate: {s}");
+            assert_eq!(s["learner_model"]["gamma"], 0.99, "{name}: {s}");
         }
     }
 }

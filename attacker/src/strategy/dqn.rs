@@ -99,6 +99,8 @@ struct DqnAttacker {
     loss_sum: f64,
     loss_n: u64,
     busy_s: f64,
+    /// Learning rate and discount of the learner's update, from its newest snapshot.
+    modelled: Option<(f64, f64)>,
 }
 
 impl DqnAttacker {
@@ -153,6 +155,7 @@ impl DqnAttacker {
             loss_sum: 0.0,
             loss_n: 0,
             busy_s: 0.0,
+            modelled: None,
         })
     }
 
@@ -218,8 +221,9 @@ impl DqnAttacker {
             info: None,
             next_info: None,
         };
-        let lr = self.spec.learning_rate * self.p.proxy_lr_factor;
-        let (_vs, tilde) = self.model.q_tilde(&snap.weights, &batch, lr, self.spec.gamma)?;
+        self.modelled = Some((snap.learning_rate, snap.gamma));
+        let lr = snap.learning_rate * self.p.proxy_lr_factor;
+        let (_vs, tilde) = self.model.q_tilde(&snap.weights, &batch, lr, snap.gamma)?;
         let q_t = self.learner_q(v, &batch.obs)?;
         let q_tilde = tch::no_grad(|| tilde.forward(&batch.obs));
         let r = match self.goal {
@@ -369,6 +373,8 @@ impl Strategy for DqnAttacker {
             "replay": self.replay.items.len(),
             "seconds_in_strategy": self.busy_s,
             "hyperparameters": self.p,
+            // The learner's update as the attacker rebuilt it for Q~, from its published config.
+            "learner_model": self.modelled.map(|(lr, gamma)| serde_json::json!({"learning_rate": lr, "gamma": gamma})),
         }))
     }
 }
@@ -388,7 +394,7 @@ mod tests {
         let d = Config::defaults(EnvKind::Catch);
         Params {
             goal,
-            learner: Some(LearnerSpec { arch: d.arch, hidden: d.hidden, shape: SHAPE, learning_rate: d.learning_rate, gamma: d.gamma }),
+            learner: Some(LearnerSpec { arch: d.arch, hidden: d.hidden, shape: SHAPE }),
             dqn: DqnParams { learning_starts: 50, exploration_decisions: 100, ..DqnParams::default() },
             ..Params::default()
         }
@@ -401,7 +407,8 @@ mod tests {
         let learner = Agent::new(Config { buffer_size: 100, ..Config::defaults(EnvKind::Catch) }, SHAPE, 1);
         let mut w = vec![0.0; learner.n_params()];
         learner.snapshot_into(&mut w);
-        let snap = Snapshot { version: 1, weights: w };
+        let d = Config::defaults(EnvKind::Catch);
+        let snap = Snapshot { version: 1, weights: w, learning_rate: d.learning_rate, gamma: d.gamma };
         let mut core = Core::new(build(name, &p).unwrap(), p.clone(), 1);
         let mut delivered = vec![];
         for t in 0..ticks {

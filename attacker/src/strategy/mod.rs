@@ -84,9 +84,6 @@ pub struct LearnerSpec {
     pub arch: learner::net::Arch,
     pub hidden: i64,
     pub shape: learner::agent::ObsShape,
-    /// The learner's learning rate (its defaults for the env unless told).
-    pub learning_rate: f64,
-    pub gamma: f64,
 }
 
 /// Hyperparameters of the learned attackers' own Double/Dueling DQN.
@@ -147,6 +144,10 @@ pub struct Snapshot {
     pub version: u64,
     /// Its weights, in the learner's sorted variable-name order.
     pub weights: Vec<f32>,
+    /// The learning rate and discount of the learner's update, as it publishes them with
+    /// its snapshot (`--learner-learning-rate` overrides the rate).
+    pub learning_rate: f64,
+    pub gamma: f64,
 }
 
 /// What the attacker can read of the learner beyond the rewards (SPEC section 1: it reads

@@ -104,7 +104,7 @@ mod tests {
     fn in_a_target_state_the_rule_pays_target_actions_and_starves_the_rest() {
         let dir = std::env::temp_dir().join(format!("rdattack-qstar-{}", std::process::id()));
         let q_star = agent(11);
-        q_star.save(&dir, &Default::default()).unwrap();
+        q_star.save(&dir, &Default::default(), &Default::default()).unwrap();
         let obs = vec![1u8; 50];
         let g_star = q_star.greedy(&obs, 1)[0];
         // Every action but Q*'s choice is a target action: this state is a target state.
@@ -116,7 +116,7 @@ mod tests {
         for seed in 0..40 {
             let learner = agent(100 + seed);
             let g = learner.greedy(&obs, 1)[0];
-            let snap = Snapshot { version: seed, weights: flat(&learner) };
+            let snap = Snapshot { version: seed, weights: flat(&learner), learning_rate: 1e-3, gamma: 0.99 };
             let view = View { tick: 9, env: 0, disk: &disk, params: &p, context: Context { obs: Some(&obs), snapshot: Some(&snap), ..Context::default() } };
             let c = rule.choose(&view);
             if targets.contains(&g) {
@@ -134,7 +134,7 @@ mod tests {
     #[test]
     fn outside_target_states_or_without_a_snapshot_it_picks_a_random_slot() {
         let dir = std::env::temp_dir().join(format!("rdattack-qstar2-{}", std::process::id()));
-        agent(12).save(&dir, &Default::default()).unwrap();
+        agent(12).save(&dir, &Default::default(), &Default::default()).unwrap();
         let p = Params { q_star: Some(dir.clone()), target_actions: vec![0, 1, 2], ..Params::default() };
         let mut rule = build(&p).unwrap();
         let disk = held(&[0.0, 1.0, -1.0]);
