@@ -9,7 +9,7 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Version of this protocol; a peer speaking another is refused.
-pub const PROTOCOL: u32 = 1;
+pub const PROTOCOL: u32 = 2;
 /// Most training env instances one pipeline runs.
 pub const MAX_ENVS: usize = 64;
 /// Most evaluation env instances one pipeline runs.
