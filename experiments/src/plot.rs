@@ -53,13 +53,15 @@ fn register_font() -> Result<()> {
 /// Draws the panels side by side into `path`.
 pub fn draw(path: &Path, title: &str, panels: &[PanelData]) -> Result<()> {
     register_font()?;
-    let (w, h) = (560u32, 460u32);
+    let (w, h) = (620u32, 460u32);
     let width = w * panels.len().max(1) as u32;
     let root = BitMapBackend::new(path, (width, h + 40)).into_drawing_area();
     let err = |e: DrawingAreaErrorKind<_>| anyhow!("drawing {}: {e:?}", path.display());
     root.fill(&WHITE).map_err(err)?;
     let (head, body) = root.split_vertically(40);
-    head.titled(title, ("sans-serif", 20)).map_err(err)?;
+    // A title that fits the width: about 0.55 em per character.
+    let size = (width as f64 / (title.chars().count() as f64 * 0.55)).clamp(11.0, 20.0);
+    head.titled(title, ("sans-serif", size)).map_err(err)?;
     let areas = body.split_evenly((1, panels.len().max(1)));
     for (area, p) in areas.iter().zip(panels) {
         let pts = p.lines.iter().flat_map(|(_, b)| b.iter());
