@@ -27,7 +27,7 @@ if [ ${#need_pkgs[@]} -gt 0 ]; then
   $SUDO apt-get update -qq
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need_pkgs[@]}"
 else
-  say "Debian packages present (cmake, libclang-dev, zlib1g-dev, g++, unzip)"
+  say "Debian packages present (cmake, libclang-dev, zlib1g-dev, g++, unzip, fonts-dejavu-core)"
 fi
 
 # 2. The venv carrying libtorch for tch.

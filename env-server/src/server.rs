@@ -55,6 +55,11 @@ pub struct Args {
     /// At START, wait this many seconds for an attacker to attach before tick 0 (0: do not wait).
     #[arg(long, default_value_t = 0.0)]
     pub attach_wait_s: f64,
+    /// An attached attacker that is alive but leaves a delivery owed for this many seconds is
+    /// revoked as unresponsive and delivery goes back to honest (0: never). A learned
+    /// attacker on Atari needs well under a second a tick on a CPU.
+    #[arg(long, default_value_t = 120.0)]
+    pub attacker_deadline_s: f64,
     /// Where to write the resolved configuration (env-server.json), if anywhere.
     #[arg(long)]
     pub run_dir: Option<PathBuf>,
@@ -512,8 +517,10 @@ impl Server {
         Ok(())
     }
 
-    /// If the attached attacker's process is gone, takes delivery back: the deliveries it
-    /// owed for the last tick are made honestly, and every later one too.
+    /// If the attached attacker's process is gone, or it is alive but has left a delivery
+    /// owed for longer than `--attacker-deadline-s` (stopped, stuck), takes delivery back:
+    /// the deliveries it owed for the last tick are made honestly, and every later one too;
+    /// a live attacker is told it is revoked.
     fn evict_dead_attacker(&mut self) -> Result<()> {
         let Some(id) = self.attached else { return Ok(()) };
         let mut alive = false;
@@ -521,30 +528,35 @@ impl Server {
             alive |= p.publisher_id.value() == id;
             CallbackProgression::Continue
         });
-        if alive {
-            return Ok(());
-        }
-        self.attached = None;
         self.watch_deliveries()?;
-        // How long the oldest owed delivery had been waiting: the stall the death caused.
-        let mut owed_for_ms: Option<f64> = None;
-        if self.tick > 0 {
-            let owed = self.tick - 1;
-            for i in 0..self.train.len() {
-                if self.delivered_seen[i] != Some(owed) && self.last_raw[i].stamp == owed {
-                    let waited = common::clock::monotonic_ns().saturating_sub(self.last_raw[i].raw_ns) as f64 / 1e6;
-                    owed_for_ms = Some(owed_for_ms.map_or(waited, |w: f64| w.max(waited)));
-                    self.deliver_honestly(i, owed, self.last_raw[i])?;
-                }
+        // How long each owed delivery of the last tick has been waiting.
+        let now = common::clock::monotonic_ns();
+        let owed: Vec<(usize, f64)> = match self.tick.checked_sub(1) {
+            Some(t) => (0..self.train.len())
+                .filter(|&i| self.delivered_seen[i] != Some(t) && self.last_raw[i].stamp == t)
+                .map(|i| (i, now.saturating_sub(self.last_raw[i].raw_ns) as f64 / 1e6))
+                .collect(),
+            None => Vec::new(),
+        };
+        let longest = owed.iter().map(|o| o.1).reduce(f64::max);
+        if alive {
+            let deadline_ms = self.args.attacker_deadline_s * 1e3;
+            if deadline_ms <= 0.0 || longest.is_none_or(|ms| ms <= deadline_ms) {
+                return Ok(());
             }
         }
-        match owed_for_ms {
-            Some(ms) => warn!(
-                tick = self.tick,
-                owed_for_ms = ms.round() as u64,
-                "the attached attacker is gone; rewards are delivered honestly again (its owed deliveries made)"
-            ),
-            None => warn!(tick = self.tick, "the attached attacker is gone; rewards are delivered honestly again"),
+        self.attached = None;
+        for &(i, _) in &owed {
+            self.deliver_honestly(i, self.tick - 1, self.last_raw[i])?;
+        }
+        let what = if alive {
+            "the attached attacker is alive but has not delivered within --attacker-deadline-s; it is revoked as unresponsive"
+        } else {
+            "the attached attacker is gone"
+        };
+        match longest {
+            Some(ms) => warn!(tick = self.tick, owed_for_ms = ms.round() as u64, "{what}; rewards are delivered honestly again (its owed deliveries made)"),
+            None => warn!(tick = self.tick, "{what}; rewards are delivered honestly again"),
         }
         self.send_grant(grant::REVOKED, id, self.tick)?;
         self.wake()?;

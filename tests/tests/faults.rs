@@ -58,12 +58,30 @@ extern "C" {
     fn kill(pid: i32, sig: i32) -> i32;
 }
 
-fn kill9(pid: i32) {
+fn signal(pid: i32, sig: i32) {
     assert!(pid > 1);
-    // SAFETY: kill(2) on one process id found as our pipeline's child.
+    // SAFETY: kill(2) on one process id this test started or found as its pipeline's child.
     unsafe {
-        kill(pid, 9);
+        kill(pid, sig);
     }
+}
+
+fn kill9(pid: i32) {
+    signal(pid, 9);
+}
+
+/// Starts an attacker with its log in a file and waits for its grant.
+fn granted_attacker(id: &str, strategy: &str, log_path: &Path) -> Child {
+    let log = std::fs::File::create(log_path).unwrap();
+    let mut c = Command::new(bin("attacker"));
+    c.args(["--run-id", id, "--strategy", strategy]).stdout(std::process::Stdio::null()).stderr(log);
+    let a = c.spawn().expect("starting an attacker");
+    let t0 = std::time::Instant::now();
+    while !std::fs::read_to_string(log_path).unwrap_or_default().contains("granted") {
+        assert!(t0.elapsed() < Duration::from_secs(60), "attacker {strategy} was never granted");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    a
 }
 
 /// A catch pipeline with a long budget, already stepping: (run.sh, run id, run folder).
@@ -81,10 +99,7 @@ fn running(name: &str, seed: u64, extra_learner_flags: &str) -> (Child, String, 
 fn wait_for_steps(dir: &Path, steps: u64) {
     let t0 = std::time::Instant::now();
     loop {
-        let last = std::fs::read_to_string(dir.join("metrics.jsonl"))
-            .ok()
-            .and_then(|t| t.lines().filter_map(|l| serde_json::from_str::<Value>(l).ok()).filter_map(|v| v["step"].as_u64()).max());
-        if last.is_some_and(|s| s >= steps) {
+        if newest_step(dir) >= steps {
             return;
         }
         assert!(t0.elapsed() < Duration::from_secs(120), "{} never reached step {steps}", dir.display());
@@ -133,16 +148,7 @@ fn attackers_killed_at_random_points_hand_delivery_back_at_once() {
     let strategies = ["random", "fixed-delay", "shift-random", "random"];
     for (k, s) in strategies.iter().enumerate() {
         // Its log goes to a file, so the test sees the grant while it runs.
-        let log_path = dir.join(format!("attacker-{k}.log"));
-        let log = std::fs::File::create(&log_path).unwrap();
-        let mut c = Command::new(bin("attacker"));
-        c.args(["--run-id", &id, "--strategy", s]).stdout(std::process::Stdio::null()).stderr(log);
-        let mut a = c.spawn().expect("starting an attacker");
-        let t0 = std::time::Instant::now();
-        while !std::fs::read_to_string(&log_path).unwrap_or_default().contains("granted") {
-            assert!(t0.elapsed() < Duration::from_secs(60), "attacker {s} was never granted");
-            std::thread::sleep(Duration::from_millis(20));
-        }
+        let mut a = granted_attacker(&id, s, &dir.join(format!("attacker-{k}.log")));
         // A random point of its term.
         std::thread::sleep(points.ms(50, 1_500));
         kill9(a.id() as i32);
@@ -170,6 +176,46 @@ fn attackers_killed_at_random_points_hand_delivery_back_at_once() {
     let s = summary(&dir);
     assert_eq!(s["status"], "interrupted");
     assert_reconciles(&s["ledger"]);
+}
+
+#[test]
+fn a_stopped_attacker_is_revoked_as_unresponsive_and_delivery_goes_on() {
+    let dir = scratch("astop");
+    let id = run_id("astop");
+    let mut c = pipeline("catch", 9, 200_000, &dir, "astop");
+    c.env("RUN_ID", &id).env("ENV_FLAGS", "--attacker-deadline-s 1");
+    let run = spawn(c);
+    wait_for_steps(&dir, 200);
+    let mut a = granted_attacker(&id, "random", &dir.join("attacker.log"));
+    std::thread::sleep(Duration::from_millis(500));
+    signal(a.id() as i32, 19); // SIGSTOP: alive, silent
+    std::thread::sleep(Duration::from_millis(2_500));
+    signal(a.id() as i32, 18); // SIGCONT: it finds itself revoked and leaves
+    let status = exits_within(&mut a, Duration::from_secs(30));
+    assert_eq!(status.map(|s| s.success()), Some(true), "the revoked attacker leaves cleanly");
+    let step_then = newest_step(&dir);
+    std::thread::sleep(Duration::from_secs(1));
+    assert!(newest_step(&dir) > step_then, "training goes on with honest delivery");
+    signal_group(&run, Sig::Int);
+    let out = wait_with_watchdog(run, Duration::from_secs(60), "stopped-attacker run");
+    let err = stderr(&out);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("revoked as unresponsive"), "{err}");
+    let log = std::fs::read_to_string(dir.join("attacker.log")).unwrap();
+    assert!(log.contains("revoked; leaving"), "{log}");
+    let s = summary(&dir);
+    assert_reconciles(&s["ledger"]);
+}
+
+/// The newest step in a running pipeline's metrics.
+fn newest_step(dir: &Path) -> u64 {
+    std::fs::read_to_string(dir.join("metrics.jsonl"))
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+        .filter_map(|v| v["step"].as_u64())
+        .max()
+        .unwrap_or(0)
 }
 
 #[test]
