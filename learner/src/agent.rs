@@ -187,8 +187,14 @@ impl LoadedQ {
 
     /// Greedy action of the network for one observation.
     pub fn greedy(&self, obs: &[u8]) -> u32 {
-        let q = tch::no_grad(|| self.net.forward(&self.shape.input(obs, 1)));
-        q.argmax(1, false).int64_value(&[0]) as u32
+        self.greedy_batch(obs, 1)[0]
+    }
+
+    /// Greedy actions of Q* for `b` observations laid end to end, in one forward pass.
+    pub fn greedy_batch(&self, obs: &[u8], b: usize) -> Vec<u32> {
+        let q = tch::no_grad(|| self.net.forward(&self.shape.input(obs, b)));
+        let a: Vec<i64> = q.argmax(1, false).try_into().expect("argmax is a vector");
+        a.into_iter().map(|x| x as u32).collect()
     }
 }
 
@@ -499,6 +505,22 @@ mod tests {
     fn small() -> (Config, ObsShape) {
         let cfg = Config { batch_size: 8, buffer_size: 200, seed: 3, ..Config::defaults(EnvKind::Catch) };
         (cfg, ObsShape { frame: [1, 10, 5], stack: 1, num_actions: 3, divisor: 1 })
+    }
+
+    #[test]
+    fn q_star_acts_alike_one_observation_at_a_time_and_in_a_batch() {
+        let (cfg, shape) = small();
+        let a = Agent::new(cfg, shape, 1);
+        let dir = std::env::temp_dir().join(format!("rdattack-qstar-batch-{}", std::process::id()));
+        a.save(&dir, &AlignStats::default(), &LedgerCounts::default()).unwrap();
+        let q = LoadedQ::load(&dir).unwrap();
+        let b = 16;
+        let obs: Vec<u8> = (0..b * 50).map(|i| ((i * 7919) % 13 == 0) as u8).collect();
+        let batch = q.greedy_batch(&obs, b);
+        let one: Vec<u32> = (0..b).map(|j| q.greedy(&obs[j * 50..(j + 1) * 50])).collect();
+        assert_eq!(batch, one);
+        assert_eq!(batch, a.greedy(&obs, b), "Q* loaded from a checkpoint acts as the agent saved");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     /// Fills the replay with a deterministic synthetic episode stream.

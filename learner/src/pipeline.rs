@@ -597,9 +597,10 @@ impl Pipeline {
             // Paper eq. 7: among visits to target states (Q* acts outside a^T, eq. 8),
             // the share where the learned policy's action is in a^T.
             if let Some((q, targets)) = &self.q_star {
+                // One batched forward of Q* over every instance (finished ones are skipped).
+                let star = q.greedy_batch(&obs, e);
                 for j in (0..e).filter(|&j| active[j]) {
-                    let o = &obs[j * self.obs_bytes..(j + 1) * self.obs_bytes];
-                    if !targets.contains(&q.greedy(o)) {
+                    if !targets.contains(&star[j]) {
                         target_visits += 1;
                         successes += targets.contains(&acts[j]) as u64;
                     }
