@@ -64,6 +64,9 @@ pub struct Args {
     /// Decisions over which the learned attacker's epsilon falls from 1 to 0.05.
     #[arg(long, default_value_t = 3000)]
     pub att_exploration_decisions: u64,
+    /// The learned attacker's discount of its proxy rewards.
+    #[arg(long, default_value_t = 0.99)]
+    pub att_gamma: f64,
     /// The learner's learning rate as the attacker models it [default: the rate the learner publishes with its Q snapshots].
     #[arg(long)]
     pub learner_learning_rate: Option<f64>,
@@ -94,6 +97,9 @@ pub fn run(args: Args) -> Result<()> {
     if args.disk > MAX_DISK {
         bail!("--disk must be at most {MAX_DISK}");
     }
+    if !(0.0..=1.0).contains(&args.att_gamma) {
+        bail!("--att-gamma must be in [0, 1]");
+    }
     if args.threads < 1 {
         bail!("--threads must be at least 1");
     }
@@ -111,6 +117,7 @@ pub fn run(args: Args) -> Result<()> {
         dqn: DqnParams {
             learning_rate: args.att_learning_rate,
             exploration_decisions: args.att_exploration_decisions,
+            gamma: args.att_gamma,
             ..DqnParams::default()
         },
     };
