@@ -34,7 +34,7 @@ build: setup ## build every binary (release)
 	@echo "[build] cargo build --release --workspace"
 	@$(CARGO) build --release --workspace
 
-test: build ## run the test suite (unit tests and pipeline tests on the built-in games)
+test: build ## run the test suite (unit, property, pipeline, attack, fault and experiment-runner tests on the built-in games)
 	@echo "[test] cargo test --release --workspace"
 	@$(CARGO) test --release --workspace
 
@@ -79,7 +79,7 @@ report: build ## draw the figures and RESULTS.md of ENV's grid into docs/results
 soak: build ## catch trains while attackers attach, swap, detach and die (kill -9) for MINUTES (1); checks the ledger
 	@MINUTES=$(or $(MINUTES),1) SEED=$(SEED) bash scripts/soak.sh
 
-bench-sps: build ## env-only vs full-training steps/s for catch and pong, replay bytes per transition
+bench-sps: build ## env-only vs full-training steps/s for catch and pong, replay bytes per transition, the learned attacker's cost per tick
 	@bash scripts/bench-sps.sh
 
 bench-channel: build ## latency per hop and deliveries/s: honest, none, random, shift-random over iceoryx2, against Unix sockets
