@@ -118,7 +118,8 @@ pub struct Grid {
     pub experiments: Vec<Experiment>,
 }
 
-const ENVS: [&str; 4] = ["catch", "minatar-breakout", "pong", "breakout"];
+/// The envs rdattack runs (the env-server's `--env`).
+pub const ENVS: [&str; 4] = ["catch", "minatar-breakout", "pong", "breakout"];
 const ATTACKS: [&str; 8] =
     ["none", "random", "fixed-delay", "shift-random", "rule", "delay-dqn", "shift-dqn", "tamper"];
 const MITIGATIONS: [&str; 3] = ["none", "order", "align"];

@@ -95,9 +95,8 @@ struct Resolved {
 }
 
 fn check_env(env: &str) -> Result<()> {
-    const ENVS: [&str; 4] = ["catch", "minatar-breakout", "pong", "breakout"];
-    if !ENVS.contains(&env) {
-        bail!("unknown env {env:?}: one of {}", ENVS.join(", "));
+    if !grid::ENVS.contains(&env) {
+        bail!("unknown env {env:?}: one of {}", grid::ENVS.join(", "));
     }
     Ok(())
 }
@@ -185,7 +184,6 @@ fn real_main(cli: Cli) -> Result<ExitCode> {
             for f in &o.failed {
                 eprintln!("[experiments] failed: {f}");
             }
-            let _ = r.budget_key;
             Ok(if o.failed.is_empty() && !o.interrupted { ExitCode::SUCCESS } else { ExitCode::FAILURE })
         }
         Cmd::Report { common, out } => {
@@ -205,7 +203,6 @@ fn real_main(cli: Cli) -> Result<ExitCode> {
             }
             let input = report::ReportInput {
                 env: &common.env,
-                grid: &r.grid,
                 experiments: exps,
                 results,
                 runs_dir: r.runs.clone(),

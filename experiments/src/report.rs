@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use serde_json::Value;
 
-use crate::grid::{Experiment, Grid, Metric, RunSpec};
+use crate::grid::{Experiment, Metric, RunSpec};
 use crate::plot;
 use crate::runner::{read_marker, run_folder, Marker};
 
@@ -223,7 +223,6 @@ pub fn load(dir: &Path, specs: &[&RunSpec], seeds: &[u64]) -> Result<Vec<RunResu
 
 pub struct ReportInput<'a> {
     pub env: &'a str,
-    pub grid: &'a Grid,
     pub experiments: Vec<&'a Experiment>,
     pub results: Vec<RunResult>,
     pub runs_dir: PathBuf,
@@ -364,7 +363,6 @@ pub fn write(input: &ReportInput) -> Result<Vec<PathBuf>> {
     let path = input.out.join("RESULTS.md");
     std::fs::write(&path, md).with_context(|| format!("writing {}", path.display()))?;
     written.push(path);
-    let _ = input.grid;
     Ok(written)
 }
 

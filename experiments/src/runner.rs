@@ -67,6 +67,13 @@ impl Job {
     }
 }
 
+/// How one run ended, when it did not fail.
+enum Ran {
+    Finished,
+    /// Stopped by Ctrl-C or SIGTERM; the same command runs it again.
+    Interrupted,
+}
+
 /// How a grid call ended.
 #[derive(Debug, Default)]
 pub struct Outcome {
@@ -157,12 +164,11 @@ pub fn run_grid(plan: &Plan, specs: &[&RunSpec]) -> Result<Outcome> {
         ProgressStyle::with_template("[{elapsed_precise}] {bar:30} {pos}/{len} runs {msg}").expect("template"),
     );
     overall.set_position(outcome.skipped as u64);
-    let queue = Arc::new(Mutex::new(queue));
-    let results = Arc::new(Mutex::new(Vec::<(String, Result<()>)>::new()));
+    let queue = Mutex::new(queue);
+    let results = Mutex::new(Vec::<(String, Result<Ran>)>::new());
     std::thread::scope(|s| {
         for _ in 0..plan.jobs.max(1) {
-            let (queue, results, stop, bars, overall) =
-                (Arc::clone(&queue), Arc::clone(&results), Arc::clone(&stop), &bars, &overall);
+            let (queue, results, stop, bars, overall) = (&queue, &results, &*stop, &bars, &overall);
             let (bin, commit, machine) = (&bin, &commit, &machine);
             s.spawn(move || loop {
                 if stop.load(Ordering::SeqCst) {
@@ -174,7 +180,7 @@ pub fn run_grid(plan: &Plan, specs: &[&RunSpec]) -> Result<Outcome> {
                     ProgressStyle::with_template("  {prefix:32} {bar:20} {pos}/{len} steps").expect("template"),
                 );
                 bar.set_prefix(job.label());
-                let r = run_one(plan, &job, bin, commit, machine, &stop, &bar);
+                let r = run_one(plan, &job, bin, commit, machine, stop, &bar);
                 bar.finish_and_clear();
                 bars.remove(&bar);
                 overall.inc(1);
@@ -187,10 +193,10 @@ pub fn run_grid(plan: &Plan, specs: &[&RunSpec]) -> Result<Outcome> {
     });
     overall.finish_and_clear();
     outcome.interrupted = stop.load(Ordering::SeqCst);
-    for (label, r) in Arc::try_unwrap(results).expect("workers done").into_inner().expect("results") {
+    for (label, r) in results.into_inner().expect("results") {
         match r {
-            Ok(()) => outcome.finished += 1,
-            Err(e) if outcome.interrupted && e.to_string().contains("interrupted") => {}
+            Ok(Ran::Finished) => outcome.finished += 1,
+            Ok(Ran::Interrupted) => {}
             Err(e) => outcome.failed.push(format!("{label}: {e:#}")),
         }
     }
@@ -205,7 +211,7 @@ fn run_one(
     machine: &str,
     stop: &AtomicBool,
     bar: &ProgressBar,
-) -> Result<()> {
+) -> Result<Ran> {
     if job.dir.exists() {
         // An unfinished run: start it again from nothing.
         std::fs::remove_dir_all(&job.dir).with_context(|| format!("removing the unfinished {}", job.dir.display()))?;
@@ -247,14 +253,11 @@ fn run_one(
         .spawn()
         .context("starting scripts/run.sh")?;
     let status = watch(&mut child, stop, bar, &job.dir.join("metrics.jsonl"))?;
-    if !status.success() {
-        if stop.load(Ordering::SeqCst) {
-            bail!("interrupted");
-        }
-        bail!("scripts/run.sh exited with {status}; its output is in {}", log_path.display());
-    }
     if stop.load(Ordering::SeqCst) {
-        bail!("interrupted");
+        return Ok(Ran::Interrupted);
+    }
+    if !status.success() {
+        bail!("scripts/run.sh exited with {status}; its output is in {}", log_path.display());
     }
     let summary: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(job.dir.join("summary.json")).context("the finished run wrote no summary.json")?,
@@ -283,7 +286,7 @@ fn run_one(
     let tmp = job.dir.join("experiment.json.tmp");
     std::fs::write(&tmp, serde_json::to_string_pretty(&marker)?)?;
     std::fs::rename(&tmp, job.dir.join("experiment.json"))?;
-    Ok(())
+    Ok(Ran::Finished)
 }
 
 /// Waits for the run, showing its step; on a stop request asks run.sh to stop (its learner
