@@ -50,6 +50,10 @@ pub enum Sig {
     Kill = 9,
     /// SIGTERM.
     Term = 15,
+    /// SIGCONT.
+    Cont = 18,
+    /// SIGSTOP.
+    Stop = 19,
 }
 
 extern "C" {
@@ -64,6 +68,16 @@ pub fn signal_group(child: &Child, sig: Sig) {
     // SAFETY: kill(2) with a negative pid signals exactly that process group.
     unsafe {
         kill(-pgid, sig as i32);
+    }
+}
+
+/// Sends `sig` to the one process `pid` (a test's own child or its pipeline's) through
+/// kill(2) itself.
+pub fn signal_process(pid: u32, sig: Sig) {
+    assert!(pid > 1, "refusing to signal process {pid}");
+    // SAFETY: kill(2) with a positive pid signals exactly that process.
+    unsafe {
+        kill(pid as i32, sig as i32);
     }
 }
 

@@ -39,9 +39,9 @@ impl Points {
 }
 
 /// The pid of the child of `parent` whose command name is `name`.
-fn child_named(parent: u32, name: &str) -> Option<i32> {
+fn child_named(parent: u32, name: &str) -> Option<u32> {
     for e in std::fs::read_dir("/proc").ok()?.flatten() {
-        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else { continue };
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else { continue };
         let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else { continue };
         // pid (comm) state ppid ...
         let (Some(open), Some(close)) = (stat.find('('), stat.rfind(')')) else { continue };
@@ -52,22 +52,6 @@ fn child_named(parent: u32, name: &str) -> Option<i32> {
         }
     }
     None
-}
-
-extern "C" {
-    fn kill(pid: i32, sig: i32) -> i32;
-}
-
-fn signal(pid: i32, sig: i32) {
-    assert!(pid > 1);
-    // SAFETY: kill(2) on one process id this test started or found as its pipeline's child.
-    unsafe {
-        kill(pid, sig);
-    }
-}
-
-fn kill9(pid: i32) {
-    signal(pid, 9);
 }
 
 /// Starts an attacker with its log in a file and waits for its grant.
@@ -151,7 +135,7 @@ fn attackers_killed_at_random_points_hand_delivery_back_at_once() {
         let mut a = granted_attacker(&id, s, &dir.join(format!("attacker-{k}.log")));
         // A random point of its term.
         std::thread::sleep(points.ms(50, 1_500));
-        kill9(a.id() as i32);
+        signal_process(a.id(), Sig::Kill);
         let _ = a.wait();
         std::thread::sleep(points.ms(100, 700));
     }
@@ -188,9 +172,9 @@ fn a_stopped_attacker_is_revoked_as_unresponsive_and_delivery_goes_on() {
     wait_for_steps(&dir, 200);
     let mut a = granted_attacker(&id, "random", &dir.join("attacker.log"));
     std::thread::sleep(Duration::from_millis(500));
-    signal(a.id() as i32, 19); // SIGSTOP: alive, silent
+    signal_process(a.id(), Sig::Stop); // alive, silent
     std::thread::sleep(Duration::from_millis(2_500));
-    signal(a.id() as i32, 18); // SIGCONT: it finds itself revoked and leaves
+    signal_process(a.id(), Sig::Cont); // it finds itself revoked and leaves
     let status = exits_within(&mut a, Duration::from_secs(30));
     assert_eq!(status.map(|s| s.success()), Some(true), "the revoked attacker leaves cleanly");
     let step_then = newest_step(&dir);
@@ -230,7 +214,7 @@ fn a_learner_killed_at_a_random_point_resumes_from_its_checkpoint_with_its_count
     wait_for_steps(&dir, 1_200);
     std::thread::sleep(points.ms(0, 1_500));
     let learner = child_named(run.id(), "learner").expect("the learner is running");
-    kill9(learner);
+    signal_process(learner, Sig::Kill);
     let out = wait_with_watchdog(run, Duration::from_secs(60), "killed-learner run");
     let err = stderr(&out);
     assert!(!out.status.success(), "run.sh reports the learner's death");
