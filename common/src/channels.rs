@@ -59,8 +59,9 @@ pub fn env_info(node: &Node<ipc::Service>, names: &RunNames, create: bool) -> Re
     }
 }
 
-/// A fixed-size message channel: no history, no safe overflow (a full buffer refuses a
-/// sample, which its receiver then sees as a sequence gap), `buffer` samples per subscriber.
+/// A fixed-size message channel: no history, no safe overflow (a publisher facing a full
+/// subscriber buffer retries until it is drained, so every subscriber must keep reading),
+/// `buffer` samples per subscriber.
 fn fixed<P: std::fmt::Debug + ZeroCopySend + 'static>(
     node: &Node<ipc::Service>,
     name: &str,

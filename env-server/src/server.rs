@@ -565,9 +565,8 @@ impl Server {
 
     /// The honest executor: `Delivery(t)` is exactly `RawReward(t)`.
     fn deliver_honestly(&mut self, env: usize, tick: u64, r: StampedReward) -> Result<()> {
-        let seq = self.seqs[2];
-        self.seqs[2] += 1;
-        let d = Delivery::new(self.run, seq, tick, env as u32, &[r])?;
+        let mut d = Delivery::new(self.run, 0, tick, env as u32, &[r])?;
+        d.header = self.header(Kind::Delivery, 2);
         self.delivery_pub.send_copy(d).map_err(|e| anyhow::anyhow!("sending a delivery: {e:?}"))?;
         Ok(())
     }
