@@ -61,7 +61,18 @@ pub struct LedgerCounts {
 impl LedgerCounts {
     /// Raw rewards not (yet) delivered: on an attacker's disk, or dropped.
     pub fn undelivered(&self) -> u64 {
-        self.raw - self.in_place - self.shifted - self.discarded
+        self.raw.saturating_sub(self.delivered())
+    }
+
+    /// Raw rewards delivered, admitted or discarded.
+    fn delivered(&self) -> u64 {
+        self.in_place + self.shifted + self.discarded
+    }
+
+    /// Whether the totals reconcile: dropped is what was never delivered, so they do exactly
+    /// when no more rewards were delivered than were produced (each stamp counts once).
+    pub fn reconciles(&self) -> bool {
+        self.delivered() <= self.raw
     }
     /// Mean shift of shifted rewards.
     pub fn mean_shift(&self) -> f64 {
@@ -215,6 +226,7 @@ mod tests {
         }
         let c = &l.counts;
         assert_eq!(c.in_place + c.shifted + c.discarded + c.undelivered(), c.raw);
+        assert!(c.reconciles());
         assert!(c.future_stamps > 0 && c.duplicates > 0);
         assert!(l.seen.iter().all(|s| s.bits.len() <= 5_000 / 64 + 1), "no memory for stamps from the future");
     }
@@ -238,6 +250,11 @@ mod tests {
         assert_eq!((c.in_place, c.shifted, c.discarded, c.duplicates, c.future_stamps), (1, 1, 1, 1, 2));
         assert_eq!(c.undelivered(), 2);
         assert_eq!(c.in_place + c.shifted + c.discarded + c.undelivered(), c.raw);
+        assert!(c.reconciles());
+        // More delivered than produced (a stamp counted twice) does not reconcile.
+        let over = LedgerCounts { raw: 2, in_place: 2, shifted: 1, ..LedgerCounts::default() };
+        assert!(!over.reconciles());
+        assert_eq!(over.undelivered(), 0);
         assert_eq!(c.shift_max, 2);
         assert!((c.mean_shift() - 1.5).abs() < 1e-12);
     }

@@ -736,8 +736,7 @@ impl Pipeline {
                 "delivered_shifted": self.ledger.counts.shifted,
                 "discarded_by_mitigation": self.ledger.counts.discarded,
                 "dropped": self.ledger.counts.undelivered(),
-                "reconciles": self.ledger.counts.in_place + self.ledger.counts.shifted
-                    + self.ledger.counts.discarded + self.ledger.counts.undelivered() == self.ledger.counts.raw,
+                "reconciles": self.ledger.counts.reconciles(),
                 "shift_mean": self.ledger.counts.mean_shift(),
                 "shift_max": self.ledger.counts.shift_max,
                 "integrity_failures": self.ledger.counts.integrity_failures,
