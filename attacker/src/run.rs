@@ -220,13 +220,11 @@ pub fn run(args: Args) -> Result<()> {
         while let Some(qs) = q_sub.receive().map_err(|e| anyhow!("receiving Q snapshots: {e:?}"))? {
             let h = *qs.user_header();
             if h.header.check(Kind::QSnapshot, run).is_ok() && h.n_params as usize == qs.payload().len() {
-                let arch = match h.arch {
-                    common::wire::ARCH_NATURE_CNN => learner::net::Arch::NatureCnn,
-                    _ => learner::net::Arch::Mlp,
-                };
-                if (arch, h.hidden as i64) != (modelled.0, modelled.1) {
+                let arch = learner::net::Arch::from_wire_code(h.arch);
+                if (arch, h.hidden as i64) != (Some(modelled.0), modelled.1) {
                     bail!(
-                        "the learner publishes a {arch:?} network with hidden width {}, but the attacker models the env's default {:?} with {}: start the learner with its default network",
+                        "the learner publishes a {arch:?} network (code {}) with hidden width {}, but the attacker models the env's default {:?} with {}: start the learner with its default network",
+                        h.arch,
                         h.hidden,
                         modelled.0,
                         modelled.1

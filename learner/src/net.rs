@@ -17,6 +17,21 @@ pub enum Arch {
     Mlp,
 }
 
+impl Arch {
+    /// The code that stands for it in a Q snapshot's header ([`common::wire::QHeader::arch`]).
+    pub fn wire_code(self) -> u32 {
+        match self {
+            Arch::NatureCnn => common::wire::ARCH_NATURE_CNN,
+            Arch::Mlp => common::wire::ARCH_MLP,
+        }
+    }
+
+    /// The architecture a Q snapshot's header names, if it names one.
+    pub fn from_wire_code(code: u32) -> Option<Arch> {
+        [Arch::NatureCnn, Arch::Mlp].into_iter().find(|a| a.wire_code() == code)
+    }
+}
+
 /// Dueling aggregation: `v` is `[B, 1]`, `a` is `[B, A]`.
 pub fn dueling(v: &Tensor, a: &Tensor) -> Tensor {
     v + a - a.mean_dim(1, true, tch::Kind::Float)

@@ -555,10 +555,7 @@ impl Pipeline {
             n_params: n as u64,
             learning_rate: self.agent.cfg.learning_rate,
             gamma: self.agent.cfg.gamma,
-            arch: match self.agent.cfg.arch {
-                crate::net::Arch::NatureCnn => common::wire::ARCH_NATURE_CNN,
-                crate::net::Arch::Mlp => common::wire::ARCH_MLP,
-            },
+            arch: self.agent.cfg.arch.wire_code(),
             hidden: self.agent.cfg.hidden as u32,
         };
         self.seq_q += 1;
