@@ -14,7 +14,7 @@
 use learner::adam::Adam;
 use learner::agent::{load_flat, sorted_vars, ObsShape};
 use learner::dqn::{td_update, TensorBatch};
-use learner::net::{Arch, QNet};
+use learner::net::{with_torch_generator, Arch, QNet};
 use crate::strategy::Snapshot;
 use tch::{nn, Device, Kind, Tensor};
 
@@ -61,8 +61,7 @@ impl LearnerModel {
 
     /// A network holding `weights`; `None` if they do not fit the architecture.
     pub fn network(&self, weights: &[f32]) -> Option<(nn::VarStore, QNet)> {
-        let vs = nn::VarStore::new(Device::Cpu);
-        let net = QNet::new(&vs.root(), self.arch, self.shape.net_shape(), self.shape.num_actions as i64, self.hidden);
+        let (vs, net) = SnapshotNet::build(self);
         load_flat(&vs, weights).then_some((vs, net))
     }
 
@@ -89,9 +88,18 @@ pub struct SnapshotNet {
 impl SnapshotNet {
     /// An empty network of the learner's architecture.
     pub fn new(model: &LearnerModel) -> Self {
-        let vs = nn::VarStore::new(Device::Cpu);
-        let net = QNet::new(&vs.root(), model.arch, model.shape.net_shape(), model.shape.num_actions as i64, model.hidden);
+        let (vs, net) = Self::build(model);
         SnapshotNet { vs, net, version: None }
+    }
+
+    /// A network of the model's architecture; its initial weights are overwritten by a
+    /// snapshot, but drawing them still takes the generator's lock.
+    fn build(model: &LearnerModel) -> (nn::VarStore, QNet) {
+        with_torch_generator(None, || {
+            let vs = nn::VarStore::new(Device::Cpu);
+            let net = QNet::new(&vs.root(), model.arch, model.shape.net_shape(), model.shape.num_actions as i64, model.hidden);
+            (vs, net)
+        })
     }
 
     /// `Q_t` of `states` under `snapshot`; `None` if its weights do not fit the architecture.

@@ -171,8 +171,12 @@ impl LoadedQ {
     pub fn load(dir: &Path) -> Result<LoadedQ, CheckpointError> {
         let state = read_state(dir)?;
         let (path, map) = read_tensors(dir)?;
-        let vs = nn::VarStore::new(Device::Cpu);
-        let net = QNet::new(&vs.root(), state.config.arch, state.shape.net_shape(), state.shape.num_actions as i64, state.config.hidden);
+        let (vs, net) = crate::net::with_torch_generator(None, || {
+            let vs = nn::VarStore::new(Device::Cpu);
+            let net =
+                QNet::new(&vs.root(), state.config.arch, state.shape.net_shape(), state.shape.num_actions as i64, state.config.hidden);
+            (vs, net)
+        });
         for (name, mut var) in vs.variables() {
             let src = map
                 .get(&format!("online.{name}"))
@@ -257,18 +261,16 @@ fn sha256_file(path: &Path) -> Result<String, CheckpointError> {
 impl Agent {
     /// Fresh networks seeded by `cfg.seed`.
     pub fn new(cfg: Config, shape: ObsShape, num_envs: usize) -> Agent {
-        // libtorch's generator is global: seeding and drawing the initial weights happen
-        // under one lock, so agents built on several threads still get their seed's weights.
-        static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
-        let _init = INIT.lock().unwrap_or_else(|e| e.into_inner());
         tch::set_num_threads(cfg.threads as i32);
-        tch::manual_seed(cfg.seed as i64);
         let in_shape = shape.net_shape();
-        let online_vs = nn::VarStore::new(Device::Cpu);
-        let online = QNet::new(&online_vs.root(), cfg.arch, in_shape, shape.num_actions as i64, cfg.hidden);
-        let mut target_vs = nn::VarStore::new(Device::Cpu);
-        let target = QNet::new(&target_vs.root(), cfg.arch, in_shape, shape.num_actions as i64, cfg.hidden);
-        target_vs.copy(&online_vs).expect("two networks of one architecture");
+        let (online_vs, online, target_vs, target) = crate::net::with_torch_generator(Some(cfg.seed as i64), || {
+            let online_vs = nn::VarStore::new(Device::Cpu);
+            let online = QNet::new(&online_vs.root(), cfg.arch, in_shape, shape.num_actions as i64, cfg.hidden);
+            let mut target_vs = nn::VarStore::new(Device::Cpu);
+            let target = QNet::new(&target_vs.root(), cfg.arch, in_shape, shape.num_actions as i64, cfg.hidden);
+            target_vs.copy(&online_vs).expect("two networks of one architecture");
+            (online_vs, online, target_vs, target)
+        });
         let (names, params) = sorted_vars(&online_vs);
         let adam = Adam::new(&params, cfg.learning_rate);
         let replay = Replay::new(cfg.buffer_size, num_envs, shape.frame_bytes(), shape.stack);

@@ -32,6 +32,19 @@ impl Arch {
     }
 }
 
+/// Runs `f`, which builds networks and so draws their initial weights from libtorch's
+/// generator, under one process-wide lock, after seeding that generator with `seed` if one
+/// is given. The generator is global: without the lock a network built on another thread
+/// (parallel tests, say) would draw from the middle of a seeded build and change its weights.
+pub fn with_torch_generator<T>(seed: Option<i64>, f: impl FnOnce() -> T) -> T {
+    static GENERATOR: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _held = GENERATOR.lock().unwrap_or_else(|e| e.into_inner());
+    if let Some(s) = seed {
+        tch::manual_seed(s);
+    }
+    f()
+}
+
 /// Dueling aggregation: `v` is `[B, 1]`, `a` is `[B, A]`.
 pub fn dueling(v: &Tensor, a: &Tensor) -> Tensor {
     v + a - a.mean_dim(1, true, tch::Kind::Float)

@@ -19,7 +19,7 @@ use common::wire::StampedReward;
 use learner::adam::Adam;
 use learner::agent::sorted_vars;
 use learner::dqn::{td_update, TensorBatch};
-use learner::net::QNet;
+use learner::net::{with_torch_generator, QNet};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::collections::VecDeque;
@@ -116,15 +116,17 @@ impl DqnAttacker {
         let info_dim = 2 * n_learner + 1 + 2 * p.disk;
         // The attacker's weights are drawn from libtorch's global generator: seed it, so
         // one seed gives one attack.
-        tch::manual_seed(p.seed as i64 ^ 0xA77A);
         let build = |vs: &nn::VarStore| {
             QNet::with_info(&vs.root(), spec.arch, spec.shape.net_shape(), info_dim as i64, n_actions as i64, spec.hidden.max(64))
         };
-        let online_vs = nn::VarStore::new(Device::Cpu);
-        let online = build(&online_vs);
-        let mut target_vs = nn::VarStore::new(Device::Cpu);
-        let target = build(&target_vs);
-        target_vs.copy(&online_vs).map_err(|e| StrategyError::BadParams(e.to_string()))?;
+        let (online_vs, online, target_vs, target) = with_torch_generator(Some(p.seed as i64 ^ 0xA77A), || {
+            let online_vs = nn::VarStore::new(Device::Cpu);
+            let online = build(&online_vs);
+            let mut target_vs = nn::VarStore::new(Device::Cpu);
+            let target = build(&target_vs);
+            target_vs.copy(&online_vs).map(|_| (online_vs, online, target_vs, target))
+        })
+        .map_err(|e| StrategyError::BadParams(e.to_string()))?;
         let (_, params) = sorted_vars(&online_vs);
         let adam = Adam::new(&params, p.dqn.learning_rate);
         Ok(DqnAttacker {
