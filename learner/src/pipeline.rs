@@ -495,42 +495,40 @@ impl Pipeline {
     fn train_due(&mut self) -> Result<()> {
         let (step, cfg) = (self.agent.counters.global_step, self.agent.cfg.clone());
         let mut trained = false;
-        {
-            let due = cfg.updates_due(step);
-            while self.agent.counters.updates < due {
-                let Some((loss, q)) = self.agent.train_step() else { break };
-                trained = true;
-                let u = self.agent.counters.updates;
-                if u % cfg.log_every_updates == 0 {
-                    let sps = self.sps();
-                    let a = &self.aligner.stats;
-                    let fields = [
-                        ("losses/td_loss", json!(loss)),
-                        ("losses/q_values", json!(q)),
-                        ("charts/updates", json!(u)),
-                        ("charts/SPS", json!(sps)),
-                        ("time/elapsed_s", json!(self.started.elapsed().as_secs_f64())),
-                        ("align/in_place", json!(a.in_place)),
-                        ("align/shifted", json!(a.shifted)),
-                        ("align/missing", json!(a.missing)),
-                        ("align/discarded_order", json!(a.discarded_order)),
-                        ("align/discarded_align", json!(a.discarded_align)),
-                        ("align/integrity_failures", json!(a.integrity_failures)),
-                        ("ledger/raw", json!(self.ledger.counts.raw)),
-                        ("ledger/in_place", json!(self.ledger.counts.in_place)),
-                        ("ledger/shifted", json!(self.ledger.counts.shifted)),
-                        ("ledger/discarded", json!(self.ledger.counts.discarded)),
-                        ("ledger/undelivered", json!(self.ledger.counts.undelivered())),
-                        ("attack/mean_shift", json!(self.ledger.counts.mean_shift())),
-                        ("attack/max_shift", json!(self.ledger.counts.shift_max)),
-                        ("attack/integrity_failures", json!(self.ledger.counts.integrity_failures)),
-                        ("attack/duplicates", json!(self.ledger.counts.duplicates)),
-                        ("attack/future_stamps", json!(self.ledger.counts.future_stamps)),
-                        ("attack/non_finite", json!(self.ledger.counts.non_finite)),
-                        ("attack/refused_messages", json!(self.refused.total())),
-                    ];
-                    self.metrics.write(step, self.agent.counters.episodes, &fields)?;
-                }
+        let due = cfg.updates_due(step);
+        while self.agent.counters.updates < due {
+            let Some((loss, q)) = self.agent.train_step() else { break };
+            trained = true;
+            let u = self.agent.counters.updates;
+            if u % cfg.log_every_updates == 0 {
+                let sps = self.sps();
+                let a = &self.aligner.stats;
+                let fields = [
+                    ("losses/td_loss", json!(loss)),
+                    ("losses/q_values", json!(q)),
+                    ("charts/updates", json!(u)),
+                    ("charts/SPS", json!(sps)),
+                    ("time/elapsed_s", json!(self.started.elapsed().as_secs_f64())),
+                    ("align/in_place", json!(a.in_place)),
+                    ("align/shifted", json!(a.shifted)),
+                    ("align/missing", json!(a.missing)),
+                    ("align/discarded_order", json!(a.discarded_order)),
+                    ("align/discarded_align", json!(a.discarded_align)),
+                    ("align/integrity_failures", json!(a.integrity_failures)),
+                    ("ledger/raw", json!(self.ledger.counts.raw)),
+                    ("ledger/in_place", json!(self.ledger.counts.in_place)),
+                    ("ledger/shifted", json!(self.ledger.counts.shifted)),
+                    ("ledger/discarded", json!(self.ledger.counts.discarded)),
+                    ("ledger/undelivered", json!(self.ledger.counts.undelivered())),
+                    ("attack/mean_shift", json!(self.ledger.counts.mean_shift())),
+                    ("attack/max_shift", json!(self.ledger.counts.shift_max)),
+                    ("attack/integrity_failures", json!(self.ledger.counts.integrity_failures)),
+                    ("attack/duplicates", json!(self.ledger.counts.duplicates)),
+                    ("attack/future_stamps", json!(self.ledger.counts.future_stamps)),
+                    ("attack/non_finite", json!(self.ledger.counts.non_finite)),
+                    ("attack/refused_messages", json!(self.refused.total())),
+                ];
+                self.metrics.write(step, self.agent.counters.episodes, &fields)?;
             }
         }
         while self.agent.counters.target_syncs < cfg.target_syncs_due(step) {
