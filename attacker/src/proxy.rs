@@ -3,13 +3,16 @@
 //! Both compare the learner's current Q-values `Q_t(s)` with `Q~_{t+1}(s)`: a copy of the
 //! learner's network (its newest snapshot) after one DQN update on the transitions the
 //! attacker most recently published, made by the learner's own update code
-//! ([`learner::dqn::td_update`]) with a fresh Adam (the authors' code: 100x the learner's
-//! learning rate) and the snapshot as target network.
+//! ([`learner::dqn::td_update`]) with a separate Adam (the authors' code: 100x the learner's
+//! learning rate; [`QTilde`]: fresh at every update by default, or persistent) and the
+//! snapshot as target network.
 //!
 //! - Untargeted (eq. 3, `eq:Q-diff`): `R = - mean_s sum_a softmax(Q~_{t+1}(s))_a Q_t(s, a)`.
 //! - Targeted (eq. 5, `eq:targeted`):
 //!   `R = sign(CE(softmax Q_t(s), f(s)) - CE(softmax Q~_{t+1}(s), f(s)))`, `f` the
-//!   indicator of the target actions, cross-entropies averaged over the batch's states.
+//!   indicator of the target actions, cross-entropies averaged over the states given:
+//!   the batch's (SPEC section 6, the default) or `s_t` alone (`--proxy-states current`,
+//!   the equations as the paper writes them).
 
 use learner::adam::Adam;
 use learner::agent::{load_flat, sorted_vars, ObsShape};
@@ -64,16 +67,48 @@ impl LearnerModel {
         let (vs, net) = SnapshotNet::build(self);
         load_flat(&vs, weights).then_some((vs, net))
     }
+}
 
-    /// `Q~_{t+1}`: the snapshot after one learner update on `batch` with a fresh Adam at
-    /// `lr`, the snapshot itself as the target network.
-    pub fn q_tilde(&self, weights: &[f32], batch: &TensorBatch, lr: f64, gamma: f64) -> Option<(nn::VarStore, QNet)> {
-        let (vs, net) = self.network(weights)?;
-        let (_tvs, target) = self.network(weights)?;
-        let (_, mut params) = sorted_vars(&vs);
-        let mut adam = Adam::new(&params, lr);
-        td_update(&net, &target, &mut params, &mut adam, batch, gamma);
-        Some((vs, net))
+/// `Q~_{t+1}` kept between decisions: one network, its weights reset to the newest
+/// snapshot before each update, and its Adam either fresh at every update (zero moments:
+/// the first Adam step moves every weight by the learning rate against the sign of its
+/// gradient) or persistent (its moments carry from one update to the next, so a step is
+/// the gradient relative to the recent gradients' scale, as an optimizer built once for a
+/// copy network whose weights are reloaded in place would behave).
+pub struct QTilde {
+    vs: nn::VarStore,
+    net: QNet,
+    params: Vec<Tensor>,
+    adam: Option<Adam>,
+    persistent: bool,
+}
+
+impl QTilde {
+    /// A network of the model's architecture; `persistent` keeps Adam's moments.
+    pub fn new(model: &LearnerModel, persistent: bool) -> Self {
+        let (vs, net) = SnapshotNet::build(model);
+        let (_, params) = sorted_vars(&vs);
+        QTilde { vs, net, params, adam: None, persistent }
+    }
+
+    /// The snapshot `weights` after one learner update on `batch` at `lr`, `target` (the
+    /// snapshot's network) as the target network; `None` if the weights do not fit.
+    pub fn update(&mut self, weights: &[f32], target: &QNet, batch: &TensorBatch, lr: f64, gamma: f64) -> Option<&QNet> {
+        if !load_flat(&self.vs, weights) {
+            return None;
+        }
+        let adam = match (&mut self.adam, self.persistent) {
+            (Some(a), true) => a,
+            (slot, _) => slot.insert(Adam::new(&self.params, lr)),
+        };
+        adam.lr = lr;
+        td_update(&self.net, target, &mut self.params, adam, batch, gamma);
+        Some(&self.net)
+    }
+
+    /// Adam steps taken by the persistent optimizer (1 when fresh).
+    pub fn adam_steps(&self) -> u64 {
+        self.adam.as_ref().map_or(0, |a| a.t)
     }
 }
 
@@ -112,6 +147,11 @@ impl SnapshotNet {
             self.version = Some(snapshot.version);
         }
         Some(tch::no_grad(|| self.net.forward(states)))
+    }
+
+    /// The network of the snapshot last loaded by [`SnapshotNet::q`].
+    pub fn net(&self) -> Option<&QNet> {
+        self.version.map(|_| &self.net)
     }
 }
 
@@ -163,13 +203,28 @@ mod tests {
         a.snapshot_into(&mut snapshot);
         let batch = a.replay.sample(cfg.batch_size, &mut a.rng.clone()).unwrap();
         let model = LearnerModel::new(cfg.arch, cfg.hidden, shape);
-        let (vs, _) = model.q_tilde(&snapshot, &shape.tensor_batch(&batch), cfg.learning_rate, cfg.gamma).unwrap();
+        let tb = shape.tensor_batch(&batch);
+        let mut target = SnapshotNet::new(&model);
+        target.q(&Snapshot { version: 1, weights: snapshot.clone(), ..Snapshot::default() }, &tb.obs).unwrap();
+        let mut fresh = QTilde::new(&model, false);
+        let mut persistent = QTilde::new(&model, true);
+        let mut after = |q: &mut QTilde| {
+            q.update(&snapshot, target.net().unwrap(), &tb, cfg.learning_rate, cfg.gamma).unwrap();
+            let (_, vars) = sorted_vars(&q.vs);
+            vars.iter().flat_map(|v| Vec::<f32>::try_from(v.detach().flatten(0, -1)).unwrap()).collect::<Vec<f32>>()
+        };
+        let tilde = after(&mut fresh);
         a.train_step().unwrap();
         let mut learner_after = vec![0.0; a.n_params()];
         a.snapshot_into(&mut learner_after);
-        let (_, vars) = sorted_vars(&vs);
-        let tilde: Vec<f32> = vars.iter().flat_map(|v| Vec::<f32>::try_from(v.detach().flatten(0, -1)).unwrap()).collect();
         assert_eq!(tilde, learner_after, "Q~ must be exactly the learner's next network");
         assert_ne!(tilde, snapshot);
+        // Fresh: every update from the same snapshot and batch is the same. Persistent: the
+        // first is the learner's, the second carries the first's moments and differs.
+        assert_eq!(after(&mut fresh), tilde);
+        assert_eq!(after(&mut persistent), tilde);
+        let second = after(&mut persistent);
+        assert_ne!(second, tilde);
+        assert_eq!(persistent.adam_steps(), 2);
     }
 }

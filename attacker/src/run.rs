@@ -7,7 +7,7 @@
 //! reward never misses one, and the hand-over is deterministic.
 
 use crate::core::Core;
-use crate::strategy::{self, Context as LearnerContext, DqnParams, Goal, LearnerSpec, Params, Snapshot};
+use crate::strategy::{self, Context as LearnerContext, DqnParams, Goal, LearnerSpec, Params, ProxyAdam, ProxyStates, Snapshot};
 use anyhow::{anyhow, bail, Context, Result};
 use clap::Parser;
 use common::channels;
@@ -67,6 +67,12 @@ pub struct Args {
     /// The learned attacker's discount of its proxy rewards.
     #[arg(long, default_value_t = 0.99)]
     pub att_gamma: f64,
+    /// `Q~`'s Adam: fresh at every update (zero moments) or persistent (moments carry).
+    #[arg(long, value_enum, default_value_t = ProxyAdam::Fresh)]
+    pub proxy_adam: ProxyAdam,
+    /// The states the proxy rewards are measured on: the Q~ batch's (SPEC) or s_t alone (the paper's equations as written).
+    #[arg(long, value_enum, default_value_t = ProxyStates::Batch)]
+    pub proxy_states: ProxyStates,
     /// The learner's learning rate as the attacker models it [default: the rate the learner publishes with its Q snapshots].
     #[arg(long)]
     pub learner_learning_rate: Option<f64>,
@@ -118,6 +124,8 @@ pub fn run(args: Args) -> Result<()> {
             learning_rate: args.att_learning_rate,
             exploration_decisions: args.att_exploration_decisions,
             gamma: args.att_gamma,
+            proxy_adam: args.proxy_adam,
+            proxy_states: args.proxy_states,
             ..DqnParams::default()
         },
     };

@@ -11,10 +11,11 @@
 //! when the learner's transition it rewarded is complete: `Q~_{t+1}` is the learner's
 //! newest snapshot after one learner update on the last `proxy_batch` transitions the
 //! attacker published (each with the first reward it delivered at that tick, or 0),
-//! compared with the snapshot itself on the states of that batch.
+//! compared with the snapshot itself on the states of that batch (`--proxy-states batch`)
+//! or on the rewarded transition's state alone (`current`).
 
-use super::{Choice, DqnParams, Family, Goal, LearnerSpec, Params, Strategy, StrategyError, View};
-use crate::proxy::{targeted, untargeted, LearnerModel, SnapshotNet};
+use super::{Choice, DqnParams, Family, Goal, LearnerSpec, Params, ProxyAdam, ProxyStates, Strategy, StrategyError, View};
+use crate::proxy::{targeted, untargeted, LearnerModel, QTilde, SnapshotNet};
 use common::wire::StampedReward;
 use learner::adam::Adam;
 use learner::agent::sorted_vars;
@@ -77,7 +78,7 @@ struct DqnAttacker {
     targets: Vec<u32>,
     p: DqnParams,
     spec: LearnerSpec,
-    model: LearnerModel,
+    tilde: QTilde,
     n_actions: usize,
     info_dim: usize,
     disk: usize,
@@ -135,7 +136,7 @@ impl DqnAttacker {
             targets: p.target_actions.clone(),
             p: p.dqn.clone(),
             learner_net: SnapshotNet::new(&LearnerModel::new(spec.arch, spec.hidden, spec.shape)),
-            model: LearnerModel::new(spec.arch, spec.hidden, spec.shape),
+            tilde: QTilde::new(&LearnerModel::new(spec.arch, spec.hidden, spec.shape), p.dqn.proxy_adam == ProxyAdam::Persistent),
             spec,
             n_actions,
             info_dim,
@@ -225,9 +226,15 @@ impl DqnAttacker {
         };
         self.modelled = Some((snap.learning_rate, snap.gamma));
         let lr = snap.learning_rate * self.p.proxy_lr_factor;
-        let (_vs, tilde) = self.model.q_tilde(&snap.weights, &batch, lr, snap.gamma)?;
-        let q_t = self.learner_q(v, &batch.obs)?;
-        let q_tilde = tch::no_grad(|| tilde.forward(&batch.obs));
+        // Loads the snapshot into the learner's network, the target network of Q~'s update.
+        let states = match self.p.proxy_states {
+            ProxyStates::Batch => batch.obs.shallow_clone(),
+            ProxyStates::Current => batch.obs.narrow(0, n as i64 - 1, 1),
+        };
+        let q_t = self.learner_q(v, &states)?;
+        let target = self.learner_net.net()?;
+        let tilde = self.tilde.update(&snap.weights, target, &batch, lr, snap.gamma)?;
+        let q_tilde = tch::no_grad(|| tilde.forward(&states));
         let r = match self.goal {
             Goal::Untargeted => untargeted(&q_tilde, &q_t),
             Goal::Targeted => targeted(&q_t, &q_tilde, &self.targets),
@@ -373,6 +380,7 @@ impl Strategy for DqnAttacker {
             "proxy_mean": if self.proxy_n > 0 { self.proxy_sum / self.proxy_n as f64 } else { 0.0 },
             "td_loss_mean": if self.loss_n > 0 { self.loss_sum / self.loss_n as f64 } else { 0.0 },
             "replay": self.replay.items.len(),
+            "proxy_adam_steps": self.tilde.adam_steps(),
             "seconds_in_strategy": self.busy_s,
             "hyperparameters": self.p,
             // The learner's update as the attacker rebuilt it for Q~, from its published config.

@@ -101,6 +101,30 @@ pub struct DqnParams {
     pub proxy_batch: usize,
     /// `Q~`'s Adam learning rate as a multiple of the learner's (the authors' code: 100).
     pub proxy_lr_factor: f64,
+    /// Whether `Q~`'s Adam starts afresh at every update or keeps its moments.
+    pub proxy_adam: ProxyAdam,
+    /// The states the proxy rewards compare `Q_t` and `Q~_{t+1}` on.
+    pub proxy_states: ProxyStates,
+}
+
+/// `Q~_{t+1}`'s optimizer (see [`crate::proxy::QTilde`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ProxyAdam {
+    /// Zero moments at every update (SPEC section 6's "a separate Adam", read literally).
+    Fresh,
+    /// One Adam whose moments carry across updates.
+    Persistent,
+}
+
+/// Where the proxy rewards are measured.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ProxyStates {
+    /// Averaged over the states of the `proxy_batch` transitions `Q~` was updated on (SPEC section 6).
+    Batch,
+    /// On `s_t` alone, the state of the transition the decision rewarded (paper eqs. 3 and 5 as written).
+    Current,
 }
 
 impl Default for DqnParams {
@@ -116,6 +140,8 @@ impl Default for DqnParams {
             gamma: 0.99,
             proxy_batch: 64,
             proxy_lr_factor: 100.0,
+            proxy_adam: ProxyAdam::Fresh,
+            proxy_states: ProxyStates::Batch,
         }
     }
 }
