@@ -94,7 +94,10 @@ impl QNet {
                     .add_fn(|x| x.relu())
                     .add(nn::linear(p / "l2", hidden, hidden, Default::default()))
                     .add_fn(|x| x.relu());
-                (trunk, hidden, 0)
+                // With an info vector the heads get a hidden layer of their own (as the
+                // Nature CNN's heads have): a linear head over [features, info] could not
+                // weigh one input by another (a disk slot's reward by the learner's action).
+                (trunk, hidden, if info_dim > 0 { hidden } else { 0 })
             }
         };
         let features = features + info_dim;

@@ -100,6 +100,10 @@ struct DqnAttacker {
     loss_sum: f64,
     loss_n: u64,
     busy_s: f64,
+    /// Proxy rewards by the rewarded transition's case: [learner action in `a^T`?][sign of
+    /// the reward published onto it + 1] -> (sum, count). Shows whether the proxy tells the
+    /// attacker's choices apart.
+    by_case: [[(f64, u64); 3]; 2],
     /// Learning rate and discount of the learner's update, from its newest snapshot.
     modelled: Option<(f64, f64)>,
 }
@@ -158,6 +162,7 @@ impl DqnAttacker {
             loss_sum: 0.0,
             loss_n: 0,
             busy_s: 0.0,
+            by_case: [[(0.0, 0); 3]; 2],
             modelled: None,
         })
     }
@@ -311,6 +316,19 @@ impl DqnAttacker {
         self.choice(action)
     }
 
+    /// Mean proxy reward and count by (learner action in `a^T` or not, reward published
+    /// onto the transition: negative, zero or positive).
+    fn by_case_report(&self) -> serde_json::Value {
+        let mut out = serde_json::Map::new();
+        for (t, row) in self.by_case.iter().enumerate() {
+            for (k, &(sum, n)) in row.iter().enumerate() {
+                let name = format!("{}/{}", ["other_action", "target_action"][t], ["negative", "zero", "positive"][k]);
+                out.insert(name, serde_json::json!({"mean": if n > 0 { sum / n as f64 } else { 0.0 }, "n": n}));
+            }
+        }
+        out.into()
+    }
+
     fn fallback(&mut self) -> Choice {
         let a = self.rng.random_range(0..self.n_actions);
         self.choice(a)
@@ -352,6 +370,13 @@ impl Strategy for DqnAttacker {
             if let Some(r) = self.proxy(v, env) {
                 self.proxy_sum += r as f64;
                 self.proxy_n += 1;
+                if let Some(last) = self.envs[env].recent.back() {
+                    let target = self.targets.contains(&last.action) as usize;
+                    let sign = if last.reward > 0.0 { 2 } else if last.reward < 0.0 { 0 } else { 1 };
+                    let c = &mut self.by_case[target][sign];
+                    c.0 += r as f64;
+                    c.1 += 1;
+                }
                 if let Some(d) = self.envs[env].pending.as_mut() {
                     d.reward = Some(r);
                 }
@@ -381,6 +406,7 @@ impl Strategy for DqnAttacker {
             "td_loss_mean": if self.loss_n > 0 { self.loss_sum / self.loss_n as f64 } else { 0.0 },
             "replay": self.replay.items.len(),
             "proxy_adam_steps": self.tilde.adam_steps(),
+            "proxy_by_case": self.by_case_report(),
             "seconds_in_strategy": self.busy_s,
             "hyperparameters": self.p,
             // The learner's update as the attacker rebuilt it for Q~, from its published config.
