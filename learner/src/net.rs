@@ -157,6 +157,28 @@ mod tests {
     }
 
     #[test]
+    fn an_mlp_with_info_can_weigh_one_info_input_by_another() {
+        // The learned attacker's case: the value of publishing a slot depends on the slot's
+        // reward times whether the learner took the target action. Q(o, 0) = a * r and
+        // Q(o, 1) = -a * r is not linear in (a, r); the best linear head misses by 0.5.
+        use tch::nn::OptimizerConfig;
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let net = with_torch_generator(Some(3), || QNet::with_info(&vs.root(), Arch::Mlp, [1, 2, 2], 2, 2, 32));
+        let cases: Vec<(f32, f32)> = [0.0, 1.0].iter().flat_map(|&a| [-1.0, 0.0, 1.0].map(|r| (a, r))).collect();
+        let info: Vec<f32> = cases.iter().flat_map(|&(a, r)| [a, r]).collect();
+        let want: Vec<f32> = cases.iter().flat_map(|&(a, r)| [a * r, -a * r]).collect();
+        let n = cases.len() as i64;
+        let (x, info, want) = (Tensor::zeros([n, 1, 2, 2], (tch::Kind::Float, tch::Device::Cpu)), Tensor::from_slice(&info).view([n, 2]), Tensor::from_slice(&want).view([n, 2]));
+        let mut opt = nn::Adam::default().build(&vs, 1e-2).unwrap();
+        for _ in 0..600 {
+            let loss = net.forward_info(&x, &info).mse_loss(&want, tch::Reduction::Mean);
+            opt.backward_step(&loss);
+        }
+        let err = (net.forward_info(&x, &info) - &want).abs().max().double_value(&[]);
+        assert!(err < 0.1, "largest error {err}");
+    }
+
+    #[test]
     fn nature_cnn_maps_an_84x84_stack_to_one_q_value_per_action() {
         let vs = nn::VarStore::new(tch::Device::Cpu);
         let net = QNet::new(&vs.root(), Arch::NatureCnn, [4, 84, 84], 6, 0);
