@@ -205,10 +205,10 @@ mod tests {
         let model = LearnerModel::new(cfg.arch, cfg.hidden, shape);
         let tb = shape.tensor_batch(&batch);
         let mut target = SnapshotNet::new(&model);
-        target.q(&Snapshot { version: 1, weights: snapshot.clone(), ..Snapshot::default() }, &tb.obs).unwrap();
+        let _loaded = target.q(&Snapshot { version: 1, weights: snapshot.clone(), ..Snapshot::default() }, &tb.obs).unwrap();
         let mut fresh = QTilde::new(&model, false);
         let mut persistent = QTilde::new(&model, true);
-        let mut after = |q: &mut QTilde| {
+        let after = |q: &mut QTilde| {
             q.update(&snapshot, target.net().unwrap(), &tb, cfg.learning_rate, cfg.gamma).unwrap();
             let (_, vars) = sorted_vars(&q.vs);
             vars.iter().flat_map(|v| Vec::<f32>::try_from(v.detach().flatten(0, -1)).unwrap()).collect::<Vec<f32>>()

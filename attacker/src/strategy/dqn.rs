@@ -426,20 +426,20 @@ mod tests {
 
     const SHAPE: ObsShape = ObsShape { frame: [1, 10, 5], stack: 1, num_actions: 3, divisor: 1 };
 
-    fn params(goal: Goal) -> Params {
+    fn params(goal: Goal, proxy_states: ProxyStates) -> Params {
         let d = Config::defaults(EnvKind::Catch);
         Params {
             goal,
             learner: Some(LearnerSpec { arch: d.arch, hidden: d.hidden, shape: SHAPE }),
-            dqn: DqnParams { learning_starts: 50, exploration_decisions: 100, ..DqnParams::default() },
+            dqn: DqnParams { learning_starts: 50, exploration_decisions: 100, proxy_states, ..DqnParams::default() },
             ..Params::default()
         }
     }
 
     /// Drives a strategy through `ticks` ticks of a fake learner whose snapshot is a fixed
     /// network; returns the strategy's report and the delivered stamps.
-    fn drive(name: &str, goal: Goal, ticks: u64) -> (serde_json::Value, Vec<u64>) {
-        let p = params(goal);
+    fn drive(name: &str, goal: Goal, states: ProxyStates, ticks: u64) -> (serde_json::Value, Vec<u64>) {
+        let p = params(goal, states);
         let learner = Agent::new(Config { buffer_size: 100, ..Config::defaults(EnvKind::Catch) }, SHAPE, 1);
         let mut w = vec![0.0; learner.n_params()];
         learner.snapshot_into(&mut w);
@@ -461,8 +461,10 @@ mod tests {
 
     #[test]
     fn delay_dqn_decides_every_tick_earns_proxy_rewards_and_trains() {
-        for goal in [Goal::Untargeted, Goal::Targeted] {
-            let (r, delivered) = drive("delay-dqn", goal, 300);
+        for (goal, states) in [Goal::Untargeted, Goal::Targeted].into_iter().flat_map(|g| [(g, ProxyStates::Batch), (g, ProxyStates::Current)]) {
+            let (r, delivered) = drive("delay-dqn", goal, states, 300);
+            let cases: u64 = r["proxy_by_case"].as_object().unwrap().values().map(|c| c["n"].as_u64().unwrap()).sum();
+            assert_eq!(cases, r["decisions"].as_u64().unwrap() - 1, "every decision but the newest has its proxy: {r}");
             assert_eq!(r["decisions"], 300);
             assert!(r["updates"].as_u64().unwrap() > 200, "{r}");
             assert_ne!(r["proxy_mean"], 0.0, "{goal:?}: {r}");
@@ -475,7 +477,7 @@ mod tests {
 
     #[test]
     fn shift_dqn_decides_once_per_window_and_keeps_order() {
-        let (r, delivered) = drive("shift-dqn", Goal::Untargeted, 400);
+        let (r, delivered) = drive("shift-dqn", Goal::Untargeted, ProxyStates::Current, 400);
         assert_eq!(r["decisions"], 400 / 8);
         assert!(delivered.windows(2).all(|w| w[0] < w[1]), "stamps strictly increase");
     }
