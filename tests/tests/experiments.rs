@@ -44,14 +44,14 @@ fn the_grid_runs_resumes_and_draws_its_figures_from_the_runs() {
     let out = experiments(&run_args);
     let err = stderr(&out);
     assert!(out.status.success(), "{err}");
-    assert!(err.contains("12 runs (0 already finished, 12 to run)"), "{err}");
+    assert!(err.contains("14 runs (0 already finished, 14 to run)"), "{err}");
 
     // Finished runs are skipped; a run whose marker is gone runs again, alone.
     let out = experiments(&run_args);
-    assert!(stderr(&out).contains("(12 already finished, 0 to run)"), "{}", stderr(&out));
+    assert!(stderr(&out).contains("(14 already finished, 0 to run)"), "{}", stderr(&out));
     std::fs::remove_file(runs.join("rule__s2/experiment.json")).unwrap();
     let out = experiments(&run_args);
-    assert!(out.status.success() && stderr(&out).contains("(11 already finished, 1 to run)"), "{}", stderr(&out));
+    assert!(out.status.success() && stderr(&out).contains("(13 already finished, 1 to run)"), "{}", stderr(&out));
 
     // Figures and table.
     let figs = tmp.join("results");
