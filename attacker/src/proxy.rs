@@ -61,12 +61,6 @@ impl LearnerModel {
     pub fn new(arch: Arch, hidden: i64, shape: ObsShape) -> Self {
         LearnerModel { arch, hidden, shape }
     }
-
-    /// A network holding `weights`; `None` if they do not fit the architecture.
-    pub fn network(&self, weights: &[f32]) -> Option<(nn::VarStore, QNet)> {
-        let (vs, net) = SnapshotNet::build(self);
-        load_flat(&vs, weights).then_some((vs, net))
-    }
 }
 
 /// `Q~_{t+1}` kept between decisions: one network, its weights reset to the newest

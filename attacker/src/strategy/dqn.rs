@@ -231,11 +231,12 @@ impl DqnAttacker {
         };
         self.modelled = Some((snap.learning_rate, snap.gamma));
         let lr = snap.learning_rate * self.p.proxy_lr_factor;
-        // Loads the snapshot into the learner's network, the target network of Q~'s update.
+        // The newest transition is the one the decision being rewarded published onto.
         let states = match self.p.proxy_states {
             ProxyStates::Batch => batch.obs.shallow_clone(),
             ProxyStates::Current => batch.obs.narrow(0, n as i64 - 1, 1),
         };
+        // Also loads the snapshot into the learner's network, the target network of Q~'s update.
         let q_t = self.learner_q(v, &states)?;
         let target = self.learner_net.net()?;
         let tilde = self.tilde.update(&snap.weights, target, &batch, lr, snap.gamma)?;
