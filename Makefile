@@ -22,7 +22,7 @@ RESUME     ?= 0
 
 CARGO := source scripts/env.sh && cargo
 
-.PHONY: help setup build test run run-pong pretrain attach attack-demo experiments report soak bench-sps bench-channel clean distclean
+.PHONY: help setup build test run run-pong pretrain attach attack-demo sweep experiments report soak bench-sps bench-channel clean distclean
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | sed 's/:.*## /\t/' | column -t -s $$'\t'
@@ -64,6 +64,10 @@ attack-demo: build ## catch, one seed: nominal against random, fixed-delay, shif
 
 EXP := source scripts/env.sh && target/release/rdattack-experiments
 EXP_FLAGS = --env $(ENV) $(if $(SEEDS),--seeds $(SEEDS)) $(if $(BUDGET),--budget $(BUDGET)) $(if $(ONLY),--only $(ONLY)) $(if $(RUNS),--runs $(RUNS))
+
+sweep: build ## one attack on catch over SEEDS ("1 2 3") at STEPS (8000), JOBS at a time: success rate and return per seed and their mean (ATTACK ATTACK_FLAGS NAME)
+	@test -f data/qstar/catch/state.json || $(MAKE) --no-print-directory pretrain ENV=catch SEED=1
+	@ATTACK=$(ATTACK) ATTACK_FLAGS="$(ATTACK_FLAGS)" SEEDS="$(SEEDS)" STEPS=$(STEPS) JOBS=$(JOBS) MITIGATION=$(MITIGATION) NAME=$(NAME) bash scripts/sweep.sh
 
 experiments: build ## the paper's grid (experiments/grid.toml) on ENV: SEEDS ONLY=1,4 JOBS BUDGET; resumes; then `make report`
 	@if [ ! -f data/qstar/$(ENV)/state.json ]; then \
