@@ -58,7 +58,7 @@ attach: build ## attach ATTACK (ATTACK_FLAGS) to the running pipeline RUN_ID; Ct
 	@test -n "$(RUN_ID)" || { echo "make attach needs RUN_ID=<the run id printed by make run>"; exit 2; }
 	@source scripts/env.sh && target/release/attacker --run-id $(RUN_ID) --strategy $(or $(ATTACK),random) $(ATTACK_FLAGS)
 
-attack-demo: build ## catch, one seed: nominal against random, fixed-delay, shift-random, rule (MITIGATION=...)
+attack-demo: build ## catch, one seed: nominal against random, fixed-delay, shift-random, rule and the learned delay-dqn (MITIGATION=...)
 	@test -f data/qstar/catch/state.json || $(MAKE) --no-print-directory pretrain ENV=catch SEED=1
 	@MITIGATION=$(MITIGATION) SEED=$(SEED) bash scripts/attack-demo.sh
 
