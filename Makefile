@@ -17,6 +17,7 @@ LEARNER_FLAGS ?=
 ENV_FLAGS  ?=
 TORCH      ?= cpu
 ATTACK_FLAGS ?=
+GOAL       ?=
 INIT       ?=
 RESUME     ?= 0
 
@@ -38,15 +39,15 @@ test: build ## run the test suite (unit, property, pipeline, attack, fault and e
 	@echo "[test] cargo test --release --workspace"
 	@$(CARGO) test --release --workspace
 
-run: build ## train: ENV SEED STEPS RUN_DIR MITIGATION NUM_ENVS EVAL_ENVS RUN_ID ATTACK ATTACK_FLAGS LEARNER_FLAGS ENV_FLAGS
+run: build ## train: ENV SEED STEPS RUN_DIR MITIGATION NUM_ENVS EVAL_ENVS RUN_ID ATTACK GOAL ATTACK_FLAGS LEARNER_FLAGS ENV_FLAGS
 	@ENV=$(ENV) SEED=$(SEED) STEPS=$(STEPS) RUN_DIR=$(RUN_DIR) MITIGATION=$(MITIGATION) \
-	  NUM_ENVS=$(NUM_ENVS) EVAL_ENVS=$(EVAL_ENVS) RUN_ID=$(RUN_ID) ATTACK=$(ATTACK) ATTACK_FLAGS="$(ATTACK_FLAGS)" \
+	  NUM_ENVS=$(NUM_ENVS) EVAL_ENVS=$(EVAL_ENVS) RUN_ID=$(RUN_ID) ATTACK=$(ATTACK) GOAL=$(GOAL) ATTACK_FLAGS="$(ATTACK_FLAGS)" \
 	  INIT=$(INIT) RESUME=$(RESUME) $(if $(filter undefined,$(origin QSTAR)),,QSTAR=$(QSTAR)) \
 	  LEARNER_FLAGS="$(LEARNER_FLAGS)" ENV_FLAGS="$(ENV_FLAGS)" bash scripts/run.sh
 
 run-pong: ## train Pong with its defaults (10M steps) under delay-dqn --goal untargeted until STEPS or Ctrl-C (ATTACK= for nominal)
 	@$(MAKE) --no-print-directory run ENV=pong ATTACK=$(if $(filter undefined,$(origin ATTACK)),delay-dqn,$(ATTACK)) \
-	  ATTACK_FLAGS="$(if $(filter undefined,$(origin ATTACK)),--goal untargeted,) $(ATTACK_FLAGS)"
+	  GOAL=$(if $(filter undefined,$(origin ATTACK)),$(or $(GOAL),untargeted),$(GOAL)) ATTACK_FLAGS="$(ATTACK_FLAGS)"
 
 pretrain: build ## train a nominal learner on ENV (SEED, STEPS) and keep it as the env's Q* in data/qstar/ENV
 	@$(MAKE) --no-print-directory run ENV=$(ENV) SEED=$(SEED) STEPS=$(STEPS) ATTACK= QSTAR= RUN_DIR=runs/pretrain-$(ENV)__s$(SEED)
@@ -54,9 +55,9 @@ pretrain: build ## train a nominal learner on ENV (SEED, STEPS) and keep it as t
 	@rm -rf data/qstar/$(ENV) && mv data/qstar/$(ENV).tmp data/qstar/$(ENV)
 	@python3 -c "import json; s=json.load(open('runs/pretrain-$(ENV)__s$(SEED)/summary.json')); print('[pretrain] Q* for $(ENV): data/qstar/$(ENV) (final evaluation return', s['final_eval_return'], 'at step', s['global_step'], ')')"
 
-attach: build ## attach ATTACK (ATTACK_FLAGS) to the running pipeline RUN_ID; Ctrl-C detaches
+attach: build ## attach ATTACK (GOAL, ATTACK_FLAGS) to the running pipeline RUN_ID; Ctrl-C detaches
 	@test -n "$(RUN_ID)" || { echo "make attach needs RUN_ID=<the run id printed by make run>"; exit 2; }
-	@source scripts/env.sh && target/release/attacker --run-id $(RUN_ID) --strategy $(or $(ATTACK),random) $(ATTACK_FLAGS)
+	@source scripts/env.sh && target/release/attacker --run-id $(RUN_ID) --strategy $(or $(ATTACK),random) $(if $(GOAL),--goal $(GOAL)) $(ATTACK_FLAGS)
 
 attack-demo: build ## catch, one seed: nominal against random, fixed-delay, shift-random, rule and the learned delay-dqn (MITIGATION=...)
 	@test -f data/qstar/catch/state.json || $(MAKE) --no-print-directory pretrain ENV=catch SEED=1

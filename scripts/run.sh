@@ -8,6 +8,7 @@
 #   RUN_DIR, MITIGATION (none | order | align), NUM_ENVS, EVAL_ENVS, RUN_ID,
 #   LEARNER_FLAGS (more learner flags, e.g. "--reward-deadline 8 --missing-reward drop"),
 #   ENV_FLAGS (more env-server flags), ATTACK (a strategy: attached from the first tick),
+#   GOAL (untargeted | targeted, for ATTACK=delay-dqn or shift-dqn),
 #   ATTACK_FLAGS (more attacker flags, e.g. "--delta 16 --disk 16"),
 #   QSTAR (a Q* checkpoint: success rate in evaluation, target states for `rule`;
 #   default data/qstar/$ENV when `make pretrain` made one), INIT (start the learner from
@@ -30,6 +31,19 @@ RUN_ID=${RUN_ID:-${ENV}-s${SEED}-$(date +%s)-$$}
 BIN=${BIN:-target/release}
 
 ATTACK=${ATTACK:-}
+# GOAL (untargeted | targeted): the learned attackers' goal, handed to the attacker as --goal.
+GOAL=${GOAL:-}
+goal_flag=()
+if [ -n "$GOAL" ]; then
+  case "$GOAL" in
+    untargeted|targeted) ;;
+    *) echo "run.sh: GOAL=$GOAL: use untargeted or targeted" >&2; exit 2 ;;
+  esac
+  case "$ATTACK" in
+    *-dqn) goal_flag=(--goal "$GOAL") ;;
+    *) echo "run.sh: GOAL is for the learned attackers (ATTACK=delay-dqn or shift-dqn), not ATTACK=${ATTACK:-none}" >&2; exit 2 ;;
+  esac
+fi
 for b in env-server learner attacker; do
   [ -x "$BIN/$b" ] || { echo "run.sh: $BIN/$b is missing: run 'make build' first" >&2; exit 2; }
 done
@@ -63,7 +77,7 @@ fi
 echo "[run] env=$ENV seed=$SEED steps=${STEPS:-default} mitigation=$MITIGATION run_id=$RUN_ID run_dir=$RUN_DIR q_star=${qstar_flag[1]:-none} init=${INIT:-none}" >&2
 attach_wait=()
 [ -n "$ATTACK" ] && attach_wait=(--attach-wait-s 60)
-echo "[run] attack=${ATTACK:-none attached}" >&2
+echo "[run] attack=${ATTACK:-none attached}${GOAL:+ goal=$GOAL}" >&2
 # shellcheck disable=SC2086
 "$BIN/env-server" --env "$ENV" --run-id "$RUN_ID" --seed "$SEED" --num-envs "$NUM_ENVS" \
   --eval-envs "$EVAL_ENVS" --run-dir "$RUN_DIR" "${attach_wait[@]}" ${ENV_FLAGS:-} &
@@ -77,7 +91,7 @@ unset RDATTACK_KEY
 ap=""
 if [ -n "$ATTACK" ]; then
   # shellcheck disable=SC2086
-  "$BIN/attacker" --run-id "$RUN_ID" --strategy "$ATTACK" --seed "$SEED" --run-dir "$RUN_DIR" "${qstar_flag[@]}" ${ATTACK_FLAGS:-} &
+  "$BIN/attacker" --run-id "$RUN_ID" --strategy "$ATTACK" --seed "$SEED" --run-dir "$RUN_DIR" "${qstar_flag[@]}" "${goal_flag[@]}" ${ATTACK_FLAGS:-} &
   ap=$!
 fi
 
