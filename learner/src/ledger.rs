@@ -150,6 +150,12 @@ impl Ledger {
     }
 }
 
+/// Whether the `n`-th refusal of one reason gets a log line: the first few, then every
+/// thousandth.
+fn worth_a_line(n: u64) -> bool {
+    n <= 5 || n % 1000 == 0
+}
+
 /// Delivery messages the learner refused, by reason. The deliveries channel is the one an
 /// attacker publishes on, so anything may arrive there: none of these stops the run.
 #[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
@@ -178,13 +184,13 @@ impl Refusals {
             WireError::Malformed { .. } => &mut self.malformed,
         };
         *c += 1;
-        *c <= 5 || *c % 1000 == 0
+        worth_a_line(*c)
     }
 
-    /// Counts a delivery that is well formed but not awaited.
+    /// Counts a delivery that is well formed but not awaited; true as [`Refusals::count`].
     pub fn unexpected(&mut self) -> bool {
         self.unexpected += 1;
-        self.unexpected <= 5 || self.unexpected % 1000 == 0
+        worth_a_line(self.unexpected)
     }
 
     pub fn total(&self) -> u64 {
