@@ -134,13 +134,14 @@ impl DqnAttacker {
         .map_err(|e| StrategyError::BadParams(e.to_string()))?;
         let (_, params) = sorted_vars(&online_vs);
         let adam = Adam::new(&params, p.dqn.learning_rate);
+        let learner = LearnerModel::new(spec.arch, spec.hidden, spec.shape);
         Ok(DqnAttacker {
             family,
             goal: p.goal,
             targets: p.target_actions.clone(),
             p: p.dqn.clone(),
-            learner_net: SnapshotNet::new(&LearnerModel::new(spec.arch, spec.hidden, spec.shape)),
-            tilde: QTilde::new(&LearnerModel::new(spec.arch, spec.hidden, spec.shape), p.dqn.proxy_adam == ProxyAdam::Persistent),
+            learner_net: SnapshotNet::new(&learner),
+            tilde: QTilde::new(&learner, p.dqn.proxy_adam == ProxyAdam::Persistent),
             spec,
             n_actions,
             info_dim,
