@@ -19,7 +19,7 @@ out=$(mktemp -d)
 trap 'rm -rf "$out"' EXIT
 
 env_only() { target/release/env-server --env "$1" --run-id "bench-$1-$$" --seed "$SEED" --bench-steps "$2" 2>/dev/null; }
-train() { # env steps learner-flags... (ATTACK, ATTACK_FLAGS from the caller's environment)
+train() { # env steps learner-flags... (ATTACK, GOAL from the caller's environment)
   local env=$1 steps=$2; shift 2
   local name=$env${ATTACK:+-$ATTACK}
   ENV=$env SEED=$SEED STEPS=$steps RUN_DIR="$out/$name" RUN_ID="bench-$name-$$" EVAL_ENVS=0 QSTAR= \
@@ -29,7 +29,7 @@ train() { # env steps learner-flags... (ATTACK, ATTACK_FLAGS from the caller's e
 }
 attacked() { # env steps learner-flags...: the summary with the attacker's report as "attacker"
   local env=$1
-  ATTACK=delay-dqn ATTACK_FLAGS="--goal untargeted" train "$@" >/dev/null
+  ATTACK=delay-dqn GOAL=untargeted train "$@" >/dev/null
   python3 -c 'import json,sys,glob; s=json.load(open(sys.argv[1]+"/summary.json")); s["attacker"]=json.load(open(glob.glob(sys.argv[1]+"/attacker-*.json")[0])); print(json.dumps(s))' "$out/$env-delay-dqn"
 }
 

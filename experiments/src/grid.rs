@@ -52,15 +52,6 @@ impl RunSpec {
         self.pretrained || self.attack.as_deref() == Some("rule") || self.goal.as_deref() == Some("targeted")
     }
 
-    /// The attacker flags, the goal included.
-    pub fn all_attack_flags(&self) -> Vec<String> {
-        let mut f = self.attack_flags.clone();
-        if let Some(g) = &self.goal {
-            f.extend(["--goal".to_string(), g.clone()]);
-        }
-        f
-    }
-
     /// Delay bound as the attacker will use it (its default is 8).
     pub fn delta(&self) -> u64 {
         flag_value(&self.attack_flags, "--delta").and_then(|v| v.parse().ok()).unwrap_or(8)
