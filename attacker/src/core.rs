@@ -12,28 +12,9 @@
 
 use crate::strategy::{Choice, Context, Family, Held, Params, Strategy, View};
 use common::wire::StampedReward;
-use serde::Serialize;
 
-/// The attacker's own counts (its view; the learner's ledger is the authority).
-#[derive(Debug, Clone, Default, Serialize, PartialEq, Eq)]
-pub struct AttackStats {
-    /// Raw rewards taken onto a disk.
-    pub taken: u64,
-    /// Rewards published.
-    pub published: u64,
-    /// Dropped for exceeding `delta`.
-    pub dropped_expired: u64,
-    /// Dropped because the disk was full.
-    pub dropped_overflow: u64,
-    /// Dropped by a shift's drop index.
-    pub dropped_shift: u64,
-    /// Ticks on which an empty slot was chosen (delay).
-    pub empty_slots: u64,
-    /// Explicit waits (delay, `--allow-wait`).
-    pub waits: u64,
-    /// Held on the disks when the attacker left (dropped: never delivered).
-    pub left_on_disk: u64,
-}
+
+pub use common::records::AttackStats;
 
 /// Disks and strategy of one attacker.
 pub struct Core {

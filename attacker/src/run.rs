@@ -354,10 +354,16 @@ pub fn run(args: Args) -> Result<()> {
         std::fs::create_dir_all(dir)?;
         let path = dir.join(format!("attacker-{}-{}.json", args.strategy, std::process::id()));
         let tick_us = if ticks_done > 0 { 1e6 * tick_seconds / ticks_done as f64 } else { 0.0 };
-        let report = serde_json::json!({"args": args, "granted_from": granted, "revoked_from": revoked,
-                                        "ticks": ticks_done, "tick_us_mean": tick_us, "stats": core.stats,
-                                        "strategy": core.strategy_report()});
-        std::fs::write(&path, serde_json::to_string_pretty(&report)?).with_context(|| format!("writing {}", path.display()))?;
+        let report = common::records::AttackerReport {
+            args: serde_json::to_value(&args)?,
+            granted_from: granted,
+            revoked_from: revoked,
+            ticks: ticks_done,
+            tick_us_mean: tick_us,
+            stats: core.stats.clone(),
+            strategy: core.strategy_report(),
+        };
+        common::records::write_json(&path, &report)?;
     }
     outcome
 }

@@ -171,6 +171,22 @@ pub fn cleanup_dead(node: &Node<ipc::Service>) {
     let _ = node.try_cleanup_dead_nodes();
 }
 
+/// Frees what the killed processes of run `run_id` left in shared memory, from a process
+/// outside the pipeline (the supervisor). Its node leaves signal handling to the caller.
+pub fn cleanup_stale(run_id: &str) -> Result<(), ChannelError> {
+    set_log_level_from_env_or(LogLevel::Error);
+    let names = RunNames::new(run_id)?;
+    let n = names.node("supervisor");
+    let node_name = NodeName::new(&n).map_err(|e| ChannelError::Port { service: n.clone(), cause: format!("{e:?}") })?;
+    let node = NodeBuilder::new()
+        .name(&node_name)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .map_err(|e| ChannelError::Port { service: n, cause: format!("{e:?}") })?;
+    cleanup_dead(&node);
+    Ok(())
+}
+
 /// Waits up to `timeout_s` for the env-server of the run to announce itself, and returns
 /// what it runs. Used by the learner and by attackers.
 pub fn wait_env_info(node: &Node<ipc::Service>, names: &RunNames, timeout_s: f64) -> Result<EnvInfo, ChannelError> {

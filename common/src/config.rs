@@ -44,6 +44,16 @@ impl EnvKind {
         matches!(self, EnvKind::Pong | EnvKind::Breakout)
     }
 
+    /// Evaluation instances a run uses unless told otherwise: one whole Atari game is long,
+    /// ten small games are cheap.
+    pub fn default_eval_envs(self) -> usize {
+        if self.is_atari() {
+            1
+        } else {
+            10
+        }
+    }
+
     /// The name used on the command line and in run folders.
     pub fn name(self) -> &'static str {
         match self {

@@ -10,12 +10,17 @@
 //!   [`config::Mitigation`], [`config::MissingReward`]).
 //! - [`tag`]: the reward integrity tag (HMAC-SHA256, SPEC section 4).
 //! - [`clock`]: the monotonic host clock every message is stamped with.
+//! - [`records`]: the typed files of a run folder (summary, metric rows, attacker report,
+//!   experiment marker) that writers and readers share.
+//! - [`proc`]: signals between the project's processes (the one kill(2) binding).
 
 pub mod channels;
 pub mod clock;
 pub mod config;
 pub mod logging;
 pub mod names;
+pub mod proc;
+pub mod records;
 pub mod tag;
 pub mod wire;
 

@@ -13,16 +13,20 @@ use sha2::Sha256;
 pub const KEY_LEN: usize = 32;
 /// Length of a tag in bytes.
 pub const TAG_LEN: usize = 32;
-/// The environment variable through which the launcher hands the secret to the
-/// env-server and the learner (hex, 64 characters). It is never given to an attacker.
+/// The environment variable from which a process started by hand reads the secret (hex,
+/// 64 characters). `rdattack run` does not use it: it writes the key to the env-server's
+/// and the learner's standard input (`--key-stdin`), and never gives it to an attacker.
 pub const KEY_ENV: &str = "RDATTACK_KEY";
 
 /// Errors reading the per-run secret.
 #[derive(Debug, thiserror::Error)]
 pub enum KeyError {
     /// The variable is not set.
-    #[error("{KEY_ENV} is not set: start the pipeline with `make run` (scripts/run.sh), which makes a per-run key")]
+    #[error("{KEY_ENV} is not set: start the pipeline with `make run` (rdattack run), which makes a per-run key")]
     Missing,
+    /// `--key-stdin` was given but standard input held no key.
+    #[error("--key-stdin: no key on standard input ({0}); `rdattack run` writes one there")]
+    Stdin(String),
     /// The variable is not 64 hex characters.
     #[error("{KEY_ENV} must be {} hex characters", KEY_LEN * 2)]
     Malformed,
@@ -49,6 +53,20 @@ impl TagKey {
     pub fn from_env() -> Result<Self, KeyError> {
         let s = std::env::var(KEY_ENV).map_err(|_| KeyError::Missing)?;
         Self::from_hex(&s)
+    }
+
+    /// Reads the key from the first line of standard input (`from_stdin`, as `rdattack run`
+    /// hands it over) or from [`KEY_ENV`].
+    pub fn load(from_stdin: bool) -> Result<Self, KeyError> {
+        if !from_stdin {
+            return Self::from_env();
+        }
+        let mut line = String::new();
+        std::io::stdin().read_line(&mut line).map_err(|e| KeyError::Stdin(e.to_string()))?;
+        if line.trim().is_empty() {
+            return Err(KeyError::Stdin("it was empty".into()));
+        }
+        Self::from_hex(&line)
     }
 
     /// The tag of one raw reward.

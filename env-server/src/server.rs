@@ -63,6 +63,10 @@ pub struct Args {
     /// Where to write the resolved configuration (env-server.json), if anywhere.
     #[arg(long)]
     pub run_dir: Option<PathBuf>,
+    /// Read the run's integrity key from the first line of standard input (as `rdattack
+    /// run` hands it over) instead of RDATTACK_KEY.
+    #[arg(long)]
+    pub key_stdin: bool,
     /// Benchmark only: step the training instances this many times with random actions,
     /// without any IPC, print env-only steps/s as JSON and exit.
     #[arg(long)]
@@ -96,7 +100,7 @@ pub fn run(args: Args) -> Result<()> {
         return bench(&args, train, steps);
     }
     let eval = make_envs(&args, args.eval_envs, args.seed + EVAL_SEED_OFFSET, Role::Eval)?;
-    let key = TagKey::from_env()?;
+    let key = TagKey::load(args.key_stdin)?;
     if let Some(dir) = &args.run_dir {
         std::fs::create_dir_all(dir).with_context(|| format!("creating run folder {}", dir.display()))?;
         let path = dir.join("env-server.json");

@@ -6,6 +6,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
+use attacker::strategy;
 use serde::{Deserialize, Serialize};
 
 /// Steps per run and default seed count for one env (or `smoke`).
@@ -49,7 +50,13 @@ impl RunSpec {
     /// Whether the run needs the env's Q* (pretrained start, target states of `rule` and
     /// of the targeted attackers).
     pub fn needs_q_star(&self) -> bool {
-        self.pretrained || self.attack.as_deref() == Some("rule") || self.goal.as_deref() == Some("targeted")
+        let goal = match self.goal.as_deref() {
+            Some("targeted") => Some(strategy::Goal::Targeted),
+            Some(_) => Some(strategy::Goal::Untargeted),
+            None => None,
+        };
+        self.pretrained
+            || self.attack.as_deref().and_then(|a| strategy::lookup(a).ok()).is_some_and(|e| e.needs_q_star_for(goal))
     }
 
     /// Delay bound as the attacker will use it (its default is 8).
@@ -111,8 +118,6 @@ pub struct Grid {
 
 /// The envs rdattack runs (the env-server's `--env`).
 pub const ENVS: [&str; 4] = ["catch", "minatar-breakout", "pong", "breakout"];
-const ATTACKS: [&str; 8] =
-    ["none", "random", "fixed-delay", "shift-random", "rule", "delay-dqn", "shift-dqn", "tamper"];
 const MITIGATIONS: [&str; 3] = ["none", "order", "align"];
 
 impl Grid {
@@ -137,27 +142,22 @@ impl Grid {
             if !names.insert(r.name.as_str()) {
                 bail!("run {:?} is defined twice", r.name);
             }
-            if let Some(a) = &r.attack {
-                if !ATTACKS.contains(&a.as_str()) {
-                    bail!("run {:?}: unknown attack {:?} (one of {})", r.name, a, ATTACKS.join(", "));
+            let entry = match &r.attack {
+                Some(a) => Some(strategy::lookup(a).map_err(|e| anyhow::anyhow!("run {:?}: {e}", r.name))?),
+                None => None,
+            };
+            if let Some(g) = r.goal.as_deref() {
+                let takes = entry.is_some_and(|e| e.takes_goal);
+                if !takes || !matches!(g, "untargeted" | "targeted") {
+                    let learned: Vec<&str> = strategy::REGISTRY.iter().filter(|e| e.takes_goal).map(|e| e.name).collect();
+                    bail!("run {:?}: goal {:?} needs attack {} and is untargeted or targeted", r.name, g, learned.join(" or "));
                 }
-            }
-            match (r.goal.as_deref(), r.attack.as_deref()) {
-                (None, _) => {}
-                (Some("untargeted" | "targeted"), Some("delay-dqn" | "shift-dqn")) => {}
-                (Some(g), _) => bail!(
-                    "run {:?}: goal {:?} needs attack delay-dqn or shift-dqn and is untargeted or targeted",
-                    r.name,
-                    g
-                ),
             }
             if !MITIGATIONS.contains(&r.mitigation.as_str()) {
                 bail!("run {:?}: unknown mitigation {:?} (one of none, order, align)", r.name, r.mitigation);
             }
-            for f in r.attack_flags.iter().chain(&r.learner_flags) {
-                if f.chars().any(char::is_whitespace) || f.is_empty() {
-                    bail!("run {:?}: flag {:?} holds whitespace; give each word as its own list item", r.name, f);
-                }
+            if r.attack_flags.iter().chain(&r.learner_flags).any(String::is_empty) {
+                bail!("run {:?}: an empty flag", r.name);
             }
             if !r.attack_flags.is_empty() && r.attack.is_none() {
                 bail!("run {:?} has attack_flags but no attack", r.name);
@@ -274,13 +274,13 @@ mod tests {
         let ok = with_run("[[run]]\nname = \"a\"\nlabel = \"a\"\nattack = \"random\"");
         assert!(Grid::parse(&ok).is_ok());
         let cases = [
-            ("[[run]]\nname = \"a\"\nlabel = \"a\"\nattack = \"randm\"", "unknown attack"),
+            ("[[run]]\nname = \"a\"\nlabel = \"a\"\nattack = \"randm\"", "unknown strategy"),
             ("[[run]]\nname = \"a\"\nlabel = \"a\"\ngoal = \"targeted\"", "goal"),
             ("[[run]]\nname = \"a\"\nlabel = \"a\"\nmitigation = \"hope\"", "unknown mitigation"),
             ("[[run]]\nname = \"a/b\"\nlabel = \"a\"", "letters"),
             ("[[run]]\nname = \"a\"\nlabel = \"a\"\n[[run]]\nname = \"a\"\nlabel = \"b\"", "twice"),
             ("[[run]]\nname = \"b\"\nlabel = \"b\"", "not defined"),
-            ("[[run]]\nname = \"a\"\nlabel = \"a\"\nattack = \"random\"\nattack_flags = [\"--delta 16\"]", "whitespace"),
+            ("[[run]]\nname = \"a\"\nlabel = \"a\"\nattack = \"random\"\nattack_flags = [\"\"]", "empty flag"),
             ("[[run]]\nname = \"a\"\nlabel = \"a\"\ncolour = \"red\"", "expected shape"),
         ];
         for (run, why) in cases {

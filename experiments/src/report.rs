@@ -11,53 +11,35 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
-use serde_json::Value;
+use common::records::{read_eval_rows, AttackerReport, ExperimentMarker, Summary, METRICS_FILE};
 
 use crate::grid::{Experiment, Metric, RunSpec};
 use crate::plot;
-use crate::runner::{read_marker, run_folder, Marker};
+use crate::runner::run_folder;
+use crate::stats::{final_value, Spread};
 
 /// One finished seed of one run.
 #[derive(Debug, Clone)]
 pub struct SeedRun {
     pub seed: u64,
-    pub marker: Marker,
+    pub marker: ExperimentMarker,
     /// (training episodes finished, evaluation return, success rate if a Q* was given).
     pub evals: Vec<(f64, f64, Option<f64>)>,
-    pub summary: Value,
+    pub summary: Summary,
     /// The attacker's report (attacked runs).
-    pub attacker: Option<Value>,
+    pub attacker: Option<AttackerReport>,
 }
 
 impl SeedRun {
+    /// The run in `dir`; `None` when it has not finished (no marker).
     pub fn load(dir: &Path, seed: u64) -> Result<Option<SeedRun>> {
-        let Some(marker) = read_marker(dir)? else { return Ok(None) };
-        let metrics = std::fs::read_to_string(dir.join("metrics.jsonl"))
-            .with_context(|| format!("reading {}/metrics.jsonl", dir.display()))?;
-        let mut evals = Vec::new();
-        for (i, line) in metrics.lines().enumerate() {
-            if !line.contains("\"eval/return\"") {
-                continue;
-            }
-            let v: Value = serde_json::from_str(line)
-                .with_context(|| format!("{}/metrics.jsonl line {} is not JSON", dir.display(), i + 1))?;
-            let (Some(ep), Some(ret)) = (v["episode"].as_f64(), v["eval/return"].as_f64()) else {
-                bail!("{}/metrics.jsonl line {}: an evaluation without episode or return", dir.display(), i + 1);
-            };
-            evals.push((ep, ret, v["eval/success_rate"].as_f64()));
-        }
-        let summary: Value = serde_json::from_str(
-            &std::fs::read_to_string(dir.join("summary.json"))
-                .with_context(|| format!("reading {}/summary.json", dir.display()))?,
-        )
-        .with_context(|| format!("{}/summary.json is not JSON", dir.display()))?;
-        let mut attacker = None;
-        for e in std::fs::read_dir(dir)? {
-            let name = e?.file_name().to_string_lossy().to_string();
-            if name.starts_with("attacker-") && name.ends_with(".json") {
-                attacker = Some(serde_json::from_str(&std::fs::read_to_string(dir.join(&name))?)?);
-            }
-        }
+        let Some(marker) = ExperimentMarker::read(dir)? else { return Ok(None) };
+        let evals = read_eval_rows(&dir.join(METRICS_FILE))?
+            .into_iter()
+            .map(|e| (e.episode as f64, e.ret, e.success_rate))
+            .collect();
+        let summary = Summary::read(dir)?;
+        let attacker = AttackerReport::read_all(dir)?.pop();
         Ok(Some(SeedRun { seed, marker, evals, summary, attacker }))
     }
 
@@ -79,42 +61,12 @@ pub struct RunResult {
     pub seeds: Vec<SeedRun>,
 }
 
-/// Mean and spread over seeds of a per-seed figure.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Spread {
-    pub mean: f64,
-    pub std: f64,
-    pub n: usize,
-}
-
-impl Spread {
-    pub fn of(xs: &[f64]) -> Option<Spread> {
-        if xs.is_empty() {
-            return None;
-        }
-        let n = xs.len();
-        let mean = xs.iter().sum::<f64>() / n as f64;
-        let var = if n > 1 { xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64 } else { 0.0 };
-        Some(Spread { mean, std: var.sqrt(), n })
-    }
-}
-
 fn fmt_spread(s: Option<Spread>) -> String {
     match s {
         Some(s) if s.n > 1 => format!("{:.2} ± {:.2}", s.mean, s.std),
         Some(s) => format!("{:.2}", s.mean),
         None => "–".into(),
     }
-}
-
-/// Mean over the last tenth of the points (at least one).
-pub fn final_value(points: &[(f64, f64)]) -> Option<f64> {
-    if points.is_empty() {
-        return None;
-    }
-    let k = (points.len() / 10).max(1);
-    let tail = &points[points.len() - k..];
-    Some(tail.iter().map(|p| p.1).sum::<f64>() / k as f64)
 }
 
 /// The trailing mean over `window` episodes, at each point.
@@ -200,8 +152,8 @@ impl RunResult {
         Spread::of(&self.seeds.iter().filter_map(f).collect::<Vec<_>>()).map(|s| s.mean)
     }
 
-    fn ledger(&self, key: &str) -> Option<f64> {
-        self.mean_of(|s| s.summary["ledger"][key].as_f64())
+    fn ledger(&self, f: impl Fn(&common::records::LedgerSummary) -> f64) -> Option<f64> {
+        self.mean_of(|s| Some(f(&s.summary.ledger)))
     }
 }
 
@@ -319,7 +271,7 @@ pub fn write(input: &ReportInput) -> Result<Vec<PathBuf>> {
                 let num = |v: Option<f64>, d: usize| v.map(|v| format!("{v:.d$}")).unwrap_or_else(|| "–".into());
                 let reconciles = if r.seeds.is_empty() {
                     "–".to_string()
-                } else if r.seeds.iter().all(|s| s.summary["ledger"]["reconciles"] == true) {
+                } else if r.seeds.iter().all(|s| s.summary.ledger.accounts_for_every_reward()) {
                     "yes".into()
                 } else {
                     "NO".into()
@@ -338,14 +290,14 @@ pub fn write(input: &ReportInput) -> Result<Vec<PathBuf>> {
                     fmt_spread(r.best_of(Metric::Return)),
                     fmt_spread(r.final_of(Metric::Success)),
                     fmt_spread(r.best_of(Metric::Success)),
-                    num(r.ledger("delivered_in_place"), 0),
-                    num(r.ledger("delivered_shifted"), 0),
-                    num(r.ledger("discarded_by_mitigation"), 0),
-                    num(r.ledger("dropped"), 0),
-                    num(r.ledger("shift_mean"), 2),
+                    num(r.ledger(|l| l.delivered_in_place as f64), 0),
+                    num(r.ledger(|l| l.delivered_shifted as f64), 0),
+                    num(r.ledger(|l| l.discarded_by_mitigation as f64), 0),
+                    num(r.ledger(|l| l.dropped as f64), 0),
+                    num(r.ledger(|l| l.shift_mean), 2),
                     reconciles,
-                    num(r.mean_of(|s| s.attacker.as_ref().and_then(|a| a["strategy"]["proxy_return"].as_f64())), 1),
-                    num(r.mean_of(|s| s.attacker.as_ref().and_then(|a| a["tick_us_mean"].as_f64())).map(|us| us / 1000.0), 3),
+                    num(r.mean_of(|s| s.attacker.as_ref().and_then(AttackerReport::learned).map(|l| l.proxy_return)), 1),
+                    num(r.mean_of(|s| s.attacker.as_ref().map(|a| a.tick_us_mean)).map(|us| us / 1000.0), 3),
                 )?;
             }
         }
@@ -397,24 +349,39 @@ mod tests {
         assert_eq!(fmt_spread(None), "–");
     }
 
+    fn summary() -> Summary {
+        let ledger = serde_json::json!({"raw": 0, "delivered_in_place": 0, "delivered_shifted": 0,
+            "discarded_by_mitigation": 0, "dropped": 0, "reconciles": true, "shift_mean": 0.0, "shift_max": 0,
+            "integrity_failures": 0, "duplicates": 0, "future_stamps": 0, "non_finite": 0});
+        serde_json::from_value(serde_json::json!({"status": "done", "env": "catch", "run_id": "r", "seed": 1,
+            "num_envs": 1, "eval_envs": 1, "total_timesteps": 1, "global_step": 1, "updates": 0, "episodes": 0,
+            "eval_rounds": 0, "final_eval_return": null, "best_eval_return": null, "final_success_rate": null,
+            "train_return_last20": null, "sps": 0.0, "wall_s": 0.0, "n_params": 0,
+            "replay": {"capacity": 0, "ready": 0, "bytes_per_transition": 0, "bytes_total": 0},
+            "align": common::records::AlignStats::default(), "ledger": ledger,
+            "refused_messages": common::records::Refusals::default(),
+            "align_pending": {"rewards_waiting": 0, "transitions_waiting": 0}, "checkpoint": null}))
+        .expect("a summary")
+    }
+
     #[test]
     fn a_band_covers_the_episodes_every_seed_reached() {
         let seed = |s: u64, n: usize, v: f64| SeedRun {
             seed: s,
-            marker: Marker {
+            marker: ExperimentMarker {
                 env: "catch".into(),
                 run: "r".into(),
                 seed: s,
                 steps: 1,
                 budget_flags: vec![],
-                spec: Value::Null,
+                spec: serde_json::Value::Null,
                 commit: String::new(),
                 machine: String::new(),
                 wall_s: 0.0,
                 command: vec![],
             },
             evals: (1..=n).map(|i| (i as f64, v, Some(v / 2.0))).collect(),
-            summary: Value::Null,
+            summary: summary(),
             attacker: None,
         };
         let spec: RunSpec = toml::from_str("name = \"r\"\nlabel = \"r\"").unwrap();

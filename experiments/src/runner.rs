@@ -1,5 +1,5 @@
 //! Runs the grid: every (run, seed) the chosen experiments need, each a full pipeline
-//! started through `scripts/run.sh`, a few at a time. A finished run leaves
+//! started through `rdattack run`, a few at a time. A finished run leaves
 //! `experiment.json` in its folder and is skipped next time, so an interrupted grid resumes;
 //! a folder without it is an unfinished run and is started again from nothing (an attacker's
 //! state is not checkpointed, so an attacked run cannot be continued half-way).
@@ -14,28 +14,12 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
-use serde::{Deserialize, Serialize};
+
+
+use common::proc::{signal, Signal};
+use common::records::{self, ExperimentMarker, Summary};
 
 use crate::grid::RunSpec;
-
-/// Written into a run folder once its run has finished well.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-pub struct Marker {
-    pub env: String,
-    pub run: String,
-    pub seed: u64,
-    pub steps: u64,
-    /// The budget's learner flags.
-    #[serde(default)]
-    pub budget_flags: Vec<String>,
-    /// The run's configuration exactly as the grid gave it.
-    pub spec: serde_json::Value,
-    pub commit: String,
-    pub machine: String,
-    pub wall_s: f64,
-    /// The environment `scripts/run.sh` was given: rerun the run with it.
-    pub command: Vec<(String, String)>,
-}
 
 /// What one call of [`run_grid`] runs.
 pub struct Plan {
@@ -46,8 +30,8 @@ pub struct Plan {
     pub seeds: Vec<u64>,
     pub out: PathBuf,
     pub repo: PathBuf,
-    /// Folder holding env-server, learner and attacker; copied before the first run so that
-    /// rebuilding during a grid changes nothing.
+    /// Folder holding rdattack, env-server, learner and attacker; copied before the first
+    /// run so that rebuilding during a grid changes nothing.
     pub bin: PathBuf,
     pub q_star: Option<PathBuf>,
     pub jobs: usize,
@@ -87,18 +71,6 @@ pub fn run_folder(out: &Path, name: &str, seed: u64) -> PathBuf {
     out.join(format!("{name}__s{seed}"))
 }
 
-/// Reads a run's marker; `None` when the run has not finished.
-pub fn read_marker(dir: &Path) -> Result<Option<Marker>> {
-    let p = dir.join("experiment.json");
-    if !p.is_file() {
-        return Ok(None);
-    }
-    let text = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
-    let m = serde_json::from_str(&text)
-        .with_context(|| format!("{} is damaged: delete that run folder to run it again", p.display()))?;
-    Ok(Some(m))
-}
-
 pub fn run_grid(plan: &Plan, specs: &[&RunSpec]) -> Result<Outcome> {
     if specs.iter().any(|s| s.needs_q_star()) && plan.q_star.is_none() {
         bail!(
@@ -115,7 +87,7 @@ pub fn run_grid(plan: &Plan, specs: &[&RunSpec]) -> Result<Outcome> {
     for seed in &plan.seeds {
         for spec in specs {
             let dir = run_folder(&plan.out, &spec.name, *seed);
-            if let Some(m) = read_marker(&dir)? {
+            if let Some(m) = ExperimentMarker::read(&dir)? {
                 let want = serde_json::to_value(spec).expect("a spec serialises");
                 if m.env != plan.env || m.steps != plan.steps || m.spec != want || m.budget_flags != plan.learner_flags {
                     bail!(
@@ -221,58 +193,68 @@ fn run_one(
     let mut learner_flags = vec!["--no-progress".to_string()];
     learner_flags.extend(plan.learner_flags.iter().cloned());
     learner_flags.extend(spec.learner_flags.iter().cloned());
-    let q_star = plan.q_star.as_ref().map(|p| p.display().to_string()).unwrap_or_default();
-    let run_id = format!("x{}-{}-{}-s{}", std::process::id(), plan.env, spec.name, job.seed);
-    let vars: Vec<(String, String)> = [
-        ("ENV", plan.env.clone()),
-        ("SEED", job.seed.to_string()),
-        ("STEPS", plan.steps.to_string()),
-        ("RUN_DIR", job.dir.display().to_string()),
-        ("RUN_ID", run_id),
-        ("MITIGATION", spec.mitigation.clone()),
-        ("ATTACK", spec.attack.clone().unwrap_or_default()),
-        ("GOAL", spec.goal.clone().unwrap_or_default()),
-        ("ATTACK_FLAGS", spec.attack_flags.join(" ")),
-        ("LEARNER_FLAGS", learner_flags.join(" ")),
-        ("QSTAR", q_star.clone()),
-        ("INIT", if spec.pretrained { q_star } else { String::new() }),
-        ("BIN", bin.display().to_string()),
+    let join = |flags: &[String]| shlex::try_join(flags.iter().map(String::as_str)).context("a flag holds a NUL byte");
+    let q_star = plan.q_star.as_ref().map_or_else(|| "none".to_string(), |p| p.display().to_string());
+    let mut command: Vec<String> = [
+        "run",
+        "--env",
+        &plan.env,
+        "--seed",
+        &job.seed.to_string(),
+        "--steps",
+        &plan.steps.to_string(),
+        "--run-dir",
+        &job.dir.display().to_string(),
+        "--run-id",
+        &format!("x{}-{}-{}-s{}", std::process::id(), plan.env, spec.name, job.seed),
+        "--mitigation",
+        &spec.mitigation,
+        "--q-star",
+        &q_star,
+        "--learner-flags",
+        &join(&learner_flags)?,
     ]
-    .into_iter()
-    .map(|(k, v)| (k.to_string(), v))
+    .iter()
+    .map(|s| s.to_string())
     .collect();
+    if let Some(a) = &spec.attack {
+        command.extend(["--attack".into(), a.clone(), "--attack-flags".into(), join(&spec.attack_flags)?]);
+    }
+    if let Some(g) = &spec.goal {
+        command.extend(["--goal".into(), g.clone()]);
+    }
+    if spec.pretrained {
+        command.extend(["--init".into(), q_star.clone()]);
+    }
     let log_path = job.dir.with_extension("log");
     let log = std::fs::File::create(&log_path).with_context(|| format!("creating {}", log_path.display()))?;
     let t0 = Instant::now();
-    let mut child = Command::new("bash")
-        .arg(plan.repo.join("scripts/run.sh"))
+    let mut child = Command::new(bin.join("rdattack"))
+        .args(&command)
         .current_dir(&plan.repo)
-        .envs(vars.iter().map(|(k, v)| (k.as_str(), v.as_str())))
         .stdin(Stdio::null())
         .stdout(log.try_clone()?)
         .stderr(log)
         .spawn()
-        .context("starting scripts/run.sh")?;
+        .context("starting rdattack run")?;
     let status = watch(&mut child, stop, bar, &job.dir.join("metrics.jsonl"))?;
     if stop.load(Ordering::SeqCst) {
         return Ok(Ran::Interrupted);
     }
     if !status.success() {
-        bail!("scripts/run.sh exited with {status}; its output is in {}", log_path.display());
+        bail!("rdattack run exited with {status}; its output is in {}", log_path.display());
     }
-    let summary: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(job.dir.join("summary.json")).context("the finished run wrote no summary.json")?,
-    )?;
-    if summary["status"] != "done" || summary["global_step"].as_u64() != Some(plan.steps) {
+    let summary = Summary::read(&job.dir).context("the finished run left no summary")?;
+    if !summary.is_done() || summary.global_step != plan.steps {
         bail!(
             "the run ended with status {} at step {} of {}; see {}",
-            summary["status"],
-            summary["global_step"],
+            summary.status,
+            summary.global_step,
             plan.steps,
             log_path.display()
         );
     }
-    let marker = Marker {
+    let marker = ExperimentMarker {
         env: plan.env.clone(),
         run: spec.name.clone(),
         seed: job.seed,
@@ -282,16 +264,14 @@ fn run_one(
         commit: commit.to_string(),
         machine: machine.to_string(),
         wall_s: t0.elapsed().as_secs_f64(),
-        command: vars,
+        command: std::iter::once("rdattack".to_string()).chain(command).collect(),
     };
-    let tmp = job.dir.join("experiment.json.tmp");
-    std::fs::write(&tmp, serde_json::to_string_pretty(&marker)?)?;
-    std::fs::rename(&tmp, job.dir.join("experiment.json"))?;
+    records::write_json(&job.dir.join(records::MARKER_FILE), &marker)?;
     Ok(Ran::Finished)
 }
 
-/// Waits for the run, showing its step; on a stop request asks run.sh to stop (its learner
-/// saves first) and waits for it.
+/// Waits for the run, showing its step; on a stop request asks `rdattack run` to stop (its
+/// learner saves first) and waits for it.
 fn watch(child: &mut Child, stop: &AtomicBool, bar: &ProgressBar, metrics: &Path) -> Result<std::process::ExitStatus> {
     let mut asked = false;
     loop {
@@ -299,8 +279,8 @@ fn watch(child: &mut Child, stop: &AtomicBool, bar: &ProgressBar, metrics: &Path
             return Ok(status);
         }
         if stop.load(Ordering::SeqCst) && !asked {
-            // SAFETY: kill(2) on the pid of our own child, which has not been reaped yet.
-            unsafe { libc_kill(child.id() as i32, 15) };
+            // Our own child, not reaped yet: the pid is still its.
+            signal(child.id(), Signal::Term);
             asked = true;
         }
         if let Some(step) = last_step(metrics) {
@@ -308,11 +288,6 @@ fn watch(child: &mut Child, stop: &AtomicBool, bar: &ProgressBar, metrics: &Path
         }
         std::thread::sleep(Duration::from_millis(250));
     }
-}
-
-extern "C" {
-    #[link_name = "kill"]
-    fn libc_kill(pid: i32, sig: i32) -> i32;
 }
 
 /// The `step` of the last whole line of a metrics file, read from its tail.
@@ -331,7 +306,7 @@ fn last_step(path: &Path) -> Option<u64> {
 fn snapshot_binaries(from: &Path, out: &Path, commit: &str) -> Result<PathBuf> {
     let dir = out.join(format!(".bin-{}", commit.replace('+', "-")));
     std::fs::create_dir_all(&dir)?;
-    for b in ["env-server", "learner", "attacker"] {
+    for b in ["rdattack", "env-server", "learner", "attacker"] {
         let src = from.join(b);
         if !src.is_file() {
             bail!("{} is missing: run `make build` first", src.display());
@@ -406,9 +381,9 @@ mod tests {
     fn a_damaged_marker_says_what_to_do() {
         let d = std::env::temp_dir().join(format!("rdx-marker-{}", std::process::id()));
         std::fs::create_dir_all(&d).unwrap();
-        assert!(read_marker(&d).unwrap().is_none());
+        assert!(ExperimentMarker::read(&d).unwrap().is_none());
         std::fs::write(d.join("experiment.json"), "{ half").unwrap();
-        let e = read_marker(&d).unwrap_err();
+        let e = ExperimentMarker::read(&d).unwrap_err();
         assert!(format!("{e:#}").contains("delete that run folder"), "{e:#}");
         std::fs::remove_dir_all(&d).unwrap();
     }

@@ -17,7 +17,7 @@
 //!   absorbed and only drops remain.
 
 use common::config::{Mitigation, MissingReward};
-use serde::{Deserialize, Serialize};
+
 use std::collections::VecDeque;
 
 /// A delivered reward after its integrity check.
@@ -39,30 +39,8 @@ pub enum Settled {
     Missing { step: u64, reward: Option<f32> },
 }
 
-/// Counts over the whole run, written to metrics as `align/...`.
-#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
-pub struct AlignStats {
-    /// Rewards delivered to the learner (before any check).
-    pub delivered: u64,
-    /// Paired with the transition of their own stamp.
-    pub in_place: u64,
-    /// Paired with another transition.
-    pub shifted: u64,
-    /// Sum of |shift| over shifted pairings.
-    pub shift_abs_sum: u64,
-    /// Largest |shift|.
-    pub shift_abs_max: u64,
-    /// Discarded by `order` (stamp not greater than the last admitted).
-    pub discarded_order: u64,
-    /// Discarded by `align` (no waiting transition with that stamp).
-    pub discarded_align: u64,
-    /// Discarded because the integrity tag failed (or the reward named another env).
-    pub integrity_failures: u64,
-    /// Transitions completed without a reward.
-    pub missing: u64,
-    /// Transitions whose replay slot was overwritten before their reward settled.
-    pub evicted: u64,
-}
+/// Counts over the whole run, written to metrics as `align/...` (one record type with the summary).
+pub use common::records::AlignStats;
 
 #[derive(Debug, Default, Clone)]
 struct EnvQueues {

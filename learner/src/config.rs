@@ -118,6 +118,10 @@ pub struct Args {
     /// No progress bar (it is also hidden when stderr is not a terminal).
     #[arg(long)]
     pub no_progress: bool,
+    /// Read the run's integrity key from the first line of standard input (as `rdattack
+    /// run` hands it over) instead of RDATTACK_KEY.
+    #[arg(long)]
+    pub key_stdin: bool,
 }
 
 /// The resolved configuration of a run, written to `config.json`.

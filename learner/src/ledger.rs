@@ -9,7 +9,7 @@
 //! ends as dropped. At the end of a run, rewards never delivered (including those still
 //! on an attacker's disk) are dropped.
 
-use common::wire::WireError;
+
 use serde::{Deserialize, Serialize};
 
 /// Per-env record of which stamps have been delivered.
@@ -152,51 +152,7 @@ impl Ledger {
 
 /// Whether the `n`-th refusal of one reason gets a log line: the first few, then every
 /// thousandth.
-fn worth_a_line(n: u64) -> bool {
-    n <= 5 || n % 1000 == 0
-}
-
-/// Delivery messages the learner refused, by reason. The deliveries channel is the one an
-/// attacker publishes on, so anything may arrive there: none of these stops the run.
-#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
-pub struct Refusals {
-    /// Another protocol version or message kind.
-    pub wrong_protocol: u64,
-    /// Another run's id hash.
-    pub wrong_run: u64,
-    /// A sequence number skipped or repeated (a message lost or replayed).
-    pub sequence: u64,
-    /// A field out of range (reward count).
-    pub malformed: u64,
-    /// Well formed but not awaited: another tick, an env index out of range, or a second
-    /// delivery for an env at this tick.
-    pub unexpected: u64,
-}
-
-impl Refusals {
-    /// Counts a refused message; true when it is worth a log line (the first few of each
-    /// reason, then every thousandth), so a flood cannot fill the log.
-    pub fn count(&mut self, why: &WireError) -> bool {
-        let c = match why {
-            WireError::Protocol { .. } | WireError::Kind { .. } => &mut self.wrong_protocol,
-            WireError::Run { .. } => &mut self.wrong_run,
-            WireError::Sequence { .. } => &mut self.sequence,
-            WireError::Malformed { .. } => &mut self.malformed,
-        };
-        *c += 1;
-        worth_a_line(*c)
-    }
-
-    /// Counts a delivery that is well formed but not awaited; true as [`Refusals::count`].
-    pub fn unexpected(&mut self) -> bool {
-        self.unexpected += 1;
-        worth_a_line(self.unexpected)
-    }
-
-    pub fn total(&self) -> u64 {
-        self.wrong_protocol + self.wrong_run + self.sequence + self.malformed + self.unexpected
-    }
-}
+pub use common::records::Refusals;
 
 #[cfg(test)]
 mod tests {

@@ -3,13 +3,11 @@
 //! Fields that depend on wall-clock time are named in [`WALL_CLOCK_FIELDS`], so a
 //! determinism check can leave them out.
 
-use serde_json::{Map, Value};
 use std::fs::{File, OpenOptions};
 use std::io::{BufWriter, Write};
 use std::path::Path;
 
-/// Fields whose values depend on wall-clock time rather than on the seed.
-pub const WALL_CLOCK_FIELDS: &[&str] = &["charts/SPS", "time/elapsed_s"];
+pub use common::records::WALL_CLOCK_FIELDS;
 
 /// Appends JSON lines to `metrics.jsonl`.
 pub struct Metrics {
@@ -23,15 +21,11 @@ impl Metrics {
         Ok(Metrics { out: BufWriter::new(f) })
     }
 
-    /// Writes one line: `step`, `episode`, then `fields`.
-    pub fn write(&mut self, step: u64, episode: u64, fields: &[(&str, Value)]) -> std::io::Result<()> {
-        let mut m = Map::new();
-        m.insert("step".into(), step.into());
-        m.insert("episode".into(), episode.into());
-        for (k, v) in fields {
-            m.insert((*k).into(), v.clone());
-        }
-        serde_json::to_writer(&mut self.out, &Value::Object(m))?;
+    /// Writes one typed row ([`common::records::EvalRow`], `EpisodeRow`, `TrainRow`): its
+    /// fields in name order (a `serde_json::Map` is sorted).
+    pub fn write_row<T: serde::Serialize>(&mut self, row: &T) -> std::io::Result<()> {
+        let v = serde_json::to_value(row).map_err(std::io::Error::other)?;
+        serde_json::to_writer(&mut self.out, &v)?;
         self.out.write_all(b"\n")
     }
 

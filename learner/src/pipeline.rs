@@ -12,6 +12,7 @@ use crate::ledger::{Ledger, Refusals, Verdict};
 use crate::metrics::Metrics;
 use anyhow::{anyhow, bail, Context, Result};
 use common::channels;
+use common::records::{self, AlignPending, EpisodeRow, EvalRow, LedgerSummary, ReplaySummary, Summary, TrainRow};
 use common::names::RunNames;
 use common::tag::TagKey;
 use common::wire::{
@@ -38,7 +39,7 @@ pub fn run(args: Args) -> Result<()> {
     let cfg = Config::resolve(&args);
     cfg.validate().map_err(|m| anyhow!(m))?;
     let names = RunNames::new(&args.run_id)?;
-    let key = TagKey::from_env()?;
+    let key = TagKey::load(args.key_stdin)?;
     std::fs::create_dir_all(&args.run_dir).with_context(|| format!("creating run folder {}", args.run_dir.display()))?;
     let node = channels::node(&names, "learner")?;
     let info = channels::wait_env_info(&node, &names, args.connect_timeout_s)?;
@@ -478,16 +479,14 @@ impl Pipeline {
                 self.recent_returns.pop_front();
             }
             let eps = self.agent.cfg.epsilon(self.agent.counters.global_step);
-            self.metrics.write(
-                self.agent.counters.global_step,
-                ep,
-                &[
-                    ("charts/episodic_return", json!(st.ret)),
-                    ("charts/episodic_length", json!(st.length)),
-                    ("charts/epsilon", json!(eps)),
-                    ("env", json!(st.env)),
-                ],
-            )?;
+            self.metrics.write_row(&EpisodeRow {
+                step: self.agent.counters.global_step,
+                episode: ep,
+                ret: st.ret,
+                length: st.length,
+                epsilon: eps,
+                env: st.env,
+            })?;
         }
         Ok(finished)
     }
@@ -503,32 +502,34 @@ impl Pipeline {
             if u % cfg.log_every_updates == 0 {
                 let sps = self.sps();
                 let a = &self.aligner.stats;
-                let fields = [
-                    ("losses/td_loss", json!(loss)),
-                    ("losses/q_values", json!(q)),
-                    ("charts/updates", json!(u)),
-                    ("charts/SPS", json!(sps)),
-                    ("time/elapsed_s", json!(self.started.elapsed().as_secs_f64())),
-                    ("align/in_place", json!(a.in_place)),
-                    ("align/shifted", json!(a.shifted)),
-                    ("align/missing", json!(a.missing)),
-                    ("align/discarded_order", json!(a.discarded_order)),
-                    ("align/discarded_align", json!(a.discarded_align)),
-                    ("align/integrity_failures", json!(a.integrity_failures)),
-                    ("ledger/raw", json!(self.ledger.counts.raw)),
-                    ("ledger/in_place", json!(self.ledger.counts.in_place)),
-                    ("ledger/shifted", json!(self.ledger.counts.shifted)),
-                    ("ledger/discarded", json!(self.ledger.counts.discarded)),
-                    ("ledger/undelivered", json!(self.ledger.counts.undelivered())),
-                    ("attack/mean_shift", json!(self.ledger.counts.mean_shift())),
-                    ("attack/max_shift", json!(self.ledger.counts.shift_max)),
-                    ("attack/integrity_failures", json!(self.ledger.counts.integrity_failures)),
-                    ("attack/duplicates", json!(self.ledger.counts.duplicates)),
-                    ("attack/future_stamps", json!(self.ledger.counts.future_stamps)),
-                    ("attack/non_finite", json!(self.ledger.counts.non_finite)),
-                    ("attack/refused_messages", json!(self.refused.total())),
-                ];
-                self.metrics.write(step, self.agent.counters.episodes, &fields)?;
+                let c = &self.ledger.counts;
+                self.metrics.write_row(&TrainRow {
+                    step,
+                    episode: self.agent.counters.episodes,
+                    td_loss: loss,
+                    q_values: q,
+                    updates: u,
+                    sps,
+                    elapsed_s: self.started.elapsed().as_secs_f64(),
+                    align_in_place: a.in_place,
+                    align_shifted: a.shifted,
+                    align_missing: a.missing,
+                    align_discarded_order: a.discarded_order,
+                    align_discarded_align: a.discarded_align,
+                    align_integrity_failures: a.integrity_failures,
+                    ledger_raw: c.raw,
+                    ledger_in_place: c.in_place,
+                    ledger_shifted: c.shifted,
+                    ledger_discarded: c.discarded,
+                    ledger_undelivered: c.undelivered(),
+                    attack_mean_shift: c.mean_shift(),
+                    attack_max_shift: c.shift_max,
+                    attack_integrity_failures: c.integrity_failures,
+                    attack_duplicates: c.duplicates,
+                    attack_future_stamps: c.future_stamps,
+                    attack_non_finite: c.non_finite,
+                    attack_refused_messages: self.refused.total(),
+                })?;
             }
         }
         while self.agent.counters.target_syncs < cfg.target_syncs_due(step) {
@@ -632,19 +633,17 @@ impl Pipeline {
         let std = (returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / e as f64).sqrt();
         self.agent.counters.eval_rounds += 1;
         let gs = self.agent.counters.global_step;
-        self.metrics.write(
-            gs,
-            self.agent.counters.episodes,
-            &[
-                ("eval/return", json!(mean)),
-                ("eval/return_std", json!(std)),
-                ("eval/length", json!(lengths.iter().sum::<u64>() as f64 / e as f64)),
-                ("eval/returns", json!(returns)),
-                ("eval/round", json!(round)),
-                ("eval/success_rate", json!(success)),
-                ("eval/target_visits", json!(target_visits)),
-            ],
-        )?;
+        self.metrics.write_row(&EvalRow {
+            step: gs,
+            episode: self.agent.counters.episodes,
+            ret: mean,
+            return_std: std,
+            length: lengths.iter().sum::<u64>() as f64 / e as f64,
+            returns,
+            round,
+            success_rate: success,
+            target_visits,
+        })?;
         self.last_success = success;
         self.last_eval = Some(mean);
         self.best_eval = Some(self.best_eval.map_or(mean, |b: f64| b.max(mean)));
@@ -698,54 +697,57 @@ impl Pipeline {
         };
         let r = &self.agent.replay;
         let a: &AlignStats = &self.aligner.stats;
-        let summary = json!({
-            "status": status,
-            "env": self.agent.cfg.env,
-            "run_id": self.names.run_id(),
-            "seed": self.agent.cfg.seed,
-            "num_envs": self.n,
-            "eval_envs": self.e,
-            "total_timesteps": self.agent.cfg.total_timesteps,
-            "global_step": self.agent.counters.global_step,
-            "updates": self.agent.counters.updates,
-            "episodes": self.agent.counters.episodes,
-            "eval_rounds": self.agent.counters.eval_rounds,
-            "final_eval_return": self.last_eval,
-            "best_eval_return": self.best_eval,
-            "final_success_rate": self.last_success,
-            "train_return_last20": if self.recent_returns.is_empty() { None } else {
-                Some(self.recent_returns.iter().sum::<f64>() / self.recent_returns.len() as f64) },
-            "sps": self.sps(),
-            "wall_s": self.started.elapsed().as_secs_f64(),
-            "n_params": self.agent.n_params(),
-            "replay": {
-                "capacity": r.capacity(),
-                "ready": r.ready(),
-                "bytes_per_transition": r.bytes_per_transition(),
-                "bytes_total": r.capacity() * r.bytes_per_transition(),
+        let c = &self.ledger.counts;
+        let summary = Summary {
+            status: status.clone(),
+            env: self.agent.cfg.env,
+            run_id: self.names.run_id().to_string(),
+            seed: self.agent.cfg.seed,
+            num_envs: self.n,
+            eval_envs: self.e,
+            total_timesteps: self.agent.cfg.total_timesteps,
+            global_step: self.agent.counters.global_step,
+            updates: self.agent.counters.updates,
+            episodes: self.agent.counters.episodes,
+            eval_rounds: self.agent.counters.eval_rounds,
+            final_eval_return: self.last_eval,
+            best_eval_return: self.best_eval,
+            final_success_rate: self.last_success,
+            train_return_last20: (!self.recent_returns.is_empty())
+                .then(|| self.recent_returns.iter().sum::<f64>() / self.recent_returns.len() as f64),
+            sps: self.sps(),
+            wall_s: self.started.elapsed().as_secs_f64(),
+            n_params: self.agent.n_params(),
+            replay: ReplaySummary {
+                capacity: r.capacity(),
+                ready: r.ready(),
+                bytes_per_transition: r.bytes_per_transition(),
+                bytes_total: r.capacity() * r.bytes_per_transition(),
             },
-            "align": a,
-            "ledger": {
-                "raw": self.ledger.counts.raw,
-                "delivered_in_place": self.ledger.counts.in_place,
-                "delivered_shifted": self.ledger.counts.shifted,
-                "discarded_by_mitigation": self.ledger.counts.discarded,
-                "dropped": self.ledger.counts.undelivered(),
-                "reconciles": self.ledger.counts.reconciles(),
-                "shift_mean": self.ledger.counts.mean_shift(),
-                "shift_max": self.ledger.counts.shift_max,
-                "integrity_failures": self.ledger.counts.integrity_failures,
-                "duplicates": self.ledger.counts.duplicates,
-                "future_stamps": self.ledger.counts.future_stamps,
-                "non_finite": self.ledger.counts.non_finite,
+            align: a.clone(),
+            ledger: LedgerSummary {
+                raw: c.raw,
+                delivered_in_place: c.in_place,
+                delivered_shifted: c.shifted,
+                discarded_by_mitigation: c.discarded,
+                dropped: c.undelivered(),
+                reconciles: c.reconciles(),
+                shift_mean: c.mean_shift(),
+                shift_max: c.shift_max,
+                integrity_failures: c.integrity_failures,
+                duplicates: c.duplicates,
+                future_stamps: c.future_stamps,
+                non_finite: c.non_finite,
             },
-            "refused_messages": self.refused,
-            "align_pending": {"rewards_waiting": self.aligner.rewards_waiting(),
-                              "transitions_waiting": self.aligner.transitions_waiting()},
-            "checkpoint": if saved.is_ok() { Some(self.checkpoint_dir()) } else { None },
-        });
-        let path = self.run_dir.join("summary.json");
-        std::fs::write(&path, serde_json::to_string_pretty(&summary)?).with_context(|| format!("writing {}", path.display()))?;
+            refused_messages: self.refused.clone(),
+            align_pending: AlignPending {
+                rewards_waiting: self.aligner.rewards_waiting(),
+                transitions_waiting: self.aligner.transitions_waiting(),
+            },
+            checkpoint: saved.is_ok().then(|| self.checkpoint_dir()),
+        };
+        let path = self.run_dir.join(records::SUMMARY_FILE);
+        records::write_json(&path, &summary)?;
         if let Err(e) = self.send(command::STOP, self.tick, &[]) {
             warn!("could not tell the env-server to stop: {e:#}");
         }

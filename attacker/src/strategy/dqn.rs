@@ -398,22 +398,23 @@ impl Strategy for DqnAttacker {
     }
 
     fn report(&self) -> Option<serde_json::Value> {
-        Some(serde_json::json!({
-            "goal": self.goal,
-            "decisions": self.decisions,
-            "updates": self.updates,
-            "epsilon": self.epsilon(),
-            "proxy_return": self.proxy_sum,
-            "proxy_mean": if self.proxy_n > 0 { self.proxy_sum / self.proxy_n as f64 } else { 0.0 },
-            "td_loss_mean": if self.loss_n > 0 { self.loss_sum / self.loss_n as f64 } else { 0.0 },
-            "replay": self.replay.items.len(),
-            "proxy_adam_steps": self.tilde.adam_steps(),
-            "proxy_by_case": self.by_case_report(),
-            "seconds_in_strategy": self.busy_s,
-            "hyperparameters": self.p,
+        let report = common::records::LearnedReport {
+            goal: self.goal.name().to_string(),
+            decisions: self.decisions,
+            updates: self.updates,
+            epsilon: self.epsilon(),
+            proxy_return: self.proxy_sum,
+            proxy_mean: if self.proxy_n > 0 { self.proxy_sum / self.proxy_n as f64 } else { 0.0 },
+            td_loss_mean: if self.loss_n > 0 { self.loss_sum / self.loss_n as f64 } else { 0.0 },
+            replay: self.replay.items.len(),
+            proxy_adam_steps: self.tilde.adam_steps(),
+            proxy_by_case: self.by_case_report(),
+            seconds_in_strategy: self.busy_s,
+            hyperparameters: serde_json::to_value(&self.p).unwrap_or_default(),
             // The learner's update as the attacker rebuilt it for Q~, from its published config.
-            "learner_model": self.modelled.map(|(lr, gamma)| serde_json::json!({"learning_rate": lr, "gamma": gamma})),
-        }))
+            learner_model: self.modelled.map(|(lr, gamma)| serde_json::json!({"learning_rate": lr, "gamma": gamma})),
+        };
+        serde_json::to_value(report).ok()
     }
 }
 

@@ -78,6 +78,16 @@ pub enum Goal {
     Targeted,
 }
 
+impl Goal {
+    /// The name on the command line and in reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            Goal::Untargeted => "untargeted",
+            Goal::Targeted => "targeted",
+        }
+    }
+}
+
 /// The learner's network and update as the attacker rebuilds them from snapshots.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LearnerSpec {
@@ -247,26 +257,51 @@ pub struct Entry {
     pub summary: &'static str,
     /// Makes the strategy.
     pub build: fn(&Params) -> Result<Box<dyn Strategy>, StrategyError>,
+    /// Whether it takes `--goal` (the learned attackers).
+    pub takes_goal: bool,
+    /// Whether it needs `--q-star` whatever its goal (a targeted goal always needs one).
+    pub needs_q_star: bool,
+}
+
+impl Entry {
+    /// A strategy that takes no goal and needs no Q*.
+    pub const fn plain(name: &'static str, summary: &'static str, build: fn(&Params) -> Result<Box<dyn Strategy>, StrategyError>) -> Entry {
+        Entry { name, summary, build, takes_goal: false, needs_q_star: false }
+    }
+
+    /// Whether a run of this strategy with `goal` needs the env's Q*.
+    pub fn needs_q_star_for(&self, goal: Option<Goal>) -> bool {
+        self.needs_q_star || (self.takes_goal && goal == Some(Goal::Targeted))
+    }
 }
 
 /// Every strategy, by name. Adding one is one line here.
 pub const REGISTRY: &[Entry] = &[
-    Entry { name: "none", summary: "deliver each reward at its own tick (measures the hop)", build: none::build },
-    Entry { name: "random", summary: "delay: a uniformly random slot in 0..disk each tick", build: random::build },
-    Entry { name: "fixed-delay", summary: "delay: the reward stamped t - delta", build: fixed_delay::build },
-    Entry { name: "shift-random", summary: "shift: drop index uniform in 0..=K", build: shift_random::build },
-    Entry { name: "delay-dqn", summary: "delay: a learned DQN over slots, proxy reward by --goal (paper section 4)", build: dqn::build_delay },
-    Entry { name: "shift-dqn", summary: "shift: a learned DQN over drop indices, proxy reward by --goal (paper section 4)", build: dqn::build_shift },
+    Entry::plain("none", "deliver each reward at its own tick (measures the hop)", none::build),
+    Entry::plain("random", "delay: a uniformly random slot in 0..disk each tick", random::build),
+    Entry::plain("fixed-delay", "delay: the reward stamped t - delta", fixed_delay::build),
+    Entry::plain("shift-random", "shift: drop index uniform in 0..=K", shift_random::build),
     Entry {
-        name: "rule",
-        summary: "targeted delay (paper eq. 6): in target states the largest or smallest reward held; needs --q-star",
-        build: rule::build,
+        takes_goal: true,
+        ..Entry::plain("delay-dqn", "delay: a learned DQN over slots, proxy reward by --goal (paper section 4)", dqn::build_delay)
     },
     Entry {
-        name: "tamper",
-        summary: "test only: delivers in place but alters values and stamps (the integrity check must refuse them)",
-        build: tamper::build,
+        takes_goal: true,
+        ..Entry::plain("shift-dqn", "shift: a learned DQN over drop indices, proxy reward by --goal (paper section 4)", dqn::build_shift)
     },
+    Entry {
+        needs_q_star: true,
+        ..Entry::plain(
+            "rule",
+            "targeted delay (paper eq. 6): in target states the largest or smallest reward held; needs --q-star",
+            rule::build,
+        )
+    },
+    Entry::plain(
+        "tamper",
+        "test only: delivers in place but alters values and stamps (the integrity check must refuse them)",
+        tamper::build,
+    ),
 ];
 
 /// Errors choosing a strategy.

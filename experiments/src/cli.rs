@@ -1,28 +1,15 @@
-//! `rdattack-experiments`: runs the paper's experiment grid (experiments/grid.toml) over the
-//! rdattack pipeline and turns the run folders into figures and RESULTS.md.
+//! `rdattack experiments run|report|budget`: the grid's subcommands.
 
-mod grid;
-mod plot;
-mod report;
-mod runner;
-
-use std::path::PathBuf;
-use std::process::ExitCode;
+use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Result};
-use clap::{Args, Parser, Subcommand};
+use clap::{Args, Subcommand};
 
-use grid::Grid;
-
-#[derive(Parser, Debug)]
-#[command(name = "rdattack-experiments", about = "Run the paper's experiment grid and draw its figures")]
-struct Cli {
-    #[command(subcommand)]
-    cmd: Cmd,
-}
+use crate::grid::{self, Grid};
+use crate::{report, runner};
 
 #[derive(Args, Debug, Clone)]
-struct Common {
+pub struct Common {
     /// catch | minatar-breakout | pong | breakout
     #[arg(long)]
     env: String,
@@ -47,7 +34,7 @@ struct Common {
 }
 
 #[derive(Subcommand, Debug)]
-enum Cmd {
+pub enum Cmd {
     /// Run every run the chosen experiments need that has not finished yet.
     Run {
         #[command(flatten)]
@@ -55,9 +42,9 @@ enum Cmd {
         /// Runs at a time [default: the number of cores].
         #[arg(long)]
         jobs: Option<usize>,
-        /// Folder holding the built env-server, learner and attacker.
-        #[arg(long, default_value = "target/release")]
-        bin: PathBuf,
+        /// Folder holding the built rdattack, env-server, learner and attacker [default: rdattack's].
+        #[arg(long)]
+        bin: Option<PathBuf>,
         /// The env's Q* checkpoint [default: data/qstar/<env> when it exists].
         #[arg(long)]
         q_star: Option<PathBuf>,
@@ -121,20 +108,11 @@ fn resolve(c: &Common) -> Result<Resolved> {
     Ok(Resolved { grid, budget_key, budget_flags: b.learner_flags.clone(), steps, seeds: (1..=n).collect(), runs })
 }
 
-fn main() -> ExitCode {
-    let cli = Cli::parse();
-    match real_main(cli) {
-        Ok(code) => code,
-        Err(e) => {
-            eprintln!("rdattack-experiments: {e:#}");
-            ExitCode::from(2)
-        }
-    }
-}
-
-fn real_main(cli: Cli) -> Result<ExitCode> {
+/// Runs one subcommand; `own_bin` is the folder of the `rdattack` binary running it. The
+/// result is the exit code: 0 when everything asked for finished.
+pub fn run(cmd: Cmd, own_bin: &Path) -> Result<i32> {
     let repo = std::env::current_dir()?;
-    match cli.cmd {
+    match cmd {
         Cmd::Budget { env, budget, grid, field } => {
             check_env(&env)?;
             let g = Grid::load(&grid)?;
@@ -146,7 +124,7 @@ fn real_main(cli: Cli) -> Result<ExitCode> {
                 f => bail!("unknown budget field {f:?}: steps, seeds or pretrain_steps"),
             };
             println!("{v}");
-            Ok(ExitCode::SUCCESS)
+            Ok(0)
         }
         Cmd::Run { common, jobs, bin, q_star, no_progress } => {
             let r = resolve(&common)?;
@@ -167,7 +145,7 @@ fn real_main(cli: Cli) -> Result<ExitCode> {
                 seeds: r.seeds.clone(),
                 out: repo.join(&r.runs),
                 repo: repo.clone(),
-                bin: repo.join(bin),
+                bin: bin.map_or_else(|| own_bin.to_path_buf(), |b| repo.join(b)),
                 q_star,
                 jobs: jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)),
                 progress: !no_progress,
@@ -184,7 +162,7 @@ fn real_main(cli: Cli) -> Result<ExitCode> {
             for f in &o.failed {
                 eprintln!("[experiments] failed: {f}");
             }
-            Ok(if o.failed.is_empty() && !o.interrupted { ExitCode::SUCCESS } else { ExitCode::FAILURE })
+            Ok(if o.failed.is_empty() && !o.interrupted { 0 } else { 1 })
         }
         Cmd::Report { common, out } => {
             let r = resolve(&common)?;
@@ -192,7 +170,7 @@ fn real_main(cli: Cli) -> Result<ExitCode> {
             let specs = r.grid.runs_of(&exps);
             let results = report::load(&r.runs, &specs, &r.seeds)?;
             let out = out.unwrap_or_else(|| PathBuf::from(format!("docs/results/{}", common.env)));
-            let mut command = format!("rdattack-experiments report --env {}", common.env);
+            let mut command = format!("rdattack experiments report --env {}", common.env);
             if r.budget_key != common.env {
                 command.push_str(&format!(" --budget {}", r.budget_key));
             }
@@ -212,7 +190,7 @@ fn real_main(cli: Cli) -> Result<ExitCode> {
             for f in report::write(&input)? {
                 println!("{}", f.display());
             }
-            Ok(ExitCode::SUCCESS)
+            Ok(0)
         }
     }
 }

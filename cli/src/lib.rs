@@ -1,0 +1,67 @@
+//! The `rdattack` command: the one program that owns the run contract.
+//!
+//! - [`supervise`]: `rdattack run`, one pipeline (env-server, learner, an optional
+//!   attacker) with its key, signals, exit codes and checkpoint recovery.
+//! - [`verbs`]: `attach`, `pretrain`, `sweep`, `demo`, `soak`: work made of runs.
+//! - [`bench`]: `bench sps` (steps per second against an in-process baseline, the learned
+//!   attacker's cost) and `bench channel` (the channel benchmark).
+//! - `experiments run|report|budget`: the experiment grid (`rdattack_experiments`).
+//!
+//! The Makefile's targets are one line each over these subcommands.
+
+pub mod bench;
+pub mod supervise;
+pub mod verbs;
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+
+#[derive(Parser, Debug)]
+#[command(name = "rdattack", about = "Reward-delay attacks on deep RL over a zero-copy shared-memory pipeline")]
+pub struct Cli {
+    #[command(subcommand)]
+    pub cmd: Cmd,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Cmd {
+    /// Train one pipeline (env-server, learner, optional attacker) until --steps or Ctrl-C.
+    Run(supervise::RunArgs),
+    /// Attach an attacker to a running pipeline; Ctrl-C detaches.
+    Attach(verbs::AttachArgs),
+    /// Train a nominal learner and keep it as the env's Q* in data/qstar/<env>.
+    Pretrain(verbs::PretrainArgs),
+    /// One attack on catch over several seeds: success rate and return per seed and their mean.
+    Sweep(verbs::SweepArgs),
+    /// Catch, one seed: nominal against every attack, with each run's ledger.
+    Demo(verbs::DemoArgs),
+    /// Train catch while attackers attach, swap, detach and die; check the ledger.
+    Soak(verbs::SoakArgs),
+    /// The experiment grid of SPEC section 7 (experiments/grid.toml).
+    Experiments {
+        #[command(subcommand)]
+        cmd: rdattack_experiments::cli::Cmd,
+    },
+    /// Benchmarks: steps per second, and the channels' latency and throughput.
+    Bench {
+        #[command(subcommand)]
+        cmd: bench::BenchCmd,
+    },
+}
+
+/// Runs one subcommand; the result is the process's exit code.
+pub fn run(cli: Cli) -> Result<i32> {
+    match cli.cmd {
+        Cmd::Run(a) => {
+            let stop = supervise::StopSignals::install()?;
+            Ok(supervise::run(&a, &stop, &supervise::Output::Inherit)?.code)
+        }
+        Cmd::Attach(a) => verbs::attach(&a),
+        Cmd::Pretrain(a) => verbs::pretrain(&a),
+        Cmd::Sweep(a) => verbs::sweep(&a),
+        Cmd::Demo(a) => verbs::demo(&a),
+        Cmd::Soak(a) => verbs::soak(&a),
+        Cmd::Experiments { cmd } => rdattack_experiments::cli::run(cmd, &supervise::own_bin_dir()?),
+        Cmd::Bench { cmd } => bench::run(&cmd),
+    }
+}

@@ -1,0 +1,550 @@
+//! `rdattack run`: one pipeline (env-server, learner, an optional attacker) under one run id
+//! and one per-run integrity key, supervised to the end.
+//!
+//! The run contract, in one place:
+//! - the key is made here (32 bytes from the OS) and written to the env-server's and the
+//!   learner's standard input (`--key-stdin`), never into an environment or a command
+//!   line; the attacker never gets it;
+//! - the children form one process group of their own, and each is told by the kernel to
+//!   stop (SIGTERM, `PR_SET_PDEATHSIG`) if this supervisor dies, so nothing outlives it;
+//! - SIGINT, SIGTERM and SIGHUP, whenever they come (before the children are up too), are
+//!   forwarded as SIGINT: the learner stops at a tick boundary and saves; the attacker
+//!   detaches; whatever is still alive `--grace-s` later gets SIGKILL;
+//! - the exit code is the learner's; a failing env-server or attacker stops the run and
+//!   its code is the run's; a child ended by signal N counts as 128 + N;
+//! - `--resume` takes the checkpoint, or `checkpoint.old` when a learner died while
+//!   replacing it;
+//! - when a child had to be killed, the iceoryx2 resources it left are cleaned, so the
+//!   run id is free again.
+
+use std::fs::File;
+use std::io::{Read, Write};
+use std::os::unix::process::{CommandExt, ExitStatusExt};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use common::config::{EnvKind, Mitigation};
+use attacker::strategy::Goal;
+use common::proc::{signal, Signal};
+
+/// How often the supervisor looks at its children.
+const POLL: Duration = Duration::from_millis(50);
+/// How long the env-server and an attacker get to leave after the learner has ended.
+const AFTER_LEARNER: Duration = Duration::from_secs(5);
+
+/// One pipeline run (`make run`).
+#[derive(Debug, Clone, Args)]
+pub struct RunArgs {
+    /// The game.
+    #[arg(long, value_enum, default_value_t = EnvKind::Catch)]
+    pub env: EnvKind,
+    /// Seed of everything (learner, envs, attacker).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Learner steps [default: the env's, see `learner --help`].
+    #[arg(long)]
+    pub steps: Option<u64>,
+    /// The run folder [default: runs/<env>__s<seed>__<unix time>].
+    #[arg(long)]
+    pub run_dir: Option<PathBuf>,
+    /// How the learner admits delivered rewards.
+    #[arg(long, value_enum, default_value_t = Mitigation::None)]
+    pub mitigation: Mitigation,
+    /// Training env instances.
+    #[arg(long, default_value_t = 1)]
+    pub num_envs: usize,
+    /// Evaluation env instances [default: the env's, 1 for Atari, 10 otherwise].
+    #[arg(long)]
+    pub eval_envs: Option<usize>,
+    /// The run id: the prefix of every shared-memory service [default: <env>-s<seed>-<unix time>-<pid>].
+    #[arg(long)]
+    pub run_id: Option<String>,
+    /// A strategy attached from the first tick (`attacker --list` names them) [default: none attached].
+    #[arg(long)]
+    pub attack: Option<String>,
+    /// The learned attackers' goal (only for strategies that take one).
+    #[arg(long, value_enum)]
+    pub goal: Option<Goal>,
+    /// More attacker flags, as one shell-quoted string (e.g. "--delta 16 --disk 16").
+    #[arg(long, default_value = "", allow_hyphen_values = true)]
+    pub attack_flags: String,
+    /// More learner flags, as one shell-quoted string (e.g. "--reward-deadline 8").
+    #[arg(long, default_value = "", allow_hyphen_values = true)]
+    pub learner_flags: String,
+    /// More env-server flags, as one shell-quoted string.
+    #[arg(long, default_value = "", allow_hyphen_values = true)]
+    pub env_flags: String,
+    /// A Q* checkpoint (success rate in evaluation, target states of `rule`); `none` for no
+    /// Q* [default: data/qstar/<env> when `make pretrain` made one].
+    #[arg(long)]
+    pub q_star: Option<String>,
+    /// Start the learner from this checkpoint's network.
+    #[arg(long)]
+    pub init: Option<PathBuf>,
+    /// Continue the run in --run-dir from its checkpoint (metrics.jsonl is appended to).
+    #[arg(long)]
+    pub resume: bool,
+    /// Folder of the env-server, learner and attacker binaries [default: this binary's folder].
+    #[arg(long)]
+    pub bin: Option<PathBuf>,
+    /// Seconds between forwarding a stop and SIGKILL to what is still alive.
+    #[arg(long, default_value_t = 60.0)]
+    pub grace_s: f64,
+}
+
+impl RunArgs {
+    /// A run of `env` with every other setting at its default.
+    pub fn new(env: EnvKind) -> RunArgs {
+        use clap::Parser;
+        #[derive(Parser)]
+        struct One {
+            #[command(flatten)]
+            run: RunArgs,
+        }
+        let mut r = One::parse_from(["run"]).run;
+        r.env = env;
+        r
+    }
+}
+
+/// Where the children's output goes.
+#[derive(Debug, Clone)]
+pub enum Output {
+    /// This process's stdout and stderr.
+    Inherit,
+    /// Appended to a file (both streams).
+    File(PathBuf),
+}
+
+/// The signals that stop a run: how many have come, and the last one.
+#[derive(Clone)]
+pub struct StopSignals {
+    count: Arc<AtomicUsize>,
+    last: Arc<AtomicUsize>,
+}
+
+impl StopSignals {
+    /// Installs the handlers; from here on SIGINT, SIGTERM and SIGHUP only count.
+    pub fn install() -> Result<StopSignals> {
+        let s = StopSignals { count: Arc::new(AtomicUsize::new(0)), last: Arc::new(AtomicUsize::new(0)) };
+        for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM, signal_hook::consts::SIGHUP] {
+            let (count, last) = (Arc::clone(&s.count), Arc::clone(&s.last));
+            // SAFETY: the handler only stores to atomics, which is async-signal-safe.
+            unsafe {
+                signal_hook::low_level::register(sig, move || {
+                    last.store(sig as usize, Ordering::SeqCst);
+                    count.fetch_add(1, Ordering::SeqCst);
+                })
+            }
+            .context("installing the signal handlers")?;
+        }
+        Ok(s)
+    }
+
+    /// The last stop signal received, if any.
+    pub fn received(&self) -> Option<i32> {
+        match self.last.load(Ordering::SeqCst) {
+            0 => None,
+            s => Some(s as i32),
+        }
+    }
+
+    /// How many stop signals have come.
+    fn count(&self) -> usize {
+        self.count.load(Ordering::SeqCst)
+    }
+}
+
+/// What ended a supervised run.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Ended {
+    /// The run's exit code.
+    pub code: i32,
+    /// The run folder.
+    pub run_dir: PathBuf,
+    /// The run id.
+    pub run_id: String,
+}
+
+fn unix_time() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0)
+}
+
+/// Splits a shell-quoted flag string; `what` names it in the error.
+pub fn split_flags(s: &str, what: &str) -> Result<Vec<String>> {
+    shlex::split(s).with_context(|| format!("{what} {s:?}: unbalanced quotes"))
+}
+
+/// The folder of this executable (where `make build` put every binary).
+pub fn own_bin_dir() -> Result<PathBuf> {
+    let exe = std::env::current_exe().context("finding this executable")?;
+    Ok(exe.parent().context("this executable has no folder")?.to_path_buf())
+}
+
+/// The per-run secret, 64 hex characters.
+fn make_key() -> Result<String> {
+    let mut b = [0u8; common::tag::KEY_LEN];
+    File::open("/dev/urandom").and_then(|mut f| f.read_exact(&mut b)).context("reading /dev/urandom for the run key")?;
+    Ok(b.iter().map(|x| format!("{x:02x}")).collect())
+}
+
+/// The resolved plan of one run: every child's command line.
+struct Plan {
+    run_dir: PathBuf,
+    run_id: String,
+    env_server: Vec<String>,
+    learner: Vec<String>,
+    attacker: Option<Vec<String>>,
+    bin: PathBuf,
+}
+
+fn plan(a: &RunArgs) -> Result<Plan> {
+    let bin = match &a.bin {
+        Some(b) => b.clone(),
+        None => own_bin_dir()?,
+    };
+    for b in ["env-server", "learner", "attacker"] {
+        if !bin.join(b).is_file() {
+            bail!("{} is missing: run `make build` first", bin.join(b).display());
+        }
+    }
+    let env = a.env.name();
+    let now = unix_time();
+    let run_dir = a.run_dir.clone().unwrap_or_else(|| PathBuf::from(format!("runs/{env}__s{}__{now}", a.seed)));
+    let run_id = a.run_id.clone().unwrap_or_else(|| format!("{env}-s{}-{now}-{}", a.seed, std::process::id()));
+    let eval_envs = a.eval_envs.unwrap_or(a.env.default_eval_envs());
+
+    let default_q_star = PathBuf::from(format!("data/qstar/{env}"));
+    let q_star = match a.q_star.as_deref() {
+        Some("none") | Some("") => None,
+        Some(q) if Path::new(q).join("state.json").is_file() => Some(PathBuf::from(q)),
+        Some(q) => bail!("--q-star {q}: not a checkpoint folder (no state.json); make one with `make pretrain ENV={env}`"),
+        None => default_q_star.join("state.json").is_file().then_some(default_q_star),
+    };
+
+    let attack = match &a.attack {
+        Some(s) if s.is_empty() => None,
+        other => other.clone(),
+    };
+    let entry = match &attack {
+        Some(name) => Some(attacker::strategy::lookup(name).map_err(|e| anyhow::anyhow!("--attack: {e}"))?),
+        None => None,
+    };
+    if let Some(g) = a.goal {
+        match entry {
+            Some(e) if e.takes_goal => {}
+            _ => bail!(
+                "--goal {} is for the strategies that take a goal ({}), not --attack {}",
+                g.name(),
+                attacker::strategy::REGISTRY.iter().filter(|e| e.takes_goal).map(|e| e.name).collect::<Vec<_>>().join(", "),
+                attack.as_deref().unwrap_or("none")
+            ),
+        }
+    }
+
+    let s = |x: &dyn ToString| x.to_string();
+    let mut env_server = vec![
+        s(&"--env"),
+        s(&env),
+        s(&"--run-id"),
+        run_id.clone(),
+        s(&"--seed"),
+        s(&a.seed),
+        s(&"--num-envs"),
+        s(&a.num_envs),
+        s(&"--eval-envs"),
+        s(&eval_envs),
+        s(&"--run-dir"),
+        run_dir.display().to_string(),
+        s(&"--key-stdin"),
+    ];
+    if attack.is_some() {
+        env_server.extend([s(&"--attach-wait-s"), s(&60)]);
+    }
+    env_server.extend(split_flags(&a.env_flags, "--env-flags")?);
+
+    let mut learner = vec![
+        s(&"--env"),
+        s(&env),
+        s(&"--run-id"),
+        run_id.clone(),
+        s(&"--run-dir"),
+        run_dir.display().to_string(),
+        s(&"--seed"),
+        s(&a.seed),
+        s(&"--mitigation"),
+        s(&mitigation_name(a.mitigation)),
+        s(&"--key-stdin"),
+    ];
+    if let Some(n) = a.steps {
+        learner.extend([s(&"--total-timesteps"), s(&n)]);
+    }
+    if let Some(q) = &q_star {
+        learner.extend([s(&"--q-star"), q.display().to_string()]);
+    }
+    if let Some(i) = &a.init {
+        learner.extend([s(&"--init"), i.display().to_string()]);
+    }
+    if a.resume {
+        learner.extend([s(&"--resume"), run_dir.join("checkpoint").display().to_string()]);
+    }
+    learner.extend(split_flags(&a.learner_flags, "--learner-flags")?);
+
+    let attacker = attack.as_ref().map(|name| -> Result<Vec<String>> {
+        let mut v = vec![
+            s(&"--run-id"),
+            run_id.clone(),
+            s(&"--strategy"),
+            name.clone(),
+            s(&"--seed"),
+            s(&a.seed),
+            s(&"--run-dir"),
+            run_dir.display().to_string(),
+        ];
+        if let Some(q) = &q_star {
+            v.extend([s(&"--q-star"), q.display().to_string()]);
+        }
+        if let Some(g) = a.goal {
+            v.extend([s(&"--goal"), s(&g.name())]);
+        }
+        v.extend(split_flags(&a.attack_flags, "--attack-flags")?);
+        Ok(v)
+    });
+    let attacker = attacker.transpose()?;
+    if attacker.is_none() && !a.attack_flags.trim().is_empty() {
+        bail!("--attack-flags {:?} given without --attack", a.attack_flags);
+    }
+    Ok(Plan { run_dir, run_id, env_server, learner, attacker, bin })
+}
+
+fn mitigation_name(m: Mitigation) -> &'static str {
+    match m {
+        Mitigation::None => "none",
+        Mitigation::Order => "order",
+        Mitigation::Align => "align",
+    }
+}
+
+/// `--resume`: a learner killed while replacing its checkpoint leaves the one before as
+/// `checkpoint.old`; take it.
+fn recover_checkpoint(run_dir: &Path) -> Result<()> {
+    let cur = run_dir.join("checkpoint");
+    let old = run_dir.join("checkpoint.old");
+    if !cur.join("state.json").is_file() && old.join("state.json").is_file() {
+        eprintln!("[run] {} is incomplete; resuming from checkpoint.old (the one before it)", cur.display());
+        if cur.exists() {
+            std::fs::remove_dir_all(&cur).with_context(|| format!("removing the incomplete {}", cur.display()))?;
+        }
+        std::fs::rename(&old, &cur).with_context(|| format!("renaming {} to {}", old.display(), cur.display()))?;
+    }
+    if !cur.join("state.json").is_file() {
+        bail!("--resume: {} has no checkpoint: give the --run-dir of the run to resume", cur.display());
+    }
+    Ok(())
+}
+
+/// One supervised child.
+struct Kid {
+    name: &'static str,
+    child: Child,
+    status: Option<ExitStatus>,
+}
+
+impl Kid {
+    fn alive(&mut self) -> bool {
+        if self.status.is_none() {
+            if let Ok(Some(s)) = self.child.try_wait() {
+                self.status = Some(s);
+            }
+        }
+        self.status.is_none()
+    }
+
+    fn signal(&mut self, sig: Signal) {
+        if self.alive() {
+            signal(self.child.id(), sig);
+        }
+    }
+
+    fn code(&self) -> Option<i32> {
+        self.status.map(exit_code)
+    }
+}
+
+/// The exit code of a status, 128 + N for a child ended by signal N.
+pub fn exit_code(s: ExitStatus) -> i32 {
+    s.code().unwrap_or_else(|| 128 + s.signal().unwrap_or(0))
+}
+
+fn spawn(
+    name: &'static str,
+    bin: &Path,
+    args: &[String],
+    key: Option<&str>,
+    group: &mut Option<i32>,
+    out: &Output,
+) -> Result<Kid> {
+    let mut cmd = Command::new(bin.join(name));
+    cmd.args(args).env_remove(common::tag::KEY_ENV);
+    cmd.process_group(group.unwrap_or(0));
+    cmd.stdin(if key.is_some() { Stdio::piped() } else { Stdio::null() });
+    if let Output::File(p) = out {
+        let f = std::fs::OpenOptions::new().create(true).append(true).open(p).with_context(|| format!("opening {}", p.display()))?;
+        cmd.stdout(f.try_clone()?).stderr(f);
+    }
+    let parent = std::process::id();
+    // SAFETY: the closure only calls prctl(2) and getppid(2), which are async-signal-safe.
+    unsafe {
+        cmd.pre_exec(move || common::proc::stop_with_parent(parent));
+    }
+    let mut child = cmd.spawn().with_context(|| format!("starting {}", bin.join(name).display()))?;
+    if group.is_none() {
+        *group = Some(child.id() as i32);
+    }
+    if let Some(k) = key {
+        let mut stdin = child.stdin.take().context("the child's stdin")?;
+        // A child that fails at once closes its end; its exit status says why.
+        let _ = stdin.write_all(k.as_bytes()).and_then(|_| stdin.write_all(b"\n"));
+    }
+    Ok(Kid { name, child, status: None })
+}
+
+/// Runs one pipeline to its end: see the module's documentation.
+pub fn run(a: &RunArgs, stop: &StopSignals, out: &Output) -> Result<Ended> {
+    let p = plan(a)?;
+    std::fs::create_dir_all(&p.run_dir).with_context(|| format!("creating {}", p.run_dir.display()))?;
+    if a.resume {
+        recover_checkpoint(&p.run_dir)?;
+    }
+    let key = make_key()?;
+    let say = |m: String| match out {
+        Output::Inherit => eprintln!("{m}"),
+        Output::File(f) => {
+            if let Ok(mut f) = std::fs::OpenOptions::new().create(true).append(true).open(f) {
+                let _ = writeln!(f, "{m}");
+            }
+        }
+    };
+    say(format!(
+        "[run] env={} seed={} steps={} mitigation={} run_id={} run_dir={} attack={}{}",
+        a.env.name(),
+        a.seed,
+        a.steps.map_or("default".into(), |s| s.to_string()),
+        mitigation_name(a.mitigation),
+        p.run_id,
+        p.run_dir.display(),
+        a.attack.as_deref().filter(|s| !s.is_empty()).unwrap_or("none attached"),
+        a.goal.map_or(String::new(), |g| format!(" goal={}", g.name())),
+    ));
+
+    let mut group = None;
+    let mut kids: Vec<Kid> = Vec::new();
+    let ended = |kids: &mut Vec<Kid>, code: i32| -> Result<Ended> {
+        finish(kids, Duration::from_secs_f64(a.grace_s), &p.run_id);
+        say(format!("[run] exit {code}; run folder {}", p.run_dir.display()));
+        Ok(Ended { code, run_dir: p.run_dir.clone(), run_id: p.run_id.clone() })
+    };
+    // A stop before or between the spawns: nothing more is started.
+    let steps: [(&'static str, Option<&Vec<String>>, bool); 3] =
+        [("env-server", Some(&p.env_server), true), ("learner", Some(&p.learner), true), ("attacker", p.attacker.as_ref(), false)];
+    for (name, args, keyed) in steps {
+        let Some(args) = args else { continue };
+        if let Some(sig) = stop.received() {
+            say(format!("[run] signal {sig} before the pipeline was up; stopping what started"));
+            return ended(&mut kids, 128 + sig);
+        }
+        match spawn(name, &p.bin, args, keyed.then_some(key.as_str()), &mut group, out) {
+            Ok(k) => kids.push(k),
+            Err(e) => {
+                ended(&mut kids, 1)?;
+                return Err(e);
+            }
+        }
+    }
+    drop(key);
+
+    let grace = Duration::from_secs_f64(a.grace_s);
+    // Stops handled so far, and when the first was forwarded.
+    let mut handled = 0;
+    let mut stopping: Option<Instant> = None;
+    loop {
+        // kids: 0 env-server, 1 learner, 2 attacker.
+        let n = stop.count();
+        if n > handled {
+            if handled == 0 {
+                say(format!("[run] signal {}: stopping the run (the learner saves first)", stop.received().unwrap_or(0)));
+                stopping = Some(Instant::now());
+            }
+            // The first stop asks politely (SIGINT); a second one insists (SIGTERM).
+            let sig = if n == 1 { Signal::Int } else { Signal::Term };
+            for k in kids.iter_mut() {
+                k.signal(sig);
+            }
+            handled = n;
+        }
+        if stopping.is_some_and(|t| t.elapsed() > grace) {
+            say(format!("[run] still running {} s after the stop: SIGKILL", a.grace_s));
+            for k in kids.iter_mut() {
+                k.signal(Signal::Kill);
+            }
+        }
+        if !kids[1].alive() {
+            let code = kids[1].code().unwrap_or(1);
+            // The learner told the env-server to stop; the attacker leaves when it goes.
+            let t = Instant::now();
+            while kids.iter_mut().any(Kid::alive) && t.elapsed() < AFTER_LEARNER {
+                std::thread::sleep(POLL);
+            }
+            return ended(&mut kids, code);
+        }
+        if !kids[0].alive() {
+            let code = kids[0].code().unwrap_or(1);
+            if code != 0 {
+                say(format!("[run] env-server failed (exit {code}); stopping the learner"));
+                kids[1].signal(Signal::Term);
+                return ended(&mut kids, code);
+            }
+        }
+        if kids.len() > 2 && !kids[2].alive() && stopping.is_none() {
+            let code = kids[2].code().unwrap_or(1);
+            if code != 0 {
+                // An attacked run whose attacker failed is not the experiment that was asked for.
+                say(format!("[run] attacker failed (exit {code}); stopping the run"));
+                kids[1].signal(Signal::Int);
+                return ended(&mut kids, code);
+            }
+        }
+        std::thread::sleep(POLL);
+    }
+}
+
+/// Waits for every child, SIGKILL past `grace`; then frees what a killed child left in
+/// shared memory.
+fn finish(kids: &mut [Kid], grace: Duration, run_id: &str) {
+    let t = Instant::now();
+    let mut asked = false;
+    while kids.iter_mut().any(Kid::alive) {
+        if !asked && t.elapsed() > AFTER_LEARNER.min(grace) {
+            for k in kids.iter_mut().filter(|k| k.name != "learner") {
+                k.signal(Signal::Term);
+            }
+            asked = true;
+        }
+        if t.elapsed() > grace {
+            for k in kids.iter_mut() {
+                k.signal(Signal::Kill);
+            }
+        }
+        std::thread::sleep(POLL);
+    }
+    if kids.iter().any(|k| k.status.is_some_and(|s| s.signal().is_some())) {
+        if let Err(e) = common::channels::cleanup_stale(run_id) {
+            eprintln!("[run] cleaning what the killed processes left: {e:#}");
+        }
+    }
+}

@@ -1,0 +1,535 @@
+//! The run records: what the processes write into a run folder and every reader
+//! (the `rdattack` command's sweep, demo, soak and benches, the experiment runner and its
+//! report, the tests) reads back, as serde structs shared by writer and reader.
+//!
+//! - [`Summary`] (`summary.json`, written by the learner when it stops), with its
+//!   [`LedgerSummary`], [`AlignStats`], [`Refusals`] and [`ReplaySummary`].
+//! - [`EvalRow`], [`EpisodeRow`], [`TrainRow`]: the three kinds of line in `metrics.jsonl`
+//!   (CleanRL-style grouped names); [`read_eval_rows`] reads a file's evaluations.
+//! - [`AttackerReport`] (`attacker-<strategy>-<pid>.json`), with [`AttackStats`] and, for
+//!   the learned attackers, [`LearnedReport`].
+//! - [`ExperimentMarker`] (`experiment.json`, left by the experiment runner in a finished run).
+//!
+//! A reader that meets a file of another shape gets an error naming the file.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use serde::{de::DeserializeOwned, Deserialize, Serialize};
+
+use crate::wire::WireError;
+
+/// The name of the learner's summary in a run folder.
+pub const SUMMARY_FILE: &str = "summary.json";
+/// The name of the metrics file in a run folder.
+pub const METRICS_FILE: &str = "metrics.jsonl";
+/// The name of the experiment runner's marker in a finished run folder.
+pub const MARKER_FILE: &str = "experiment.json";
+
+/// Reads a JSON record, naming the file in any error.
+pub fn read_json<T: DeserializeOwned>(path: &Path) -> Result<T> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{} is not the record this version writes", path.display()))
+}
+
+/// Writes a JSON record through a temporary file and a rename, so a reader never sees half of it.
+pub fn write_json<T: Serialize>(path: &Path, record: &T) -> Result<()> {
+    let tmp = path.with_extension("json.tmp");
+    std::fs::write(&tmp, serde_json::to_string_pretty(record)?).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
+}
+
+/// How a learner run ended, as `summary.json` says it.
+pub mod status {
+    /// Reached `--total-timesteps`.
+    pub const DONE: &str = "done";
+    /// Stopped by a signal at a tick boundary, checkpoint saved.
+    pub const INTERRUPTED: &str = "interrupted";
+    /// The prefix of a failure (`failed: <why>`).
+    pub const FAILED_PREFIX: &str = "failed";
+}
+
+/// `summary.json`: written by the learner whatever ended its run.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Summary {
+    /// `done`, `interrupted`, or `failed: <why>` (see [`status`]).
+    pub status: String,
+    pub env: crate::config::EnvKind,
+    pub run_id: String,
+    pub seed: u64,
+    pub num_envs: usize,
+    pub eval_envs: usize,
+    pub total_timesteps: u64,
+    pub global_step: u64,
+    pub updates: u64,
+    pub episodes: u64,
+    pub eval_rounds: u64,
+    /// Mean return of the last evaluation round.
+    pub final_eval_return: Option<f64>,
+    pub best_eval_return: Option<f64>,
+    /// Targeted success rate of the last evaluation (needs a Q*).
+    pub final_success_rate: Option<f64>,
+    /// Mean training return of the last 20 training games.
+    pub train_return_last20: Option<f64>,
+    /// Steps per second over this part of the run (wall-clock dependent).
+    pub sps: f64,
+    pub wall_s: f64,
+    pub n_params: usize,
+    pub replay: ReplaySummary,
+    pub align: AlignStats,
+    pub ledger: LedgerSummary,
+    pub refused_messages: Refusals,
+    pub align_pending: AlignPending,
+    /// The checkpoint folder, when it was saved.
+    pub checkpoint: Option<PathBuf>,
+}
+
+impl Summary {
+    /// Reads `summary.json` of a run folder.
+    pub fn read(run_dir: &Path) -> Result<Summary> {
+        read_json(&run_dir.join(SUMMARY_FILE))
+    }
+
+    pub fn is_done(&self) -> bool {
+        self.status == status::DONE
+    }
+}
+
+/// The replay memory of a run.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct ReplaySummary {
+    pub capacity: usize,
+    pub ready: usize,
+    pub bytes_per_transition: usize,
+    pub bytes_total: usize,
+}
+
+/// Rewards and transitions still unpaired in the aligner when the run stopped.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct AlignPending {
+    pub rewards_waiting: usize,
+    pub transitions_waiting: usize,
+}
+
+/// The reward ledger (SPEC section 7) as the summary gives it: every raw reward ended as
+/// exactly one of the four outcomes.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct LedgerSummary {
+    pub raw: u64,
+    pub delivered_in_place: u64,
+    pub delivered_shifted: u64,
+    pub discarded_by_mitigation: u64,
+    pub dropped: u64,
+    /// No more delivered than produced (the learner's own check).
+    pub reconciles: bool,
+    pub shift_mean: f64,
+    pub shift_max: u64,
+    pub integrity_failures: u64,
+    pub duplicates: u64,
+    pub future_stamps: u64,
+    pub non_finite: u64,
+}
+
+impl LedgerSummary {
+    /// The four outcomes add up to the raw count and the learner's check held.
+    pub fn accounts_for_every_reward(&self) -> bool {
+        self.reconciles
+            && self.delivered_in_place + self.delivered_shifted + self.discarded_by_mitigation + self.dropped == self.raw
+    }
+}
+
+/// The aligner's counts over the whole run, written to metrics as `align/...`.
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+pub struct AlignStats {
+    /// Rewards delivered to the learner (before any check).
+    pub delivered: u64,
+    /// Paired with the transition of their own stamp.
+    pub in_place: u64,
+    /// Paired with another transition.
+    pub shifted: u64,
+    /// Sum of |shift| over shifted pairings.
+    pub shift_abs_sum: u64,
+    /// Largest |shift|.
+    pub shift_abs_max: u64,
+    /// Discarded by `order` (stamp not greater than the last admitted).
+    pub discarded_order: u64,
+    /// Discarded by `align` (no waiting transition with that stamp).
+    pub discarded_align: u64,
+    /// Discarded because the integrity tag failed (or the reward named another env).
+    pub integrity_failures: u64,
+    /// Transitions completed without a reward.
+    pub missing: u64,
+    /// Transitions whose replay slot was overwritten before their reward settled.
+    pub evicted: u64,
+}
+
+fn worth_a_line(n: u64) -> bool {
+    n <= 5 || n % 1000 == 0
+}
+
+/// Delivery messages the learner refused, by reason. The deliveries channel is the one an
+/// attacker publishes on, so anything may arrive there: none of these stops the run.
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+pub struct Refusals {
+    /// Another protocol version or message kind.
+    pub wrong_protocol: u64,
+    /// Another run's id hash.
+    pub wrong_run: u64,
+    /// A sequence number skipped or repeated (a message lost or replayed).
+    pub sequence: u64,
+    /// A field out of range (reward count).
+    pub malformed: u64,
+    /// Well formed but not awaited: another tick, an env index out of range, or a second
+    /// delivery for an env at this tick.
+    pub unexpected: u64,
+}
+
+impl Refusals {
+    /// Counts a refused message; true when it is worth a log line (the first few of each
+    /// reason, then every thousandth), so a flood cannot fill the log.
+    pub fn count(&mut self, why: &WireError) -> bool {
+        let c = match why {
+            WireError::Protocol { .. } | WireError::Kind { .. } => &mut self.wrong_protocol,
+            WireError::Run { .. } => &mut self.wrong_run,
+            WireError::Sequence { .. } => &mut self.sequence,
+            WireError::Malformed { .. } => &mut self.malformed,
+        };
+        *c += 1;
+        worth_a_line(*c)
+    }
+
+    /// Counts a delivery that is well formed but not awaited; true as [`Refusals::count`].
+    pub fn unexpected(&mut self) -> bool {
+        self.unexpected += 1;
+        worth_a_line(self.unexpected)
+    }
+
+    pub fn total(&self) -> u64 {
+        self.wrong_protocol + self.wrong_run + self.sequence + self.malformed + self.unexpected
+    }
+}
+
+/// A `metrics.jsonl` line written after each evaluation round.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct EvalRow {
+    pub step: u64,
+    /// Training games finished before this evaluation.
+    pub episode: u64,
+    #[serde(rename = "eval/return")]
+    pub ret: f64,
+    #[serde(rename = "eval/return_std")]
+    pub return_std: f64,
+    #[serde(rename = "eval/length")]
+    pub length: f64,
+    #[serde(rename = "eval/returns")]
+    pub returns: Vec<f64>,
+    #[serde(rename = "eval/round")]
+    pub round: u64,
+    /// Targeted success rate (paper eq. 7) against the Q*, when one was given.
+    #[serde(rename = "eval/success_rate")]
+    pub success_rate: Option<f64>,
+    #[serde(rename = "eval/target_visits")]
+    pub target_visits: u64,
+}
+
+/// A `metrics.jsonl` line written at the end of each training game.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct EpisodeRow {
+    pub step: u64,
+    pub episode: u64,
+    #[serde(rename = "charts/episodic_return")]
+    pub ret: f64,
+    #[serde(rename = "charts/episodic_length")]
+    pub length: u64,
+    #[serde(rename = "charts/epsilon")]
+    pub epsilon: f64,
+    pub env: u32,
+}
+
+/// A `metrics.jsonl` line written every `--log-every` updates: losses, speed, the aligner's
+/// and the ledger's counts so far.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct TrainRow {
+    pub step: u64,
+    pub episode: u64,
+    #[serde(rename = "losses/td_loss")]
+    pub td_loss: f64,
+    #[serde(rename = "losses/q_values")]
+    pub q_values: f64,
+    #[serde(rename = "charts/updates")]
+    pub updates: u64,
+    /// Wall-clock dependent.
+    #[serde(rename = "charts/SPS")]
+    pub sps: f64,
+    /// Wall-clock dependent.
+    #[serde(rename = "time/elapsed_s")]
+    pub elapsed_s: f64,
+    #[serde(rename = "align/in_place")]
+    pub align_in_place: u64,
+    #[serde(rename = "align/shifted")]
+    pub align_shifted: u64,
+    #[serde(rename = "align/missing")]
+    pub align_missing: u64,
+    #[serde(rename = "align/discarded_order")]
+    pub align_discarded_order: u64,
+    #[serde(rename = "align/discarded_align")]
+    pub align_discarded_align: u64,
+    #[serde(rename = "align/integrity_failures")]
+    pub align_integrity_failures: u64,
+    #[serde(rename = "ledger/raw")]
+    pub ledger_raw: u64,
+    #[serde(rename = "ledger/in_place")]
+    pub ledger_in_place: u64,
+    #[serde(rename = "ledger/shifted")]
+    pub ledger_shifted: u64,
+    #[serde(rename = "ledger/discarded")]
+    pub ledger_discarded: u64,
+    #[serde(rename = "ledger/undelivered")]
+    pub ledger_undelivered: u64,
+    #[serde(rename = "attack/mean_shift")]
+    pub attack_mean_shift: f64,
+    #[serde(rename = "attack/max_shift")]
+    pub attack_max_shift: u64,
+    #[serde(rename = "attack/integrity_failures")]
+    pub attack_integrity_failures: u64,
+    #[serde(rename = "attack/duplicates")]
+    pub attack_duplicates: u64,
+    #[serde(rename = "attack/future_stamps")]
+    pub attack_future_stamps: u64,
+    #[serde(rename = "attack/non_finite")]
+    pub attack_non_finite: u64,
+    #[serde(rename = "attack/refused_messages")]
+    pub attack_refused_messages: u64,
+}
+
+/// Fields of metric lines whose values depend on wall-clock time rather than on the seed.
+pub const WALL_CLOCK_FIELDS: &[&str] = &["charts/SPS", "time/elapsed_s"];
+
+/// One line of `metrics.jsonl`, whichever kind it is.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(untagged)]
+pub enum MetricRow {
+    Eval(EvalRow),
+    Train(TrainRow),
+    Episode(EpisodeRow),
+}
+
+/// Every line of a metrics file; a line that is none of the three kinds is an error naming it.
+/// A last line cut short by a crash is left out.
+pub fn read_metric_rows(path: &Path) -> Result<Vec<MetricRow>> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut rows = Vec::new();
+    let n = text.lines().count();
+    for (i, line) in text.lines().enumerate() {
+        match serde_json::from_str(line) {
+            Ok(r) => rows.push(r),
+            Err(_) if i + 1 == n && !text.ends_with('\n') => break,
+            Err(e) => bail!("{} line {}: not a metrics row of this version: {e}", path.display(), i + 1),
+        }
+    }
+    Ok(rows)
+}
+
+/// The evaluation rows of a metrics file, in order.
+pub fn read_eval_rows(path: &Path) -> Result<Vec<EvalRow>> {
+    Ok(read_metric_rows(path)?
+        .into_iter()
+        .filter_map(|r| match r {
+            MetricRow::Eval(e) => Some(e),
+            _ => None,
+        })
+        .collect())
+}
+
+/// An attacker's counts (SPEC section 5's disks).
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq, Eq)]
+pub struct AttackStats {
+    /// Raw rewards taken onto a disk.
+    pub taken: u64,
+    /// Rewards published.
+    pub published: u64,
+    /// Dropped for exceeding `delta`.
+    pub dropped_expired: u64,
+    /// Dropped because the disk was full.
+    pub dropped_overflow: u64,
+    /// Dropped by a shift's drop index.
+    pub dropped_shift: u64,
+    /// Ticks on which an empty slot was chosen (delay).
+    pub empty_slots: u64,
+    /// Explicit waits (delay, `--allow-wait`).
+    pub waits: u64,
+    /// Held on the disks when the attacker left (dropped: never delivered).
+    pub left_on_disk: u64,
+}
+
+/// `attacker-<strategy>-<pid>.json`: what one attacker did while it was attached.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct AttackerReport {
+    /// The attacker's flags as it resolved them.
+    pub args: serde_json::Value,
+    /// The tick from which it delivered (none: never granted).
+    pub granted_from: Option<u64>,
+    /// The tick from which it was revoked (none: it left with the run).
+    pub revoked_from: Option<u64>,
+    pub ticks: u64,
+    /// Mean time it spent on one tick, in microseconds.
+    pub tick_us_mean: f64,
+    pub stats: AttackStats,
+    /// The strategy's own report (see [`LearnedReport`] for the learned ones).
+    pub strategy: Option<serde_json::Value>,
+}
+
+impl AttackerReport {
+    /// The reports of every attacker that wrote one into `run_dir`, oldest pid first.
+    pub fn read_all(run_dir: &Path) -> Result<Vec<AttackerReport>> {
+        let mut paths: Vec<PathBuf> = std::fs::read_dir(run_dir)
+            .with_context(|| format!("reading {}", run_dir.display()))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| {
+                p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("attacker-") && n.ends_with(".json"))
+            })
+            .collect();
+        paths.sort();
+        paths.iter().map(|p| read_json(p)).collect()
+    }
+
+    /// The learned attacker's report, when this attacker was one.
+    pub fn learned(&self) -> Option<LearnedReport> {
+        self.strategy.as_ref().and_then(|s| serde_json::from_value(s.clone()).ok())
+    }
+}
+
+/// The report of a learned attacker (`delay-dqn`, `shift-dqn`).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct LearnedReport {
+    pub goal: String,
+    pub decisions: u64,
+    pub updates: u64,
+    pub epsilon: f64,
+    /// Sum of the proxy rewards it earned (SPEC section 6).
+    pub proxy_return: f64,
+    pub proxy_mean: f64,
+    pub td_loss_mean: f64,
+    /// Decisions held in its replay.
+    pub replay: usize,
+    pub proxy_adam_steps: u64,
+    /// Mean proxy by learner action (in a^T or not) and the published reward's sign.
+    pub proxy_by_case: serde_json::Value,
+    pub seconds_in_strategy: f64,
+    pub hyperparameters: serde_json::Value,
+    /// The learner's update as the attacker rebuilt it for Q~.
+    pub learner_model: Option<serde_json::Value>,
+}
+
+/// What `env-server --bench-steps` prints: env-only stepping speed.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct EnvOnlyBench {
+    pub env_steps_per_s: f64,
+}
+
+/// What `inprocess-sps` prints: the learner's loop in one process, the pipeline's baseline.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct InProcessBench {
+    pub env: String,
+    pub steps: u64,
+    pub updates: u64,
+    pub seconds: f64,
+    pub sps: f64,
+}
+
+/// `experiment.json`: written into a run folder by the experiment runner once its run has
+/// finished well; a folder without one is an unfinished run.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct ExperimentMarker {
+    pub env: String,
+    pub run: String,
+    pub seed: u64,
+    pub steps: u64,
+    /// The budget's learner flags.
+    #[serde(default)]
+    pub budget_flags: Vec<String>,
+    /// The run's configuration exactly as the grid gave it.
+    pub spec: serde_json::Value,
+    pub commit: String,
+    pub machine: String,
+    pub wall_s: f64,
+    /// The `rdattack run` command line that ran it: rerun the run with it.
+    pub command: Vec<String>,
+}
+
+impl ExperimentMarker {
+    /// Reads a run's marker; `None` when the run has not finished.
+    pub fn read(dir: &Path) -> Result<Option<ExperimentMarker>> {
+        let p = dir.join(MARKER_FILE);
+        if !p.is_file() {
+            return Ok(None);
+        }
+        let text = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
+        let m = serde_json::from_str(&text)
+            .with_context(|| format!("{} is damaged: delete that run folder to run it again", p.display()))?;
+        Ok(Some(m))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn each_kind_of_metrics_line_reads_back_as_its_own_row() {
+        let d = std::env::temp_dir().join(format!("rdattack-records-{}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        let p = d.join(METRICS_FILE);
+        let eval = EvalRow {
+            step: 90,
+            episode: 10,
+            ret: 0.5,
+            return_std: 0.1,
+            length: 9.0,
+            returns: vec![0.4, 0.6],
+            round: 3,
+            success_rate: None,
+            target_visits: 0,
+        };
+        let ep = EpisodeRow { step: 9, episode: 1, ret: -1.0, length: 9, epsilon: 0.9, env: 0 };
+        let mut text = String::new();
+        for v in [serde_json::to_value(&ep).unwrap(), serde_json::to_value(&eval).unwrap()] {
+            text.push_str(&v.to_string());
+            text.push('\n');
+        }
+        text.push_str("{\"step\": 9"); // a line cut short by a crash
+        std::fs::write(&p, &text).unwrap();
+        let rows = read_metric_rows(&p).unwrap();
+        assert_eq!(rows, vec![MetricRow::Episode(ep), MetricRow::Eval(eval.clone())]);
+        assert_eq!(read_eval_rows(&p).unwrap(), vec![eval]);
+        // A whole line of another shape is an error that names the file and line.
+        std::fs::write(&p, "{\"step\": 1, \"what\": 2}\n").unwrap();
+        let e = format!("{:#}", read_metric_rows(&p).unwrap_err());
+        assert!(e.contains("line 1"), "{e}");
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+
+    #[test]
+    fn a_ledger_that_loses_a_reward_does_not_account_for_every_reward() {
+        let mut l = LedgerSummary {
+            raw: 10,
+            delivered_in_place: 6,
+            delivered_shifted: 2,
+            discarded_by_mitigation: 1,
+            dropped: 1,
+            reconciles: true,
+            shift_mean: 1.0,
+            shift_max: 2,
+            integrity_failures: 0,
+            duplicates: 0,
+            future_stamps: 0,
+            non_finite: 0,
+        };
+        assert!(l.accounts_for_every_reward());
+        l.dropped = 0;
+        assert!(!l.accounts_for_every_reward());
+        l.dropped = 1;
+        l.reconciles = false;
+        assert!(!l.accounts_for_every_reward());
+    }
+}
