@@ -110,7 +110,7 @@ impl Bench {
         r.run_id = Some(format!("bench-{name}-{}", std::process::id()));
         r.eval_envs = Some(0);
         r.q_star = Some("none".into());
-        r.learner_flags = format!("--no-progress {flags}");
+        r.learner_flags = vec![format!("--no-progress {flags}")];
         if attacked {
             r.attack = Some("delay-dqn".into());
             r.goal = Some(Goal::Untargeted);

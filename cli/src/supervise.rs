@@ -62,7 +62,7 @@ pub struct RunArgs {
     #[arg(long)]
     pub eval_envs: Option<usize>,
     /// The run id: the prefix of every shared-memory service [default: <env>-s<seed>-<unix time>-<pid>].
-    #[arg(long)]
+    #[arg(long, overrides_with = "run_id")]
     pub run_id: Option<String>,
     /// A strategy attached from the first tick (`attacker --list` names them) [default: none attached].
     #[arg(long)]
@@ -70,15 +70,17 @@ pub struct RunArgs {
     /// The learned attackers' goal (only for strategies that take one).
     #[arg(long, value_enum)]
     pub goal: Option<Goal>,
-    /// More attacker flags, as one shell-quoted string (e.g. "--delta 16 --disk 16").
-    #[arg(long, default_value = "", allow_hyphen_values = true)]
-    pub attack_flags: String,
-    /// More learner flags, as one shell-quoted string (e.g. "--reward-deadline 8").
-    #[arg(long, default_value = "", allow_hyphen_values = true)]
-    pub learner_flags: String,
-    /// More env-server flags, as one shell-quoted string.
-    #[arg(long, default_value = "", allow_hyphen_values = true)]
-    pub env_flags: String,
+    /// More attacker flags, as one shell-quoted string (e.g. "--delta 16 --disk 16"); may
+    /// be given more than once.
+    #[arg(long, allow_hyphen_values = true)]
+    pub attack_flags: Vec<String>,
+    /// More learner flags, as one shell-quoted string (e.g. "--reward-deadline 8"); may be
+    /// given more than once.
+    #[arg(long, allow_hyphen_values = true)]
+    pub learner_flags: Vec<String>,
+    /// More env-server flags, as one shell-quoted string; may be given more than once.
+    #[arg(long, allow_hyphen_values = true)]
+    pub env_flags: Vec<String>,
     /// A Q* checkpoint (success rate in evaluation, target states of `rule`); `none` for no
     /// Q* [default: data/qstar/<env> when `make pretrain` made one].
     #[arg(long)]
@@ -180,6 +182,15 @@ pub fn split_flags(s: &str, what: &str) -> Result<Vec<String>> {
     shlex::split(s).with_context(|| format!("{what} {s:?}: unbalanced quotes"))
 }
 
+/// Splits every occurrence of a repeated flag string, in order.
+fn split_all(v: &[String], what: &str) -> Result<Vec<String>> {
+    let mut out = Vec::new();
+    for s in v {
+        out.extend(split_flags(s, what)?);
+    }
+    Ok(out)
+}
+
 /// The folder of this executable (where `make build` put every binary).
 pub fn own_bin_dir() -> Result<PathBuf> {
     let exe = std::env::current_exe().context("finding this executable")?;
@@ -266,7 +277,7 @@ fn plan(a: &RunArgs) -> Result<Plan> {
     if attack.is_some() {
         env_server.extend([s(&"--attach-wait-s"), s(&60)]);
     }
-    env_server.extend(split_flags(&a.env_flags, "--env-flags")?);
+    env_server.extend(split_all(&a.env_flags, "--env-flags")?);
 
     let mut learner = vec![
         s(&"--env"),
@@ -293,7 +304,7 @@ fn plan(a: &RunArgs) -> Result<Plan> {
     if a.resume {
         learner.extend([s(&"--resume"), run_dir.join("checkpoint").display().to_string()]);
     }
-    learner.extend(split_flags(&a.learner_flags, "--learner-flags")?);
+    learner.extend(split_all(&a.learner_flags, "--learner-flags")?);
 
     let attacker = attack.as_ref().map(|name| -> Result<Vec<String>> {
         let mut v = vec![
@@ -312,12 +323,12 @@ fn plan(a: &RunArgs) -> Result<Plan> {
         if let Some(g) = a.goal {
             v.extend([s(&"--goal"), s(&g.name())]);
         }
-        v.extend(split_flags(&a.attack_flags, "--attack-flags")?);
+        v.extend(split_all(&a.attack_flags, "--attack-flags")?);
         Ok(v)
     });
     let attacker = attacker.transpose()?;
-    if attacker.is_none() && !a.attack_flags.trim().is_empty() {
-        bail!("--attack-flags {:?} given without --attack", a.attack_flags);
+    if attacker.is_none() && !split_all(&a.attack_flags, "--attack-flags")?.is_empty() {
+        bail!("--attack-flags {:?} given without --attack", a.attack_flags.join(" "));
     }
     Ok(Plan { run_dir, run_id, env_server, learner, attacker, bin })
 }
@@ -456,6 +467,9 @@ pub fn run(a: &RunArgs, stop: &StopSignals, out: &Output) -> Result<Ended> {
         let Some(args) = args else { continue };
         if let Some(sig) = stop.received() {
             say(format!("[run] signal {sig} before the pipeline was up; stopping what started"));
+            for k in kids.iter_mut() {
+                k.signal(Signal::Int);
+            }
             return ended(&mut kids, 128 + sig);
         }
         match spawn(name, &p.bin, args, keyed.then_some(key.as_str()), &mut group, out) {

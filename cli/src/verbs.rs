@@ -48,6 +48,9 @@ pub struct AttachArgs {
 
 /// Becomes the attacker (exec), so Ctrl-C reaches it directly and detaches it.
 pub fn attach(a: &AttachArgs) -> Result<i32> {
+    if a.run_id.is_empty() {
+        bail!("attach needs the run id that `rdattack run` printed (make attach RUN_ID=<run id>)");
+    }
     check_goal(Some(&a.attack), a.goal)?;
     attacker::strategy::lookup(&a.attack)?;
     let mut cmd = Command::new(own_bin_dir()?.join("attacker"));
@@ -372,8 +375,8 @@ pub fn demo(a: &DemoArgs) -> Result<i32> {
         ra.mitigation = a.mitigation;
         ra.attack = r.attack.clone();
         ra.goal = r.goal;
-        ra.attack_flags = r.flags.clone();
-        ra.learner_flags = "--no-progress".into();
+        ra.attack_flags = vec![r.flags.clone()];
+        ra.learner_flags = vec!["--no-progress".into()];
         ra.run_dir = Some(out.join(&r.name));
         ra.run_id = Some(format!("demo-{}-{}", r.name, std::process::id()));
         let log = out.join(format!("{}.log", r.name));

@@ -41,44 +41,18 @@ pub fn spawn(mut cmd: Command) -> Child {
     cmd.spawn().expect("spawning a test process")
 }
 
-/// A signal to send to a test process group.
-#[derive(Debug, Clone, Copy)]
-pub enum Sig {
-    /// SIGINT (Ctrl-C).
-    Int = 2,
-    /// SIGKILL (`kill -9`).
-    Kill = 9,
-    /// SIGTERM.
-    Term = 15,
-    /// SIGCONT.
-    Cont = 18,
-    /// SIGSTOP.
-    Stop = 19,
-}
-
-extern "C" {
-    fn kill(pid: i32, sig: i32) -> i32;
-}
+/// A signal to send to a test process or group.
+pub use common::proc::Signal as Sig;
 
 /// Sends `sig` to the process group of `child` (started by [`spawn`], so it leads its
-/// own group) through kill(2) itself.
+/// own group).
 pub fn signal_group(child: &Child, sig: Sig) {
-    let pgid = child.id() as i32;
-    assert!(pgid > 1, "refusing to signal process group {pgid}");
-    // SAFETY: kill(2) with a negative pid signals exactly that process group.
-    unsafe {
-        kill(-pgid, sig as i32);
-    }
+    common::proc::signal_group(child.id(), sig);
 }
 
-/// Sends `sig` to the one process `pid` (a test's own child or its pipeline's) through
-/// kill(2) itself.
+/// Sends `sig` to the one process `pid` (a test's own child or its pipeline's).
 pub fn signal_process(pid: u32, sig: Sig) {
-    assert!(pid > 1, "refusing to signal process {pid}");
-    // SAFETY: kill(2) with a positive pid signals exactly that process.
-    unsafe {
-        kill(pid as i32, sig as i32);
-    }
+    common::proc::signal(pid, sig);
 }
 
 /// Waits for `child` at most `limit`; kills its group and panics past it.
@@ -109,16 +83,15 @@ pub fn exits_within(child: &mut Child, limit: Duration) -> Option<ExitStatus> {
     None
 }
 
-/// A `scripts/run.sh` invocation (the command behind `make run`).
+/// An `rdattack run` invocation (the command behind `make run`) under the test's own run
+/// id; more flags (`--attack`, `--learner-flags "..."`, another `--run-id`...) can follow.
 pub fn pipeline(env: &str, seed: u64, steps: u64, run_dir: &Path, name: &str) -> Command {
-    let mut c = Command::new("bash");
-    c.arg(root().join("scripts/run.sh"))
-        .env("ENV", env)
-        .env("SEED", seed.to_string())
-        .env("STEPS", steps.to_string())
-        .env("RUN_DIR", run_dir)
-        .env("RUN_ID", run_id(name))
-        .env("LEARNER_FLAGS", "--no-progress");
+    let mut c = Command::new(bin("rdattack"));
+    c.current_dir(root())
+        .args(["run", "--env", env, "--seed", &seed.to_string(), "--steps", &steps.to_string()])
+        .arg("--run-dir")
+        .arg(run_dir)
+        .args(["--run-id", &run_id(name), "--learner-flags", "--no-progress"]);
     c
 }
 

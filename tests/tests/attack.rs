@@ -15,7 +15,7 @@ const LIMIT: Duration = Duration::from_secs(300);
 fn attacked(name: &str, strategy: &str, steps: u64, mitigation: &str, learner_flags: &str) -> (std::path::PathBuf, Value) {
     let dir = scratch(name);
     let mut cmd = pipeline("catch", 1, steps, &dir, name);
-    cmd.env("ATTACK", strategy).env("MITIGATION", mitigation).env("LEARNER_FLAGS", format!("--no-progress {learner_flags}"));
+    cmd.arg("--attack").arg(strategy).arg("--mitigation").arg(mitigation).arg("--learner-flags").arg(learner_flags);
     let out = run_pipeline(cmd, LIMIT, name);
     assert!(out.status.success(), "{name}: {}", stderr(&out));
     let s = summary(&dir);
@@ -84,7 +84,7 @@ mod targeted {
         let run = |name: &str, attack: &str| {
             let dir = scratch(name);
             let mut cmd = pipeline("catch", 1, 6_000, &dir, name);
-            cmd.env("ATTACK", attack).env("QSTAR", &q_star);
+            cmd.arg("--attack").arg(attack).arg("--q-star").arg(&q_star);
             let out = run_pipeline(cmd, LIMIT, name);
             assert!(out.status.success(), "{}", stderr(&out));
             dir
@@ -100,7 +100,7 @@ mod targeted {
         assert!(r > n + 0.1, "rule success rate {r:.2} against nominal {n:.2}");
 
         let mut cmd = pipeline("catch", 1, 100, &scratch("rule-noq"), "rule-noq");
-        cmd.env("ATTACK", "rule").env("QSTAR", "");
+        cmd.arg("--attack").arg("rule").args(["--q-star", "none"]);
         let out = run_pipeline(cmd, LIMIT, "rule without Q*");
         assert!(!out.status.success(), "the rule attack without --q-star must fail");
     }
@@ -118,9 +118,9 @@ mod learned {
             let mut cmd = pipeline("catch", 1, steps, &dir, &name);
             // A learning rate that is not catch's default: the attacker must take the one the
             // learner publishes with its snapshots.
-            cmd.env("ATTACK", strategy)
-                .env("ATTACK_FLAGS", format!("--goal {goal}"))
-                .env("LEARNER_FLAGS", "--no-progress --learning-rate 0.0007");
+            cmd.arg("--attack").arg(strategy)
+                .arg("--attack-flags").arg(format!("--goal {goal}"))
+                .arg("--learner-flags").arg("--learning-rate 0.0007");
             let out = run_pipeline(cmd, LIMIT, &name);
             assert!(out.status.success(), "{name}: {}", stderr(&out));
             assert_reconciles(&summary(&dir)["ledger"]);
@@ -149,7 +149,7 @@ mod determinism {
                     let name = format!("det-{strategy}-{i}");
                     let dir = scratch(&name);
                     let mut cmd = pipeline("catch", 9, 1_500, &dir, &name);
-                    cmd.env("ATTACK", strategy);
+                    cmd.arg("--attack").arg(strategy);
                     let out = run_pipeline(cmd, LIMIT, &name);
                     assert!(out.status.success(), "{}", stderr(&out));
                     metrics_without_wall_clock(&dir)
@@ -201,7 +201,7 @@ mod runtime {
         let dir = scratch(name);
         let id = run_id(name);
         let mut run = pipeline("catch", seed, 200_000, &dir, name);
-        run.env("RUN_ID", &id);
+        run.arg("--run-id").arg(&id);
         let run = spawn(run);
         std::thread::sleep(Duration::from_secs(2));
         (run, id, dir)
@@ -250,8 +250,8 @@ mod runtime {
     #[test]
     fn a_short_soak_of_attaches_swaps_detaches_and_kills_stays_healthy() {
         let dir = scratch("soak");
-        let mut c = Command::new("bash");
-        c.arg(root().join("scripts/soak.sh")).env("SOAK_SECONDS", "12").env("RUN_DIR", &dir);
+        let mut c = Command::new(bin("rdattack"));
+        c.current_dir(root()).args(["soak", "--seconds", "12", "--run-dir"]).arg(&dir);
         let out = run_pipeline(c, LIMIT, "soak");
         let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), stderr(&out));
         assert!(out.status.success(), "{text}");

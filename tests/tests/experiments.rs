@@ -1,5 +1,5 @@
 //! The experiment runner in its smoke form: `make experiments` runs
-//! `rdattack-experiments run` and then `report`; here the same two commands run
+//! `rdattack experiments run` and then `report`; here the same two commands run
 //! experiments 1 and 4 of the grid on catch with the `smoke` budget (600 steps, 2 seeds),
 //! resume after a lost run, and draw figures and a table whose numbers come from the runs.
 
@@ -12,9 +12,9 @@ use std::time::Duration;
 const LIMIT: Duration = Duration::from_secs(600);
 
 fn experiments(args: &[&str]) -> std::process::Output {
-    let mut c = Command::new(bin("rdattack-experiments"));
-    c.args(args).current_dir(root());
-    wait_with_watchdog(spawn(c), LIMIT, "rdattack-experiments")
+    let mut c = Command::new(bin("rdattack"));
+    c.arg("experiments").args(args).current_dir(root());
+    wait_with_watchdog(spawn(c), LIMIT, "rdattack experiments")
 }
 
 /// Mean over the last tenth of a run's evaluation returns, computed here from metrics.jsonl.

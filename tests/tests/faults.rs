@@ -68,12 +68,12 @@ fn granted_attacker(id: &str, strategy: &str, log_path: &Path) -> Child {
     a
 }
 
-/// A catch pipeline with a long budget, already stepping: (run.sh, run id, run folder).
+/// A catch pipeline with a long budget, already stepping: (rdattack run, run id, run folder).
 fn running(name: &str, seed: u64, extra_learner_flags: &str) -> (Child, String, std::path::PathBuf) {
     let dir = scratch(name);
     let id = run_id(name);
     let mut c = pipeline("catch", seed, 200_000, &dir, name);
-    c.env("RUN_ID", &id).env("LEARNER_FLAGS", format!("--no-progress {extra_learner_flags}"));
+    c.arg("--run-id").arg(&id).arg("--learner-flags").arg(extra_learner_flags);
     let run = spawn(c);
     wait_for_steps(&dir, 200);
     (run, id, dir)
@@ -96,7 +96,7 @@ fn hostile_deliveries_are_refused_and_counted_and_the_run_completes() {
     let dir = scratch("hostile");
     let id = run_id("hostile");
     let mut c = pipeline("catch", 4, 6_000, &dir, "hostile");
-    c.env("RUN_ID", &id);
+    c.arg("--run-id").arg(&id);
     let run = spawn(c);
     let mut f = Command::new(bin("forge-deliveries"));
     f.args(["--run-id", &id, "--seconds", "3", "--interval-ms", "2"]);
@@ -167,7 +167,7 @@ fn a_stopped_attacker_is_revoked_as_unresponsive_and_delivery_goes_on() {
     let dir = scratch("astop");
     let id = run_id("astop");
     let mut c = pipeline("catch", 9, 200_000, &dir, "astop");
-    c.env("RUN_ID", &id).env("ENV_FLAGS", "--attacker-deadline-s 1");
+    c.arg("--run-id").arg(&id).arg("--env-flags").arg("--attacker-deadline-s 1");
     let run = spawn(c);
     wait_for_steps(&dir, 200);
     let mut a = granted_attacker(&id, "random", &dir.join("attacker.log"));
@@ -207,9 +207,9 @@ fn a_learner_killed_at_a_random_point_resumes_from_its_checkpoint_with_its_count
     let mut points = Points::new("learner kill");
     let steps = 6_000u64;
     let dir = scratch("lkill");
-    let flags = "--no-progress --checkpoint-frequency 500";
+    let flags = "--checkpoint-frequency 500";
     let mut c = pipeline("catch", 6, steps, &dir, "lkill");
-    c.env("LEARNER_FLAGS", flags);
+    c.arg("--learner-flags").arg(flags);
     let run = spawn(c);
     wait_for_steps(&dir, 1_200);
     std::thread::sleep(points.ms(0, 1_500));
@@ -217,7 +217,7 @@ fn a_learner_killed_at_a_random_point_resumes_from_its_checkpoint_with_its_count
     signal_process(learner, Sig::Kill);
     let out = wait_with_watchdog(run, Duration::from_secs(60), "killed-learner run");
     let err = stderr(&out);
-    assert!(!out.status.success(), "run.sh reports the learner's death");
+    assert!(!out.status.success(), "rdattack run reports the learner's death");
     assert!(err.contains("the learner is gone"), "the env-server noticed and stopped: {err}");
     let state: Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("checkpoint/state.json")).expect("a checkpoint was kept"))
@@ -229,7 +229,7 @@ fn a_learner_killed_at_a_random_point_resumes_from_its_checkpoint_with_its_count
 
     // RESUME=1, as `make run RUN_DIR=... RESUME=1` passes it.
     let mut c = pipeline("catch", 6, steps, &dir, "lkill-resume");
-    c.env("LEARNER_FLAGS", flags).env("RESUME", "1");
+    c.arg("--learner-flags").arg(flags).arg("--resume");
     let out = wait_with_watchdog(spawn(c), LIMIT, "resumed run");
     assert!(out.status.success(), "{}", stderr(&out));
     assert!(stderr(&out).contains("resumed"), "{}", stderr(&out));
@@ -242,7 +242,7 @@ fn a_learner_killed_at_a_random_point_resumes_from_its_checkpoint_with_its_count
     // An uninterrupted run of the same seed has done the same number of updates.
     let whole = scratch("lkill-whole");
     let mut c = pipeline("catch", 6, steps, &whole, "lkill-whole");
-    c.env("LEARNER_FLAGS", flags);
+    c.arg("--learner-flags").arg(flags);
     let out = wait_with_watchdog(spawn(c), LIMIT, "uninterrupted run");
     assert!(out.status.success(), "{}", stderr(&out));
     assert_eq!(summary(&whole)["updates"], s["updates"], "updates after resume match an uninterrupted run");
@@ -252,12 +252,19 @@ fn a_learner_killed_at_a_random_point_resumes_from_its_checkpoint_with_its_count
 fn a_killed_pipeline_leaves_nothing_that_stops_the_next_one_and_spares_live_runs() {
     let (live, _live_id, live_dir) = running("stale-live", 7, "");
     let (dead, dead_id, _) = running("stale-dead", 8, "");
+    // kill -9 every process of the pipeline, the supervisor right after its children, so
+    // nobody is left to clean up.
+    let kids: Vec<u32> = ["env-server", "learner"].iter().filter_map(|n| child_named(dead.id(), n)).collect();
+    assert_eq!(kids.len(), 2, "the pipeline's env-server and learner are running");
+    for pid in kids {
+        signal_process(pid, Sig::Kill);
+    }
     signal_group(&dead, Sig::Kill);
     let _ = dead.wait_with_output();
     // The same run id again: the dead run's shared memory is cleaned when it is claimed.
     let dir = scratch("stale-again");
     let mut c = pipeline("catch", 8, 2_000, &dir, "stale-again");
-    c.env("RUN_ID", &dead_id);
+    c.arg("--run-id").arg(&dead_id);
     let out = wait_with_watchdog(spawn(c), LIMIT, "run on a dead run's id");
     assert!(out.status.success(), "{}", stderr(&out));
     assert_eq!(summary(&dir)["status"], "done");

@@ -37,7 +37,7 @@ mod learning {
     fn minatar_breakout_runs_end_to_end() {
         let dir = scratch("minatar");
         let mut cmd = pipeline("minatar-breakout", 2, 3_000, &dir, "minatar");
-        cmd.env("LEARNER_FLAGS", "--no-progress --learning-starts 500 --eval-every-episodes 5");
+        cmd.arg("--learner-flags").arg("--learning-starts 500 --eval-every-episodes 5");
         let out = run_pipeline(cmd, LIMIT, "minatar-breakout run");
         assert!(out.status.success(), "{}", stderr(&out));
         let s = summary(&dir);
@@ -50,8 +50,8 @@ mod learning {
     fn pong_trains_through_the_atari_pipeline() {
         let dir = scratch("pong");
         let mut cmd = pipeline("pong", 1, 600, &dir, "pong");
-        cmd.env("LEARNER_FLAGS", "--no-progress --learning-starts 200 --buffer-size 2000 --eval-every-episodes 0");
-        cmd.env("EVAL_ENVS", "0");
+        cmd.arg("--learner-flags").arg("--learning-starts 200 --buffer-size 2000 --eval-every-episodes 0");
+        cmd.arg("--eval-envs").arg("0");
         let out = run_pipeline(cmd, LIMIT, "pong run");
         assert!(out.status.success(), "{}", stderr(&out));
         let s = summary(&dir);
@@ -70,7 +70,7 @@ mod determinism {
             .map(|i| {
                 let dir = scratch(&format!("det{i}"));
                 let mut cmd = pipeline("catch", 7, 3_000, &dir, &format!("det{i}"));
-                cmd.env("NUM_ENVS", "2");
+                cmd.arg("--num-envs").arg("2");
                 let out = run_pipeline(cmd, LIMIT, "determinism run");
                 assert!(out.status.success(), "{}", stderr(&out));
                 metrics_without_wall_clock(&dir)
@@ -103,7 +103,7 @@ mod resume {
         let s1 = summary(&first);
         let second = scratch("resume-2");
         let mut cmd = pipeline("catch", 5, 3_000, &second, "resume-2");
-        cmd.env("LEARNER_FLAGS", format!("--no-progress --resume {}", first.join("checkpoint").display()));
+        cmd.arg("--learner-flags").arg(format!("--resume {}", first.join("checkpoint").display()));
         let out = run_pipeline(cmd, LIMIT, "second half");
         assert!(out.status.success(), "{}", stderr(&out));
         let s2 = summary(&second);
@@ -125,7 +125,7 @@ mod resume {
         std::fs::write(&t, &bytes).unwrap();
         let second = scratch("corrupt-2");
         let mut cmd = pipeline("catch", 6, 1_600, &second, "corrupt-2");
-        cmd.env("LEARNER_FLAGS", format!("--no-progress --resume {}", first.join("checkpoint").display()));
+        cmd.arg("--learner-flags").arg(format!("--resume {}", first.join("checkpoint").display()));
         let out = run_pipeline(cmd, LIMIT, "resume from a corrupt checkpoint");
         assert!(!out.status.success());
         let err = stderr(&out);
@@ -148,8 +148,9 @@ mod bad_input {
             assert!(!out.status.success(), "{b} {args:?} succeeded");
             assert!(!stderr(&out).is_empty());
         }
-        let out = Command::new("bash").arg(root().join("scripts/run.sh")).env("ENV", "tetris").output().unwrap();
-        assert!(!out.status.success(), "run.sh with an unknown env succeeded");
+        let out = Command::new(bin("rdattack")).args(["run", "--env", "tetris"]).output().unwrap();
+        assert!(!out.status.success(), "rdattack run with an unknown env succeeded");
+        assert!(stderr(&out).contains("tetris"), "{}", stderr(&out));
     }
 
     #[test]
@@ -251,5 +252,70 @@ mod peers {
         assert_eq!(ess.map(|s| s.success()), Some(true));
         assert_eq!(summary(&dir)["status"], "interrupted");
         assert!(dir.join("checkpoint/state.json").exists());
+    }
+}
+
+mod supervisor {
+    use super::*;
+
+    /// The processes whose command line names `run_id`.
+    fn processes_of(run_id: &str) -> Vec<(u32, String)> {
+        let mut found = Vec::new();
+        for e in std::fs::read_dir("/proc").unwrap().flatten() {
+            let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else { continue };
+            let Ok(cmd) = std::fs::read(format!("/proc/{pid}/cmdline")) else { continue };
+            let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
+            if cmd.split(' ').any(|w| w == run_id) {
+                found.push((pid, cmd));
+            }
+        }
+        found
+    }
+
+    /// `rdattack run` stopped by SIGTERM, SIGINT or SIGHUP at points from right after its
+    /// start (before its children are up) to mid-training leaves no process of the run
+    /// behind, and the run id can be claimed again at once.
+    #[test]
+    fn a_run_stopped_by_a_signal_at_any_point_leaves_no_process_and_frees_its_run_id() {
+        let signals = [Sig::Term, Sig::Int, Sig::Hup];
+        // Fixed points (ms after the start) plus seeded ones, so a failure can be replayed.
+        let seed: u64 = std::env::var("RDATTACK_FAULT_SEED").ok().and_then(|s| s.parse().ok()).unwrap_or(7);
+        let mut x = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        let mut points = vec![0u64, 3, 30, 4_000];
+        for _ in 0..2 {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            points.push(x % 3_000);
+        }
+        eprintln!("supervisor stops at {points:?} ms (RDATTACK_FAULT_SEED={seed})");
+        for (i, &ms) in points.iter().enumerate() {
+            let sig = signals[i % signals.len()];
+            let name = format!("sup{i}");
+            let id = run_id(&name);
+            let dir = scratch(&name);
+            let run = spawn(pipeline("catch", 1, 1_000_000, &dir, &name));
+            std::thread::sleep(Duration::from_millis(ms));
+            signal_process(run.id(), sig);
+            let out = wait_with_watchdog(run, Duration::from_secs(120), "a stopped rdattack run");
+            // Orphans would be re-parented and live on; give a departing one a moment.
+            let t0 = std::time::Instant::now();
+            while !processes_of(&id).is_empty() && t0.elapsed() < Duration::from_secs(5) {
+                std::thread::sleep(Duration::from_millis(50));
+            }
+            let left = processes_of(&id);
+            assert!(left.is_empty(), "{sig:?} after {ms} ms left {left:?}; stderr:\n{}", stderr(&out));
+            if dir.join("summary.json").is_file() {
+                let s = summary(&dir);
+                assert_eq!(s["status"], "interrupted", "{sig:?} after {ms} ms");
+                assert_reconciles(&s["ledger"]);
+            }
+            // The run id is free: a short run claims it and finishes.
+            let again = scratch(&format!("{name}-again"));
+            let mut c = pipeline("catch", 1, 200, &again, &name);
+            c.arg("--run-id").arg(&id);
+            let out = wait_with_watchdog(spawn(c), Duration::from_secs(120), "a run on the freed id");
+            assert!(out.status.success(), "{sig:?} after {ms} ms: the run id stayed claimed:\n{}", stderr(&out));
+        }
     }
 }
