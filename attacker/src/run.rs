@@ -18,10 +18,11 @@ use common::wire::{
 };
 use std::collections::VecDeque;
 use iceoryx2::prelude::*;
+use common::wait::{Waited, Waiter};
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 use tracing::{info, warn};
 
 /// Command-line configuration of an attacker.
@@ -161,7 +162,7 @@ pub fn run(args: Args) -> Result<()> {
         channels::control(&node, &names)?.publisher_builder().create().map_err(|e| port("control", &e))?;
     let grant_sub = channels::grant(&node, &names)?.subscriber_builder().create().map_err(|e| port("grant", &e))?;
     let attacker_wake = channels::wake(&node, &names.attacker_wake())?;
-    let listener = attacker_wake.listener_builder().create().map_err(|e| port("attacker wake", &e))?;
+    let mut waiter = Waiter::new(attacker_wake.listener_builder().create().map_err(|e| port("attacker wake", &e))?);
     let learner_wake = channels::wake(&node, &names.learner_wake())?;
     let wake_learner = learner_wake.notifier_builder().create().map_err(|e| port("learner wake", &e))?;
     let env_wake = channels::wake(&node, &names.env_wake())?;
@@ -254,9 +255,7 @@ pub fn run(args: Args) -> Result<()> {
     let mut raw_seq = SeqCheck::default();
     let mut grant_seq = SeqCheck::default();
     let mut delivery_seq = 0u64;
-    let mut detach_sent = false;
     let started = Instant::now();
-    let mut last_progress = Instant::now();
     let mut ticks_done = 0u64;
     let mut tick_seconds = 0f64;
 
@@ -329,20 +328,13 @@ pub fn run(args: Args) -> Result<()> {
         if granted.is_none() && started.elapsed().as_secs_f64() > args.connect_timeout_s {
             break Err(anyhow!("the env-server of run `{}` did not grant the attach within {} s", names.run_id(), args.connect_timeout_s));
         }
-        if !detach_sent && channels::termination_requested(&node) {
-            detach_sent = true;
-            send_control(request::DETACH)?;
-            info!("signal received; detach requested, delivering until revoked");
-        }
-        if progressed {
-            last_progress = Instant::now();
-            continue;
-        }
-        let _ = listener.timed_wait(|_| {}, Duration::from_millis(20));
-        if last_progress.elapsed() > Duration::from_millis(500) {
-            last_progress = Instant::now();
-            channels::cleanup_dead(&node);
-            if raw_service.dynamic_config().number_of_publishers() == 0 {
+        match waiter.after_drain(&node, progressed, || raw_service.dynamic_config().number_of_publishers() > 0) {
+            Waited::Ready | Waited::Checked => {}
+            Waited::Interrupted => {
+                send_control(request::DETACH)?;
+                info!("signal received; detach requested, delivering until revoked");
+            }
+            Waited::PeerGone => {
                 warn!("the env-server is gone; leaving");
                 break Ok(());
             }

@@ -161,15 +161,7 @@ pub fn node(names: &RunNames, role: &str) -> Result<Node<ipc::Service>, ChannelE
         .map_err(|e| ChannelError::Port { service: n, cause: format!("{e:?}") })
 }
 
-/// Whether a SIGINT or SIGTERM reached this process.
-pub fn termination_requested(node: &Node<ipc::Service>) -> bool {
-    node.wait(core::time::Duration::ZERO).is_err()
-}
-
-/// Frees what dead processes left behind in shared memory (after a `kill -9`).
-pub fn cleanup_dead(node: &Node<ipc::Service>) {
-    let _ = node.try_cleanup_dead_nodes();
-}
+pub use crate::wait::{cleanup_dead, termination_requested};
 
 /// Frees what the killed processes of run `run_id` left in shared memory, from a process
 /// outside the pipeline (the supervisor). Its node leaves signal handling to the caller.
@@ -208,15 +200,16 @@ pub fn wait_env_info(node: &Node<ipc::Service>, names: &RunNames, timeout_s: f64
                     }
                     return Ok(info);
                 }
-                std::thread::sleep(core::time::Duration::from_millis(10));
+                if !crate::wait::pause(node) {
+                    return Err(ChannelError::Interrupted);
+                }
             }
-        }
-        if termination_requested(node) {
-            return Err(ChannelError::Interrupted);
         }
         if start.elapsed().as_secs_f64() > timeout_s {
             return Err(ChannelError::NoEnvServer { run_id: names.run_id().into(), seconds: timeout_s });
         }
-        std::thread::sleep(core::time::Duration::from_millis(50));
+        if !crate::wait::pause(node) {
+            return Err(ChannelError::Interrupted);
+        }
     }
 }

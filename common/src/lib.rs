@@ -12,6 +12,7 @@
 //! - [`clock`]: the monotonic host clock every message is stamped with.
 //! - [`records`]: the typed files of a run folder (summary, metric rows, attacker report,
 //!   experiment marker) that writers and readers share.
+//! - [`wait`]: the one wait loop of every pipeline process, with its timings.
 //! - [`proc`]: signals between the project's processes (the one kill(2) binding).
 
 pub mod channels;
@@ -22,6 +23,7 @@ pub mod names;
 pub mod proc;
 pub mod records;
 pub mod tag;
+pub mod wait;
 pub mod wire;
 
 /// Errors at the boundary between a process and the shared-memory transport.

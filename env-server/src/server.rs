@@ -12,6 +12,7 @@ use common::channels;
 use common::config::EnvKind;
 use common::names::RunNames;
 use common::tag::TagKey;
+use common::wait::{Waited, Waiter};
 use common::wire::{
     command, grant, phase, request, split_id, Actions, Control, Delivery, EnvInfo, EpisodeStats, Grant, Header, Kind,
     ObsHeader, RawReward, SeqCheck, StampedReward, MAX_ENVS, MAX_EVAL_ENVS, MAX_OBS_BYTES,
@@ -21,7 +22,7 @@ use iceoryx2::prelude::*;
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
 use std::path::PathBuf;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 use tracing::{info, warn};
 
 /// Seeds of evaluation instances start this far above the training seeds.
@@ -163,7 +164,7 @@ struct Server {
     stats_pub: iceoryx2::port::publisher::Publisher<ipc::Service, EpisodeStats, ()>,
     actions_sub: iceoryx2::port::subscriber::Subscriber<ipc::Service, Actions, ()>,
     wake_learner: iceoryx2::port::notifier::Notifier<ipc::Service>,
-    listener: iceoryx2::port::listener::Listener<ipc::Service>,
+    waiter: Waiter,
     _wake_services: (channels::Event, channels::Event, channels::Event),
     control_service: channels::PubSub<Control>,
     control_sub: iceoryx2::port::subscriber::Subscriber<ipc::Service, Control, ()>,
@@ -258,7 +259,7 @@ impl Server {
             stats_pub,
             actions_sub,
             wake_learner,
-            listener,
+            waiter: Waiter::new(listener),
             _wake_services: (learner_wake, env_wake, attacker_wake),
             control_service,
             control_sub,
@@ -288,7 +289,6 @@ impl Server {
     /// Waits for the learner's next command. `None`: stop (signal, STOP, or the learner is gone).
     fn next_command(&mut self, connected: bool) -> Result<Option<Actions>> {
         let started = Instant::now();
-        let mut last_check = Instant::now();
         loop {
             if let Some(sample) = self.actions_sub.receive().map_err(|e| anyhow::anyhow!("receiving actions: {e:?}"))? {
                 let a = *sample.payload();
@@ -299,30 +299,29 @@ impl Server {
                 }
                 return Ok(Some(a));
             }
-            if channels::termination_requested(&self.node) {
-                info!("signal received; env-server exits");
-                return Ok(None);
-            }
             // Hands the env info (history) to subscribers that joined since the last look.
             let _ = self.info_pub.update_connections();
-            let _ = self.listener.timed_wait(|_| {}, Duration::from_millis(50));
-            if last_check.elapsed() >= Duration::from_millis(200) {
-                last_check = Instant::now();
-                channels::cleanup_dead(&self.node);
-                let learners = self.actions_service.dynamic_config().number_of_publishers();
-                if connected && learners == 0 {
+            let actions = &self.actions_service;
+            let learner_alive = || !connected || actions.dynamic_config().number_of_publishers() > 0;
+            match self.waiter.after_drain(&self.node, false, learner_alive) {
+                Waited::Ready => {}
+                Waited::Interrupted => {
+                    info!("signal received; env-server exits");
+                    return Ok(None);
+                }
+                Waited::PeerGone => {
                     warn!("the learner is gone; env-server exits");
                     return Ok(None);
                 }
-                if connected {
-                    self.evict_dead_attacker()?;
-                }
-                if !connected && started.elapsed().as_secs_f64() > self.args.connect_timeout_s {
-                    bail!(
-                        "no learner connected to run `{}` within {} s: start the learner with the same --run-id (make run does both)",
-                        self.names.run_id(),
-                        self.args.connect_timeout_s
-                    );
+                Waited::Checked if connected => self.evict_dead_attacker()?,
+                Waited::Checked => {
+                    if started.elapsed().as_secs_f64() > self.args.connect_timeout_s {
+                        bail!(
+                            "no learner connected to run `{}` within {} s: start the learner with the same --run-id (make run does both)",
+                            self.names.run_id(),
+                            self.args.connect_timeout_s
+                        );
+                    }
                 }
             }
         }
@@ -341,10 +340,9 @@ impl Server {
             while self.attached.is_none() && start.elapsed().as_secs_f64() < self.args.attach_wait_s {
                 let _ = self.info_pub.update_connections();
                 self.process_control()?;
-                if channels::termination_requested(&self.node) {
+                if !common::wait::pause(&self.node) {
                     return Ok(());
                 }
-                std::thread::sleep(Duration::from_millis(20));
             }
             if self.attached.is_none() {
                 bail!("no attacker attached within --attach-wait-s {} s", self.args.attach_wait_s);

@@ -19,7 +19,8 @@ use common::wire::{
     command, phase, Actions, Delivery, EnvInfo, EpisodeStats, Header, Kind, ObsHeader, QHeader, SeqCheck, WireError,
     MAX_ENVS,
 };
-use iceoryx2::port::{listener::Listener, notifier::Notifier, publisher::Publisher, subscriber::Subscriber};
+use common::wait::{Waited, Waiter};
+use iceoryx2::port::{notifier::Notifier, publisher::Publisher, subscriber::Subscriber};
 use iceoryx2::identifiers::UniquePublisherId;
 use iceoryx2::prelude::*;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
@@ -30,8 +31,6 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 use tracing::{info, warn};
 
-/// How long without any message before the learner checks that the env-server lives.
-const PEER_CHECK: Duration = Duration::from_millis(500);
 
 /// Runs the learner to `total_timesteps`, Ctrl-C, or failure; the checkpoint and summary
 /// are written in every case.
@@ -123,7 +122,7 @@ struct Pipeline {
     q_service: channels::PubSub<[f32], QHeader>,
     q_pub: Publisher<ipc::Service, [f32], QHeader>,
     wake_env: Notifier<ipc::Service>,
-    listener: Listener<ipc::Service>,
+    waiter: Waiter,
     _services: Vec<channels::Event>,
     seq_actions: u64,
     seq_q: u64,
@@ -214,7 +213,7 @@ impl Pipeline {
             q_service,
             q_pub,
             wake_env,
-            listener,
+            waiter: Waiter::new(listener),
             _services: vec![learner_wake, env_wake],
             seq_actions: 0,
             seq_q: 0,
@@ -263,7 +262,6 @@ impl Pipeline {
     fn receive(&mut self, ph: u32, obs_tick: u64, obs_want: &[bool], deliveries_for: Option<u64>) -> Result<bool> {
         self.inbox.obs_hdr.iter_mut().for_each(|h| *h = None);
         self.inbox.deliveries.iter_mut().for_each(|d| *d = None);
-        let mut last_progress = Instant::now();
         loop {
             let mut got_any = false;
             while let Some(s) = self.obs_sub.receive().map_err(|e| anyhow!("receiving observations: {e:?}"))? {
@@ -306,20 +304,11 @@ impl Pipeline {
             if obs_done && del_done {
                 return Ok(true);
             }
-            if channels::termination_requested(&self.node) {
-                return Ok(false);
-            }
-            if got_any {
-                last_progress = Instant::now();
-                continue;
-            }
-            let _ = self.listener.timed_wait(|_| {}, Duration::from_millis(20));
-            if last_progress.elapsed() > PEER_CHECK {
-                last_progress = Instant::now();
-                channels::cleanup_dead(&self.node);
-                if self.obs_service.dynamic_config().number_of_publishers() == 0 {
-                    bail!("the env-server of run `{}` is gone", self.names.run_id());
-                }
+            let obs_service = &self.obs_service;
+            match self.waiter.after_drain(&self.node, got_any, || obs_service.dynamic_config().number_of_publishers() > 0) {
+                Waited::Ready | Waited::Checked => {}
+                Waited::Interrupted => return Ok(false),
+                Waited::PeerGone => bail!("the env-server of run `{}` is gone", self.names.run_id()),
             }
         }
     }

@@ -1,0 +1,138 @@
+//! The one wait of every pipeline process: between drains of its subscribers, a process
+//! blocks on its wake event for at most one [`SLICE`]; after [`PEER_CHECK`] without
+//! progress it frees what dead processes left in shared memory and asks whether its peer
+//! still lives. Signals (SIGINT, SIGTERM through the iceoryx2 node) end the wait.
+//!
+//! The timings live here and nowhere else: every process notices a dead peer within
+//! `PEER_CHECK` plus one `SLICE` of the pipeline stalling.
+
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::prelude::*;
+
+/// The longest one wait blocks on the wake event before the process looks again.
+pub const SLICE: Duration = Duration::from_millis(20);
+/// How long without progress before a process checks that its peer lives.
+pub const PEER_CHECK: Duration = Duration::from_millis(200);
+
+/// What a wait ended with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Waited {
+    /// Something may have arrived (or one slice passed): drain again.
+    Ready,
+    /// `PEER_CHECK` passed without progress; dead nodes were cleaned and the peer lives.
+    /// The process may do its periodic work (timeouts, evictions), then drain again.
+    Checked,
+    /// The peer is gone.
+    PeerGone,
+    /// A termination signal arrived. Reported once; later waits go on as usual (an
+    /// attacker keeps delivering after it has asked to detach).
+    Interrupted,
+}
+
+/// The wait loop's state for one process.
+pub struct Waiter {
+    listener: Listener<ipc::Service>,
+    last_progress: Instant,
+    interrupted: bool,
+}
+
+impl Waiter {
+    /// A waiter that blocks on `listener`, the process's wake event.
+    pub fn new(listener: Listener<ipc::Service>) -> Waiter {
+        Waiter { listener, last_progress: Instant::now(), interrupted: false }
+    }
+
+    /// Called after draining every subscriber: `progressed` says whether anything arrived.
+    /// With progress it returns [`Waited::Ready`] at once; otherwise it blocks up to one
+    /// [`SLICE`], and after [`PEER_CHECK`] without progress cleans dead nodes and calls
+    /// `peer_alive`.
+    pub fn after_drain(&mut self, node: &Node<ipc::Service>, progressed: bool, peer_alive: impl FnOnce() -> bool) -> Waited {
+        if !self.interrupted && termination_requested(node) {
+            self.interrupted = true;
+            return Waited::Interrupted;
+        }
+        if progressed {
+            self.last_progress = Instant::now();
+            return Waited::Ready;
+        }
+        // Events only wake; what arrived is read from the subscribers.
+        let _ = self.listener.timed_wait(|_| {}, SLICE);
+        if self.last_progress.elapsed() < PEER_CHECK {
+            return Waited::Ready;
+        }
+        self.last_progress = Instant::now();
+        cleanup_dead(node);
+        if peer_alive() {
+            Waited::Checked
+        } else {
+            Waited::PeerGone
+        }
+    }
+
+    /// Whether a termination signal has been seen (by this waiter or now).
+    pub fn interrupted(&mut self, node: &Node<ipc::Service>) -> bool {
+        self.interrupted = self.interrupted || termination_requested(node);
+        self.interrupted
+    }
+}
+
+/// Whether a SIGINT or SIGTERM reached this process.
+pub fn termination_requested(node: &Node<ipc::Service>) -> bool {
+    node.wait(Duration::ZERO).is_err()
+}
+
+/// Frees what dead processes left behind in shared memory (after a `kill -9`).
+pub fn cleanup_dead(node: &Node<ipc::Service>) {
+    let _ = node.try_cleanup_dead_nodes();
+}
+
+/// Sleeps one [`SLICE`] where there is no event to block on yet (waiting for a service to
+/// appear); false if a termination signal arrived.
+pub fn pause(node: &Node<ipc::Service>) -> bool {
+    if termination_requested(node) {
+        return false;
+    }
+    std::thread::sleep(SLICE);
+    true
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::channels;
+    use crate::names::RunNames;
+
+    #[test]
+    fn the_waiter_wakes_on_an_event_and_reports_a_dead_peer_only_after_the_check() {
+        let names = RunNames::new(&format!("wait-test-{}", std::process::id())).unwrap();
+        let node = channels::node(&names, "waiter").unwrap();
+        let event = channels::wake(&node, &names.learner_wake()).unwrap();
+        let notifier = event.notifier_builder().create().unwrap();
+        let mut w = Waiter::new(event.listener_builder().create().unwrap());
+
+        // Progress: no wait at all.
+        assert_eq!(w.after_drain(&node, true, || panic!("no peer check with progress")), Waited::Ready);
+        // A notification ends the wait well before the slice.
+        notifier.notify().unwrap();
+        let t = Instant::now();
+        assert_eq!(w.after_drain(&node, false, || panic!("no peer check before PEER_CHECK")), Waited::Ready);
+        assert!(t.elapsed() < SLICE, "the event woke the waiter ({:?})", t.elapsed());
+        // Without progress the peer is asked once PEER_CHECK has passed, not before.
+        let mut asked = 0;
+        let mut last = Waited::Ready;
+        while last == Waited::Ready {
+            last = w.after_drain(&node, false, || {
+                asked += 1;
+                false
+            });
+        }
+        assert_eq!((last, asked), (Waited::PeerGone, 1));
+        let mut again = Waited::Ready;
+        while again == Waited::Ready {
+            again = w.after_drain(&node, false, || true);
+        }
+        assert_eq!(again, Waited::Checked);
+    }
+}
