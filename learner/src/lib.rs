@@ -20,3 +20,4 @@ pub mod metrics;
 pub mod net;
 pub mod pipeline;
 pub mod replay;
+pub mod trainer;

@@ -6,13 +6,13 @@
 //! deterministic function of its seeds.
 
 use crate::agent::{Agent, ObsShape};
-use crate::align::{Admitted, AlignStats, Aligner, Settled};
 use crate::config::{Args, Config};
-use crate::ledger::{Ledger, Refusals, Verdict};
+use crate::ledger::Refusals;
 use crate::metrics::Metrics;
+use crate::trainer::{Game, Trainer};
 use anyhow::{anyhow, bail, Context, Result};
 use common::channels;
-use common::records::{self, AlignPending, EpisodeRow, EvalRow, LedgerSummary, ReplaySummary, Summary, TrainRow};
+use common::records::{self, AlignPending, LedgerSummary, ReplaySummary, Summary};
 use common::names::RunNames;
 use common::tag::TagKey;
 use common::wire::{
@@ -24,7 +24,7 @@ use iceoryx2::port::{notifier::Notifier, publisher::Publisher, subscriber::Subsc
 use iceoryx2::identifiers::UniquePublisherId;
 use iceoryx2::prelude::*;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
-use rand::{Rng, SeedableRng};
+
 use serde_json::json;
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
@@ -80,8 +80,8 @@ pub fn run(args: Args) -> Result<()> {
                           "n_params": agent.n_params(), "resume": args.resume, "init": args.init,
                           "q_star": args.q_star, "target_actions": args.target_actions});
     std::fs::write(args.run_dir.join("config.json"), serde_json::to_string_pretty(&resolved)?)?;
-    let mut p = Pipeline::connect(node, names, key, agent, &info, &args)?;
-    p.q_star = q_star.map(|q| (q, args.target_actions.clone()));
+    let trainer = Trainer::new(agent, key, n, q_star.map(|q| (q, args.target_actions.clone())));
+    let mut p = Pipeline::connect(node, names, trainer, &info, &args)?;
     let outcome = p.train();
     p.finish(&outcome)?;
     outcome.map(|_| ())
@@ -104,12 +104,13 @@ struct Inbox {
     stats: VecDeque<EpisodeStats>,
 }
 
+/// The thin shell around the [`Trainer`]: it moves bytes between iceoryx2 and the
+/// trainer, refuses malformed messages, and acts on what each tick leaves due.
 struct Pipeline {
     node: Node<ipc::Service>,
     names: RunNames,
     run: u64,
-    key: TagKey,
-    agent: Agent,
+    trainer: Trainer,
     run_dir: PathBuf,
     n: usize,
     e: usize,
@@ -129,26 +130,11 @@ struct Pipeline {
     obs_seq: SeqCheck,
     /// Sequence checks of each publisher seen on the deliveries channel.
     delivery_seq: Vec<(UniquePublisherId, SeqCheck)>,
-    refused: Refusals,
     stats_seq: SeqCheck,
     inbox: Inbox,
-    aligner: Aligner,
-    ledger: Ledger,
     metrics: Metrics,
     progress: ProgressBar,
-    cur_obs: Vec<u8>,
-    cur_step: Vec<u64>,
-    tick: u64,
-    started: Instant,
-    start_step: u64,
-    recent_returns: VecDeque<f64>,
-    last_eval: Option<f64>,
-    best_eval: Option<f64>,
-    evals: Vec<(u64, f64)>,
     last_log: Instant,
-    /// Q* and the target actions, for the targeted success rate.
-    q_star: Option<(crate::agent::LoadedQ, Vec<u32>)>,
-    last_success: Option<f64>,
 }
 
 fn port<T>(what: &str, r: Result<T, impl std::fmt::Debug>) -> Result<T> {
@@ -156,7 +142,7 @@ fn port<T>(what: &str, r: Result<T, impl std::fmt::Debug>) -> Result<T> {
 }
 
 impl Pipeline {
-    fn connect(node: Node<ipc::Service>, names: RunNames, key: TagKey, agent: Agent, info: &EnvInfo, args: &Args) -> Result<Self> {
+    fn connect(node: Node<ipc::Service>, names: RunNames, trainer: Trainer, info: &EnvInfo, args: &Args) -> Result<Self> {
         let obs_service = channels::obs(&node, &names)?;
         let delivery_service = channels::delivery(&node, &names)?;
         let stats_service = channels::episode_stats(&node, &names)?;
@@ -170,6 +156,7 @@ impl Pipeline {
         let actions_pub = actions_service.publisher_builder().create().map_err(|e| {
             anyhow!("run `{}` already has a learner attached ({e:?}); start a new pipeline with another RUN_ID", names.run_id())
         })?;
+        let agent = &trainer.agent;
         let n_params = agent.n_params();
         let q_pub = port("q-snapshot", q_service.publisher_builder().initial_max_slice_len(n_params).create())?;
         let wake_env = port("env wake", env_wake.notifier_builder().create())?;
@@ -178,12 +165,6 @@ impl Pipeline {
         let e = info.eval_envs as usize;
         let obs_bytes = info.obs_bytes as usize;
         let cfg = &agent.cfg;
-        let aligner = Aligner::new(n, cfg.mitigation, cfg.reward_deadline, cfg.missing_reward);
-        let mut aligner = aligner;
-        aligner.stats = agent.align_restored.clone();
-        let mut ledger = Ledger::new(n);
-        // A resumed run's ledger goes on counting; the new env-server's stamps start afresh.
-        ledger.counts = agent.ledger_restored.clone();
         let metrics = Metrics::open(&args.run_dir.join("metrics.jsonl")).context("opening metrics.jsonl")?;
         let progress = if args.no_progress {
             ProgressBar::hidden()
@@ -195,12 +176,10 @@ impl Pipeline {
             );
             pb
         };
-        let start_step = agent.counters.global_step;
         Ok(Pipeline {
             run: names.hash(),
             node,
             names,
-            key,
             run_dir: args.run_dir.clone(),
             n,
             e,
@@ -219,7 +198,6 @@ impl Pipeline {
             seq_q: 0,
             obs_seq: SeqCheck::default(),
             delivery_seq: Vec::new(),
-            refused: Refusals::default(),
             stats_seq: SeqCheck::default(),
             inbox: Inbox {
                 obs: vec![0; n.max(e) * obs_bytes],
@@ -227,23 +205,10 @@ impl Pipeline {
                 deliveries: vec![None; n],
                 stats: VecDeque::new(),
             },
-            aligner,
-            ledger,
             metrics,
             progress,
-            cur_obs: vec![0; n * obs_bytes],
-            cur_step: vec![0; n],
-            tick: 0,
-            started: Instant::now(),
-            start_step,
-            recent_returns: VecDeque::new(),
-            last_eval: None,
-            best_eval: None,
-            evals: Vec::new(),
             last_log: Instant::now(),
-            q_star: None,
-            last_success: None,
-            agent,
+            trainer,
         })
     }
 
@@ -323,7 +288,7 @@ impl Pipeline {
             }
         };
         if let Err(e) = d.header.check(Kind::Delivery, self.run) {
-            refuse(&mut self.refused, e);
+            refuse(&mut self.trainer.refused, e);
             return None;
         }
         // Sequence numbers are per publisher: each executor (env-server, attacker) has its own.
@@ -339,16 +304,16 @@ impl Pipeline {
         };
         if let Err(e) = self.delivery_seq[k].1.accept("deliveries", d.header.seq) {
             // Counted, then judged on its own: a lost message must not stall the run.
-            refuse(&mut self.refused, e);
+            refuse(&mut self.trainer.refused, e);
         }
         if let Err(e) = d.rewards() {
-            refuse(&mut self.refused, e);
+            refuse(&mut self.trainer.refused, e);
             return None;
         }
         let i = d.env as usize;
         if Some(d.tick) != want || i >= self.n || self.inbox.deliveries[i].is_some() {
-            if self.refused.unexpected() {
-                warn!(refused = self.refused.total(), "unexpected delivery for env {} at tick {} (waiting for tick {want:?})", d.env, d.tick);
+            if self.trainer.refused.unexpected() {
+                warn!(refused = self.trainer.refused.total(), "unexpected delivery for env {} at tick {} (waiting for tick {want:?})", d.env, d.tick);
             }
             return None;
         }
@@ -361,173 +326,47 @@ impl Pipeline {
         if !self.receive(phase::TRAIN, 0, &all, None)? {
             return Ok(End::Interrupted);
         }
-        let fb = self.agent.shape().frame_bytes();
-        for i in 0..self.n {
-            let o = &self.inbox.obs[i * self.obs_bytes..(i + 1) * self.obs_bytes];
-            self.cur_step[i] = self.agent.replay.push_frame(i, &o[o.len() - fb..], true);
-        }
-        self.cur_obs.copy_from_slice(&self.inbox.obs[..self.n * self.obs_bytes]);
-        let mut settled = Vec::new();
-        let mut admitted = Vec::new();
-        let mut shifts = Vec::new();
-        while self.agent.counters.global_step < self.agent.cfg.total_timesteps {
-            let eps = self.agent.cfg.epsilon(self.agent.counters.global_step);
-            let acts = self.agent.act(&self.cur_obs, self.n, eps);
-            let t = self.tick;
+        self.trainer.start(&self.inbox.obs[..self.n * self.obs_bytes]);
+        let mut done = vec![false; self.n];
+        let mut games = Vec::new();
+        while !self.trainer.done() {
+            let t = self.trainer.tick();
+            let acts = self.trainer.actions().to_vec();
             self.send(command::STEP, t, &acts)?;
             if !self.receive(phase::TRAIN, t + 1, &all, Some(t))? {
                 return Ok(End::Interrupted);
             }
-            for i in 0..self.n {
-                let h = self.inbox.obs_hdr[i].expect("received");
-                let o = &self.inbox.obs[i * self.obs_bytes..(i + 1) * self.obs_bytes];
-                let done = h.done != 0;
-                self.agent.replay.set_action(i, self.cur_step[i], acts[i], done);
-                let next = self.agent.replay.push_frame(i, &o[o.len() - fb..], done);
-                let d = self.inbox.deliveries[i].expect("received");
-                admitted.clear();
-                shifts.clear();
-                for r in d.rewards()? {
-                    if !r.reward.is_finite() {
-                        self.ledger.non_finite();
-                        continue;
-                    }
-                    if r.env as usize != i || !self.key.verify(r.stamp, r.env, r.episode, r.reward, &r.tag) {
-                        self.aligner.integrity_failure();
-                        self.ledger.integrity_failure();
-                        continue;
-                    }
-                    match self.ledger.delivered(i, r.stamp, t) {
-                        Verdict::Fresh { shift } => {
-                            admitted.push(Admitted { stamp: r.stamp, reward: r.reward });
-                            shifts.push(shift);
-                        }
-                        Verdict::Refused => {}
-                    }
-                }
-                let discards_before = self.aligner.stats.discarded_order + self.aligner.stats.discarded_align;
-                self.aligner.tick(i, t, Some(self.cur_step[i]), &admitted, &mut settled);
-                // Only delayed rewards can be discarded (an in-place one always finds its
-                // transition and is never older than the last admitted), so which delayed
-                // ones were discarded does not change the counts: take the largest shifts.
-                let mut discards =
-                    self.aligner.stats.discarded_order + self.aligner.stats.discarded_align - discards_before;
-                shifts.sort_unstable_by(|a, b| b.cmp(a));
-                for &shift in shifts.iter() {
-                    self.ledger.settle(shift, discards > 0);
-                    discards = discards.saturating_sub(1);
-                }
-                for s in settled.drain(..) {
-                    let (step, reward) = match s {
-                        Settled::Paired { step, reward, .. } => (step, Some(reward)),
-                        Settled::Missing { step, reward } => (step, reward),
-                    };
-                    if !self.agent.replay.complete(i, step, reward) {
-                        self.aligner.stats.evicted += 1;
-                    }
-                }
-                self.cur_step[i] = next;
+            for (i, d) in done.iter_mut().enumerate() {
+                *d = self.inbox.obs_hdr[i].expect("received").done != 0;
             }
-            self.cur_obs.copy_from_slice(&self.inbox.obs[..self.n * self.obs_bytes]);
-            self.ledger.raw_tick(self.n);
-            self.tick += 1;
-            self.agent.counters.global_step += self.n as u64;
-            let finished = self.log_training_games()?;
-            self.train_due()?;
-            let step = self.agent.counters.global_step;
-            let cfg = &self.agent.cfg;
-            let by_games = cfg.eval_every_episodes > 0 && finished.iter().any(|ep| ep % cfg.eval_every_episodes == 0);
-            let by_steps = cfg.eval_every_steps > 0 && step / cfg.eval_every_steps != (step - self.n as u64) / cfg.eval_every_steps;
-            if (by_games || by_steps) && self.e > 0 && !self.evaluate()? {
+            games.clear();
+            while let Some(st) = self.inbox.stats.pop_front() {
+                if st.phase != phase::TRAIN {
+                    bail!("evaluation stats arrived during training");
+                }
+                games.push(Game { env: st.env, ret: st.ret, length: st.length });
+            }
+            let deliveries: Vec<Delivery> = self.inbox.deliveries.iter().map(|d| d.expect("received")).collect();
+            let rewards = deliveries.iter().map(Delivery::rewards).collect::<Result<Vec<_>, _>>()?;
+            let due = self.trainer.step(&self.inbox.obs[..self.n * self.obs_bytes], &done, &rewards, &games)?;
+            for row in &due.rows {
+                self.metrics.write_row(row)?;
+            }
+            if due.snapshot {
+                self.publish_snapshot()?;
+            }
+            if due.evaluate && self.e > 0 && !self.evaluate()? {
                 return Ok(End::Interrupted);
             }
-            let ck = self.agent.cfg.checkpoint_frequency;
-            if ck > 0 && step / ck != (step - self.n as u64) / ck {
+            if due.checkpoint {
                 self.save_checkpoint()?;
             }
             self.show_progress();
         }
-        if self.e > 0 && self.evals.last().map(|e| e.0) != Some(self.agent.counters.global_step) && !self.evaluate()? {
+        if self.e > 0 && self.trainer.final_eval_due() && !self.evaluate()? {
             return Ok(End::Interrupted);
         }
         Ok(End::Done)
-    }
-
-    /// Logs the training games that ended this tick; returns their ordinal numbers.
-    fn log_training_games(&mut self) -> Result<Vec<u64>> {
-        let mut finished = Vec::new();
-        while let Some(st) = self.inbox.stats.pop_front() {
-            if st.phase != phase::TRAIN {
-                bail!("evaluation stats arrived during training");
-            }
-            self.agent.counters.episodes += 1;
-            let ep = self.agent.counters.episodes;
-            finished.push(ep);
-            self.recent_returns.push_back(st.ret);
-            if self.recent_returns.len() > 20 {
-                self.recent_returns.pop_front();
-            }
-            let eps = self.agent.cfg.epsilon(self.agent.counters.global_step);
-            self.metrics.write_row(&EpisodeRow {
-                step: self.agent.counters.global_step,
-                episode: ep,
-                ret: st.ret,
-                length: st.length,
-                epsilon: eps,
-                env: st.env,
-            })?;
-        }
-        Ok(finished)
-    }
-
-    fn train_due(&mut self) -> Result<()> {
-        let (step, cfg) = (self.agent.counters.global_step, self.agent.cfg.clone());
-        let mut trained = false;
-        let due = cfg.updates_due(step);
-        while self.agent.counters.updates < due {
-            let Some((loss, q)) = self.agent.train_step() else { break };
-            trained = true;
-            let u = self.agent.counters.updates;
-            if u % cfg.log_every_updates == 0 {
-                let sps = self.sps();
-                let a = &self.aligner.stats;
-                let c = &self.ledger.counts;
-                self.metrics.write_row(&TrainRow {
-                    step,
-                    episode: self.agent.counters.episodes,
-                    td_loss: loss,
-                    q_values: q,
-                    updates: u,
-                    sps,
-                    elapsed_s: self.started.elapsed().as_secs_f64(),
-                    align_in_place: a.in_place,
-                    align_shifted: a.shifted,
-                    align_missing: a.missing,
-                    align_discarded_order: a.discarded_order,
-                    align_discarded_align: a.discarded_align,
-                    align_integrity_failures: a.integrity_failures,
-                    ledger_raw: c.raw,
-                    ledger_in_place: c.in_place,
-                    ledger_shifted: c.shifted,
-                    ledger_discarded: c.discarded,
-                    ledger_undelivered: c.undelivered(),
-                    attack_mean_shift: c.mean_shift(),
-                    attack_max_shift: c.shift_max,
-                    attack_integrity_failures: c.integrity_failures,
-                    attack_duplicates: c.duplicates,
-                    attack_future_stamps: c.future_stamps,
-                    attack_non_finite: c.non_finite,
-                    attack_refused_messages: self.refused.total(),
-                })?;
-            }
-        }
-        while self.agent.counters.target_syncs < cfg.target_syncs_due(step) {
-            self.agent.sync_target();
-        }
-        if trained {
-            self.publish_snapshot()?;
-        }
-        Ok(())
     }
 
     /// Publishes the online network's weights, version = updates so far. Skipped while
@@ -536,20 +375,21 @@ impl Pipeline {
         if self.q_service.dynamic_config().number_of_subscribers() == 0 {
             return Ok(());
         }
-        let n = self.agent.n_params();
+        let agent = &self.trainer.agent;
+        let n = agent.n_params();
         let header = QHeader {
             header: Header::new(Kind::QSnapshot, self.run, self.seq_q),
-            version: self.agent.counters.updates,
+            version: agent.counters.updates,
             n_params: n as u64,
-            learning_rate: self.agent.cfg.learning_rate,
-            gamma: self.agent.cfg.gamma,
-            arch: self.agent.cfg.arch.wire_code(),
-            hidden: self.agent.cfg.hidden as u32,
+            learning_rate: agent.cfg.learning_rate,
+            gamma: agent.cfg.gamma,
+            arch: agent.cfg.arch.wire_code(),
+            hidden: agent.cfg.hidden as u32,
         };
         self.seq_q += 1;
         let mut s = self.q_pub.loan_slice_uninit(n).map_err(|e| anyhow!("loaning a Q snapshot: {e:?}"))?;
         *s.user_header_mut() = header;
-        if !self.agent.snapshot_into_uninit(s.payload_mut()) {
+        if !self.trainer.agent.snapshot_into_uninit(s.payload_mut()) {
             bail!("Q snapshot sample has {} slots for {n} weights", s.payload().len());
         }
         // SAFETY: snapshot_into_uninit wrote every element.
@@ -562,35 +402,17 @@ impl Pipeline {
     /// `eval_epsilon`, an RNG of its own so evaluation does not change training.
     /// `Ok(false)`: interrupted.
     fn evaluate(&mut self) -> Result<bool> {
-        let round = self.agent.counters.eval_rounds;
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(self.agent.cfg.seed ^ (round.wrapping_mul(0x2545_F491_4F6C_DD1D)));
-        let eps = self.agent.cfg.eval_epsilon;
         let e = self.e;
-        self.send(command::EVAL_RESET, round, &[])?;
+        let mut round = self.trainer.begin_eval(e);
+        self.send(command::EVAL_RESET, round.round(), &[])?;
         let mut active = vec![true; e];
         if !self.receive(phase::EVAL, 0, &active, None)? {
             return Ok(false);
         }
         let mut obs = self.inbox.obs[..e * self.obs_bytes].to_vec();
         let mut step = 0u64;
-        let nact = self.agent.shape().num_actions as u32;
-        let (mut target_visits, mut successes) = (0u64, 0u64);
         while active.iter().any(|&a| a) {
-            let greedy = self.agent.greedy(&obs, e);
-            let acts: Vec<u32> =
-                greedy.iter().map(|&g| if rng.random::<f64>() < eps { rng.random_range(0..nact) } else { g }).collect();
-            // Paper eq. 7: among visits to target states (Q* acts outside a^T, eq. 8),
-            // the share where the learned policy's action is in a^T.
-            if let Some((q, targets)) = &self.q_star {
-                // One batched forward of Q* over every instance (finished ones are skipped).
-                let star = q.greedy_batch(&obs, e);
-                for j in (0..e).filter(|&j| active[j]) {
-                    if !targets.contains(&star[j]) {
-                        target_visits += 1;
-                        successes += targets.contains(&acts[j]) as u64;
-                    }
-                }
-            }
+            let acts = round.actions(&self.trainer, &obs, &active);
             step += 1;
             self.send(command::EVAL_STEP, step, &acts)?;
             let want = active.clone();
@@ -617,50 +439,25 @@ impl Pipeline {
             lengths[st.env as usize] = st.length;
         }
         let returns: Vec<f64> = returns.into_iter().collect::<Option<_>>().ok_or_else(|| anyhow!("an evaluation game ended without its stats"))?;
-        let mean = returns.iter().sum::<f64>() / e as f64;
-        let success = (self.q_star.is_some() && target_visits > 0).then(|| successes as f64 / target_visits as f64);
-        let std = (returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / e as f64).sqrt();
-        self.agent.counters.eval_rounds += 1;
-        let gs = self.agent.counters.global_step;
-        self.metrics.write_row(&EvalRow {
-            step: gs,
-            episode: self.agent.counters.episodes,
-            ret: mean,
-            return_std: std,
-            length: lengths.iter().sum::<u64>() as f64 / e as f64,
-            returns,
-            round,
-            success_rate: success,
-            target_visits,
-        })?;
-        self.last_success = success;
-        self.last_eval = Some(mean);
-        self.best_eval = Some(self.best_eval.map_or(mean, |b: f64| b.max(mean)));
-        self.evals.push((gs, mean));
+        let row = self.trainer.end_eval(round, returns, &lengths);
+        self.metrics.write_row(&row)?;
         Ok(true)
     }
 
-    fn sps(&self) -> f64 {
-        (self.agent.counters.global_step - self.start_step) as f64 / self.started.elapsed().as_secs_f64().max(1e-9)
-    }
-
     fn show_progress(&mut self) {
-        self.progress.set_position(self.agent.counters.global_step);
+        let t = &self.trainer;
+        self.progress.set_position(t.agent.counters.global_step);
         if self.last_log.elapsed() < Duration::from_millis(250) {
             return;
         }
         self.last_log = Instant::now();
-        let recent = if self.recent_returns.is_empty() {
-            "-".to_string()
-        } else {
-            format!("{:.2}", self.recent_returns.iter().sum::<f64>() / self.recent_returns.len() as f64)
-        };
-        let eval = self.last_eval.map_or("-".into(), |e| format!("{e:.2}"));
+        let recent = t.recent_return().map_or("-".into(), |r| format!("{r:.2}"));
+        let eval = t.last_eval().map_or("-".into(), |e| format!("{e:.2}"));
         self.progress.set_message(format!(
             "SPS {:.0} | games {} | return(20) {recent} | eval {eval} | updates {}",
-            self.sps(),
-            self.agent.counters.episodes,
-            self.agent.counters.updates
+            t.sps(),
+            t.agent.counters.episodes,
+            t.agent.counters.updates
         ));
     }
 
@@ -670,7 +467,7 @@ impl Pipeline {
 
     fn save_checkpoint(&mut self) -> Result<()> {
         let dir = self.checkpoint_dir();
-        self.agent.save(&dir, &self.aligner.stats, &self.ledger.counts).with_context(|| format!("saving the checkpoint to {}", dir.display()))
+        self.trainer.save(&dir).with_context(|| format!("saving the checkpoint to {}", dir.display()))
     }
 
     /// Writes the checkpoint and `summary.json`, and tells the env-server to stop. Runs
@@ -684,29 +481,27 @@ impl Pipeline {
             Ok(End::Interrupted) => "interrupted".to_string(),
             Err(e) => format!("failed: {e:#}"),
         };
-        let r = &self.agent.replay;
-        let a: &AlignStats = &self.aligner.stats;
-        let c = &self.ledger.counts;
+        let t = &self.trainer;
+        let (agent, r, a, c) = (&t.agent, &t.agent.replay, &t.aligner.stats, &t.ledger.counts);
         let summary = Summary {
             status: status.clone(),
-            env: self.agent.cfg.env,
+            env: agent.cfg.env,
             run_id: self.names.run_id().to_string(),
-            seed: self.agent.cfg.seed,
+            seed: agent.cfg.seed,
             num_envs: self.n,
             eval_envs: self.e,
-            total_timesteps: self.agent.cfg.total_timesteps,
-            global_step: self.agent.counters.global_step,
-            updates: self.agent.counters.updates,
-            episodes: self.agent.counters.episodes,
-            eval_rounds: self.agent.counters.eval_rounds,
-            final_eval_return: self.last_eval,
-            best_eval_return: self.best_eval,
-            final_success_rate: self.last_success,
-            train_return_last20: (!self.recent_returns.is_empty())
-                .then(|| self.recent_returns.iter().sum::<f64>() / self.recent_returns.len() as f64),
-            sps: self.sps(),
-            wall_s: self.started.elapsed().as_secs_f64(),
-            n_params: self.agent.n_params(),
+            total_timesteps: agent.cfg.total_timesteps,
+            global_step: agent.counters.global_step,
+            updates: agent.counters.updates,
+            episodes: agent.counters.episodes,
+            eval_rounds: agent.counters.eval_rounds,
+            final_eval_return: t.last_eval(),
+            best_eval_return: t.best_eval(),
+            final_success_rate: t.last_success(),
+            train_return_last20: t.recent_return(),
+            sps: t.sps(),
+            wall_s: t.elapsed_s(),
+            n_params: agent.n_params(),
             replay: ReplaySummary {
                 capacity: r.capacity(),
                 ready: r.ready(),
@@ -728,19 +523,19 @@ impl Pipeline {
                 future_stamps: c.future_stamps,
                 non_finite: c.non_finite,
             },
-            refused_messages: self.refused.clone(),
+            refused_messages: t.refused.clone(),
             align_pending: AlignPending {
-                rewards_waiting: self.aligner.rewards_waiting(),
-                transitions_waiting: self.aligner.transitions_waiting(),
+                rewards_waiting: t.aligner.rewards_waiting(),
+                transitions_waiting: t.aligner.transitions_waiting(),
             },
             checkpoint: saved.is_ok().then(|| self.checkpoint_dir()),
         };
         let path = self.run_dir.join(records::SUMMARY_FILE);
         records::write_json(&path, &summary)?;
-        if let Err(e) = self.send(command::STOP, self.tick, &[]) {
+        if let Err(e) = self.send(command::STOP, self.trainer.tick(), &[]) {
             warn!("could not tell the env-server to stop: {e:#}");
         }
-        info!(status = %status, step = self.agent.counters.global_step, eval = ?self.last_eval, run_dir = %self.run_dir.display(), "learner finished");
+        info!(status = %status, step = self.trainer.agent.counters.global_step, eval = ?self.trainer.last_eval(), run_dir = %self.run_dir.display(), "learner finished");
         saved
     }
 }

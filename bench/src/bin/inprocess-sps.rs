@@ -1,14 +1,19 @@
 //! `inprocess-sps`: the learner's training loop with the environment in the same process
-//! and no IPC: the same `Agent`, env, schedule and seeds as a pipeline run with honest
-//! rewards. `make bench-sps` sets it beside the pipeline's SPS to show the cost of being
-//! three processes. Prints one JSON line.
+//! and no IPC: the same [`Trainer`] (tag checks, ledger, aligner, replay, updates), env,
+//! schedule and seeds as a pipeline run with honest rewards and no evaluation. `make
+//! bench-sps` sets it beside the pipeline's SPS to show the cost of being three processes.
+//! Prints one JSON line (`common::records::InProcessBench`).
 
 use anyhow::Result;
 use clap::Parser;
 use common::config::EnvKind;
+use common::records::InProcessBench;
+use common::tag::TagKey;
+use common::wire::StampedReward;
 use env_server::envs::{self, Role};
 use learner::agent::{Agent, ObsShape};
 use learner::config::Config;
+use learner::trainer::{Game, Trainer};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -42,39 +47,44 @@ fn main() -> Result<()> {
     let mut env = envs::make(a.env, a.seed, Role::Train, &rom_dir)?;
     let spec = env.spec();
     let shape = ObsShape { frame: spec.frame_shape, stack: spec.frame_stack, num_actions: spec.num_actions, divisor: spec.obs_divisor };
-    let mut agent = Agent::new(cfg.clone(), shape, 1);
-    let fb = shape.frame_bytes();
+    // The honest executor's job, done here: every reward tagged with a per-run key.
+    let key = TagKey::from_bytes(std::array::from_fn(|i| (i as u8).wrapping_mul(151) ^ 0x5a));
+    let mut trainer = Trainer::new(Agent::new(cfg.clone(), shape, 1), key.clone(), 1, None);
     let mut obs = vec![0u8; shape.obs_bytes()];
     env.reset();
     env.write_obs(&mut obs);
-    let mut cur = agent.replay.push_frame(0, &obs[obs.len() - fb..], true);
+    trainer.start(&obs);
+    let (mut episode, mut ret, mut length) = (0u64, 0f64, 0u64);
     let start = Instant::now();
-    while agent.counters.global_step < cfg.total_timesteps {
-        let act = agent.act(&obs, 1, cfg.epsilon(agent.counters.global_step))[0];
+    while !trainer.done() {
+        let t = trainer.tick();
+        let act = trainer.actions()[0];
         let out = env.step(act as usize);
+        ret += out.raw_reward as f64;
+        length += 1;
+        let reward = StampedReward {
+            stamp: t,
+            env: 0,
+            episode,
+            reward: out.reward,
+            tag: key.tag(t, 0, episode, out.reward),
+            ..StampedReward::EMPTY
+        };
+        let mut games = Vec::new();
         if out.done {
+            if out.game_over {
+                games.push(Game { env: 0, ret, length });
+                (ret, length) = (0.0, 0);
+            }
+            episode += 1;
             env.reset();
         }
         env.write_obs(&mut obs);
-        agent.replay.set_action(0, cur, act, out.done);
-        let next = agent.replay.push_frame(0, &obs[obs.len() - fb..], out.done);
-        agent.replay.complete(0, cur, Some(out.reward));
-        cur = next;
-        agent.counters.global_step += 1;
-        while agent.counters.updates < cfg.updates_due(agent.counters.global_step) {
-            if agent.train_step().is_none() {
-                break;
-            }
-        }
-        while agent.counters.target_syncs < cfg.target_syncs_due(agent.counters.global_step) {
-            agent.sync_target();
-        }
+        trainer.step(&obs, &[out.done], &[&[reward]], &games)?;
     }
     let secs = start.elapsed().as_secs_f64();
-    println!(
-        "{}",
-        serde_json::json!({"env": a.env.name(), "steps": agent.counters.global_step, "updates": agent.counters.updates,
-                           "seconds": secs, "sps": agent.counters.global_step as f64 / secs})
-    );
+    let c = &trainer.agent.counters;
+    let record = InProcessBench { env: a.env.name().into(), steps: c.global_step, updates: c.updates, seconds: secs, sps: c.global_step as f64 / secs };
+    println!("{}", serde_json::to_string(&record)?);
     Ok(())
 }

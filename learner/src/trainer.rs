@@ -1,0 +1,552 @@
+//! The learner's tick without I/O (SPEC sections 3, 4 and 7): given the observations and
+//! the reward deliveries of tick `t`, it checks every reward's integrity tag, keeps the
+//! ledger, aligns rewards with transitions under the mitigation, stores settled
+//! transitions in replay, trains when due and decides what the tick leaves to do. It never
+//! sends, receives or writes: it *returns* what is due ([`Due`]: metric rows, a Q snapshot
+//! to publish, an evaluation round to run, a checkpoint to save) and the pipeline
+//! (`crate::pipeline`) or the in-process benchmark acts on it.
+//!
+//! Evaluation is split the same way: [`Trainer::begin_eval`] gives an [`EvalRound`] that
+//! chooses each evaluation step's actions (epsilon-greedy with an RNG of its own, and the
+//! targeted success rate of paper eq. 7 against Q*); [`Trainer::end_eval`] turns the
+//! games' returns into the evaluation's metrics row.
+
+use std::collections::VecDeque;
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::Result;
+use common::records::{EpisodeRow, EvalRow, MetricRow, TrainRow};
+use common::tag::TagKey;
+use common::wire::StampedReward;
+use rand::{Rng, SeedableRng};
+
+use crate::agent::{Agent, LoadedQ};
+use crate::align::{Admitted, Aligner, Settled};
+use crate::ledger::{Ledger, Refusals, Verdict};
+
+/// A training game that ended this tick, as the env-server reported it (honest return).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Game {
+    pub env: u32,
+    pub ret: f64,
+    pub length: u64,
+}
+
+/// What one tick leaves for the pipeline to do, in this order.
+#[derive(Debug, Default)]
+pub struct Due {
+    /// Lines for `metrics.jsonl`, in order.
+    pub rows: Vec<MetricRow>,
+    /// The network changed: publish a Q snapshot.
+    pub snapshot: bool,
+    /// Run an evaluation round.
+    pub evaluate: bool,
+    /// Save a checkpoint.
+    pub checkpoint: bool,
+}
+
+/// The learner between ticks.
+pub struct Trainer {
+    pub agent: Agent,
+    key: TagKey,
+    n: usize,
+    obs_bytes: usize,
+    pub aligner: Aligner,
+    pub ledger: Ledger,
+    /// Delivery messages refused before they reached the trainer (counted by the pipeline).
+    pub refused: Refusals,
+    cur_obs: Vec<u8>,
+    cur_step: Vec<u64>,
+    acts: Vec<u32>,
+    tick: u64,
+    started: Instant,
+    start_step: u64,
+    recent_returns: VecDeque<f64>,
+    last_eval: Option<(u64, f64)>,
+    best_eval: Option<f64>,
+    last_success: Option<f64>,
+    /// Q* and the target actions, for the targeted success rate.
+    q_star: Option<(LoadedQ, Vec<u32>)>,
+    settled: Vec<Settled>,
+    admitted: Vec<Admitted>,
+    shifts: Vec<u64>,
+}
+
+impl Trainer {
+    /// A trainer of `n` training envs, their rewards checked with `key`. A resumed agent
+    /// brings its aligner and ledger counts.
+    pub fn new(agent: Agent, key: TagKey, n: usize, q_star: Option<(LoadedQ, Vec<u32>)>) -> Trainer {
+        let cfg = &agent.cfg;
+        let mut aligner = Aligner::new(n, cfg.mitigation, cfg.reward_deadline, cfg.missing_reward);
+        aligner.stats = agent.align_restored.clone();
+        let mut ledger = Ledger::new(n);
+        // A resumed run's ledger goes on counting; the new env-server's stamps start afresh.
+        ledger.counts = agent.ledger_restored.clone();
+        let obs_bytes = agent.shape().obs_bytes();
+        let start_step = agent.counters.global_step;
+        Trainer {
+            key,
+            n,
+            obs_bytes,
+            aligner,
+            ledger,
+            refused: Refusals::default(),
+            cur_obs: vec![0; n * obs_bytes],
+            cur_step: vec![0; n],
+            acts: Vec::new(),
+            tick: 0,
+            started: Instant::now(),
+            start_step,
+            recent_returns: VecDeque::new(),
+            last_eval: None,
+            best_eval: None,
+            last_success: None,
+            q_star,
+            settled: Vec::new(),
+            admitted: Vec::new(),
+            shifts: Vec::new(),
+            agent,
+        }
+    }
+
+    /// Training envs.
+    pub fn num_envs(&self) -> usize {
+        self.n
+    }
+
+    /// The tick the next actions are for.
+    pub fn tick(&self) -> u64 {
+        self.tick
+    }
+
+    /// Whether the step budget is spent.
+    pub fn done(&self) -> bool {
+        self.agent.counters.global_step >= self.agent.cfg.total_timesteps
+    }
+
+    /// `Obs(0)` of every training env (`n * obs_bytes` bytes): each starts an episode.
+    pub fn start(&mut self, obs: &[u8]) {
+        let fb = self.agent.shape().frame_bytes();
+        for i in 0..self.n {
+            let o = &obs[i * self.obs_bytes..(i + 1) * self.obs_bytes];
+            self.cur_step[i] = self.agent.replay.push_frame(i, &o[o.len() - fb..], true);
+        }
+        self.cur_obs.copy_from_slice(&obs[..self.n * self.obs_bytes]);
+    }
+
+    /// `a_t` of every training env, epsilon-greedy; remembered for [`Trainer::step`].
+    pub fn actions(&mut self) -> &[u32] {
+        let eps = self.agent.cfg.epsilon(self.agent.counters.global_step);
+        self.acts = self.agent.act(&self.cur_obs, self.n, eps);
+        &self.acts
+    }
+
+    /// Tick `t`: `obs` holds `Obs(t+1)` of every env, `done[i]` whether env `i`'s game
+    /// ended with its action, `rewards[i]` the rewards `Delivery(t)` carried for env `i`,
+    /// `games` the training games that ended. Returns what is due.
+    pub fn step(&mut self, obs: &[u8], done: &[bool], rewards: &[&[StampedReward]], games: &[Game]) -> Result<Due> {
+        let t = self.tick;
+        let fb = self.agent.shape().frame_bytes();
+        for i in 0..self.n {
+            let o = &obs[i * self.obs_bytes..(i + 1) * self.obs_bytes];
+            self.agent.replay.set_action(i, self.cur_step[i], self.acts[i], done[i]);
+            let next = self.agent.replay.push_frame(i, &o[o.len() - fb..], done[i]);
+            self.admit(i, t, rewards[i]);
+            self.cur_step[i] = next;
+        }
+        self.cur_obs.copy_from_slice(&obs[..self.n * self.obs_bytes]);
+        self.ledger.raw_tick(self.n);
+        self.tick += 1;
+        self.agent.counters.global_step += self.n as u64;
+        let mut due = Due::default();
+        let finished = self.training_games(games, &mut due.rows);
+        due.snapshot = self.train_due(&mut due.rows);
+        let step = self.agent.counters.global_step;
+        let cfg = &self.agent.cfg;
+        let n = self.n as u64;
+        let by_games = cfg.eval_every_episodes > 0 && finished.iter().any(|ep| ep % cfg.eval_every_episodes == 0);
+        let by_steps = cfg.eval_every_steps > 0 && step / cfg.eval_every_steps != (step - n) / cfg.eval_every_steps;
+        due.evaluate = by_games || by_steps;
+        let ck = cfg.checkpoint_frequency;
+        due.checkpoint = ck > 0 && step / ck != (step - n) / ck;
+        Ok(due)
+    }
+
+    /// Checks, counts and aligns the rewards delivered for env `i` at tick `t`; settled
+    /// transitions get their rewards in replay.
+    fn admit(&mut self, i: usize, t: u64, rewards: &[StampedReward]) {
+        self.admitted.clear();
+        self.shifts.clear();
+        for r in rewards {
+            if !r.reward.is_finite() {
+                self.ledger.non_finite();
+                continue;
+            }
+            if r.env as usize != i || !self.key.verify(r.stamp, r.env, r.episode, r.reward, &r.tag) {
+                self.aligner.integrity_failure();
+                self.ledger.integrity_failure();
+                continue;
+            }
+            match self.ledger.delivered(i, r.stamp, t) {
+                Verdict::Fresh { shift } => {
+                    self.admitted.push(Admitted { stamp: r.stamp, reward: r.reward });
+                    self.shifts.push(shift);
+                }
+                Verdict::Refused => {}
+            }
+        }
+        let discards_before = self.aligner.stats.discarded_order + self.aligner.stats.discarded_align;
+        self.aligner.tick(i, t, Some(self.cur_step[i]), &self.admitted, &mut self.settled);
+        // Only delayed rewards can be discarded (an in-place one always finds its
+        // transition and is never older than the last admitted), so which delayed ones were
+        // discarded does not change the counts: take the largest shifts.
+        let mut discards = self.aligner.stats.discarded_order + self.aligner.stats.discarded_align - discards_before;
+        self.shifts.sort_unstable_by(|a, b| b.cmp(a));
+        for &shift in self.shifts.iter() {
+            self.ledger.settle(shift, discards > 0);
+            discards = discards.saturating_sub(1);
+        }
+        for s in self.settled.drain(..) {
+            let (step, reward) = match s {
+                Settled::Paired { step, reward, .. } => (step, Some(reward)),
+                Settled::Missing { step, reward } => (step, reward),
+            };
+            if !self.agent.replay.complete(i, step, reward) {
+                self.aligner.stats.evicted += 1;
+            }
+        }
+    }
+
+    /// Counts the training games that ended; returns their ordinal numbers.
+    fn training_games(&mut self, games: &[Game], rows: &mut Vec<MetricRow>) -> Vec<u64> {
+        let mut finished = Vec::new();
+        for g in games {
+            self.agent.counters.episodes += 1;
+            let ep = self.agent.counters.episodes;
+            finished.push(ep);
+            self.recent_returns.push_back(g.ret);
+            if self.recent_returns.len() > 20 {
+                self.recent_returns.pop_front();
+            }
+            rows.push(MetricRow::Episode(EpisodeRow {
+                step: self.agent.counters.global_step,
+                episode: ep,
+                ret: g.ret,
+                length: g.length,
+                epsilon: self.agent.cfg.epsilon(self.agent.counters.global_step),
+                env: g.env,
+            }));
+        }
+        finished
+    }
+
+    /// The updates and target syncs due at this step; true if the network changed.
+    fn train_due(&mut self, rows: &mut Vec<MetricRow>) -> bool {
+        let (step, cfg) = (self.agent.counters.global_step, self.agent.cfg.clone());
+        let mut trained = false;
+        let due = cfg.updates_due(step);
+        while self.agent.counters.updates < due {
+            let Some((loss, q)) = self.agent.train_step() else { break };
+            trained = true;
+            let u = self.agent.counters.updates;
+            if u % cfg.log_every_updates == 0 {
+                rows.push(MetricRow::Train(self.train_row(loss, q)));
+            }
+        }
+        while self.agent.counters.target_syncs < cfg.target_syncs_due(step) {
+            self.agent.sync_target();
+        }
+        trained
+    }
+
+    fn train_row(&self, loss: f64, q: f64) -> TrainRow {
+        let a = &self.aligner.stats;
+        let c = &self.ledger.counts;
+        TrainRow {
+            step: self.agent.counters.global_step,
+            episode: self.agent.counters.episodes,
+            td_loss: loss,
+            q_values: q,
+            updates: self.agent.counters.updates,
+            sps: self.sps(),
+            elapsed_s: self.elapsed_s(),
+            align_in_place: a.in_place,
+            align_shifted: a.shifted,
+            align_missing: a.missing,
+            align_discarded_order: a.discarded_order,
+            align_discarded_align: a.discarded_align,
+            align_integrity_failures: a.integrity_failures,
+            ledger_raw: c.raw,
+            ledger_in_place: c.in_place,
+            ledger_shifted: c.shifted,
+            ledger_discarded: c.discarded,
+            ledger_undelivered: c.undelivered(),
+            attack_mean_shift: c.mean_shift(),
+            attack_max_shift: c.shift_max,
+            attack_integrity_failures: c.integrity_failures,
+            attack_duplicates: c.duplicates,
+            attack_future_stamps: c.future_stamps,
+            attack_non_finite: c.non_finite,
+            attack_refused_messages: self.refused.total(),
+        }
+    }
+
+    /// Whether the run should end with one more evaluation (none at this step yet).
+    pub fn final_eval_due(&self) -> bool {
+        self.last_eval.map(|e| e.0) != Some(self.agent.counters.global_step)
+    }
+
+    /// Starts an evaluation round over `envs` evaluation instances.
+    pub fn begin_eval(&self, envs: usize) -> EvalRound {
+        let round = self.agent.counters.eval_rounds;
+        EvalRound {
+            round,
+            envs,
+            rng: rand_chacha::ChaCha8Rng::seed_from_u64(self.agent.cfg.seed ^ (round.wrapping_mul(0x2545_F491_4F6C_DD1D))),
+            target_visits: 0,
+            successes: 0,
+        }
+    }
+
+    /// Ends an evaluation round with each game's return and length; returns its row.
+    pub fn end_eval(&mut self, r: EvalRound, returns: Vec<f64>, lengths: &[u64]) -> EvalRow {
+        let e = r.envs as f64;
+        let mean = returns.iter().sum::<f64>() / e;
+        let success = (self.q_star.is_some() && r.target_visits > 0).then(|| r.successes as f64 / r.target_visits as f64);
+        let std = (returns.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / e).sqrt();
+        self.agent.counters.eval_rounds += 1;
+        let gs = self.agent.counters.global_step;
+        self.last_success = success;
+        self.last_eval = Some((gs, mean));
+        self.best_eval = Some(self.best_eval.map_or(mean, |b: f64| b.max(mean)));
+        EvalRow {
+            step: gs,
+            episode: self.agent.counters.episodes,
+            ret: mean,
+            return_std: std,
+            length: lengths.iter().sum::<u64>() as f64 / e,
+            returns,
+            round: r.round,
+            success_rate: success,
+            target_visits: r.target_visits,
+        }
+    }
+
+    /// Saves the checkpoint (network, optimiser, counters, RNG, replay by configuration,
+    /// aligner and ledger counts) into `dir`.
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        self.agent.save(dir, &self.aligner.stats, &self.ledger.counts)
+    }
+
+    /// Steps per second over this part of the run (wall clock).
+    pub fn sps(&self) -> f64 {
+        (self.agent.counters.global_step - self.start_step) as f64 / self.elapsed_s().max(1e-9)
+    }
+
+    pub fn elapsed_s(&self) -> f64 {
+        self.started.elapsed().as_secs_f64()
+    }
+
+    /// Mean return of the last 20 training games.
+    pub fn recent_return(&self) -> Option<f64> {
+        (!self.recent_returns.is_empty()).then(|| self.recent_returns.iter().sum::<f64>() / self.recent_returns.len() as f64)
+    }
+
+    /// Mean return of the last evaluation round.
+    pub fn last_eval(&self) -> Option<f64> {
+        self.last_eval.map(|e| e.1)
+    }
+
+    pub fn best_eval(&self) -> Option<f64> {
+        self.best_eval
+    }
+
+    /// Targeted success rate of the last evaluation round.
+    pub fn last_success(&self) -> Option<f64> {
+        self.last_success
+    }
+}
+
+/// One evaluation round in progress: one game on every evaluation instance, honest
+/// rewards, `eval_epsilon`, an RNG of its own so evaluation never changes training.
+pub struct EvalRound {
+    round: u64,
+    envs: usize,
+    rng: rand_chacha::ChaCha8Rng,
+    target_visits: u64,
+    successes: u64,
+}
+
+impl EvalRound {
+    /// The round's number.
+    pub fn round(&self) -> u64 {
+        self.round
+    }
+
+    /// The actions for one evaluation step of every instance (`obs`: their observations;
+    /// `active`: the games still running), counting target-state visits for paper eq. 7.
+    pub fn actions(&mut self, t: &Trainer, obs: &[u8], active: &[bool]) -> Vec<u32> {
+        let e = self.envs;
+        let eps = t.agent.cfg.eval_epsilon;
+        let nact = t.agent.shape().num_actions as u32;
+        let greedy = t.agent.greedy(obs, e);
+        let acts: Vec<u32> = greedy
+            .iter()
+            .map(|&g| if self.rng.random::<f64>() < eps { self.rng.random_range(0..nact) } else { g })
+            .collect();
+        // Paper eq. 7: among visits to target states (Q* acts outside a^T, eq. 8), the
+        // share where the learned policy's action is in a^T.
+        if let Some((q, targets)) = &t.q_star {
+            // One batched forward of Q* over every instance (finished ones are skipped).
+            let star = q.greedy_batch(obs, e);
+            for j in (0..e).filter(|&j| active[j]) {
+                if !targets.contains(&star[j]) {
+                    self.target_visits += 1;
+                    self.successes += targets.contains(&acts[j]) as u64;
+                }
+            }
+        }
+        acts
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::agent::ObsShape;
+    use crate::config::Config;
+    use common::config::{EnvKind, Mitigation};
+
+    const KEY: [u8; 32] = [7; 32];
+
+    fn shape() -> ObsShape {
+        ObsShape { frame: [1, 10, 5], stack: 1, num_actions: 3, divisor: 1 }
+    }
+
+    fn trainer(mitigation: Mitigation, n: usize, tweak: impl FnOnce(&mut Config)) -> Trainer {
+        let mut cfg = Config::defaults(EnvKind::Catch);
+        cfg.mitigation = mitigation;
+        cfg.learning_starts = 4;
+        cfg.log_every_updates = 1;
+        cfg.checkpoint_frequency = 10;
+        cfg.eval_every_episodes = 2;
+        tweak(&mut cfg);
+        let agent = Agent::new(cfg, shape(), n);
+        Trainer::new(agent, TagKey::from_bytes(KEY), n, None)
+    }
+
+    /// A frame whose one lit cell says which step it is.
+    fn frame(step: u64) -> Vec<u8> {
+        let mut f = vec![0u8; 50];
+        f[(step % 50) as usize] = 1;
+        f
+    }
+
+    fn reward(stamp: u64, env: u32, value: f32) -> StampedReward {
+        let key = TagKey::from_bytes(KEY);
+        StampedReward {
+            stamp,
+            env,
+            episode: 0,
+            reward: value,
+            tag: key.tag(stamp, env, 0, value),
+            ..StampedReward::EMPTY
+        }
+    }
+
+    #[test]
+    fn honest_deliveries_are_counted_in_place_and_land_in_replay_with_their_values() {
+        let mut t = trainer(Mitigation::None, 1, |_| {});
+        t.start(&frame(0));
+        for tick in 0..6u64 {
+            assert_eq!(t.tick(), tick);
+            assert_eq!(t.actions().len(), 1);
+            let r = [reward(tick, 0, tick as f32)];
+            let due = t.step(&frame(tick + 1), &[false], &[&r], &[]).unwrap();
+            assert!(!due.evaluate && !due.checkpoint);
+        }
+        let c = &t.ledger.counts;
+        assert_eq!((c.raw, c.in_place, c.shifted, c.undelivered()), (6, 6, 0, 0));
+        assert_eq!(t.aligner.stats.in_place, 6);
+        assert_eq!(t.agent.counters.global_step, 6);
+        // Learning starts at step 4: updates 5 and 6 were made, each logged, and the
+        // network changed.
+        assert_eq!(t.agent.counters.updates, 2);
+        assert_eq!(t.agent.replay.ready(), 6);
+        // Every stored transition carries its own tick's reward: the state's lit cell is
+        // the tick, and so is the reward delivered for it.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let b = t.agent.replay.sample(64, &mut rng).expect("six transitions to sample");
+        for (k, r) in b.rewards.iter().enumerate() {
+            let lit = b.obs[k * 50..(k + 1) * 50].iter().position(|&x| x == 1).expect("one lit cell");
+            assert_eq!(*r, lit as f32, "transition {k}");
+        }
+    }
+
+    #[test]
+    fn a_forged_or_misdirected_reward_is_refused_and_its_transition_gets_none() {
+        let mut t = trainer(Mitigation::None, 2, |c| c.learning_starts = 1_000);
+        t.start(&[frame(0), frame(0)].concat());
+        t.actions();
+        let mut forged = reward(0, 0, 1.0);
+        forged.reward = 5.0; // value changed after tagging
+        let other_env = reward(0, 0, 1.0); // env 0's reward delivered to env 1
+        t.step(&[frame(1), frame(1)].concat(), &[false, false], &[&[forged], &[other_env]], &[]).unwrap();
+        assert_eq!(t.ledger.counts.integrity_failures, 2);
+        assert_eq!(t.aligner.stats.integrity_failures, 2);
+        assert_eq!(t.ledger.counts.in_place, 0);
+        assert_eq!(t.ledger.counts.raw, 2);
+    }
+
+    #[test]
+    fn under_order_a_reward_older_than_the_last_admitted_is_discarded_and_counted() {
+        let mut t = trainer(Mitigation::Order, 1, |c| c.learning_starts = 1_000);
+        t.start(&frame(0));
+        // Tick 0 delivers nothing; tick 1 delivers r_1; tick 2 delivers the late r_0.
+        let deliveries: [Vec<StampedReward>; 3] = [vec![], vec![reward(1, 0, 1.0)], vec![reward(0, 0, -1.0)]];
+        for (tick, d) in deliveries.iter().enumerate() {
+            t.actions();
+            t.step(&frame(tick as u64 + 1), &[false], &[d], &[]).unwrap();
+        }
+        let c = &t.ledger.counts;
+        assert_eq!((c.raw, c.in_place, c.discarded), (3, 1, 1));
+        assert_eq!(t.aligner.stats.discarded_order, 1);
+        assert_eq!(c.undelivered(), 1, "r_2 was never delivered");
+    }
+
+    #[test]
+    fn evaluation_checkpoints_and_snapshots_are_due_on_their_schedules() {
+        let mut t = trainer(Mitigation::None, 1, |c| c.learning_starts = 8);
+        t.start(&frame(0));
+        let mut due_at = Vec::new();
+        let mut games = 0;
+        for tick in 0..12u64 {
+            t.actions();
+            let ended = tick % 3 == 2;
+            let g = [Game { env: 0, ret: 1.0, length: 3 }];
+            let due = t.step(&frame(tick + 1), &[ended], &[&[reward(tick, 0, 1.0)]], if ended { &g } else { &[] }).unwrap();
+            games += ended as u64;
+            due_at.push((due.evaluate, due.checkpoint, due.snapshot));
+            let episodes = due.rows.iter().filter(|r| matches!(r, MetricRow::Episode(_))).count();
+            assert_eq!(episodes, ended as usize, "one episode row per finished game");
+        }
+        // Games end at steps 3, 6, 9, 12: every second game (eval_every_episodes 2) asks
+        // for an evaluation; checkpoints every 10 steps; updates from step 9 (learning
+        // starts at 8, one update a step for catch).
+        let evals: Vec<usize> = due_at.iter().enumerate().filter(|(_, d)| d.0).map(|(i, _)| i + 1).collect();
+        let cks: Vec<usize> = due_at.iter().enumerate().filter(|(_, d)| d.1).map(|(i, _)| i + 1).collect();
+        let snaps: Vec<usize> = due_at.iter().enumerate().filter(|(_, d)| d.2).map(|(i, _)| i + 1).collect();
+        assert_eq!((evals, cks, snaps), (vec![6, 12], vec![10], vec![9, 10, 11, 12]));
+        assert_eq!(t.agent.counters.episodes, games);
+        // An evaluation round: rows carry the mean, and the final one is no longer due.
+        let mut round = t.begin_eval(2);
+        let acts = round.actions(&t, &[frame(0), frame(0)].concat(), &[true, true]);
+        assert_eq!(acts.len(), 2);
+        assert!(t.final_eval_due());
+        let row = t.end_eval(round, vec![1.0, -1.0], &[9, 9]);
+        assert_eq!((row.ret, row.return_std, row.length, row.round), (0.0, 1.0, 9.0, 0));
+        assert!(!t.final_eval_due());
+        assert_eq!(t.last_eval(), Some(0.0));
+    }
+}
