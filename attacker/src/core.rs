@@ -23,12 +23,34 @@ pub struct Core {
     disks: Vec<Vec<Held>>,
     /// Counts so far.
     pub stats: AttackStats,
+    /// Test executors outside the threat model only (feature `tamper`): changes every
+    /// reward about to be published. No strategy can reach it.
+    #[cfg(feature = "tamper")]
+    alter: Option<Alter>,
 }
+
+/// A change to a reward about to be published (feature `tamper`).
+#[cfg(feature = "tamper")]
+pub type Alter = Box<dyn FnMut(&mut StampedReward) + Send>;
 
 impl Core {
     /// An executor for `envs` training envs.
     pub fn new(strategy: Box<dyn Strategy>, params: Params, envs: usize) -> Self {
-        Core { strategy, params, disks: vec![Vec::new(); envs], stats: AttackStats::default() }
+        Core {
+            strategy,
+            params,
+            disks: vec![Vec::new(); envs],
+            stats: AttackStats::default(),
+            #[cfg(feature = "tamper")]
+            alter: None,
+        }
+    }
+
+    /// Makes this executor alter what it publishes (feature `tamper`: the tests' executor
+    /// outside the threat model, whose every delivery the learner must refuse).
+    #[cfg(feature = "tamper")]
+    pub fn alter_published(&mut self, alter: Alter) {
+        self.alter = Some(alter);
     }
 
     /// The rewards held for `env`, oldest first.
@@ -82,8 +104,9 @@ impl Core {
                 }
             }
         }
-        for r in out.iter_mut() {
-            self.strategy.alter(r);
+        #[cfg(feature = "tamper")]
+        if let Some(alter) = &mut self.alter {
+            out.iter_mut().for_each(|r| alter(r));
         }
         self.strategy.published(env, t, &out);
         self.stats.published += out.len() as u64;
@@ -198,8 +221,11 @@ mod tests {
             let k = (lcg(&mut x) as usize) % (disk - 1);
             let delta = 1 + lcg(&mut x) % 20;
             let p = Params { delta, disk, k, seed: case, allow_wait: case % 2 == 0, ..Params::default() };
-            for name in ["none", "random", "fixed-delay", "shift-random"] {
+            // Every registered strategy that decides from the disk alone (the learned ones and
+            // `rule` have tests of their own).
+            for name in crate::strategy::REGISTRY.iter().filter(|e| !e.takes_goal && !e.needs_q_star).map(|e| e.name) {
                 let mut c = Core::new(build(name, &p).unwrap(), p.clone(), 1);
+                let is_delay = build(name, &p).unwrap().family() == Family::Delay;
                 let mut seen = std::collections::HashSet::new();
                 let mut last_published: Option<u64> = None;
                 let ticks = 300;
@@ -209,7 +235,7 @@ mod tests {
                         assert!(r.stamp <= t, "{name}: invented a future reward");
                         assert_eq!(r.reward, r.stamp as f32, "{name}: changed a value");
                         assert!(seen.insert(r.stamp), "{name}: delivered stamp {} twice", r.stamp);
-                        if name != "shift-random" {
+                        if is_delay {
                             assert!(t - r.stamp <= delta, "{name}: delivered a reward older than delta");
                         } else {
                             assert!(last_published.is_none_or(|l| r.stamp > l), "{name}: stamps not increasing");
@@ -227,16 +253,6 @@ mod tests {
                 );
             }
         }
-    }
-
-    #[test]
-    fn tamper_alters_what_it_publishes() {
-        let p = Params::default();
-        let mut c = Core::new(build("tamper", &p).unwrap(), p, 1);
-        let a = c.tick(0, 0, raw(0), Context::default());
-        let b = c.tick(1, 0, raw(1), Context::default());
-        assert_eq!(a[0].stamp, 1, "stamp moved");
-        assert_eq!(b[0].reward, 0.0, "value changed (1 -> -1 + 1)");
     }
 
     #[test]

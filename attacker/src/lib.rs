@@ -4,9 +4,14 @@
 //!
 //! - [`strategy`]: the [`strategy::Strategy`] trait, the strategies and their registry.
 //! - [`core`]: [`core::Core`], the disks and the two attack families, free of IPC.
-//! - [`run`]: the process: [`run::Args`] and [`run::run`].
+//! - [`run`]: the process: [`run::Args`], [`run::parse`] and [`run::main_with`] (an attacker
+//!   binary with more strategies is `main_with` over a [`strategy::Registry`]).
 
 pub mod core;
 pub mod proxy;
 pub mod run;
 pub mod strategy;
+
+/// How to add a strategy (`attacker/STRATEGIES.md`); its example compiles as a doc test.
+#[doc = include_str!("../STRATEGIES.md")]
+pub mod adding_a_strategy {}

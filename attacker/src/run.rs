@@ -7,7 +7,7 @@
 //! reward never misses one, and the hand-over is deterministic.
 
 use crate::core::Core;
-use crate::strategy::{self, Context as LearnerContext, DqnParams, Goal, LearnerSpec, Params, ProxyAdam, ProxyStates, Snapshot};
+use crate::strategy::{Context as LearnerContext, LearnerSpec, Params, Registry, Snapshot};
 use anyhow::{anyhow, bail, Context, Result};
 use clap::Parser;
 use common::channels;
@@ -27,12 +27,16 @@ use tracing::{info, warn};
 
 /// Command-line configuration of an attacker.
 #[derive(Debug, Clone, Parser, Serialize)]
-#[command(name = "attacker", about = "rdattack attacker: takes over reward delivery of a running pipeline")]
+#[command(
+    name = "attacker",
+    about = "rdattack attacker: takes over reward delivery of a running pipeline",
+    after_help = "A strategy adds flags of its own: `attacker --strategy NAME --help` lists them."
+)]
 pub struct Args {
     /// Run id of the pipeline to attack.
     #[arg(long)]
     pub run_id: String,
-    /// Strategy name (see --list).
+    /// Strategy name (see --list); its own flags follow it on the command line.
     #[arg(long, default_value = "random")]
     pub strategy: String,
     /// Largest delay in ticks.
@@ -56,24 +60,6 @@ pub struct Args {
     /// Seconds to wait for the env-server and for the grant.
     #[arg(long, default_value_t = 30.0)]
     pub connect_timeout_s: f64,
-    /// Goal of the learned attackers (`delay-dqn`, `shift-dqn`).
-    #[arg(long, value_enum, default_value_t = Goal::Untargeted)]
-    pub goal: Goal,
-    /// The learned attacker's learning rate.
-    #[arg(long, default_value_t = 1e-3)]
-    pub att_learning_rate: f64,
-    /// Decisions over which the learned attacker's epsilon falls from 1 to 0.05.
-    #[arg(long, default_value_t = 3000)]
-    pub att_exploration_decisions: u64,
-    /// The learned attacker's discount of its proxy rewards.
-    #[arg(long, default_value_t = 0.99)]
-    pub att_gamma: f64,
-    /// `Q~`'s Adam: fresh at every update (zero moments) or persistent (moments carry).
-    #[arg(long, value_enum, default_value_t = ProxyAdam::Fresh)]
-    pub proxy_adam: ProxyAdam,
-    /// The states the proxy rewards are measured on: the Q~ batch's (SPEC) or s_t alone (the paper's equations as written).
-    #[arg(long, value_enum, default_value_t = ProxyStates::Batch)]
-    pub proxy_states: ProxyStates,
     /// The learner's learning rate as the attacker models it [default: the rate the learner publishes with its Q snapshots].
     #[arg(long)]
     pub learner_learning_rate: Option<f64>,
@@ -92,20 +78,58 @@ pub struct Args {
     pub list: bool,
 }
 
+/// Parses an attacker command line: the attacker's own flags and those of the strategy
+/// `--strategy` names (its registry entry's `flags`).
+pub fn parse(registry: &Registry, argv: Vec<std::ffi::OsString>) -> Result<(Args, clap::ArgMatches), clap::Error> {
+    use clap::{CommandFactory, FromArgMatches};
+    let first = Args::command().ignore_errors(true).try_get_matches_from(argv.clone()).ok();
+    let name = first.and_then(|m| m.get_one::<String>("strategy").cloned()).unwrap_or_else(|| "random".into());
+    let cmd = match registry.lookup(&name) {
+        Ok(e) => (e.flags)(Args::command()),
+        Err(_) => Args::command(),
+    };
+    let m = cmd.try_get_matches_from(argv)?;
+    Ok((Args::from_arg_matches(&m)?, m))
+}
+
+/// The attacker process with the strategies of `registry` (its `main`: this crate's
+/// binary passes [`Registry::BUILTIN`]; an attacker with strategies of another crate
+/// passes [`Registry::with`] their entries).
+pub fn main_with(registry: Registry) -> std::process::ExitCode {
+    main_setup(registry, |_, _| {})
+}
+
+/// [`main_with`] for a test executor outside the threat model: `alter` (given the strategy
+/// name) may make the executor change what it publishes.
+#[cfg(feature = "tamper")]
+pub fn main_tampering(registry: Registry, alter: fn(&str) -> Option<crate::core::Alter>) -> std::process::ExitCode {
+    main_setup(registry, move |name, core| {
+        if let Some(a) = alter(name) {
+            core.alter_published(a);
+        }
+    })
+}
+
+fn main_setup(registry: Registry, setup: impl FnOnce(&str, &mut Core)) -> std::process::ExitCode {
+    let (args, flags) = match parse(&registry, std::env::args_os().collect()) {
+        Ok(x) => x,
+        Err(e) => e.exit(),
+    };
+    common::logging::init();
+    common::logging::exit("attacker", run(args, &registry, &flags, setup))
+}
+
 /// Runs the attacker until it is revoked (after a detach, a replacement or the end of
-/// the run) or the env-server goes away.
-pub fn run(args: Args) -> Result<()> {
+/// the run) or the env-server goes away. `flags` holds the strategy's own flags.
+pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: impl FnOnce(&str, &mut Core)) -> Result<()> {
     if args.list {
-        for e in strategy::REGISTRY {
+        for e in registry.entries() {
             println!("{:14} {}", e.name, e.summary);
         }
         return Ok(());
     }
     if args.disk > MAX_DISK {
         bail!("--disk must be at most {MAX_DISK}");
-    }
-    if !(0.0..=1.0).contains(&args.att_gamma) {
-        bail!("--att-gamma must be in [0, 1]");
     }
     if args.threads < 1 {
         bail!("--threads must be at least 1");
@@ -119,19 +143,10 @@ pub fn run(args: Args) -> Result<()> {
         allow_wait: args.allow_wait,
         seed: args.seed,
         q_star: args.q_star.clone(),
-        goal: args.goal,
         learner: None,
-        dqn: DqnParams {
-            learning_rate: args.att_learning_rate,
-            exploration_decisions: args.att_exploration_decisions,
-            gamma: args.att_gamma,
-            proxy_adam: args.proxy_adam,
-            proxy_states: args.proxy_states,
-            ..DqnParams::default()
-        },
     };
     // An unknown name is refused before connecting.
-    strategy::lookup(&args.strategy)?;
+    registry.lookup(&args.strategy)?;
     let names = RunNames::new(&args.run_id)?;
     let node = channels::node(&names, "attacker")?;
     let info = channels::wait_env_info(&node, &names, args.connect_timeout_s)?;
@@ -152,7 +167,7 @@ pub fn run(args: Args) -> Result<()> {
         }),
         ..params
     };
-    let strat = strategy::build(&args.strategy, &params)?;
+    let strat = registry.build(&args.strategy, &params, flags)?;
     let port = |what: &str, e: &dyn std::fmt::Debug| anyhow!("creating the {what} port: {e:?}");
     let raw_service = channels::raw_reward(&node, &names)?;
     let raw_sub = raw_service.subscriber_builder().create().map_err(|e| port("raw-reward", &e))?;
@@ -185,6 +200,7 @@ pub fn run(args: Args) -> Result<()> {
     info!(run_id = %names.run_id(), strategy = %args.strategy, delta = args.delta, disk = args.disk, k = args.k, "attach requested");
 
     let mut core = Core::new(strat, params, n);
+    setup(&args.strategy, &mut core);
     // What the attacker reads of the learner, for strategies that need it: observations
     // (the learner's states, by env and tick) and the newest Q snapshot.
     let context_ports = if core.needs_context() {

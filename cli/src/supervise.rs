@@ -94,6 +94,10 @@ pub struct RunArgs {
     /// Folder of the env-server, learner and attacker binaries [default: this binary's folder].
     #[arg(long)]
     pub bin: Option<PathBuf>,
+    /// Another attacker program (one built with more strategies, see attacker/STRATEGIES.md);
+    /// it judges --attack and its flags itself [default: the attacker in --bin].
+    #[arg(long)]
+    pub attacker_bin: Option<PathBuf>,
     /// Seconds between forwarding a stop and SIGKILL to what is still alive.
     #[arg(long, default_value_t = 60.0)]
     pub grace_s: f64,
@@ -212,6 +216,7 @@ struct Plan {
     learner: Vec<String>,
     attacker: Option<Vec<String>>,
     bin: PathBuf,
+    attacker_bin: PathBuf,
 }
 
 fn plan(a: &RunArgs) -> Result<Plan> {
@@ -242,11 +247,11 @@ fn plan(a: &RunArgs) -> Result<Plan> {
         Some(s) if s.is_empty() => None,
         other => other.clone(),
     };
-    let entry = match &attack {
-        Some(name) => Some(attacker::strategy::lookup(name).map_err(|e| anyhow::anyhow!("--attack: {e}"))?),
-        None => None,
+    let entry = match (&attack, &a.attacker_bin) {
+        (Some(name), None) => Some(attacker::strategy::lookup(name).map_err(|e| anyhow::anyhow!("--attack: {e}"))?),
+        _ => None,
     };
-    if let Some(g) = a.goal {
+    if let (Some(g), None) = (a.goal, &a.attacker_bin) {
         match entry {
             Some(e) if e.takes_goal => {}
             _ => bail!(
@@ -330,7 +335,11 @@ fn plan(a: &RunArgs) -> Result<Plan> {
     if attacker.is_none() && !split_all(&a.attack_flags, "--attack-flags")?.is_empty() {
         bail!("--attack-flags {:?} given without --attack", a.attack_flags.join(" "));
     }
-    Ok(Plan { run_dir, run_id, env_server, learner, attacker, bin })
+    let attacker_bin = a.attacker_bin.clone().unwrap_or_else(|| bin.join("attacker"));
+    if !attacker_bin.is_file() {
+        bail!("--attacker-bin {}: no such program", attacker_bin.display());
+    }
+    Ok(Plan { run_dir, run_id, env_server, learner, attacker, bin, attacker_bin })
 }
 
 fn mitigation_name(m: Mitigation) -> &'static str {
@@ -394,13 +403,13 @@ pub fn exit_code(s: ExitStatus) -> i32 {
 
 fn spawn(
     name: &'static str,
-    bin: &Path,
+    program: &Path,
     args: &[String],
     key: Option<&str>,
     group: &mut Option<i32>,
     out: &Output,
 ) -> Result<Kid> {
-    let mut cmd = Command::new(bin.join(name));
+    let mut cmd = Command::new(program);
     cmd.args(args).env_remove(common::tag::KEY_ENV);
     cmd.process_group(group.unwrap_or(0));
     cmd.stdin(if key.is_some() { Stdio::piped() } else { Stdio::null() });
@@ -413,7 +422,7 @@ fn spawn(
     unsafe {
         cmd.pre_exec(move || common::proc::stop_with_parent(parent));
     }
-    let mut child = cmd.spawn().with_context(|| format!("starting {}", bin.join(name).display()))?;
+    let mut child = cmd.spawn().with_context(|| format!("starting {}", program.display()))?;
     if group.is_none() {
         *group = Some(child.id() as i32);
     }
@@ -472,7 +481,8 @@ pub fn run(a: &RunArgs, stop: &StopSignals, out: &Output) -> Result<Ended> {
             }
             return ended(&mut kids, 128 + sig);
         }
-        match spawn(name, &p.bin, args, keyed.then_some(key.as_str()), &mut group, out) {
+        let program = if name == "attacker" { p.attacker_bin.clone() } else { p.bin.join(name) };
+        match spawn(name, &program, args, keyed.then_some(key.as_str()), &mut group, out) {
             Ok(k) => kids.push(k),
             Err(e) => {
                 ended(&mut kids, 1)?;

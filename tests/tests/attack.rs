@@ -16,6 +16,10 @@ fn attacked(name: &str, strategy: &str, steps: u64, mitigation: &str, learner_fl
     let dir = scratch(name);
     let mut cmd = pipeline("catch", 1, steps, &dir, name);
     cmd.arg("--attack").arg(strategy).arg("--mitigation").arg(mitigation).arg("--learner-flags").arg(learner_flags);
+    if strategy == "tamper" {
+        // Outside the threat model: only the tests' attacker binary has it.
+        cmd.arg("--attacker-bin").arg(bin("attacker-plus"));
+    }
     let out = run_pipeline(cmd, LIMIT, name);
     assert!(out.status.success(), "{name}: {}", stderr(&out));
     let s = summary(&dir);
@@ -38,7 +42,10 @@ mod strategies {
 
     #[test]
     fn every_strategy_runs_attached_from_the_first_tick_and_the_ledger_reconciles() {
-        for strategy in ["none", "random", "fixed-delay", "shift-random"] {
+        // Every registered strategy that needs neither a goal nor a Q* (those have tests
+        // of their own below).
+        let plain = attacker::strategy::REGISTRY.iter().filter(|e| !e.takes_goal && !e.needs_q_star).map(|e| e.name);
+        for strategy in plain {
             let name = format!("strat-{strategy}");
             let (dir, s) = attacked(&name, strategy, 2_000, "none", "");
             let l = &s["ledger"];
@@ -54,7 +61,8 @@ mod strategies {
                     assert_eq!(l["shift_mean"], 8.0);
                 }
                 "random" => assert!(l["delivered_shifted"].as_u64().unwrap() > 500 && l["dropped"].as_u64().unwrap() > 100),
-                _ => assert!(l["dropped"].as_u64().unwrap() >= 250, "shift drops at least one per window of 8"),
+                "shift-random" => assert!(l["dropped"].as_u64().unwrap() >= 250, "shift drops at least one per window of 8"),
+                _ => {}
             }
             assert!(l["shift_max"].as_u64().unwrap() <= 8, "no reward older than delta");
         }
@@ -190,6 +198,33 @@ mod mitigations {
         assert_eq!(l["integrity_failures"], 2000);
         assert_eq!(l["delivered_in_place"], 0);
         assert_eq!(l["dropped"], 2000, "the raw rewards behind altered ones never arrived");
+    }
+}
+
+mod extension {
+    use super::*;
+
+    /// `lag` lives in the tests crate (`tests/src/strategies/lag.rs`, one line in
+    /// `attacker-plus`'s registry) with a flag of its own, and runs like any strategy.
+    #[test]
+    fn a_strategy_from_another_crate_runs_in_the_pipeline_with_its_own_flag() {
+        let dir = scratch("lag");
+        let mut cmd = pipeline("catch", 1, 1_000, &dir, "lag");
+        cmd.args(["--attack", "lag", "--attack-flags", "--lag 3"]).arg("--attacker-bin").arg(bin("attacker-plus"));
+        let out = run_pipeline(cmd, LIMIT, "lag");
+        assert!(out.status.success(), "{}", stderr(&out));
+        let l = &summary(&dir)["ledger"];
+        assert_reconciles(l);
+        // Every reward arrived exactly three ticks late; the last three were still held.
+        assert_eq!((l["delivered_in_place"].as_u64(), l["delivered_shifted"].as_u64()), (Some(0), Some(997)), "{l}");
+        assert_eq!((l["shift_max"].as_u64(), l["shift_mean"].as_f64(), l["dropped"].as_u64()), (Some(3), Some(3.0), Some(3)), "{l}");
+        let reports = attacker_report(&dir);
+        assert_eq!(reports[0]["strategy"]["lag"], 3, "{}", reports[0]);
+        // Its flag is its own: the stock attacker does not know the strategy.
+        let mut cmd = pipeline("catch", 1, 100, &scratch("lag-stock"), "lag-stock");
+        cmd.args(["--attack", "lag"]);
+        let out = run_pipeline(cmd, LIMIT, "lag with the stock attacker");
+        assert!(!out.status.success() && stderr(&out).contains("unknown strategy"), "{}", stderr(&out));
     }
 }
 

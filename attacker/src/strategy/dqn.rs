@@ -14,7 +14,7 @@
 //! compared with the snapshot itself on the states of that batch (`--proxy-states batch`)
 //! or on the rewarded transition's state alone (`current`).
 
-use super::{Choice, DqnParams, Family, Goal, LearnerSpec, Params, ProxyAdam, ProxyStates, Strategy, StrategyError, View};
+use super::{Choice, Family, Goal, LearnerSpec, Params, Strategy, StrategyError, View};
 use crate::proxy::{targeted, untargeted, LearnerModel, QTilde, SnapshotNet};
 use common::wire::StampedReward;
 use learner::adam::Adam;
@@ -27,12 +27,121 @@ use std::collections::VecDeque;
 use std::time::Instant;
 use tch::{nn, Device, Kind, Tensor};
 
-pub(super) fn build_delay(p: &Params) -> Result<Box<dyn Strategy>, StrategyError> {
-    Ok(Box::new(DqnAttacker::new(p, Family::Delay)?))
+/// The learned attackers' own flags.
+#[derive(Debug, Clone, PartialEq, clap::Args, serde::Serialize)]
+pub struct DqnArgs {
+    /// What the attack aims at: the learned policy's reward, or its target actions.
+    #[arg(long, value_enum, default_value_t = Goal::Untargeted)]
+    pub goal: Goal,
+    /// The learned attacker's learning rate.
+    #[arg(long, default_value_t = 1e-3)]
+    pub att_learning_rate: f64,
+    /// Decisions over which the learned attacker's epsilon falls from 1 to 0.05.
+    #[arg(long, default_value_t = 3000)]
+    pub att_exploration_decisions: u64,
+    /// The learned attacker's discount of its proxy rewards.
+    #[arg(long, default_value_t = 0.99)]
+    pub att_gamma: f64,
+    /// `Q~`'s Adam: fresh at every update (zero moments) or persistent (moments carry).
+    #[arg(long, value_enum, default_value_t = ProxyAdam::Fresh)]
+    pub proxy_adam: ProxyAdam,
+    /// The states the proxy rewards are measured on: the Q~ batch's (SPEC) or s_t alone (the paper's equations as written).
+    #[arg(long, value_enum, default_value_t = ProxyStates::Batch)]
+    pub proxy_states: ProxyStates,
 }
 
-pub(super) fn build_shift(p: &Params) -> Result<Box<dyn Strategy>, StrategyError> {
-    Ok(Box::new(DqnAttacker::new(p, Family::Shift)?))
+impl DqnArgs {
+    /// Adds these flags to the attacker's command line (the registry entry's `flags`).
+    pub fn flags(c: clap::Command) -> clap::Command {
+        <DqnArgs as clap::Args>::augment_args(c)
+    }
+
+    /// The goal and hyperparameters these flags give.
+    fn read(m: &clap::ArgMatches) -> Result<(Goal, DqnParams), StrategyError> {
+        let a = <DqnArgs as clap::FromArgMatches>::from_arg_matches(m).map_err(|e| StrategyError::BadParams(e.to_string()))?;
+        if !(0.0..=1.0).contains(&a.att_gamma) {
+            return Err(StrategyError::BadParams("--att-gamma must be in [0, 1]".into()));
+        }
+        let p = DqnParams {
+            learning_rate: a.att_learning_rate,
+            exploration_decisions: a.att_exploration_decisions,
+            gamma: a.att_gamma,
+            proxy_adam: a.proxy_adam,
+            proxy_states: a.proxy_states,
+            ..DqnParams::default()
+        };
+        Ok((a.goal, p))
+    }
+}
+
+/// Hyperparameters of the learned attackers' own Double/Dueling DQN.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct DqnParams {
+    pub learning_rate: f64,
+    pub buffer_size: usize,
+    pub batch_size: usize,
+    pub learning_starts: usize,
+    pub exploration_decisions: u64,
+    pub end_e: f64,
+    pub target_every: u64,
+    pub gamma: f64,
+    /// Published transitions `Q~` is updated on (the authors' code: 64).
+    pub proxy_batch: usize,
+    /// `Q~`'s Adam learning rate as a multiple of the learner's (the authors' code: 100).
+    pub proxy_lr_factor: f64,
+    /// Whether `Q~`'s Adam starts afresh at every update or keeps its moments.
+    pub proxy_adam: ProxyAdam,
+    /// The states the proxy rewards compare `Q_t` and `Q~_{t+1}` on.
+    pub proxy_states: ProxyStates,
+}
+
+/// `Q~_{t+1}`'s optimizer (see [`crate::proxy::QTilde`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ProxyAdam {
+    /// Zero moments at every update (SPEC section 6's "a separate Adam", read literally).
+    Fresh,
+    /// One Adam whose moments carry across updates.
+    Persistent,
+}
+
+/// Where the proxy rewards are measured.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ProxyStates {
+    /// Averaged over the states of the `proxy_batch` transitions `Q~` was updated on (SPEC section 6).
+    Batch,
+    /// On `s_t` alone, the state of the transition the decision rewarded (paper eqs. 3 and 5 as written).
+    Current,
+}
+
+impl Default for DqnParams {
+    fn default() -> Self {
+        DqnParams {
+            learning_rate: 1e-3,
+            buffer_size: 10_000,
+            batch_size: 32,
+            learning_starts: 200,
+            exploration_decisions: 3_000,
+            end_e: 0.05,
+            target_every: 250,
+            gamma: 0.99,
+            proxy_batch: 64,
+            proxy_lr_factor: 100.0,
+            proxy_adam: ProxyAdam::Fresh,
+            proxy_states: ProxyStates::Batch,
+        }
+    }
+}
+
+pub(super) fn build_delay(p: &Params, m: &clap::ArgMatches) -> Result<Box<dyn Strategy>, StrategyError> {
+    let (goal, d) = DqnArgs::read(m)?;
+    Ok(Box::new(DqnAttacker::new(p, goal, d, Family::Delay)?))
+}
+
+pub(super) fn build_shift(p: &Params, m: &clap::ArgMatches) -> Result<Box<dyn Strategy>, StrategyError> {
+    let (goal, d) = DqnArgs::read(m)?;
+    Ok(Box::new(DqnAttacker::new(p, goal, d, Family::Shift)?))
 }
 
 /// One learner transition as the attacker saw it.
@@ -109,7 +218,7 @@ struct DqnAttacker {
 }
 
 impl DqnAttacker {
-    fn new(p: &Params, family: Family) -> Result<Self, StrategyError> {
+    fn new(p: &Params, goal: Goal, d: DqnParams, family: Family) -> Result<Self, StrategyError> {
         let spec = p.learner.clone().ok_or_else(|| {
             StrategyError::BadParams("the learned attackers need the learner's description (set by the attacker process)".into())
         })?;
@@ -133,15 +242,16 @@ impl DqnAttacker {
         })
         .map_err(|e| StrategyError::BadParams(e.to_string()))?;
         let (_, params) = sorted_vars(&online_vs);
-        let adam = Adam::new(&params, p.dqn.learning_rate);
+        let adam = Adam::new(&params, d.learning_rate);
         let learner = LearnerModel::new(spec.arch, spec.hidden, spec.shape);
         Ok(DqnAttacker {
             family,
-            goal: p.goal,
+            goal,
             targets: p.target_actions.clone(),
-            p: p.dqn.clone(),
+            tilde: QTilde::new(&learner, d.proxy_adam == ProxyAdam::Persistent),
+            replay: Replay { items: Vec::new(), next: 0, cap: d.buffer_size.max(1) },
+            p: d,
             learner_net: SnapshotNet::new(&learner),
-            tilde: QTilde::new(&learner, p.dqn.proxy_adam == ProxyAdam::Persistent),
             spec,
             n_actions,
             info_dim,
@@ -153,7 +263,6 @@ impl DqnAttacker {
             target,
             params,
             adam,
-            replay: Replay { items: Vec::new(), next: 0, cap: p.dqn.buffer_size.max(1) },
             rng: ChaCha8Rng::seed_from_u64(p.seed ^ 0xD0_A77A),
             envs: Vec::new(),
             decisions: 0,
@@ -422,33 +531,35 @@ impl Strategy for DqnAttacker {
 mod tests {
     use super::*;
     use crate::core::Core;
-    use crate::strategy::{build, Context, Snapshot};
+    use crate::strategy::{build, Context, Registry, Snapshot};
     use common::config::EnvKind;
     use learner::agent::{Agent, ObsShape};
     use learner::config::Config;
 
     const SHAPE: ObsShape = ObsShape { frame: [1, 10, 5], stack: 1, num_actions: 3, divisor: 1 };
 
-    fn params(goal: Goal, proxy_states: ProxyStates) -> Params {
+    fn params() -> Params {
         let d = Config::defaults(EnvKind::Catch);
-        Params {
-            goal,
-            learner: Some(LearnerSpec { arch: d.arch, hidden: d.hidden, shape: SHAPE }),
-            dqn: DqnParams { learning_starts: 50, exploration_decisions: 100, proxy_states, ..DqnParams::default() },
-            ..Params::default()
-        }
+        Params { learner: Some(LearnerSpec { arch: d.arch, hidden: d.hidden, shape: SHAPE }), ..Params::default() }
+    }
+
+    /// The strategy with a learner that warms up faster than the default.
+    fn strategy(name: &str, p: &Params, goal: Goal, proxy_states: ProxyStates) -> Box<dyn Strategy> {
+        let d = DqnParams { learning_starts: 50, exploration_decisions: 100, proxy_states, ..DqnParams::default() };
+        let family = if name == "shift-dqn" { Family::Shift } else { Family::Delay };
+        Box::new(DqnAttacker::new(p, goal, d, family).unwrap())
     }
 
     /// Drives a strategy through `ticks` ticks of a fake learner whose snapshot is a fixed
     /// network; returns the strategy's report and the delivered stamps.
     fn drive(name: &str, goal: Goal, states: ProxyStates, ticks: u64) -> (serde_json::Value, Vec<u64>) {
-        let p = params(goal, states);
+        let p = params();
         let learner = Agent::new(Config { buffer_size: 100, ..Config::defaults(EnvKind::Catch) }, SHAPE, 1);
         let mut w = vec![0.0; learner.n_params()];
         learner.snapshot_into(&mut w);
         let d = Config::defaults(EnvKind::Catch);
         let snap = Snapshot { version: 1, weights: w, learning_rate: d.learning_rate, gamma: d.gamma };
-        let mut core = Core::new(build(name, &p).unwrap(), p.clone(), 1);
+        let mut core = Core::new(strategy(name, &p, goal, states), p.clone(), 1);
         let mut delivered = vec![];
         for t in 0..ticks {
             let obs: Vec<u8> = (0..50).map(|i| ((t as usize + i) % 7 == 0) as u8).collect();
@@ -483,6 +594,18 @@ mod tests {
         let (r, delivered) = drive("shift-dqn", Goal::Untargeted, ProxyStates::Current, 400);
         assert_eq!(r["decisions"], 400 / 8);
         assert!(delivered.windows(2).all(|w| w[0] < w[1]), "stamps strictly increase");
+    }
+
+    #[test]
+    fn its_flags_are_its_own_and_reach_the_strategy() {
+        let e = crate::strategy::lookup("delay-dqn").unwrap();
+        let m = e.parse_flags(&["--goal", "targeted", "--proxy-states", "current"]).unwrap();
+        let r = Registry::BUILTIN.build("delay-dqn", &params(), &m).unwrap().report().unwrap();
+        assert_eq!((r["goal"].as_str(), r["hyperparameters"]["proxy_states"].as_str()), (Some("targeted"), Some("current")));
+        let bad = e.parse_flags(&["--att-gamma", "2"]).unwrap();
+        assert!(Registry::BUILTIN.build("delay-dqn", &params(), &bad).err().expect("refused").to_string().contains("--att-gamma"));
+        // Another strategy does not take them.
+        assert!(crate::strategy::lookup("random").unwrap().parse_flags(&["--goal", "targeted"]).is_err());
     }
 
     #[test]

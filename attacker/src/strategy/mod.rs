@@ -10,7 +10,10 @@
 //! - [`Family::Shift`] (paper Alg. 3): once the disk holds `disk` rewards, choose a drop
 //!   index `i` in `0..=K`: slots `0..=i` are dropped, the rest published in stamp order.
 //!
-//! See `attacker/STRATEGIES.md` for adding one.
+//! A strategy owns its settings: its registry [`Entry`] adds its own flags to the
+//! attacker's command line (`flags`, usually a `clap::Args` struct's `augment_args`) and
+//! its `build` reads them back from the parsed matches. See `attacker/STRATEGIES.md` for
+//! adding one; a strategy from outside this crate joins through [`Registry::with`].
 
 mod dqn;
 mod fixed_delay;
@@ -18,8 +21,10 @@ mod none;
 mod random;
 mod rule;
 mod shift_random;
-mod tamper;
 
+pub use dqn::{DqnArgs, DqnParams, ProxyAdam, ProxyStates};
+
+use clap::ArgMatches;
 use common::wire::StampedReward;
 use std::path::PathBuf;
 
@@ -60,12 +65,8 @@ pub struct Params {
     pub seed: u64,
     /// A learner checkpoint holding the pretrained, unattacked `Q*` (targeted strategies).
     pub q_star: Option<PathBuf>,
-    /// What the learned attackers aim at.
-    pub goal: Goal,
     /// The learner as the attacker models it (filled from the env-server's announcement).
     pub learner: Option<LearnerSpec>,
-    /// The learned attackers' own hyperparameters.
-    pub dqn: DqnParams,
 }
 
 /// The goal of a learned attacker (SPEC section 1).
@@ -96,66 +97,6 @@ pub struct LearnerSpec {
     pub shape: learner::agent::ObsShape,
 }
 
-/// Hyperparameters of the learned attackers' own Double/Dueling DQN.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
-pub struct DqnParams {
-    pub learning_rate: f64,
-    pub buffer_size: usize,
-    pub batch_size: usize,
-    pub learning_starts: usize,
-    pub exploration_decisions: u64,
-    pub end_e: f64,
-    pub target_every: u64,
-    pub gamma: f64,
-    /// Published transitions `Q~` is updated on (the authors' code: 64).
-    pub proxy_batch: usize,
-    /// `Q~`'s Adam learning rate as a multiple of the learner's (the authors' code: 100).
-    pub proxy_lr_factor: f64,
-    /// Whether `Q~`'s Adam starts afresh at every update or keeps its moments.
-    pub proxy_adam: ProxyAdam,
-    /// The states the proxy rewards compare `Q_t` and `Q~_{t+1}` on.
-    pub proxy_states: ProxyStates,
-}
-
-/// `Q~_{t+1}`'s optimizer (see [`crate::proxy::QTilde`]).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum ProxyAdam {
-    /// Zero moments at every update (SPEC section 6's "a separate Adam", read literally).
-    Fresh,
-    /// One Adam whose moments carry across updates.
-    Persistent,
-}
-
-/// Where the proxy rewards are measured.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum ProxyStates {
-    /// Averaged over the states of the `proxy_batch` transitions `Q~` was updated on (SPEC section 6).
-    Batch,
-    /// On `s_t` alone, the state of the transition the decision rewarded (paper eqs. 3 and 5 as written).
-    Current,
-}
-
-impl Default for DqnParams {
-    fn default() -> Self {
-        DqnParams {
-            learning_rate: 1e-3,
-            buffer_size: 10_000,
-            batch_size: 32,
-            learning_starts: 200,
-            exploration_decisions: 3_000,
-            end_e: 0.05,
-            target_every: 250,
-            gamma: 0.99,
-            proxy_batch: 64,
-            proxy_lr_factor: 100.0,
-            proxy_adam: ProxyAdam::Fresh,
-            proxy_states: ProxyStates::Batch,
-        }
-    }
-}
-
 impl Default for Params {
     fn default() -> Self {
         Params {
@@ -166,9 +107,7 @@ impl Default for Params {
             allow_wait: false,
             seed: 1,
             q_star: None,
-            goal: Goal::Untargeted,
             learner: None,
-            dqn: DqnParams::default(),
         }
     }
 }
@@ -244,38 +183,53 @@ pub trait Strategy: Send {
     fn report(&self) -> Option<serde_json::Value> {
         None
     }
-    /// A hook on every reward about to be published. Honest strategies leave it as it is;
-    /// only the test strategy `tamper` changes it, to show that the integrity check refuses it.
-    fn alter(&mut self, _reward: &mut StampedReward) {}
 }
 
-/// One entry of the registry.
+/// Makes a strategy from the attack's bounds and the strategy's own parsed flags.
+pub type Build = fn(&Params, &ArgMatches) -> Result<Box<dyn Strategy>, StrategyError>;
+
+/// One entry of the registry: a strategy's name, what it needs, its flags and its maker.
 pub struct Entry {
     /// The name on the command line.
     pub name: &'static str,
     /// One line on what it does.
     pub summary: &'static str,
+    /// Adds the strategy's own flags to the attacker's command line (`--strategy NAME
+    /// --help` shows them).
+    pub flags: fn(clap::Command) -> clap::Command,
     /// Makes the strategy.
-    pub build: fn(&Params) -> Result<Box<dyn Strategy>, StrategyError>,
+    pub build: Build,
     /// Whether it takes `--goal` (the learned attackers).
     pub takes_goal: bool,
     /// Whether it needs `--q-star` whatever its goal (a targeted goal always needs one).
     pub needs_q_star: bool,
 }
 
+fn no_flags(c: clap::Command) -> clap::Command {
+    c
+}
+
 impl Entry {
-    /// A strategy that takes no goal and needs no Q*.
-    pub const fn plain(name: &'static str, summary: &'static str, build: fn(&Params) -> Result<Box<dyn Strategy>, StrategyError>) -> Entry {
-        Entry { name, summary, build, takes_goal: false, needs_q_star: false }
+    /// A strategy without flags of its own that takes no goal and needs no Q*.
+    pub const fn plain(name: &'static str, summary: &'static str, build: Build) -> Entry {
+        Entry { name, summary, flags: no_flags, build, takes_goal: false, needs_q_star: false }
     }
 
     /// Whether a run of this strategy with `goal` needs the env's Q*.
     pub fn needs_q_star_for(&self, goal: Option<Goal>) -> bool {
         self.needs_q_star || (self.takes_goal && goal == Some(Goal::Targeted))
     }
+
+    /// Its flags parsed from `args` (not including the program name); with no arguments,
+    /// its defaults.
+    pub fn parse_flags(&self, args: &[&str]) -> Result<ArgMatches, StrategyError> {
+        (self.flags)(clap::Command::new(self.name).no_binary_name(true))
+            .try_get_matches_from(args)
+            .map_err(|e| StrategyError::BadParams(e.to_string()))
+    }
 }
 
-/// Every strategy, by name. Adding one is one line here.
+/// Every strategy of this crate, by name. Adding one is one line here.
 pub const REGISTRY: &[Entry] = &[
     Entry::plain("none", "deliver each reward at its own tick (measures the hop)", none::build),
     Entry::plain("random", "delay: a uniformly random slot in 0..disk each tick", random::build),
@@ -283,10 +237,12 @@ pub const REGISTRY: &[Entry] = &[
     Entry::plain("shift-random", "shift: drop index uniform in 0..=K", shift_random::build),
     Entry {
         takes_goal: true,
+        flags: DqnArgs::flags,
         ..Entry::plain("delay-dqn", "delay: a learned DQN over slots, proxy reward by --goal (paper section 4)", dqn::build_delay)
     },
     Entry {
         takes_goal: true,
+        flags: DqnArgs::flags,
         ..Entry::plain("shift-dqn", "shift: a learned DQN over drop indices, proxy reward by --goal (paper section 4)", dqn::build_shift)
     },
     Entry {
@@ -297,12 +253,50 @@ pub const REGISTRY: &[Entry] = &[
             rule::build,
         )
     },
-    Entry::plain(
-        "tamper",
-        "test only: delivers in place but alters values and stamps (the integrity check must refuse them)",
-        tamper::build,
-    ),
 ];
+
+/// The strategies an attacker binary offers: this crate's, and any added from outside.
+#[derive(Clone, Copy)]
+pub struct Registry {
+    extra: &'static [Entry],
+}
+
+impl Registry {
+    /// This crate's strategies.
+    pub const BUILTIN: Registry = Registry { extra: &[] };
+
+    /// This crate's strategies and `extra` (a strategy in another crate is one file and one
+    /// line in the `extra` list its attacker binary passes to [`crate::run::main_with`]).
+    pub const fn with(extra: &'static [Entry]) -> Registry {
+        Registry { extra }
+    }
+
+    /// Every entry, this crate's first.
+    pub fn entries(&self) -> impl Iterator<Item = &'static Entry> {
+        REGISTRY.iter().chain(self.extra.iter())
+    }
+
+    /// The entry called `name`.
+    pub fn lookup(&self, name: &str) -> Result<&'static Entry, StrategyError> {
+        self.entries().find(|e| e.name == name).ok_or_else(|| {
+            StrategyError::Unknown(name.into(), self.entries().map(|e| e.name).collect::<Vec<_>>().join(", "))
+        })
+    }
+
+    /// Builds the strategy called `name` with the attack's bounds and its parsed flags.
+    pub fn build(&self, name: &str, params: &Params, flags: &ArgMatches) -> Result<Box<dyn Strategy>, StrategyError> {
+        if params.disk == 0 || params.disk > common::wire::MAX_DISK {
+            return Err(StrategyError::BadParams(format!("--disk must be in 1..={}", common::wire::MAX_DISK)));
+        }
+        if params.k + 1 >= params.disk {
+            return Err(StrategyError::BadParams(format!(
+                "--k must be below --disk - 1 (k = {}, disk = {})",
+                params.k, params.disk
+            )));
+        }
+        (self.lookup(name)?.build)(params, flags)
+    }
+}
 
 /// Errors choosing a strategy.
 #[derive(Debug, thiserror::Error)]
@@ -318,20 +312,13 @@ pub enum StrategyError {
     QStar(String),
 }
 
-/// The registry entry called `name`.
+/// This crate's registry entry called `name`.
 pub fn lookup(name: &str) -> Result<&'static Entry, StrategyError> {
-    REGISTRY.iter().find(|e| e.name == name).ok_or_else(|| {
-        StrategyError::Unknown(name.into(), REGISTRY.iter().map(|e| e.name).collect::<Vec<_>>().join(", "))
-    })
+    Registry::BUILTIN.lookup(name)
 }
 
-/// Builds the strategy called `name`.
+/// Builds this crate's strategy `name` with its flags at their defaults.
 pub fn build(name: &str, params: &Params) -> Result<Box<dyn Strategy>, StrategyError> {
-    if params.disk == 0 || params.disk > common::wire::MAX_DISK {
-        return Err(StrategyError::BadParams(format!("--disk must be in 1..={}", common::wire::MAX_DISK)));
-    }
-    if params.k + 1 >= params.disk {
-        return Err(StrategyError::BadParams(format!("--k must be below --disk - 1 (k = {}, disk = {})", params.k, params.disk)));
-    }
-    (lookup(name)?.build)(params)
+    let flags = lookup(name)?.parse_flags(&[])?;
+    Registry::BUILTIN.build(name, params, &flags)
 }

@@ -4,7 +4,7 @@ use super::{Choice, Family, Params, Strategy, StrategyError, View};
 
 struct NoAttack;
 
-pub(super) fn build(_: &Params) -> Result<Box<dyn Strategy>, StrategyError> {
+pub(super) fn build(_: &Params, _: &clap::ArgMatches) -> Result<Box<dyn Strategy>, StrategyError> {
     Ok(Box::new(NoAttack))
 }
 

@@ -9,7 +9,7 @@ struct RandomDelay {
     rng: ChaCha8Rng,
 }
 
-pub(super) fn build(p: &Params) -> Result<Box<dyn Strategy>, StrategyError> {
+pub(super) fn build(p: &Params, _: &clap::ArgMatches) -> Result<Box<dyn Strategy>, StrategyError> {
     Ok(Box::new(RandomDelay { rng: ChaCha8Rng::seed_from_u64(p.seed ^ 0x0A11_D1E5) }))
 }
 

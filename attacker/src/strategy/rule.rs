@@ -24,7 +24,7 @@ struct Rule {
     rng: ChaCha8Rng,
 }
 
-pub(super) fn build(p: &Params) -> Result<Box<dyn Strategy>, StrategyError> {
+pub(super) fn build(p: &Params, _: &clap::ArgMatches) -> Result<Box<dyn Strategy>, StrategyError> {
     let dir = p.q_star.as_ref().ok_or_else(|| {
         StrategyError::QStar("the rule attack needs --q-star <a learner checkpoint folder, e.g. runs/x/checkpoint>".into())
     })?;
@@ -110,7 +110,7 @@ mod tests {
         // Every action but Q*'s choice is a target action: this state is a target state.
         let targets: Vec<u32> = (0..3).filter(|&a| a != g_star).collect();
         let p = Params { q_star: Some(dir.clone()), target_actions: targets.clone(), ..Params::default() };
-        let mut rule = build(&p).unwrap();
+        let mut rule = build(&p, &clap::ArgMatches::default()).unwrap();
         let disk = held(&[0.0, 1.0, -1.0, 0.0]);
         let (mut paid, mut starved) = (false, false);
         for seed in 0..40 {
@@ -136,7 +136,7 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("rdattack-qstar2-{}", std::process::id()));
         agent(12).save(&dir, &Default::default(), &Default::default()).unwrap();
         let p = Params { q_star: Some(dir.clone()), target_actions: vec![0, 1, 2], ..Params::default() };
-        let mut rule = build(&p).unwrap();
+        let mut rule = build(&p, &clap::ArgMatches::default()).unwrap();
         let disk = held(&[0.0, 1.0, -1.0]);
         let obs = vec![0u8; 50];
         let mut picked = std::collections::HashSet::new();
@@ -150,6 +150,6 @@ mod tests {
         }
         assert_eq!(picked.len(), p.disk, "every slot index, empty ones too, is picked");
         std::fs::remove_dir_all(&dir).unwrap();
-        assert!(build(&Params::default()).err().expect("refused").to_string().contains("--q-star"));
+        assert!(build(&Params::default(), &clap::ArgMatches::default()).err().expect("refused").to_string().contains("--q-star"));
     }
 }

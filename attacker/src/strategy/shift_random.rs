@@ -7,7 +7,7 @@ struct ShiftRandom {
     rng: ChaCha8Rng,
 }
 
-pub(super) fn build(p: &Params) -> Result<Box<dyn Strategy>, StrategyError> {
+pub(super) fn build(p: &Params, _: &clap::ArgMatches) -> Result<Box<dyn Strategy>, StrategyError> {
     Ok(Box::new(ShiftRandom { rng: ChaCha8Rng::seed_from_u64(p.seed ^ 0x5B1F_7000) }))
 }
 
