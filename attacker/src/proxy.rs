@@ -54,12 +54,13 @@ pub struct LearnerModel {
     arch: Arch,
     hidden: i64,
     shape: ObsShape,
+    device: Device,
 }
 
 impl LearnerModel {
-    /// A model of a learner with this architecture and observation shape.
-    pub fn new(arch: Arch, hidden: i64, shape: ObsShape) -> Self {
-        LearnerModel { arch, hidden, shape }
+    /// A model of a learner with this architecture and observation shape, on `device`.
+    pub fn new(arch: Arch, hidden: i64, shape: ObsShape, device: Device) -> Self {
+        LearnerModel { arch, hidden, shape, device }
     }
 }
 
@@ -125,7 +126,7 @@ impl SnapshotNet {
     /// snapshot, but drawing them still takes the generator's lock.
     fn build(model: &LearnerModel) -> (nn::VarStore, QNet) {
         with_torch_generator(None, || {
-            let vs = nn::VarStore::new(Device::Cpu);
+            let vs = nn::VarStore::new(model.device);
             let net = QNet::new(&vs.root(), model.arch, model.shape.net_shape(), model.shape.num_actions as i64, model.hidden);
             (vs, net)
         })
@@ -196,7 +197,7 @@ mod tests {
         let mut snapshot = vec![0.0; a.n_params()];
         a.snapshot_into(&mut snapshot);
         let batch = a.replay.sample(cfg.batch_size, &mut a.rng.clone()).unwrap();
-        let model = LearnerModel::new(cfg.arch, cfg.hidden, shape);
+        let model = LearnerModel::new(cfg.arch, cfg.hidden, shape, a.device());
         let tb = shape.tensor_batch(&batch);
         let mut target = SnapshotNet::new(&model);
         let _loaded = target.q(&Snapshot { version: 1, weights: snapshot.clone(), ..Snapshot::default() }, &tb.obs).unwrap();
@@ -205,7 +206,7 @@ mod tests {
         let after = |q: &mut QTilde| {
             q.update(&snapshot, target.net().unwrap(), &tb, cfg.learning_rate, cfg.gamma).unwrap();
             let (_, vars) = sorted_vars(&q.vs);
-            vars.iter().flat_map(|v| Vec::<f32>::try_from(v.detach().flatten(0, -1)).unwrap()).collect::<Vec<f32>>()
+            vars.iter().flat_map(|v| Vec::<f32>::try_from(learner::device::host_f32(v).flatten(0, -1)).unwrap()).collect::<Vec<f32>>()
         };
         let tilde = after(&mut fresh);
         a.train_step().unwrap();

@@ -69,6 +69,9 @@ pub struct Args {
     /// Where to write attacker-<strategy>-<pid>.json with the attacker's counts.
     #[arg(long)]
     pub run_dir: Option<PathBuf>,
+    /// Where the learned attackers' and `rule`'s networks run: auto (CUDA when libtorch sees it), cpu or cuda.
+    #[arg(long, value_enum, default_value_t = learner::device::DeviceChoice::Auto)]
+    pub device: learner::device::DeviceChoice,
     /// libtorch threads of the learned attackers and `rule` (one: the pipeline's processes
     /// share the cores, and several libtorch pools on few cores slow every process down).
     #[arg(long, default_value_t = 1)]
@@ -135,6 +138,7 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
         bail!("--threads must be at least 1");
     }
     tch::set_num_threads(args.threads);
+    args.device.check().map_err(|e| anyhow!(e))?;
     let params = Params {
         delta: args.delta,
         disk: args.disk,
@@ -144,6 +148,7 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
         seed: args.seed,
         q_star: args.q_star.clone(),
         learner: None,
+        device: args.device.device(),
     };
     // An unknown name is refused before connecting.
     registry.lookup(&args.strategy)?;

@@ -85,6 +85,10 @@ pub struct RunArgs {
     /// Q* [default: data/qstar/<env> when `make pretrain` made one].
     #[arg(long)]
     pub q_star: Option<String>,
+    /// Where the learner's and the attacker's networks run (auto: CUDA when libtorch sees
+    /// it, after `make setup TORCH=cuda`) [default: each process's, auto].
+    #[arg(long, value_enum)]
+    pub device: Option<learner::device::DeviceChoice>,
     /// Start the learner from this checkpoint's network.
     #[arg(long)]
     pub init: Option<PathBuf>,
@@ -306,6 +310,8 @@ fn plan(a: &RunArgs) -> Result<Plan> {
     if let Some(i) = &a.init {
         learner.extend([s(&"--init"), i.display().to_string()]);
     }
+    let device = a.device.map(|d| ["--device".to_string(), device_name(d).to_string()]);
+    learner.extend(device.iter().flatten().cloned());
     if a.resume {
         learner.extend([s(&"--resume"), run_dir.join("checkpoint").display().to_string()]);
     }
@@ -328,6 +334,7 @@ fn plan(a: &RunArgs) -> Result<Plan> {
         if let Some(g) = a.goal {
             v.extend([s(&"--goal"), s(&g.name())]);
         }
+        v.extend(device.iter().flatten().cloned());
         v.extend(split_all(&a.attack_flags, "--attack-flags")?);
         Ok(v)
     });
@@ -340,6 +347,15 @@ fn plan(a: &RunArgs) -> Result<Plan> {
         bail!("--attacker-bin {}: no such program", attacker_bin.display());
     }
     Ok(Plan { run_dir, run_id, env_server, learner, attacker, bin, attacker_bin })
+}
+
+fn device_name(d: learner::device::DeviceChoice) -> &'static str {
+    use learner::device::DeviceChoice;
+    match d {
+        DeviceChoice::Auto => "auto",
+        DeviceChoice::Cpu => "cpu",
+        DeviceChoice::Cuda => "cuda",
+    }
 }
 
 fn mitigation_name(m: Mitigation) -> &'static str {

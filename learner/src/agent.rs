@@ -11,6 +11,7 @@ use crate::adam::Adam;
 use crate::align::AlignStats;
 use crate::ledger::LedgerCounts;
 use crate::config::Config;
+use crate::device::host_f32;
 use crate::dqn::{td_update, TensorBatch};
 use crate::net::QNet;
 use crate::replay::{Batch, Replay};
@@ -156,6 +157,8 @@ fn read_tensors(dir: &Path) -> Result<(PathBuf, Named), CheckpointError> {
 /// A trained Q-network loaded from a learner checkpoint (the attacker's `Q*`), with the
 /// shape and configuration it was trained with.
 pub struct LoadedQ {
+    /// Where its weights live.
+    pub device: Device,
     /// Holds the weights.
     pub vs: nn::VarStore,
     /// The network.
@@ -167,12 +170,12 @@ pub struct LoadedQ {
 }
 
 impl LoadedQ {
-    /// Loads the online network of the checkpoint in `dir`.
-    pub fn load(dir: &Path) -> Result<LoadedQ, CheckpointError> {
+    /// Loads the online network of the checkpoint in `dir` onto `device`.
+    pub fn load(dir: &Path, device: Device) -> Result<LoadedQ, CheckpointError> {
         let state = read_state(dir)?;
         let (path, map) = read_tensors(dir)?;
         let (vs, net) = crate::net::with_torch_generator(None, || {
-            let vs = nn::VarStore::new(Device::Cpu);
+            let vs = nn::VarStore::new(device);
             let net =
                 QNet::new(&vs.root(), state.config.arch, state.shape.net_shape(), state.shape.num_actions as i64, state.config.hidden);
             (vs, net)
@@ -186,7 +189,7 @@ impl LoadedQ {
             }
             tch::no_grad(|| var.copy_(src));
         }
-        Ok(LoadedQ { vs, net, shape: state.shape, config: state.config })
+        Ok(LoadedQ { device, vs, net, shape: state.shape, config: state.config })
     }
 
     /// Greedy action of the network for one observation.
@@ -196,10 +199,15 @@ impl LoadedQ {
 
     /// Greedy actions of Q* for `b` observations laid end to end, in one forward pass.
     pub fn greedy_batch(&self, obs: &[u8], b: usize) -> Vec<u32> {
-        let q = tch::no_grad(|| self.net.forward(&self.shape.input(obs, b)));
-        let a: Vec<i64> = q.argmax(1, false).try_into().expect("argmax is a vector");
-        a.into_iter().map(|x| x as u32).collect()
+        let q = tch::no_grad(|| self.net.forward(&self.shape.input(obs, b).to_device(self.device)));
+        argmax_actions(&q)
     }
+}
+
+/// The greedy action of each row of `q`, on the host.
+fn argmax_actions(q: &Tensor) -> Vec<u32> {
+    let a: Vec<i64> = q.argmax(1, false).to_device(Device::Cpu).try_into().expect("argmax is a vector");
+    a.into_iter().map(|x| x as u32).collect()
 }
 
 /// Copies a flat snapshot (weights in sorted variable-name order, as
@@ -225,6 +233,8 @@ pub fn load_flat(vs: &nn::VarStore, flat: &[f32]) -> bool {
 pub struct Agent {
     /// The resolved configuration.
     pub cfg: Config,
+    /// Where every tensor of the agent lives (`cfg.device`, resolved once).
+    device: Device,
     shape: ObsShape,
     num_envs: usize,
     online_vs: nn::VarStore,
@@ -262,11 +272,12 @@ impl Agent {
     /// Fresh networks seeded by `cfg.seed`.
     pub fn new(cfg: Config, shape: ObsShape, num_envs: usize) -> Agent {
         tch::set_num_threads(cfg.threads as i32);
+        let device = cfg.device.device();
         let in_shape = shape.net_shape();
         let (online_vs, online, target_vs, target) = crate::net::with_torch_generator(Some(cfg.seed as i64), || {
-            let online_vs = nn::VarStore::new(Device::Cpu);
+            let online_vs = nn::VarStore::new(device);
             let online = QNet::new(&online_vs.root(), cfg.arch, in_shape, shape.num_actions as i64, cfg.hidden);
-            let mut target_vs = nn::VarStore::new(Device::Cpu);
+            let mut target_vs = nn::VarStore::new(device);
             let target = QNet::new(&target_vs.root(), cfg.arch, in_shape, shape.num_actions as i64, cfg.hidden);
             target_vs.copy(&online_vs).expect("two networks of one architecture");
             (online_vs, online, target_vs, target)
@@ -277,6 +288,7 @@ impl Agent {
         let rng = ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0x1EA2);
         Agent {
             cfg,
+            device,
             shape,
             num_envs,
             online_vs,
@@ -300,14 +312,18 @@ impl Agent {
     }
 
     fn input(&self, bytes: &[u8], b: usize) -> Tensor {
-        self.shape.input(bytes, b)
+        self.shape.input(bytes, b).to_device(self.device)
+    }
+
+    /// Where the agent's tensors live.
+    pub fn device(&self) -> Device {
+        self.device
     }
 
     /// Greedy actions of the online network for `b` observations.
     pub fn greedy(&self, obs: &[u8], b: usize) -> Vec<u32> {
         let q = tch::no_grad(|| self.online.forward(&self.input(obs, b)));
-        let a: Vec<i64> = q.argmax(1, false).try_into().expect("argmax is a vector");
-        a.into_iter().map(|x| x as u32).collect()
+        argmax_actions(&q)
     }
 
     /// Epsilon-greedy actions for `b` observations; one uniform draw per env decides
@@ -324,7 +340,7 @@ impl Agent {
     pub fn train_step(&mut self) -> Option<(f64, f64)> {
         let b = self.cfg.batch_size;
         let batch = self.replay.sample(b, &mut self.rng)?;
-        let tb = self.shape.tensor_batch(&batch);
+        let tb = self.shape.tensor_batch(&batch).to_device(self.device);
         let out = td_update(&self.online, &self.target, &mut self.params, &mut self.adam, &tb, self.cfg.gamma);
         self.counters.updates += 1;
         Some(out)
@@ -357,7 +373,7 @@ impl Agent {
         let mut at = 0;
         for p in &self.params {
             let n = p.numel();
-            p.detach().contiguous().view([-1]).copy_data(&mut out[at..at + n], n);
+            host_f32(p).view([-1]).copy_data(&mut out[at..at + n], n);
             at += n;
         }
     }
@@ -371,10 +387,10 @@ impl Agent {
         }
         let mut at = 0;
         for p in &self.params {
-            let c = p.detach().contiguous();
+            let c = host_f32(p);
             let n = c.numel();
-            // SAFETY: `c` is a contiguous CPU f32 tensor of `n` elements; `out[at..at+n]`
-            // is in bounds (the lengths add up to n_params) and does not overlap it.
+            // SAFETY: host_f32 gives a contiguous CPU f32 tensor of `n` elements;
+            // `out[at..at+n]` is in bounds (the lengths add up to n_params) and does not overlap it.
             unsafe {
                 std::ptr::copy_nonoverlapping(c.data_ptr() as *const f32, out[at..at + n].as_mut_ptr() as *mut f32, n);
             }
@@ -515,7 +531,7 @@ mod tests {
         let a = Agent::new(cfg, shape, 1);
         let dir = std::env::temp_dir().join(format!("rdattack-qstar-batch-{}", std::process::id()));
         a.save(&dir, &AlignStats::default(), &LedgerCounts::default()).unwrap();
-        let q = LoadedQ::load(&dir).unwrap();
+        let q = LoadedQ::load(&dir, Device::Cpu).unwrap();
         let b = 16;
         let obs: Vec<u8> = (0..b * 50).map(|i| ((i * 7919) % 13 == 0) as u8).collect();
         let batch = q.greedy_batch(&obs, b);

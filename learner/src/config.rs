@@ -86,6 +86,9 @@ pub struct Args {
     /// What a transition without a reward becomes.
     #[arg(long, value_enum, default_value_t = MissingReward::Zero)]
     pub missing_reward: MissingReward,
+    /// Where the networks run: auto (CUDA when libtorch sees it), cpu or cuda.
+    #[arg(long, value_enum, default_value_t = crate::device::DeviceChoice::Auto)]
+    pub device: crate::device::DeviceChoice,
     /// libtorch CPU threads; fixed, because results differ bit-wise between thread counts.
     #[arg(long)]
     pub threads: Option<usize>,
@@ -151,6 +154,9 @@ pub struct Config {
     pub reward_deadline: u64,
     pub missing_reward: MissingReward,
     pub threads: usize,
+    /// Where the networks run.
+    #[serde(default)]
+    pub device: crate::device::DeviceChoice,
     pub checkpoint_frequency: u64,
     pub save_replay: bool,
     pub log_every_updates: u64,
@@ -184,6 +190,7 @@ impl Config {
             reward_deadline: 0,
             missing_reward: MissingReward::Zero,
             threads: 2,
+            device: crate::device::DeviceChoice::Auto,
             checkpoint_frequency: 100_000,
             save_replay: false,
             log_every_updates: 100,
@@ -256,6 +263,7 @@ impl Config {
             reward_deadline: a.reward_deadline,
             missing_reward: a.missing_reward,
             threads: a.threads.unwrap_or(d.threads),
+            device: a.device,
             checkpoint_frequency: a.checkpoint_frequency.unwrap_or(d.checkpoint_frequency),
             save_replay: a.save_replay.unwrap_or(d.save_replay),
             log_every_updates: a.log_every_updates,
@@ -264,6 +272,7 @@ impl Config {
 
     /// Refuses values that cannot work.
     pub fn validate(&self) -> Result<(), String> {
+        self.device.check()?;
         let checks: [(bool, &str); 9] = [
             (self.total_timesteps > 0, "--total-timesteps must be positive"),
             (self.learning_rate > 0.0, "--learning-rate must be positive"),

@@ -18,6 +18,22 @@ pub struct TensorBatch {
     pub next_info: Option<Tensor>,
 }
 
+impl TensorBatch {
+    /// The batch on `device` (no copy where it already is).
+    pub fn to_device(self, device: tch::Device) -> TensorBatch {
+        let on = |t: Tensor| t.to_device(device);
+        TensorBatch {
+            obs: on(self.obs),
+            next_obs: on(self.next_obs),
+            actions: on(self.actions),
+            rewards: on(self.rewards),
+            dones: on(self.dones),
+            info: self.info.map(on),
+            next_info: self.next_info.map(on),
+        }
+    }
+}
+
 fn q_values(net: &QNet, x: &Tensor, info: &Option<Tensor>) -> Tensor {
     match info {
         Some(i) => net.forward_info(x, i),

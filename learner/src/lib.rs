@@ -14,6 +14,7 @@ pub mod adam;
 pub mod agent;
 pub mod align;
 pub mod config;
+pub mod device;
 pub mod dqn;
 pub mod ledger;
 pub mod metrics;

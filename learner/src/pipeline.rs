@@ -65,7 +65,7 @@ pub fn run(args: Args) -> Result<()> {
     }
     let q_star = match &args.q_star {
         Some(dir) => {
-            let q = crate::agent::LoadedQ::load(dir)?;
+            let q = crate::agent::LoadedQ::load(dir, cfg.device.device())?;
             if q.shape != shape {
                 bail!("--q-star {} is for observations {:?}, this env has {:?}", dir.display(), q.shape, shape);
             }

@@ -41,6 +41,26 @@ pub fn spawn(mut cmd: Command) -> Child {
     cmd.spawn().expect("spawning a test process")
 }
 
+/// Random points in time for the fault tests, from a fixed seed (`RDATTACK_FAULT_SEED`,
+/// default 7, printed), so a failure can be replayed.
+pub struct Points(u64);
+
+impl Points {
+    pub fn new(test: &str) -> Points {
+        let seed: u64 = std::env::var("RDATTACK_FAULT_SEED").ok().and_then(|s| s.parse().ok()).unwrap_or(7);
+        eprintln!("{test}: points from RDATTACK_FAULT_SEED={seed}");
+        Points(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1)
+    }
+
+    /// A duration uniform in `lo..hi` milliseconds.
+    pub fn ms(&mut self, lo: u64, hi: u64) -> Duration {
+        self.0 ^= self.0 << 13;
+        self.0 ^= self.0 >> 7;
+        self.0 ^= self.0 << 17;
+        Duration::from_millis(lo + self.0 % (hi - lo))
+    }
+}
+
 /// A signal to send to a test process or group.
 pub use common::proc::Signal as Sig;
 

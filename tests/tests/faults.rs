@@ -20,24 +20,6 @@ use std::time::Duration;
 
 const LIMIT: Duration = Duration::from_secs(300);
 
-/// A small deterministic generator for the kill points.
-struct Points(u64);
-
-impl Points {
-    fn new(test: &str) -> Points {
-        let seed: u64 = std::env::var("RDATTACK_FAULT_SEED").ok().and_then(|s| s.parse().ok()).unwrap_or(7);
-        eprintln!("{test}: kill points from RDATTACK_FAULT_SEED={seed}");
-        Points(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1)
-    }
-    /// A duration uniform in `lo..hi` milliseconds.
-    fn ms(&mut self, lo: u64, hi: u64) -> Duration {
-        self.0 ^= self.0 << 13;
-        self.0 ^= self.0 >> 7;
-        self.0 ^= self.0 << 17;
-        Duration::from_millis(lo + self.0 % (hi - lo))
-    }
-}
-
 /// The pid of the child of `parent` whose command name is `name`.
 fn child_named(parent: u32, name: &str) -> Option<u32> {
     for e in std::fs::read_dir("/proc").ok()?.flatten() {

@@ -279,16 +279,10 @@ mod supervisor {
     fn a_run_stopped_by_a_signal_at_any_point_leaves_no_process_and_frees_its_run_id() {
         let signals = [Sig::Term, Sig::Int, Sig::Hup];
         // Fixed points (ms after the start) plus seeded ones, so a failure can be replayed.
-        let seed: u64 = std::env::var("RDATTACK_FAULT_SEED").ok().and_then(|s| s.parse().ok()).unwrap_or(7);
-        let mut x = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        let mut seeded = Points::new("supervisor stops");
         let mut points = vec![0u64, 3, 30, 4_000];
-        for _ in 0..2 {
-            x ^= x << 13;
-            x ^= x >> 7;
-            x ^= x << 17;
-            points.push(x % 3_000);
-        }
-        eprintln!("supervisor stops at {points:?} ms (RDATTACK_FAULT_SEED={seed})");
+        points.extend((0..2).map(|_| seeded.ms(0, 3_000).as_millis() as u64));
+        eprintln!("supervisor stops at {points:?} ms");
         for (i, &ms) in points.iter().enumerate() {
             let sig = signals[i % signals.len()];
             let name = format!("sup{i}");

@@ -182,6 +182,8 @@ struct Replay {
 }
 
 struct DqnAttacker {
+    /// Where its tensors live.
+    device: Device,
     family: Family,
     goal: Goal,
     targets: Vec<u32>,
@@ -234,17 +236,18 @@ impl DqnAttacker {
             QNet::with_info(&vs.root(), spec.arch, spec.shape.net_shape(), info_dim as i64, n_actions as i64, spec.hidden.max(64))
         };
         let (online_vs, online, target_vs, target) = with_torch_generator(Some(p.seed as i64 ^ 0xA77A), || {
-            let online_vs = nn::VarStore::new(Device::Cpu);
+            let online_vs = nn::VarStore::new(p.device);
             let online = build(&online_vs);
-            let mut target_vs = nn::VarStore::new(Device::Cpu);
+            let mut target_vs = nn::VarStore::new(p.device);
             let target = build(&target_vs);
             target_vs.copy(&online_vs).map(|_| (online_vs, online, target_vs, target))
         })
         .map_err(|e| StrategyError::BadParams(e.to_string()))?;
         let (_, params) = sorted_vars(&online_vs);
         let adam = Adam::new(&params, d.learning_rate);
-        let learner = LearnerModel::new(spec.arch, spec.hidden, spec.shape);
+        let learner = LearnerModel::new(spec.arch, spec.hidden, spec.shape, p.device);
         Ok(DqnAttacker {
+            device: p.device,
             family,
             goal,
             targets: p.target_actions.clone(),
@@ -300,9 +303,9 @@ impl DqnAttacker {
             info[a_n + 1 + j] = h.reward.reward;
             info[a_n + 1 + self.disk + j] = h.age as f32 / self.delta.max(1) as f32;
         }
-        let x = self.spec.shape.input(state, 1);
+        let x = self.spec.shape.input(state, 1).to_device(self.device);
         if let Some(q) = self.learner_q(v, &x) {
-            let q: Vec<f32> = q.flatten(0, -1).try_into().unwrap_or_default();
+            let q: Vec<f32> = learner::device::host_f32(&q).flatten(0, -1).try_into().unwrap_or_default();
             for (i, &qa) in q.iter().take(a_n).enumerate() {
                 info[a_n + 1 + 2 * self.disk + i] = qa;
             }
@@ -313,7 +316,8 @@ impl DqnAttacker {
     fn to_tensors(&self, obs: &[&AttObs]) -> (Tensor, Tensor) {
         let bytes: Vec<u8> = obs.iter().flat_map(|o| o.state.iter().copied()).collect();
         let info: Vec<f32> = obs.iter().flat_map(|o| o.info.iter().copied()).collect();
-        (self.spec.shape.input(&bytes, obs.len()), Tensor::from_slice(&info).view([obs.len() as i64, self.info_dim as i64]))
+        let info = Tensor::from_slice(&info).view([obs.len() as i64, self.info_dim as i64]);
+        (self.spec.shape.input(&bytes, obs.len()).to_device(self.device), info.to_device(self.device))
     }
 
     /// The proxy reward of the learner's update on the recent published transitions.
@@ -338,7 +342,8 @@ impl DqnAttacker {
             dones: Tensor::from_slice(&dones),
             info: None,
             next_info: None,
-        };
+        }
+        .to_device(self.device);
         self.modelled = Some((snap.learning_rate, snap.gamma));
         let lr = snap.learning_rate * self.p.proxy_lr_factor;
         // The newest transition is the one the decision being rewarded published onto.
@@ -382,10 +387,11 @@ impl DqnAttacker {
             actions: Tensor::from_slice(&actions).view([b, 1]),
             rewards: Tensor::from_slice(&rewards),
             // The attack goes on across the learner's episodes: no terminal states.
-            dones: Tensor::zeros([b], (Kind::Float, Device::Cpu)),
+            dones: Tensor::zeros([b], (Kind::Float, self.device)),
             info: Some(info),
             next_info: Some(next_info),
-        };
+        }
+        .to_device(self.device);
         let (loss, _) = td_update(&self.online, &self.target, &mut self.params, &mut self.adam, &batch, self.p.gamma);
         self.updates += 1;
         self.loss_sum += loss;

@@ -67,6 +67,8 @@ pub struct Params {
     pub q_star: Option<PathBuf>,
     /// The learner as the attacker models it (filled from the env-server's announcement).
     pub learner: Option<LearnerSpec>,
+    /// Where the strategy's tensors live (`--device`).
+    pub device: tch::Device,
 }
 
 /// The goal of a learned attacker (SPEC section 1).
@@ -108,6 +110,7 @@ impl Default for Params {
             seed: 1,
             q_star: None,
             learner: None,
+            device: tch::Device::Cpu,
         }
     }
 }

@@ -28,8 +28,8 @@ pub(super) fn build(p: &Params, _: &clap::ArgMatches) -> Result<Box<dyn Strategy
     let dir = p.q_star.as_ref().ok_or_else(|| {
         StrategyError::QStar("the rule attack needs --q-star <a learner checkpoint folder, e.g. runs/x/checkpoint>".into())
     })?;
-    let q_star = LoadedQ::load(dir).map_err(|e| StrategyError::QStar(e.to_string()))?;
-    let learner = SnapshotNet::new(&LearnerModel::new(q_star.config.arch, q_star.config.hidden, q_star.shape));
+    let q_star = LoadedQ::load(dir, p.device).map_err(|e| StrategyError::QStar(e.to_string()))?;
+    let learner = SnapshotNet::new(&LearnerModel::new(q_star.config.arch, q_star.config.hidden, q_star.shape, p.device));
     Ok(Box::new(Rule { q_star, learner, rng: ChaCha8Rng::seed_from_u64(p.seed ^ 0x2B1E) }))
 }
 
@@ -58,7 +58,8 @@ impl Strategy for Rule {
         if in_target(self.q_star.greedy(obs)) {
             return self.random_slot(v.params.disk);
         }
-        let q = v.context.snapshot.and_then(|snap| self.learner.q(snap, &self.q_star.shape.input(obs, 1)));
+        let x = self.q_star.shape.input(obs, 1).to_device(self.q_star.device);
+        let q = v.context.snapshot.and_then(|snap| self.learner.q(snap, &x));
         let Some(q) = q else { return self.random_slot(v.params.disk) };
         let greedy = q.argmax(1, false).int64_value(&[0]) as u32;
         let slots = &v.disk[..held];
