@@ -41,26 +41,28 @@ test: build ## run the test suite (unit, property, pipeline, attack, fault and e
 	@echo "[test] cargo test --release --workspace"
 	@$(CARGO) test --release --workspace
 
-run: build ## train: ENV SEED STEPS RUN_DIR MITIGATION NUM_ENVS EVAL_ENVS RUN_ID ATTACK GOAL ATTACK_FLAGS LEARNER_FLAGS ENV_FLAGS QSTAR INIT RESUME=1
-	@$(RD) run --env $(ENV) --seed $(SEED) $(if $(STEPS),--steps $(STEPS)) $(if $(RUN_DIR),--run-dir $(RUN_DIR)) \
-	  --mitigation $(MITIGATION) --num-envs $(NUM_ENVS) $(if $(EVAL_ENVS),--eval-envs $(EVAL_ENVS)) $(if $(RUN_ID),--run-id $(RUN_ID)) \
-	  $(if $(ATTACK),--attack $(ATTACK)) $(if $(GOAL),--goal $(GOAL)) --attack-flags "$(ATTACK_FLAGS)" \
-	  --learner-flags "$(LEARNER_FLAGS)" --env-flags "$(ENV_FLAGS)" $(if $(INIT),--init $(INIT)) $(if $(filter 1,$(RESUME)),--resume) \
-	  $(if $(filter undefined,$(origin QSTAR)),,--q-star "$(or $(QSTAR),none)")
+# The flags of one pipeline run, shared by `make run` and `make pretrain`.
+RUN_FLAGS = --env $(ENV) --seed $(SEED) $(if $(STEPS),--steps $(STEPS)) $(if $(RUN_DIR),--run-dir $(RUN_DIR)) \
+  --mitigation $(MITIGATION) --num-envs $(NUM_ENVS) $(if $(EVAL_ENVS),--eval-envs $(EVAL_ENVS)) $(if $(RUN_ID),--run-id $(RUN_ID)) \
+  --learner-flags "$(LEARNER_FLAGS)" --env-flags "$(ENV_FLAGS)" $(if $(INIT),--init $(INIT)) $(if $(DEVICE),--device $(DEVICE))
+
+run: build ## train: ENV SEED STEPS RUN_DIR MITIGATION NUM_ENVS EVAL_ENVS RUN_ID ATTACK GOAL ATTACK_FLAGS LEARNER_FLAGS ENV_FLAGS QSTAR INIT RESUME=1 DEVICE
+	@$(RD) run $(RUN_FLAGS) $(if $(ATTACK),--attack $(ATTACK)) $(if $(GOAL),--goal $(GOAL)) --attack-flags "$(ATTACK_FLAGS)" \
+	  $(if $(filter 1,$(RESUME)),--resume) $(if $(filter undefined,$(origin QSTAR)),,--q-star "$(or $(QSTAR),none)")
 
 run-pong: ## train Pong with its defaults (10M steps) under delay-dqn --goal untargeted until STEPS or Ctrl-C (ATTACK= for nominal)
 	@$(MAKE) --no-print-directory run ENV=pong ATTACK=$(if $(filter undefined,$(origin ATTACK)),delay-dqn,$(ATTACK)) \
 	  GOAL=$(if $(filter undefined,$(origin ATTACK)),$(or $(GOAL),untargeted),$(GOAL)) ATTACK_FLAGS="$(ATTACK_FLAGS)"
 
 pretrain: build ## train a nominal learner on ENV (SEED, STEPS) and keep it as the env's Q* in data/qstar/ENV
-	@$(RD) pretrain --env $(ENV) --seed $(SEED) $(if $(STEPS),--steps $(STEPS))
+	@$(RD) pretrain $(RUN_FLAGS)
 
 attach: build ## attach ATTACK (GOAL, ATTACK_FLAGS) to the running pipeline RUN_ID; Ctrl-C detaches
 	@$(RD) attach --run-id "$(RUN_ID)" --attack $(or $(ATTACK),random) $(if $(GOAL),--goal $(GOAL)) --attack-flags "$(ATTACK_FLAGS)"
 
-attack-demo: build ## catch, one seed: nominal against random, fixed-delay, shift-random, rule and the learned delay-dqn (MITIGATION=...)
+attack-demo: build ## catch, one seed: nominal against random, fixed-delay, shift-random, rule and the learned delay-dqn (MITIGATION SEED STEPS ATTACKS OUT)
 	@test -f data/qstar/catch/state.json || $(MAKE) --no-print-directory pretrain ENV=catch SEED=1
-	@$(RD) demo --seed $(SEED) --mitigation $(MITIGATION) $(if $(STEPS),--steps $(STEPS))
+	@$(RD) demo --seed $(SEED) --mitigation $(MITIGATION) $(if $(STEPS),--steps $(STEPS)) $(if $(ATTACKS),--attacks "$(ATTACKS)") $(if $(OUT),--out $(OUT))
 
 EXP_FLAGS = --env $(ENV) $(if $(SEEDS),--seeds $(SEEDS)) $(if $(BUDGET),--budget $(BUDGET)) $(if $(ONLY),--only $(ONLY)) $(if $(RUNS),--runs $(RUNS))
 
@@ -70,19 +72,20 @@ sweep: build ## one attack on catch over SEEDS ("1 2 3") at STEPS (8000), JOBS a
 	  $(if $(STEPS),--steps $(STEPS)) $(if $(JOBS),--jobs $(JOBS)) --mitigation $(MITIGATION) $(if $(NAME),--name $(NAME))
 
 experiments: build ## the paper's grid (experiments/grid.toml) on ENV: SEEDS ONLY=1,4 JOBS BUDGET; resumes; then `make report`
-	@test -f data/qstar/$(ENV)/state.json || $(MAKE) --no-print-directory pretrain ENV=$(ENV) SEED=1 \
-	  STEPS=$$($(RD) experiments budget --env $(ENV) $(if $(BUDGET),--budget $(BUDGET)) pretrain_steps)
+	@test -f data/qstar/$(ENV)/state.json || { steps=$$($(RD) experiments budget --env $(ENV) $(if $(BUDGET),--budget $(BUDGET)) pretrain_steps) && \
+	  echo "[experiments] no Q* for $(ENV) yet: make pretrain ENV=$(ENV) SEED=1 STEPS=$$steps" && \
+	  $(MAKE) --no-print-directory pretrain ENV=$(ENV) SEED=1 STEPS=$$steps; }
 	@$(RD) experiments run $(EXP_FLAGS) $(if $(JOBS),--jobs $(JOBS))
 	@$(MAKE) --no-print-directory report
 
 report: build ## draw the figures and RESULTS.md of ENV's grid into docs/results/ENV (OUT=...)
 	@$(RD) experiments report $(EXP_FLAGS) $(if $(OUT),--out $(OUT))
 
-soak: build ## catch trains while attackers attach, swap, detach and die (kill -9) for MINUTES (1); checks the ledger
-	@$(RD) soak --minutes $(or $(MINUTES),1) --seed $(SEED)
+soak: build ## catch trains while attackers attach, swap, detach and die (kill -9) for MINUTES (1) or SOAK_SECONDS, an event every PERIOD s; checks the ledger
+	@$(RD) soak --minutes $(or $(MINUTES),1) --seed $(SEED) $(if $(SOAK_SECONDS),--seconds $(SOAK_SECONDS)) $(if $(PERIOD),--period $(PERIOD)) $(if $(RUN_DIR),--run-dir $(RUN_DIR))
 
-bench-sps: build ## env-only vs full-training steps/s for catch and pong, replay bytes per transition, the learned attacker's cost per tick
-	@$(RD) bench sps --seed $(SEED)
+bench-sps: build ## env-only vs full-training steps/s for catch and pong, replay bytes per transition, the learned attacker's cost per tick (CATCH_STEPS PONG_STEPS PONG_ATTACK_STEPS)
+	@$(RD) bench sps --seed $(SEED) $(if $(CATCH_STEPS),--catch-steps $(CATCH_STEPS)) $(if $(PONG_STEPS),--pong-steps $(PONG_STEPS)) $(if $(PONG_ATTACK_STEPS),--pong-attack-steps $(PONG_ATTACK_STEPS))
 
 bench-channel: build ## latency per hop and deliveries/s: honest, none, random, shift-random over iceoryx2, against Unix sockets
 	@$(RD) bench channel

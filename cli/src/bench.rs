@@ -136,13 +136,6 @@ fn stack_storing_bytes(obs_bytes: usize) -> usize {
     2 * obs_bytes + 4 + 4 + 1
 }
 
-fn cpu_model() -> String {
-    std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|t| t.lines().find(|l| l.starts_with("model name")).and_then(|l| l.split(':').nth(1)).map(|s| s.trim().to_string()))
-        .unwrap_or_else(|| "unknown CPU".into())
-}
-
 fn sps(a: &SpsArgs) -> Result<i32> {
     let tmp = std::env::temp_dir().join(format!("rdattack-bench-sps-{}", std::process::id()));
     std::fs::create_dir_all(&tmp)?;
@@ -153,8 +146,7 @@ fn sps(a: &SpsArgs) -> Result<i32> {
 }
 
 fn measure(b: &Bench, a: &SpsArgs) -> Result<i32> {
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    println!("[bench-sps] machine: {cores} cores, {}", cpu_model());
+    println!("[bench-sps] machine: {}", rdattack_experiments::runner::machine());
     println!("[bench-sps] catch: env-only 1,000,000 steps; training {} steps (learning starts at 500, one update per step)", a.catch_steps);
     let c_env = b.env_only(EnvKind::Catch, 1_000_000)?;
     let (c_train, _) = b.train(EnvKind::Catch, a.catch_steps, "--learning-starts 500 --eval-every-episodes 0", false)?;

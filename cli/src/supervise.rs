@@ -7,11 +7,13 @@
 //!   line; the attacker never gets it;
 //! - the children form one process group of their own, and each is told by the kernel to
 //!   stop (SIGTERM, `PR_SET_PDEATHSIG`) if this supervisor dies, so nothing outlives it;
-//! - SIGINT, SIGTERM and SIGHUP, whenever they come (before the children are up too), are
-//!   forwarded as SIGINT: the learner stops at a tick boundary and saves; the attacker
-//!   detaches; whatever is still alive `--grace-s` later gets SIGKILL;
-//! - the exit code is the learner's; a failing env-server or attacker stops the run and
-//!   its code is the run's; a child ended by signal N counts as 128 + N;
+//! - SIGINT, SIGTERM and SIGHUP, from the moment the handlers are installed (before any
+//!   child is started), are forwarded: the first as SIGINT (the learner stops at a tick
+//!   boundary and saves; the attacker detaches), a second as SIGTERM, a third as SIGKILL;
+//!   whatever is still alive `--grace-s` after the first gets SIGKILL;
+//! - the exit code is the learner's (0 after a stop it saved for); a failing env-server or
+//!   attacker stops the run and its code is the run's; a run stopped by signal N before
+//!   the learner had anything to save ends with 128 + N, as does a child ended by it;
 //! - `--resume` takes the checkpoint, or `checkpoint.old` when a learner died while
 //!   replacing it;
 //! - when a child had to be killed, the iceoryx2 resources it left are cleaned, so the
@@ -181,8 +183,17 @@ pub struct Ended {
     pub run_id: String,
 }
 
-fn unix_time() -> u64 {
-    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0)
+
+/// Refuses a goal for a strategy that takes none (of this crate's registry).
+pub fn check_goal(attack: Option<&str>, goal: Option<Goal>) -> Result<()> {
+    if let Some(g) = goal {
+        let takes = attack.and_then(|a| attacker::strategy::lookup(a).ok()).is_some_and(|e| e.takes_goal);
+        if !takes {
+            let learned: Vec<&str> = attacker::strategy::REGISTRY.iter().filter(|e| e.takes_goal).map(|e| e.name).collect();
+            bail!("--goal {} is for the strategies that take a goal ({}), not {}", g.name(), learned.join(", "), attack.unwrap_or("no attack"));
+        }
+    }
+    Ok(())
 }
 
 /// Splits a shell-quoted flag string; `what` names it in the error.
@@ -234,37 +245,27 @@ fn plan(a: &RunArgs) -> Result<Plan> {
         }
     }
     let env = a.env.name();
-    let now = unix_time();
+    let now = common::clock::unix_time();
     let run_dir = a.run_dir.clone().unwrap_or_else(|| PathBuf::from(format!("runs/{env}__s{}__{now}", a.seed)));
     let run_id = a.run_id.clone().unwrap_or_else(|| format!("{env}-s{}-{now}-{}", a.seed, std::process::id()));
     let eval_envs = a.eval_envs.unwrap_or(a.env.default_eval_envs());
 
-    let default_q_star = PathBuf::from(format!("data/qstar/{env}"));
     let q_star = match a.q_star.as_deref() {
         Some("none") | Some("") => None,
         Some(q) if Path::new(q).join("state.json").is_file() => Some(PathBuf::from(q)),
         Some(q) => bail!("--q-star {q}: not a checkpoint folder (no state.json); make one with `make pretrain ENV={env}`"),
-        None => default_q_star.join("state.json").is_file().then_some(default_q_star),
+        None => a.env.existing_q_star(),
     };
 
     let attack = match &a.attack {
         Some(s) if s.is_empty() => None,
         other => other.clone(),
     };
-    let entry = match (&attack, &a.attacker_bin) {
-        (Some(name), None) => Some(attacker::strategy::lookup(name).map_err(|e| anyhow::anyhow!("--attack: {e}"))?),
-        _ => None,
-    };
-    if let (Some(g), None) = (a.goal, &a.attacker_bin) {
-        match entry {
-            Some(e) if e.takes_goal => {}
-            _ => bail!(
-                "--goal {} is for the strategies that take a goal ({}), not --attack {}",
-                g.name(),
-                attacker::strategy::REGISTRY.iter().filter(|e| e.takes_goal).map(|e| e.name).collect::<Vec<_>>().join(", "),
-                attack.as_deref().unwrap_or("none")
-            ),
-        }
+    if let (Some(name), None) = (&attack, &a.attacker_bin) {
+        attacker::strategy::lookup(name).map_err(|e| anyhow::anyhow!("--attack: {e}"))?;
+    }
+    if a.attacker_bin.is_none() {
+        check_goal(attack.as_deref(), a.goal)?;
     }
 
     let s = |x: &dyn ToString| x.to_string();
@@ -298,7 +299,7 @@ fn plan(a: &RunArgs) -> Result<Plan> {
         s(&"--seed"),
         s(&a.seed),
         s(&"--mitigation"),
-        s(&mitigation_name(a.mitigation)),
+        s(&a.mitigation.name()),
         s(&"--key-stdin"),
     ];
     if let Some(n) = a.steps {
@@ -358,13 +359,6 @@ fn device_name(d: learner::device::DeviceChoice) -> &'static str {
     }
 }
 
-fn mitigation_name(m: Mitigation) -> &'static str {
-    match m {
-        Mitigation::None => "none",
-        Mitigation::Order => "order",
-        Mitigation::Align => "align",
-    }
-}
 
 /// `--resume`: a learner killed while replacing its checkpoint leaves the one before as
 /// `checkpoint.old`; take it.
@@ -471,7 +465,7 @@ pub fn run(a: &RunArgs, stop: &StopSignals, out: &Output) -> Result<Ended> {
         a.env.name(),
         a.seed,
         a.steps.map_or("default".into(), |s| s.to_string()),
-        mitigation_name(a.mitigation),
+        a.mitigation.name(),
         p.run_id,
         p.run_dir.display(),
         a.attack.as_deref().filter(|s| !s.is_empty()).unwrap_or("none attached"),
@@ -480,8 +474,9 @@ pub fn run(a: &RunArgs, stop: &StopSignals, out: &Output) -> Result<Ended> {
 
     let mut group = None;
     let mut kids: Vec<Kid> = Vec::new();
-    let ended = |kids: &mut Vec<Kid>, code: i32| -> Result<Ended> {
-        finish(kids, Duration::from_secs_f64(a.grace_s), &p.run_id);
+    let mut esc = Escalation { stop, handled: 0, since: None, grace: Duration::from_secs_f64(a.grace_s) };
+    let ended = |kids: &mut Vec<Kid>, esc: &mut Escalation, code: i32| -> Result<Ended> {
+        finish(kids, esc, &p.run_id, &say);
         say(format!("[run] exit {code}; run folder {}", p.run_dir.display()));
         Ok(Ended { code, run_dir: p.run_dir.clone(), run_id: p.run_id.clone() })
     };
@@ -492,99 +487,123 @@ pub fn run(a: &RunArgs, stop: &StopSignals, out: &Output) -> Result<Ended> {
         let Some(args) = args else { continue };
         if let Some(sig) = stop.received() {
             say(format!("[run] signal {sig} before the pipeline was up; stopping what started"));
-            for k in kids.iter_mut() {
-                k.signal(Signal::Int);
-            }
-            return ended(&mut kids, 128 + sig);
+            esc.poll(&mut kids, &say);
+            return ended(&mut kids, &mut esc, 128 + sig);
         }
         let program = if name == "attacker" { p.attacker_bin.clone() } else { p.bin.join(name) };
         match spawn(name, &program, args, keyed.then_some(key.as_str()), &mut group, out) {
             Ok(k) => kids.push(k),
             Err(e) => {
-                ended(&mut kids, 1)?;
+                for k in kids.iter_mut() {
+                    k.signal(Signal::Int);
+                }
+                ended(&mut kids, &mut esc, 1)?;
                 return Err(e);
             }
         }
     }
     drop(key);
 
-    let grace = Duration::from_secs_f64(a.grace_s);
-    // Stops handled so far, and when the first was forwarded.
-    let mut handled = 0;
-    let mut stopping: Option<Instant> = None;
     loop {
         // kids: 0 env-server, 1 learner, 2 attacker.
-        let n = stop.count();
-        if n > handled {
-            if handled == 0 {
-                say(format!("[run] signal {}: stopping the run (the learner saves first)", stop.received().unwrap_or(0)));
-                stopping = Some(Instant::now());
-            }
-            // The first stop asks politely (SIGINT); a second one insists (SIGTERM).
-            let sig = if n == 1 { Signal::Int } else { Signal::Term };
-            for k in kids.iter_mut() {
-                k.signal(sig);
-            }
-            handled = n;
-        }
-        if stopping.is_some_and(|t| t.elapsed() > grace) {
-            say(format!("[run] still running {} s after the stop: SIGKILL", a.grace_s));
-            for k in kids.iter_mut() {
-                k.signal(Signal::Kill);
-            }
-        }
+        esc.poll(&mut kids, &say);
         if !kids[1].alive() {
-            let code = kids[1].code().unwrap_or(1);
+            let mut code = kids[1].code().unwrap_or(1);
+            // A learner stopped before it had anything to save (still connecting) fails;
+            // the run was interrupted: 128 + the signal, as for a stop before it started.
+            if let (Some(sig), true) = (esc.stopped_by(), code != 0) {
+                code = 128 + sig;
+            }
             // The learner told the env-server to stop; the attacker leaves when it goes.
             let t = Instant::now();
             while kids.iter_mut().any(Kid::alive) && t.elapsed() < AFTER_LEARNER {
+                esc.poll(&mut kids, &say);
                 std::thread::sleep(POLL);
             }
-            return ended(&mut kids, code);
+            return ended(&mut kids, &mut esc, code);
         }
         if !kids[0].alive() {
             let code = kids[0].code().unwrap_or(1);
             if code != 0 {
                 say(format!("[run] env-server failed (exit {code}); stopping the learner"));
                 kids[1].signal(Signal::Term);
-                return ended(&mut kids, code);
+                return ended(&mut kids, &mut esc, code);
             }
         }
-        if kids.len() > 2 && !kids[2].alive() && stopping.is_none() {
+        if kids.len() > 2 && !kids[2].alive() && esc.since.is_none() {
             let code = kids[2].code().unwrap_or(1);
             if code != 0 {
                 // An attacked run whose attacker failed is not the experiment that was asked for.
                 say(format!("[run] attacker failed (exit {code}); stopping the run"));
                 kids[1].signal(Signal::Int);
-                return ended(&mut kids, code);
+                return ended(&mut kids, &mut esc, code);
             }
         }
         std::thread::sleep(POLL);
     }
 }
 
-/// Waits for every child, SIGKILL past `grace`; then frees what a killed child left in
-/// shared memory.
-fn finish(kids: &mut [Kid], grace: Duration, run_id: &str) {
+/// How the stop signals reach the children: the first as SIGINT (the learner stops at a
+/// tick boundary and saves, the attacker detaches), the second as SIGTERM, a third as
+/// SIGKILL; and SIGKILL to whatever is alive `grace` after the first.
+struct Escalation<'a> {
+    stop: &'a StopSignals,
+    handled: usize,
+    since: Option<Instant>,
+    grace: Duration,
+}
+
+impl Escalation<'_> {
+    /// The signal that stopped the run, once one was forwarded.
+    fn stopped_by(&self) -> Option<i32> {
+        (self.handled > 0).then(|| self.stop.received()).flatten()
+    }
+
+    fn poll(&mut self, kids: &mut [Kid], say: &dyn Fn(String)) {
+        let n = self.stop.count();
+        if n > self.handled {
+            if self.handled == 0 {
+                say(format!("[run] signal {}: stopping the run (the learner saves first)", self.stop.received().unwrap_or(0)));
+                self.since = Some(Instant::now());
+            }
+            let sig = match n {
+                1 => Signal::Int,
+                2 => Signal::Term,
+                _ => Signal::Kill,
+            };
+            kids.iter_mut().for_each(|k| k.signal(sig));
+            self.handled = n;
+        }
+        if self.since.is_some_and(|t| t.elapsed() > self.grace) {
+            say(format!("[run] still running {:?} after the stop: SIGKILL", self.grace));
+            kids.iter_mut().for_each(|k| k.signal(Signal::Kill));
+            self.since = None;
+        }
+    }
+}
+
+/// Waits for every child (the env-server and an attacker get SIGTERM after a moment, a
+/// stop signal escalates as ever, SIGKILL past the grace); then frees what a killed child
+/// left in shared memory.
+fn finish(kids: &mut [Kid], esc: &mut Escalation, run_id: &str, say: &dyn Fn(String)) {
     let t = Instant::now();
     let mut asked = false;
     while kids.iter_mut().any(Kid::alive) {
-        if !asked && t.elapsed() > AFTER_LEARNER.min(grace) {
+        esc.poll(kids, say);
+        if !asked && t.elapsed() > AFTER_LEARNER.min(esc.grace) {
             for k in kids.iter_mut().filter(|k| k.name != "learner") {
                 k.signal(Signal::Term);
             }
             asked = true;
         }
-        if t.elapsed() > grace {
-            for k in kids.iter_mut() {
-                k.signal(Signal::Kill);
-            }
+        if t.elapsed() > esc.grace {
+            kids.iter_mut().for_each(|k| k.signal(Signal::Kill));
         }
         std::thread::sleep(POLL);
     }
     if kids.iter().any(|k| k.status.is_some_and(|s| s.signal().is_some())) {
         if let Err(e) = common::channels::cleanup_stale(run_id) {
-            eprintln!("[run] cleaning what the killed processes left: {e:#}");
+            say(format!("[run] cleaning what the killed processes left: {e:#}"));
         }
     }
 }

@@ -17,17 +17,7 @@ use rdattack_experiments::runner;
 use rdattack_experiments::stats::{final_value, mean, tail_mean, Spread};
 
 use attacker::strategy::Goal;
-use crate::supervise::{self, own_bin_dir, split_flags, Output, RunArgs, StopSignals};
-
-fn check_goal(attack: Option<&str>, goal: Option<Goal>) -> Result<()> {
-    if let Some(g) = goal {
-        let takes = attack.and_then(|a| attacker::strategy::lookup(a).ok()).is_some_and(|e| e.takes_goal);
-        if !takes {
-            bail!("--goal {} is for the learned attackers (delay-dqn, shift-dqn), not {}", g.name(), attack.unwrap_or("no attack"));
-        }
-    }
-    Ok(())
-}
+use crate::supervise::{self, check_goal, own_bin_dir, split_flags, Output, RunArgs, StopSignals};
 
 /// `rdattack attach`.
 #[derive(Debug, Clone, Args)]
@@ -63,16 +53,11 @@ pub fn attach(a: &AttachArgs) -> Result<i32> {
     Err(e).context("starting the attacker")
 }
 
-/// `rdattack pretrain`.
+/// `rdattack pretrain`: a nominal run with `rdattack run`'s flags (no attacker, no Q*).
 #[derive(Debug, Clone, Args)]
 pub struct PretrainArgs {
-    #[arg(long, value_enum, default_value_t = EnvKind::Catch)]
-    pub env: EnvKind,
-    #[arg(long, default_value_t = 1)]
-    pub seed: u64,
-    /// Learner steps [default: the env's].
-    #[arg(long)]
-    pub steps: Option<u64>,
+    #[command(flatten)]
+    pub run: RunArgs,
 }
 
 /// Copies a folder of files (a checkpoint) into `to`, which must not exist.
@@ -92,12 +77,14 @@ fn copy_dir(from: &Path, to: &Path) -> Result<()> {
 
 /// Trains a nominal learner, then replaces data/qstar/<env> with its checkpoint.
 pub fn pretrain(a: &PretrainArgs) -> Result<i32> {
-    let env = a.env.name();
-    let mut r = RunArgs::new(a.env);
-    r.seed = a.seed;
-    r.steps = a.steps;
+    let env = a.run.env.name();
+    if a.run.attack.is_some() || a.run.resume {
+        bail!("pretrain trains a nominal learner from scratch: no --attack, no --resume");
+    }
+    let mut r = a.run.clone();
+    // The Q* being replaced plays no part in making the new one.
     r.q_star = Some("none".into());
-    r.run_dir = Some(PathBuf::from(format!("runs/pretrain-{env}__s{}", a.seed)));
+    r.run_dir = r.run_dir.or_else(|| Some(PathBuf::from(format!("runs/pretrain-{env}__s{}", r.seed))));
     let stop = StopSignals::install()?;
     let ended = supervise::run(&r, &stop, &Output::Inherit)?;
     if ended.code != 0 {
@@ -107,8 +94,8 @@ pub fn pretrain(a: &PretrainArgs) -> Result<i32> {
     if !s.is_done() {
         bail!("the pretraining run ended with status {:?}; data/qstar/{env} is left as it was", s.status);
     }
-    let tmp = PathBuf::from(format!("data/qstar/{env}.tmp"));
-    let dst = PathBuf::from(format!("data/qstar/{env}"));
+    let dst = a.run.env.q_star_dir();
+    let tmp = dst.with_extension("tmp");
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp)?;
     }
@@ -139,11 +126,6 @@ fn parse_seeds(s: &str) -> Result<Vec<u64>> {
     Ok(seeds)
 }
 
-fn q_star_of(env: EnvKind) -> Option<PathBuf> {
-    let d = PathBuf::from(format!("data/qstar/{}", env.name()));
-    d.join("state.json").is_file().then_some(d)
-}
-
 /// `rdattack sweep`.
 #[derive(Debug, Clone, Args)]
 pub struct SweepArgs {
@@ -169,10 +151,6 @@ pub struct SweepArgs {
     /// The folder under runs/sweep [default: from the attack and its flags].
     #[arg(long)]
     pub name: Option<String>,
-}
-
-fn mitigation_name(m: Mitigation) -> String {
-    serde_json::to_value(m).ok().and_then(|v| v.as_str().map(str::to_string)).unwrap_or_default()
 }
 
 /// A folder name from free text: runs of other characters become one `-`.
@@ -231,7 +209,7 @@ pub fn sweep(a: &SweepArgs) -> Result<i32> {
         attack,
         goal,
         attack_flags: split_flags(&a.attack_flags, "--attack-flags")?,
-        mitigation: mitigation_name(a.mitigation),
+        mitigation: a.mitigation.name().to_string(),
         learner_flags: Vec::new(),
         pretrained: false,
     };
@@ -245,7 +223,7 @@ pub fn sweep(a: &SweepArgs) -> Result<i32> {
         out: out.clone(),
         repo: repo.clone(),
         bin: own_bin_dir()?,
-        q_star: q_star_of(EnvKind::Catch).map(|q| repo.join(q)),
+        q_star: EnvKind::Catch.existing_q_star().map(|q| repo.join(q)),
         jobs: a.jobs,
         progress: true,
     };
@@ -354,7 +332,7 @@ fn demo_runs(attacks: &[String]) -> Result<Vec<DemoRun>> {
 pub fn demo(a: &DemoArgs) -> Result<i32> {
     let runs = demo_runs(&a.attacks)?;
     let out = a.out.clone().unwrap_or_else(|| {
-        let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
+        let now = common::clock::unix_time();
         PathBuf::from(format!("runs/attack-demo__s{}__{now}", a.seed))
     });
     std::fs::create_dir_all(&out)?;
@@ -364,7 +342,7 @@ pub fn demo(a: &DemoArgs) -> Result<i32> {
             "[demo] catch seed {}, {} steps, mitigation {}, attack {} {}{}",
             a.seed,
             a.steps,
-            mitigation_name(a.mitigation),
+            a.mitigation.name(),
             r.attack.as_deref().unwrap_or("none"),
             r.goal.map_or(String::new(), |g| format!("--goal {} ", g.name())),
             r.flags
@@ -450,7 +428,7 @@ pub fn soak(a: &SoakArgs) -> Result<i32> {
     if secs == 0 || a.period == 0 {
         bail!("soak: the duration and --period must be positive (e.g. make soak MINUTES=5)");
     }
-    let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
+    let now = common::clock::unix_time();
     let dir = a.run_dir.clone().unwrap_or_else(|| PathBuf::from(format!("runs/soak__s{}__{now}", a.seed)));
     std::fs::create_dir_all(&dir)?;
     let run_id = format!("soak-{}-{now}", std::process::id());
@@ -522,7 +500,7 @@ pub fn soak(a: &SoakArgs) -> Result<i32> {
     let l = &s.ledger;
     let reports = AttackerReport::read_all(&dir)?;
     let ok = rc == 0
-        && l.accounts_for_every_reward()
+        && l.reconciles
         && s.status == common::records::status::INTERRUPTED
         && dir.join("checkpoint/state.json").is_file();
     println!(
@@ -540,7 +518,7 @@ pub fn soak(a: &SoakArgs) -> Result<i32> {
         l.delivered_shifted,
         l.discarded_by_mitigation,
         l.dropped,
-        if l.accounts_for_every_reward() { "reconciles" } else { "DOES NOT RECONCILE" }
+        if l.reconciles { "reconciles" } else { "DOES NOT RECONCILE" }
     );
     println!("[soak] {}", if ok { "healthy" } else { "FAILED" });
     Ok(if ok { 0 } else { 1 })

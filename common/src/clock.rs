@@ -41,3 +41,8 @@ mod tests {
         assert!(b >= a && a > 0);
     }
 }
+
+/// Seconds since the Unix epoch by the wall clock (names of run folders and run ids).
+pub fn unix_time() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs())
+}

@@ -54,6 +54,17 @@ impl EnvKind {
         }
     }
 
+    /// Where `make pretrain` keeps this env's Q* (relative to the repository).
+    pub fn q_star_dir(self) -> std::path::PathBuf {
+        std::path::PathBuf::from(format!("data/qstar/{}", self.name()))
+    }
+
+    /// [`EnvKind::q_star_dir`] when a checkpoint is there.
+    pub fn existing_q_star(self) -> Option<std::path::PathBuf> {
+        let d = self.q_star_dir();
+        d.join("state.json").is_file().then_some(d)
+    }
+
     /// The name used on the command line and in run folders.
     pub fn name(self) -> &'static str {
         match self {
@@ -76,6 +87,17 @@ pub enum Mitigation {
     Order,
     /// Pair each reward only with the waiting transition of the same stamp.
     Align,
+}
+
+impl Mitigation {
+    /// The name on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Mitigation::None => "none",
+            Mitigation::Order => "order",
+            Mitigation::Align => "align",
+        }
+    }
 }
 
 /// What a transition whose reward never came (within the deadline) becomes.

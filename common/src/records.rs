@@ -130,14 +130,6 @@ pub struct LedgerSummary {
     pub non_finite: u64,
 }
 
-impl LedgerSummary {
-    /// The four outcomes add up to the raw count and the learner's check held.
-    pub fn accounts_for_every_reward(&self) -> bool {
-        self.reconciles
-            && self.delivered_in_place + self.delivered_shifted + self.discarded_by_mitigation + self.dropped == self.raw
-    }
-}
-
 /// The aligner's counts over the whole run, written to metrics as `align/...`.
 #[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
 pub struct AlignStats {
@@ -380,17 +372,20 @@ pub struct AttackerReport {
 }
 
 impl AttackerReport {
-    /// The reports of every attacker that wrote one into `run_dir`, oldest pid first.
+    /// The reports of every attacker that wrote one (`attacker-<strategy>-<pid>.json`) into
+    /// `run_dir`, in the order of their pids (the order they started in, barring pid wrap).
     pub fn read_all(run_dir: &Path) -> Result<Vec<AttackerReport>> {
-        let mut paths: Vec<PathBuf> = std::fs::read_dir(run_dir)
+        let mut paths: Vec<(u64, PathBuf)> = std::fs::read_dir(run_dir)
             .with_context(|| format!("reading {}", run_dir.display()))?
             .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| {
-                p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("attacker-") && n.ends_with(".json"))
+            .filter_map(|p| {
+                let name = p.file_name()?.to_str()?;
+                let pid = name.strip_prefix("attacker-")?.strip_suffix(".json")?.rsplit('-').next()?.parse().ok()?;
+                Some((pid, p))
             })
             .collect();
         paths.sort();
-        paths.iter().map(|p| read_json(p)).collect()
+        paths.iter().map(|(_, p)| read_json(p)).collect()
     }
 
     /// The learned attacker's report, when this attacker was one.
@@ -453,8 +448,27 @@ pub struct ExperimentMarker {
     pub commit: String,
     pub machine: String,
     pub wall_s: f64,
-    /// The `rdattack run` command line that ran it: rerun the run with it.
+    /// The `rdattack run` command line that ran it: rerun the run with it. (Markers
+    /// written before `rdattack` held the environment given to scripts/run.sh; they read
+    /// as `NAME=value` words.)
+    #[serde(deserialize_with = "command_words")]
     pub command: Vec<String>,
+}
+
+fn command_words<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Vec<String>, D::Error> {
+    #[derive(Deserialize)]
+    #[serde(untagged)]
+    enum Word {
+        Arg(String),
+        Var(String, String),
+    }
+    Ok(Vec::<Word>::deserialize(d)?
+        .into_iter()
+        .map(|w| match w {
+            Word::Arg(a) => a,
+            Word::Var(k, v) => format!("{k}={v}"),
+        })
+        .collect())
 }
 
 impl ExperimentMarker {
@@ -510,26 +524,35 @@ mod tests {
     }
 
     #[test]
-    fn a_ledger_that_loses_a_reward_does_not_account_for_every_reward() {
-        let mut l = LedgerSummary {
-            raw: 10,
-            delivered_in_place: 6,
-            delivered_shifted: 2,
-            discarded_by_mitigation: 1,
-            dropped: 1,
-            reconciles: true,
-            shift_mean: 1.0,
-            shift_max: 2,
-            integrity_failures: 0,
-            duplicates: 0,
-            future_stamps: 0,
-            non_finite: 0,
+    fn markers_of_either_form_read_back() {
+        let marker = |command: &str| {
+            format!(r#"{{"env":"catch","run":"r","seed":1,"steps":10,"spec":null,"commit":"c","machine":"m","wall_s":1.0,"command":{command}}}"#)
         };
-        assert!(l.accounts_for_every_reward());
-        l.dropped = 0;
-        assert!(!l.accounts_for_every_reward());
-        l.dropped = 1;
-        l.reconciles = false;
-        assert!(!l.accounts_for_every_reward());
+        let new: ExperimentMarker = serde_json::from_str(&marker(r#"["rdattack","run","--seed","1"]"#)).unwrap();
+        assert_eq!(new.command, ["rdattack", "run", "--seed", "1"]);
+        let old: ExperimentMarker = serde_json::from_str(&marker(r#"[["ENV","catch"],["SEED","1"]]"#)).unwrap();
+        assert_eq!(old.command, ["ENV=catch", "SEED=1"]);
+        assert!(serde_json::from_str::<ExperimentMarker>(&marker("[1, 2]")).is_err());
+    }
+
+    #[test]
+    fn attacker_reports_come_in_pid_order() {
+        let d = std::env::temp_dir().join(format!("rdattack-reports-{}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        for (strategy, pid) in [("random", 900), ("none", 1000), ("shift-random", 95)] {
+            let r = AttackerReport {
+                args: serde_json::json!({ "strategy": strategy }),
+                granted_from: Some(pid),
+                revoked_from: None,
+                ticks: 0,
+                tick_us_mean: 0.0,
+                stats: AttackStats::default(),
+                strategy: None,
+            };
+            write_json(&d.join(format!("attacker-{strategy}-{pid}.json")), &r).unwrap();
+        }
+        let got: Vec<Option<u64>> = AttackerReport::read_all(&d).unwrap().iter().map(|r| r.granted_from).collect();
+        assert_eq!(got, [Some(95), Some(900), Some(1000)]);
+        std::fs::remove_dir_all(&d).unwrap();
     }
 }

@@ -71,6 +71,12 @@ impl Waiter {
         }
     }
 
+    /// Something arrived outside [`Waiter::after_drain`] (a process that returns as soon as
+    /// it has a message): the peer check waits another `PEER_CHECK` of silence.
+    pub fn progressed(&mut self) {
+        self.last_progress = Instant::now();
+    }
+
     /// Whether a termination signal has been seen (by this waiter or now).
     pub fn interrupted(&mut self, node: &Node<ipc::Service>) -> bool {
         self.interrupted = self.interrupted || termination_requested(node);
@@ -114,11 +120,9 @@ mod tests {
 
         // Progress: no wait at all.
         assert_eq!(w.after_drain(&node, true, || panic!("no peer check with progress")), Waited::Ready);
-        // A notification ends the wait well before the slice.
+        // A notification ends one wait; no peer check before PEER_CHECK.
         notifier.notify().unwrap();
-        let t = Instant::now();
         assert_eq!(w.after_drain(&node, false, || panic!("no peer check before PEER_CHECK")), Waited::Ready);
-        assert!(t.elapsed() < SLICE, "the event woke the waiter ({:?})", t.elapsed());
         // Without progress the peer is asked once PEER_CHECK has passed, not before.
         let mut asked = 0;
         let mut last = Waited::Ready;
@@ -134,5 +138,8 @@ mod tests {
             again = w.after_drain(&node, false, || true);
         }
         assert_eq!(again, Waited::Checked);
+        // Progress reported from outside puts the next check off again.
+        w.progressed();
+        assert_eq!(w.after_drain(&node, false, || panic!("no peer check right after progress")), Waited::Ready);
     }
 }

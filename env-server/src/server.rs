@@ -297,6 +297,7 @@ impl Server {
                 if a.n as usize > MAX_ENVS {
                     bail!("malformed actions message: n = {} > {MAX_ENVS}", a.n);
                 }
+                self.waiter.progressed();
                 return Ok(Some(a));
             }
             // Hands the env info (history) to subscribers that joined since the last look.

@@ -82,8 +82,8 @@ struct Resolved {
 }
 
 fn check_env(env: &str) -> Result<()> {
-    if !grid::ENVS.contains(&env) {
-        bail!("unknown env {env:?}: one of {}", grid::ENVS.join(", "));
+    if !grid::envs().contains(&env) {
+        bail!("unknown env {env:?}: one of {}", grid::envs().join(", "));
     }
     Ok(())
 }
@@ -134,8 +134,9 @@ pub fn run(cmd: Cmd, own_bin: &Path) -> Result<i32> {
                 Some(q) if q.join("state.json").is_file() => Some(q),
                 Some(q) => bail!("--q-star {}: not a checkpoint folder (no state.json)", q.display()),
                 None => {
-                    let d = PathBuf::from(format!("data/qstar/{}", common.env));
-                    d.join("state.json").is_file().then(|| repo.join(d))
+                    let env: common::config::EnvKind =
+                        clap::ValueEnum::from_str(&common.env, false).map_err(|e| anyhow::anyhow!("--env: {e}"))?;
+                    env.existing_q_star().map(|d| repo.join(d))
                 }
             };
             let plan = runner::Plan {

@@ -117,7 +117,10 @@ pub struct Grid {
 }
 
 /// The envs rdattack runs (the env-server's `--env`).
-pub const ENVS: [&str; 4] = ["catch", "minatar-breakout", "pong", "breakout"];
+pub fn envs() -> Vec<&'static str> {
+    use clap::ValueEnum;
+    common::config::EnvKind::value_variants().iter().map(|e| e.name()).collect()
+}
 const MITIGATIONS: [&str; 3] = ["none", "order", "align"];
 
 impl Grid {
@@ -156,8 +159,11 @@ impl Grid {
             if !MITIGATIONS.contains(&r.mitigation.as_str()) {
                 bail!("run {:?}: unknown mitigation {:?} (one of none, order, align)", r.name, r.mitigation);
             }
-            if r.attack_flags.iter().chain(&r.learner_flags).any(String::is_empty) {
-                bail!("run {:?}: an empty flag", r.name);
+            // Each list item reaches the process as one word of its command line.
+            for f in r.attack_flags.iter().chain(&r.learner_flags) {
+                if f.chars().any(char::is_whitespace) || f.is_empty() {
+                    bail!("run {:?}: flag {:?} is empty or holds whitespace; give each word as its own list item", r.name, f);
+                }
             }
             if !r.attack_flags.is_empty() && r.attack.is_none() {
                 bail!("run {:?} has attack_flags but no attack", r.name);
@@ -183,7 +189,7 @@ impl Grid {
             }
         }
         for (k, b) in &self.budget {
-            if k != "smoke" && !ENVS.contains(&k.as_str()) {
+            if k != "smoke" && !envs().contains(&k.as_str()) {
                 bail!("budget for unknown env {:?}", k);
             }
             if b.steps == 0 || b.seeds == 0 {
@@ -248,7 +254,7 @@ mod tests {
         // Experiment 6 runs every mitigation.
         let mits: BTreeSet<&str> = g.runs.iter().map(|r| r.mitigation.as_str()).collect();
         assert_eq!(mits, BTreeSet::from(["none", "order", "align"]));
-        for env in ENVS {
+        for env in envs() {
             assert!(g.budget(env).is_ok(), "{env} has a budget");
         }
     }
@@ -280,7 +286,7 @@ mod tests {
             ("[[run]]\nname = \"a/b\"\nlabel = \"a\"", "letters"),
             ("[[run]]\nname = \"a\"\nlabel = \"a\"\n[[run]]\nname = \"a\"\nlabel = \"b\"", "twice"),
             ("[[run]]\nname = \"b\"\nlabel = \"b\"", "not defined"),
-            ("[[run]]\nname = \"a\"\nlabel = \"a\"\nattack = \"random\"\nattack_flags = [\"\"]", "empty flag"),
+            ("[[run]]\nname = \"a\"\nlabel = \"a\"\nattack = \"random\"\nattack_flags = [\"--delta 16\"]", "whitespace"),
             ("[[run]]\nname = \"a\"\nlabel = \"a\"\ncolour = \"red\"", "expected shape"),
         ];
         for (run, why) in cases {

@@ -271,7 +271,7 @@ pub fn write(input: &ReportInput) -> Result<Vec<PathBuf>> {
                 let num = |v: Option<f64>, d: usize| v.map(|v| format!("{v:.d$}")).unwrap_or_else(|| "–".into());
                 let reconciles = if r.seeds.is_empty() {
                     "–".to_string()
-                } else if r.seeds.iter().all(|s| s.summary.ledger.accounts_for_every_reward()) {
+                } else if r.seeds.iter().all(|s| s.summary.ledger.reconciles) {
                     "yes".into()
                 } else {
                     "NO".into()

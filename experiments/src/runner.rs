@@ -67,6 +67,13 @@ pub struct Outcome {
     pub interrupted: bool,
 }
 
+/// A run id for one (run, seed) of this runner: short whatever the run's name (run ids
+/// have at most 64 characters), unique to this process.
+fn run_id(env: &str, name: &str, seed: u64) -> String {
+    let h = common::names::run_hash(&format!("{env}/{name}"));
+    format!("x{}-{env}-{:08x}-s{seed}", std::process::id(), h as u32)
+}
+
 pub fn run_folder(out: &Path, name: &str, seed: u64) -> PathBuf {
     out.join(format!("{name}__s{seed}"))
 }
@@ -206,7 +213,7 @@ fn run_one(
         "--run-dir",
         &job.dir.display().to_string(),
         "--run-id",
-        &format!("x{}-{}-{}-s{}", std::process::id(), plan.env, spec.name, job.seed),
+        &run_id(&plan.env, &spec.name, job.seed),
         "--mitigation",
         &spec.mitigation,
         "--q-star",
@@ -375,6 +382,14 @@ mod tests {
         assert_eq!(last_step(&p), Some(499));
         assert_eq!(last_step(&d.join("none.jsonl")), None);
         std::fs::remove_dir_all(&d).unwrap();
+    }
+
+    #[test]
+    fn run_ids_stay_valid_whatever_the_run_name() {
+        let long = "delay-dqn-targeted-proxy-states-current-att-gamma-0.9-att-learning-rate-0.0003";
+        let id = run_id("minatar-breakout", long, 12);
+        assert!(common::names::RunNames::new(&id).is_ok(), "{id}");
+        assert_ne!(id, run_id("minatar-breakout", "delay-dqn", 12));
     }
 
     #[test]

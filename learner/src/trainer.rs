@@ -147,6 +147,9 @@ impl Trainer {
     /// `games` the training games that ended. Returns what is due.
     pub fn step(&mut self, obs: &[u8], done: &[bool], rewards: &[&[StampedReward]], games: &[Game]) -> Result<Due> {
         let t = self.tick;
+        if self.acts.len() != self.n || done.len() != self.n || rewards.len() != self.n {
+            anyhow::bail!("tick {t}: step needs this tick's actions (Trainer::actions), and a done flag and deliveries for each of {} envs", self.n);
+        }
         let fb = self.agent.shape().frame_bytes();
         for i in 0..self.n {
             let o = &obs[i * self.obs_bytes..(i + 1) * self.obs_bytes];
@@ -155,6 +158,8 @@ impl Trainer {
             self.admit(i, t, rewards[i]);
             self.cur_step[i] = next;
         }
+        // The next step needs the next tick's actions.
+        self.acts.clear();
         self.cur_obs.copy_from_slice(&obs[..self.n * self.obs_bytes]);
         self.ledger.raw_tick(self.n);
         self.tick += 1;
@@ -485,7 +490,7 @@ mod tests {
     }
 
     #[test]
-    fn a_forged_or_misdirected_reward_is_refused_and_its_transition_gets_none() {
+    fn a_forged_or_misdirected_reward_is_refused_and_counted() {
         let mut t = trainer(Mitigation::None, 2, |c| c.learning_starts = 1_000);
         t.start(&[frame(0), frame(0)].concat());
         t.actions();
@@ -513,6 +518,33 @@ mod tests {
         assert_eq!((c.raw, c.in_place, c.discarded), (3, 1, 1));
         assert_eq!(t.aligner.stats.discarded_order, 1);
         assert_eq!(c.undelivered(), 1, "r_2 was never delivered");
+    }
+
+    #[test]
+    fn under_align_a_late_reward_lands_on_its_own_transition_and_a_step_needs_its_actions() {
+        // Transitions wait up to 4 ticks for their rewards (the grid's align runs wait delta).
+        let mut t = trainer(Mitigation::Align, 1, |c| {
+            c.learning_starts = 1_000;
+            c.reward_deadline = 4;
+        });
+        t.start(&frame(0));
+        // Each reward is delivered two ticks late, with the value of its own tick.
+        for tick in 0..8u64 {
+            t.actions();
+            let late: Vec<StampedReward> = tick.checked_sub(2).map(|s| reward(s, 0, s as f32)).into_iter().collect();
+            t.step(&frame(tick + 1), &[false], &[&late], &[]).unwrap();
+        }
+        let c = &t.ledger.counts;
+        assert_eq!((c.in_place, c.shifted, c.shift_max), (0, 6, 2));
+        assert_eq!(t.aligner.stats.shifted, 0, "align paired each with its own stamp");
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+        let b = t.agent.replay.sample(64, &mut rng).expect("settled transitions");
+        for (k, r) in b.rewards.iter().enumerate() {
+            let lit = b.obs[k * 50..(k + 1) * 50].iter().position(|&x| x == 1).unwrap();
+            assert_eq!(*r, lit as f32, "transition {k} got the reward of its own tick");
+        }
+        // A step without this tick's actions is refused, not guessed.
+        assert!(t.step(&frame(9), &[false], &[&[]], &[]).is_err());
     }
 
     #[test]

@@ -220,11 +220,11 @@ mod extension {
         assert_eq!((l["shift_max"].as_u64(), l["shift_mean"].as_f64(), l["dropped"].as_u64()), (Some(3), Some(3.0), Some(3)), "{l}");
         let reports = attacker_report(&dir);
         assert_eq!(reports[0]["strategy"]["lag"], 3, "{}", reports[0]);
-        // Its flag is its own: the stock attacker does not know the strategy.
-        let mut cmd = pipeline("catch", 1, 100, &scratch("lag-stock"), "lag-stock");
-        cmd.args(["--attack", "lag"]);
-        let out = run_pipeline(cmd, LIMIT, "lag with the stock attacker");
-        assert!(!out.status.success() && stderr(&out).contains("unknown strategy"), "{}", stderr(&out));
+        // The stock attacker does not know the strategy, and its flag belongs to it alone.
+        let stock = Command::new(bin("attacker")).args(["--run-id", "x", "--strategy", "lag"]).output().unwrap();
+        assert!(!stock.status.success() && stderr(&stock).contains("unknown strategy"), "{}", stderr(&stock));
+        let other = Command::new(bin("attacker-plus")).args(["--run-id", "x", "--strategy", "random", "--lag", "3"]).output().unwrap();
+        assert!(!other.status.success() && stderr(&other).contains("--lag"), "{}", stderr(&other));
     }
 }
 

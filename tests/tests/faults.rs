@@ -234,15 +234,15 @@ fn a_learner_killed_at_a_random_point_resumes_from_its_checkpoint_with_its_count
 fn a_killed_pipeline_leaves_nothing_that_stops_the_next_one_and_spares_live_runs() {
     let (live, _live_id, live_dir) = running("stale-live", 7, "");
     let (dead, dead_id, _) = running("stale-dead", 8, "");
-    // kill -9 every process of the pipeline, the supervisor right after its children, so
-    // nobody is left to clean up.
+    // kill -9 every process of the pipeline with nobody left to clean up: its children are
+    // frozen first (so the supervisor's death signal cannot start a clean exit), then the
+    // supervisor and they are killed.
     let kids: Vec<u32> = ["env-server", "learner"].iter().filter_map(|n| child_named(dead.id(), n)).collect();
     assert_eq!(kids.len(), 2, "the pipeline's env-server and learner are running");
-    for pid in kids {
-        signal_process(pid, Sig::Kill);
-    }
+    kids.iter().for_each(|&pid| signal_process(pid, Sig::Stop));
     signal_group(&dead, Sig::Kill);
     let _ = dead.wait_with_output();
+    kids.iter().for_each(|&pid| signal_process(pid, Sig::Kill));
     // The same run id again: the dead run's shared memory is cleaned when it is claimed.
     let dir = scratch("stale-again");
     let mut c = pipeline("catch", 8, 2_000, &dir, "stale-again");

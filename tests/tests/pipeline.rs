@@ -282,27 +282,42 @@ mod supervisor {
         let mut seeded = Points::new("supervisor stops");
         let mut points = vec![0u64, 3, 30, 4_000];
         points.extend((0..2).map(|_| seeded.ms(0, 3_000).as_millis() as u64));
-        eprintln!("supervisor stops at {points:?} ms");
+        eprintln!("supervisor stops at {points:?} ms after its first line");
+        let mut seen = std::collections::BTreeSet::new();
         for (i, &ms) in points.iter().enumerate() {
             let sig = signals[i % signals.len()];
             let name = format!("sup{i}");
             let id = run_id(&name);
             let dir = scratch(&name);
-            let run = spawn(pipeline("catch", 1, 1_000_000, &dir, &name));
+            // Output to a file: a pipe that an orphan held open would hide it.
+            let log = dir.with_extension("log");
+            let mut cmd = pipeline("catch", 1, 1_000_000, &dir, &name);
+            cmd.stdout(std::process::Stdio::null()).stderr(std::fs::File::create(&log).unwrap());
+            let mut run = cmd.spawn().unwrap();
+            // The points count from its first line, printed once its handlers are in place.
+            let t0 = std::time::Instant::now();
+            while !std::fs::read_to_string(&log).unwrap_or_default().contains("[run] env=") {
+                assert!(t0.elapsed() < Duration::from_secs(60), "rdattack run never started");
+                std::thread::sleep(Duration::from_millis(1));
+            }
             std::thread::sleep(Duration::from_millis(ms));
             signal_process(run.id(), sig);
-            let out = wait_with_watchdog(run, Duration::from_secs(120), "a stopped rdattack run");
-            // Orphans would be re-parented and live on; give a departing one a moment.
-            let t0 = std::time::Instant::now();
-            while !processes_of(&id).is_empty() && t0.elapsed() < Duration::from_secs(5) {
-                std::thread::sleep(Duration::from_millis(50));
-            }
+            let status = exits_within(&mut run, Duration::from_secs(120)).unwrap_or_else(|| {
+                signal_process(run.id(), Sig::Kill);
+                panic!("{sig:?} after {ms} ms: rdattack run did not end")
+            });
+            let err = std::fs::read_to_string(&log).unwrap_or_default();
             let left = processes_of(&id);
-            assert!(left.is_empty(), "{sig:?} after {ms} ms left {left:?}; stderr:\n{}", stderr(&out));
-            if dir.join("summary.json").is_file() {
+            assert!(left.is_empty(), "{sig:?} after {ms} ms left {left:?}; stderr:\n{err}");
+            // Stopped before the learner had anything to save: 128 + the signal; else the
+            // learner's exit, 0 after it saved.
+            let code = status.code();
+            assert!(code == Some(0) || code == Some(128 + sig.number()), "{sig:?} after {ms} ms: exit {status}; stderr:\n{err}");
+            if code == Some(0) {
                 let s = summary(&dir);
                 assert_eq!(s["status"], "interrupted", "{sig:?} after {ms} ms");
                 assert_reconciles(&s["ledger"]);
+                assert!(dir.join("checkpoint/state.json").is_file(), "the interrupted run kept its checkpoint");
             }
             // The run id is free: a short run claims it and finishes.
             let again = scratch(&format!("{name}-again"));
@@ -310,6 +325,9 @@ mod supervisor {
             c.arg("--run-id").arg(&id);
             let out = wait_with_watchdog(spawn(c), Duration::from_secs(120), "a run on the freed id");
             assert!(out.status.success(), "{sig:?} after {ms} ms: the run id stayed claimed:\n{}", stderr(&out));
+            seen.insert(code == Some(0));
         }
+        // The points cover both cases: stopped while starting, and stopped mid-run.
+        assert_eq!(seen.len(), 2, "exit codes seen: {seen:?}");
     }
 }
