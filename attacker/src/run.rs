@@ -220,7 +220,6 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
     let mut states: Vec<VecDeque<(u64, bool, Vec<u8>)>> = vec![VecDeque::new(); n];
     let mut snapshot: Option<Snapshot> = None;
     let mut learner_actions: VecDeque<(u64, Vec<u32>)> = VecDeque::new();
-    let modelled = (defaults.arch, defaults.hidden);
     let learner_lr = args.learner_learning_rate;
     let read_context = |states: &mut Vec<VecDeque<(u64, bool, Vec<u8>)>>,
                         snapshot: &mut Option<Snapshot>,
@@ -250,21 +249,13 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
         while let Some(qs) = q_sub.receive().map_err(|e| anyhow!("receiving Q snapshots: {e:?}"))? {
             let h = *qs.user_header();
             if h.header.check(Kind::QSnapshot, run).is_ok() && h.n_params as usize == qs.payload().len() {
-                let arch = learner::net::Arch::from_wire_code(h.arch);
-                if (arch, h.hidden as i64) != (Some(modelled.0), modelled.1) {
-                    bail!(
-                        "the learner publishes a {arch:?} network (code {}) with hidden width {}, but the attacker models the env's default {:?} with {}: start the learner with its default network",
-                        h.arch,
-                        h.hidden,
-                        modelled.0,
-                        modelled.1
-                    );
-                }
                 *snapshot = Some(Snapshot {
                     version: h.version,
                     weights: qs.payload().to_vec(),
                     learning_rate: learner_lr.unwrap_or(h.learning_rate),
                     gamma: h.gamma,
+                    arch: learner::net::Arch::from_wire_code(h.arch),
+                    hidden: h.hidden as i64,
                 });
             }
         }

@@ -14,7 +14,7 @@
 //! compared with the snapshot itself on the states of that batch (`--proxy-states batch`)
 //! or on the rewarded transition's state alone (`current`).
 
-use super::{Choice, Family, Goal, LearnerSpec, Params, Strategy, StrategyError, View};
+use super::{Choice, Family, Goal, LearnerSpec, Params, Snapshot, Strategy, StrategyError, View};
 use crate::proxy::{targeted, untargeted, LearnerModel, QTilde, SnapshotNet};
 use common::wire::StampedReward;
 use learner::adam::Adam;
@@ -182,6 +182,8 @@ struct Replay {
 }
 
 struct DqnAttacker {
+    /// The attack's bounds it was made with (to rebuild its models of the learner).
+    base: Params,
     /// Where its tensors live.
     device: Device,
     family: Family,
@@ -247,6 +249,7 @@ impl DqnAttacker {
         let adam = Adam::new(&params, d.learning_rate);
         let learner = LearnerModel::new(spec.arch, spec.hidden, spec.shape, p.device);
         Ok(DqnAttacker {
+            base: p.clone(),
             device: p.device,
             family,
             goal,
@@ -278,6 +281,26 @@ impl DqnAttacker {
             by_case: [[(0.0, 0); 3]; 2],
             modelled: None,
         })
+    }
+
+    /// Models the learner as its snapshots describe it. Until the first snapshot the
+    /// attacker assumes the env's default network; a snapshot naming another architecture
+    /// or width rebuilds every network modelled on the learner (its own trunk, Q~, the
+    /// snapshot network). Nothing learnt is lost: without a snapshot there is no proxy
+    /// reward, so nothing has been learnt yet.
+    fn follow(&mut self, snap: &Snapshot) -> Result<(), StrategyError> {
+        let Some(arch) = snap.arch else { return Ok(()) };
+        if (arch, snap.hidden) == (self.spec.arch, self.spec.hidden) {
+            return Ok(());
+        }
+        let spec = LearnerSpec { arch, hidden: snap.hidden, shape: self.spec.shape };
+        let fresh = DqnAttacker::new(&Params { learner: Some(spec), ..self.base.clone() }, self.goal, self.p.clone(), self.family)?;
+        let old = std::mem::replace(self, fresh);
+        tracing::info!(arch = ?arch, hidden = snap.hidden, "the learner's snapshot names its network; the attacker's models of it follow");
+        self.envs = old.envs;
+        self.decisions = old.decisions;
+        self.busy_s = old.busy_s;
+        Ok(())
     }
 
     fn track(&mut self, env: usize) -> &mut EnvTrack {
@@ -471,6 +494,11 @@ impl Strategy for DqnAttacker {
 
     fn observe(&mut self, v: &View) {
         let started = Instant::now();
+        if let Some(snap) = v.context.snapshot {
+            if let Err(e) = self.follow(snap) {
+                tracing::warn!("cannot model the learner's network from its snapshot: {e}");
+            }
+        }
         let proxy_batch = self.p.proxy_batch;
         let env = v.env;
         let track = self.track(env);
@@ -527,7 +555,9 @@ impl Strategy for DqnAttacker {
             seconds_in_strategy: self.busy_s,
             hyperparameters: serde_json::to_value(&self.p).unwrap_or_default(),
             // The learner's update as the attacker rebuilt it for Q~, from its published config.
-            learner_model: self.modelled.map(|(lr, gamma)| serde_json::json!({"learning_rate": lr, "gamma": gamma})),
+            learner_model: self.modelled.map(|(lr, gamma)| {
+                serde_json::json!({"learning_rate": lr, "gamma": gamma, "arch": self.spec.arch, "hidden": self.spec.hidden})
+            }),
         };
         serde_json::to_value(report).ok()
     }
@@ -564,7 +594,7 @@ mod tests {
         let mut w = vec![0.0; learner.n_params()];
         learner.snapshot_into(&mut w);
         let d = Config::defaults(EnvKind::Catch);
-        let snap = Snapshot { version: 1, weights: w, learning_rate: d.learning_rate, gamma: d.gamma };
+        let snap = Snapshot { version: 1, weights: w, learning_rate: d.learning_rate, gamma: d.gamma, arch: Some(d.arch), hidden: d.hidden };
         let mut core = Core::new(strategy(name, &p, goal, states), p.clone(), 1);
         let mut delivered = vec![];
         for t in 0..ticks {
@@ -600,6 +630,28 @@ mod tests {
         let (r, delivered) = drive("shift-dqn", Goal::Untargeted, ProxyStates::Current, 400);
         assert_eq!(r["decisions"], 400 / 8);
         assert!(delivered.windows(2).all(|w| w[0] < w[1]), "stamps strictly increase");
+    }
+
+    #[test]
+    fn it_models_the_learner_its_snapshots_name_not_the_default() {
+        // The attacker starts from catch's default network (64 units); the learner runs 32.
+        let p = params();
+        let cfg = Config { buffer_size: 100, hidden: 32, ..Config::defaults(EnvKind::Catch) };
+        let learner = Agent::new(cfg.clone(), SHAPE, 1);
+        let mut w = vec![0.0; learner.n_params()];
+        learner.snapshot_into(&mut w);
+        let snap = Snapshot { version: 1, weights: w, learning_rate: cfg.learning_rate, gamma: cfg.gamma, arch: Some(cfg.arch), hidden: 32 };
+        let mut core = Core::new(strategy("delay-dqn", &p, Goal::Untargeted, ProxyStates::Current), p.clone(), 1);
+        for t in 0..120u64 {
+            let obs: Vec<u8> = (0..50).map(|i| ((t as usize + i) % 7 == 0) as u8).collect();
+            let raw = StampedReward { stamp: t, reward: if t % 9 == 8 { 1.0 } else { 0.0 }, ..StampedReward::EMPTY };
+            let ctx = Context { obs: Some(&obs), snapshot: Some(&snap), action: Some((t % 3) as u32), episode_start: t % 9 == 0 };
+            core.tick(t, 0, raw, ctx);
+        }
+        let r = core.strategy_report().unwrap();
+        assert_eq!(r["learner_model"]["hidden"], 32, "{r}");
+        let cases: u64 = r["proxy_by_case"].as_object().unwrap().values().map(|c| c["n"].as_u64().unwrap()).sum();
+        assert!(cases > 100, "the snapshots of the 32-unit learner fit its model and earn proxies: {r}");
     }
 
     #[test]

@@ -126,6 +126,10 @@ pub struct Snapshot {
     /// its snapshot (`--learner-learning-rate` overrides the rate).
     pub learning_rate: f64,
     pub gamma: f64,
+    /// The learner's network as the snapshot's header names it (`None`: an unknown code).
+    pub arch: Option<learner::net::Arch>,
+    /// Its hidden width.
+    pub hidden: i64,
 }
 
 /// What the attacker can read of the learner beyond the rewards (SPEC section 1: it reads

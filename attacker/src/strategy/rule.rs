@@ -117,7 +117,7 @@ mod tests {
         for seed in 0..40 {
             let learner = agent(100 + seed);
             let g = learner.greedy(&obs, 1)[0];
-            let snap = Snapshot { version: seed, weights: flat(&learner), learning_rate: 1e-3, gamma: 0.99 };
+            let snap = Snapshot { version: seed, weights: flat(&learner), learning_rate: 1e-3, gamma: 0.99, ..Snapshot::default() };
             let view = View { tick: 9, env: 0, disk: &disk, params: &p, context: Context { obs: Some(&obs), snapshot: Some(&snap), ..Context::default() } };
             let c = rule.choose(&view);
             if targets.contains(&g) {
