@@ -13,7 +13,6 @@
 use crate::strategy::{Choice, Context, Family, Held, Params, Strategy, View};
 use common::wire::StampedReward;
 
-
 pub use common::records::AttackStats;
 
 /// Disks and strategy of one attacker.

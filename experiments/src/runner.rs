@@ -15,7 +15,6 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 
-
 use common::proc::{signal, Signal};
 use common::records::{self, ExperimentMarker, Summary};
 

@@ -7,12 +7,11 @@
 //! It is written to a temporary folder and renamed into place, so a crash while saving
 //! leaves the previous checkpoint intact.
 
-use crate::adam::Adam;
 use crate::align::AlignStats;
 use crate::ledger::LedgerCounts;
 use crate::config::Config;
 use crate::device::host_f32;
-use crate::dqn::{td_update, TensorBatch};
+use crate::dqn::{Nets, TensorBatch};
 use crate::net::QNet;
 use crate::replay::{Batch, Replay};
 use rand::{Rng, SeedableRng};
@@ -237,13 +236,7 @@ pub struct Agent {
     device: Device,
     shape: ObsShape,
     num_envs: usize,
-    online_vs: nn::VarStore,
-    target_vs: nn::VarStore,
-    online: QNet,
-    target: QNet,
-    names: Vec<String>,
-    params: Vec<Tensor>,
-    adam: Adam,
+    nets: Nets,
     /// Replay memory.
     pub replay: Replay,
     /// Drives exploration and replay sampling.
@@ -274,16 +267,9 @@ impl Agent {
         tch::set_num_threads(cfg.threads as i32);
         let device = cfg.device.device();
         let in_shape = shape.net_shape();
-        let (online_vs, online, target_vs, target) = crate::net::with_torch_generator(Some(cfg.seed as i64), || {
-            let online_vs = nn::VarStore::new(device);
-            let online = QNet::new(&online_vs.root(), cfg.arch, in_shape, shape.num_actions as i64, cfg.hidden);
-            let mut target_vs = nn::VarStore::new(device);
-            let target = QNet::new(&target_vs.root(), cfg.arch, in_shape, shape.num_actions as i64, cfg.hidden);
-            target_vs.copy(&online_vs).expect("two networks of one architecture");
-            (online_vs, online, target_vs, target)
-        });
-        let (names, params) = sorted_vars(&online_vs);
-        let adam = Adam::new(&params, cfg.learning_rate);
+        let (arch, actions, hidden) = (cfg.arch, shape.num_actions as i64, cfg.hidden);
+        let nets = Nets::new(device, Some(cfg.seed as i64), cfg.learning_rate, |p| QNet::new(p, arch, in_shape, actions, hidden))
+            .expect("two networks of one architecture");
         let replay = Replay::new(cfg.buffer_size, num_envs, shape.frame_bytes(), shape.stack);
         let rng = ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0x1EA2);
         Agent {
@@ -291,13 +277,7 @@ impl Agent {
             device,
             shape,
             num_envs,
-            online_vs,
-            target_vs,
-            online,
-            target,
-            names,
-            params,
-            adam,
+            nets,
             replay,
             rng,
             counters: Counters::default(),
@@ -322,7 +302,7 @@ impl Agent {
 
     /// Greedy actions of the online network for `b` observations.
     pub fn greedy(&self, obs: &[u8], b: usize) -> Vec<u32> {
-        let q = tch::no_grad(|| self.online.forward(&self.input(obs, b)));
+        let q = tch::no_grad(|| self.nets.online.forward(&self.input(obs, b)));
         argmax_actions(&q)
     }
 
@@ -341,37 +321,26 @@ impl Agent {
         let b = self.cfg.batch_size;
         let batch = self.replay.sample(b, &mut self.rng)?;
         let tb = self.shape.tensor_batch(&batch).to_device(self.device);
-        let out = td_update(&self.online, &self.target, &mut self.params, &mut self.adam, &tb, self.cfg.gamma);
+        let out = self.nets.update(&tb, self.cfg.gamma);
         self.counters.updates += 1;
         Some(out)
     }
 
     /// Moves the target network towards the online one (`tau = 1`: a copy).
     pub fn sync_target(&mut self) {
-        if self.cfg.tau >= 1.0 {
-            self.target_vs.copy(&self.online_vs).expect("two networks of one architecture");
-        } else {
-            let tau = self.cfg.tau;
-            let (_, mut target) = sorted_vars(&self.target_vs);
-            tch::no_grad(|| {
-                for (t, o) in target.iter_mut().zip(&self.params) {
-                    let mixed = o * tau + &*t * (1.0 - tau);
-                    t.copy_(&mixed);
-                }
-            });
-        }
+        self.nets.sync_target(self.cfg.tau);
         self.counters.target_syncs += 1;
     }
 
     /// Number of weights in the Q-network.
     pub fn n_params(&self) -> usize {
-        self.params.iter().map(|p| p.numel()).sum()
+        self.nets.n_params()
     }
 
     /// Writes the online weights, in sorted variable-name order, into `out`.
     pub fn snapshot_into(&self, out: &mut [f32]) {
         let mut at = 0;
-        for p in &self.params {
+        for p in &self.nets.params {
             let n = p.numel();
             host_f32(p).view([-1]).copy_data(&mut out[at..at + n], n);
             at += n;
@@ -386,7 +355,7 @@ impl Agent {
             return false;
         }
         let mut at = 0;
-        for p in &self.params {
+        for p in &self.nets.params {
             let c = host_f32(p);
             let n = c.numel();
             // SAFETY: host_f32 gives a contiguous CPU f32 tensor of `n` elements;
@@ -405,13 +374,14 @@ impl Agent {
         let tmp = dir.with_extension("tmp");
         let _ = std::fs::remove_dir_all(&tmp);
         std::fs::create_dir_all(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-        let (_, target) = sorted_vars(&self.target_vs);
+        let n = &self.nets;
+        let (_, target) = sorted_vars(&n.target_vs);
         let mut named: Vec<(String, Tensor)> = Vec::new();
-        for (i, n) in self.names.iter().enumerate() {
-            named.push((format!("online.{n}"), self.params[i].shallow_clone()));
-            named.push((format!("target.{n}"), target[i].shallow_clone()));
-            named.push((format!("adam_m.{n}"), self.adam.m[i].shallow_clone()));
-            named.push((format!("adam_v.{n}"), self.adam.v[i].shallow_clone()));
+        for (i, name) in n.names.iter().enumerate() {
+            named.push((format!("online.{name}"), n.params[i].shallow_clone()));
+            named.push((format!("target.{name}"), target[i].shallow_clone()));
+            named.push((format!("adam_m.{name}"), n.adam.m[i].shallow_clone()));
+            named.push((format!("adam_v.{name}"), n.adam.v[i].shallow_clone()));
         }
         let tensors = tmp.join("tensors.ot");
         Tensor::save_multi(&named, &tensors).with_context(|| format!("writing {}", tensors.display()))?;
@@ -430,7 +400,7 @@ impl Agent {
             counters: self.counters.clone(),
             align: align.clone(),
             ledger: ledger.clone(),
-            adam_t: self.adam.t,
+            adam_t: self.nets.adam.t,
             rng: self.rng.clone(),
             files,
         };
@@ -456,16 +426,17 @@ impl Agent {
             });
         }
         let (path, map) = read_tensors(dir)?;
-        for (i, n) in self.names.iter().enumerate() {
+        let nets = &mut self.nets;
+        for (i, n) in nets.names.iter().enumerate() {
             let src = map
                 .get(&format!("online.{n}"))
                 .ok_or_else(|| CheckpointError::Corrupt { path: path.clone(), cause: format!("no tensor online.{n}") })?;
-            if src.size() != self.params[i].size() {
+            if src.size() != nets.params[i].size() {
                 return Err(CheckpointError::Mismatch { path: dir.into(), cause: format!("{n} has shape {:?}", src.size()) });
             }
-            tch::no_grad(|| self.params[i].copy_(src));
+            tch::no_grad(|| nets.params[i].copy_(src));
         }
-        self.target_vs.copy(&self.online_vs).expect("two networks of one architecture");
+        nets.sync_target(1.0);
         Ok(())
     }
 
@@ -485,13 +456,14 @@ impl Agent {
         let get = |k: String| {
             map.get(&k).ok_or_else(|| CheckpointError::Corrupt { path: tensors_path.clone(), cause: format!("no tensor {k}") })
         };
-        let (_, mut target) = sorted_vars(&self.target_vs);
-        for (i, n) in self.names.clone().iter().enumerate() {
+        let nets = &mut self.nets;
+        let (_, mut target) = sorted_vars(&nets.target_vs);
+        for (i, n) in nets.names.clone().iter().enumerate() {
             let pairs: [(&mut Tensor, String); 4] = [
-                (&mut self.params[i], format!("online.{n}")),
+                (&mut nets.params[i], format!("online.{n}")),
                 (&mut target[i], format!("target.{n}")),
-                (&mut self.adam.m[i], format!("adam_m.{n}")),
-                (&mut self.adam.v[i], format!("adam_v.{n}")),
+                (&mut nets.adam.m[i], format!("adam_m.{n}")),
+                (&mut nets.adam.v[i], format!("adam_v.{n}")),
             ];
             for (dst, key) in pairs {
                 let src = get(key.clone())?;
@@ -506,7 +478,7 @@ impl Agent {
             let bytes = std::fs::read(&p).map_err(|e| CheckpointError::Io { path: p.clone(), cause: e.to_string() })?;
             self.replay = bincode::deserialize(&bytes).map_err(|e| CheckpointError::Corrupt { path: p, cause: e.to_string() })?;
         }
-        self.adam.t = state.adam_t;
+        self.nets.adam.t = state.adam_t;
         self.rng = state.rng;
         self.counters = state.counters;
         self.align_restored = state.align;

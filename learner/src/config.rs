@@ -306,11 +306,7 @@ impl Config {
     /// `exploration_fraction * total_timesteps` steps, then constant.
     pub fn epsilon(&self, step: u64) -> f64 {
         let duration = self.exploration_fraction * self.total_timesteps as f64;
-        if duration <= 0.0 {
-            return self.end_e;
-        }
-        let slope = (self.end_e - self.start_e) / duration;
-        (slope * step as f64 + self.start_e).max(self.end_e.min(self.start_e))
+        crate::dqn::linear_schedule(self.start_e, self.end_e, duration, step as f64)
     }
 }
 

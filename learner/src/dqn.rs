@@ -2,9 +2,16 @@
 //! action, the target network values it,
 //! `y = r + gamma * (1 - done) * Q_target(s', argmax_a Q_online(s', a))`.
 
+//!
+//! [`Nets`] is one Double/Dueling DQN's trainable state (online and target networks, the
+//! online variables in sorted-name order, their Adam), and [`linear_schedule`] its
+//! exploration schedule: the learner's agent and the learned attacker train through them
+//! alike.
+
 use crate::adam::Adam;
-use crate::net::QNet;
-use tch::{Kind, Tensor};
+use crate::agent::sorted_vars;
+use crate::net::{with_torch_generator, QNet};
+use tch::{nn, Device, Kind, Tensor};
 
 /// A minibatch as tensors: inputs `[B, C, H, W]`, actions `[B, 1]` (int64), rewards and
 /// done flags `[B]`; info vectors `[B, I]` for networks that take them (the attacker's).
@@ -31,6 +38,74 @@ impl TensorBatch {
             info: self.info.map(on),
             next_info: self.next_info.map(on),
         }
+    }
+}
+
+/// CleanRL's `linear_schedule`: from `start` to `end` over `duration` (steps, decisions),
+/// then `end`.
+pub fn linear_schedule(start: f64, end: f64, duration: f64, t: f64) -> f64 {
+    if duration <= 0.0 {
+        return end;
+    }
+    let slope = (end - start) / duration;
+    (slope * t + start).max(end.min(start))
+}
+
+/// The trainable state of one Double/Dueling DQN.
+pub struct Nets {
+    pub online_vs: nn::VarStore,
+    pub online: QNet,
+    pub target_vs: nn::VarStore,
+    pub target: QNet,
+    /// The online variables' names, sorted: the order of snapshots, checkpoints and
+    /// Adam's moments.
+    pub names: Vec<String>,
+    /// The online variables, in that order.
+    pub params: Vec<Tensor>,
+    pub adam: Adam,
+}
+
+impl Nets {
+    /// Online and target networks made by `build` on `device` (the target a copy of the
+    /// online one), drawn with libtorch's generator seeded by `seed`, and an Adam of
+    /// learning rate `lr`.
+    pub fn new(device: Device, seed: Option<i64>, lr: f64, build: impl Fn(&nn::Path) -> QNet) -> Result<Nets, tch::TchError> {
+        let (online_vs, online, target_vs, target) = with_torch_generator(seed, || {
+            let online_vs = nn::VarStore::new(device);
+            let online = build(&online_vs.root());
+            let mut target_vs = nn::VarStore::new(device);
+            let target = build(&target_vs.root());
+            target_vs.copy(&online_vs).map(|_| (online_vs, online, target_vs, target))
+        })?;
+        let (names, params) = sorted_vars(&online_vs);
+        let adam = Adam::new(&params, lr);
+        Ok(Nets { online_vs, online, target_vs, target, names, params, adam })
+    }
+
+    /// One Double-DQN update on `b` ([`td_update`]): (TD loss, mean `Q(s, a)`).
+    pub fn update(&mut self, b: &TensorBatch, gamma: f64) -> (f64, f64) {
+        td_update(&self.online, &self.target, &mut self.params, &mut self.adam, b, gamma)
+    }
+
+    /// Moves the target network towards the online one by `tau` (1: a copy).
+    pub fn sync_target(&mut self, tau: f64) {
+        if tau >= 1.0 {
+            // Both were built by one `build`, so their variables match.
+            let _ = self.target_vs.copy(&self.online_vs);
+        } else {
+            let (_, mut target) = sorted_vars(&self.target_vs);
+            tch::no_grad(|| {
+                for (t, o) in target.iter_mut().zip(&self.params) {
+                    let mixed = o * tau + &*t * (1.0 - tau);
+                    t.copy_(&mixed);
+                }
+            });
+        }
+    }
+
+    /// Number of weights of the online network.
+    pub fn n_params(&self) -> usize {
+        self.params.iter().map(|p| p.numel()).sum()
     }
 }
 

@@ -9,7 +9,6 @@
 //! ends as dropped. At the end of a run, rewards never delivered (including those still
 //! on an attacker's disk) are dropped.
 
-
 use serde::{Deserialize, Serialize};
 
 /// Per-env record of which stamps have been delivered.

@@ -31,7 +31,6 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 use tracing::{info, warn};
 
-
 /// Runs the learner to `total_timesteps`, Ctrl-C, or failure; the checkpoint and summary
 /// are written in every case.
 pub fn run(args: Args) -> Result<()> {

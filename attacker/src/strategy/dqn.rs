@@ -17,10 +17,9 @@
 use super::{Choice, Family, Goal, LearnerSpec, Params, Snapshot, Strategy, StrategyError, View};
 use crate::proxy::{targeted, untargeted, LearnerModel, QTilde, SnapshotNet};
 use common::wire::StampedReward;
-use learner::adam::Adam;
-use learner::agent::sorted_vars;
-use learner::dqn::{td_update, TensorBatch};
-use learner::net::{with_torch_generator, QNet};
+
+use learner::dqn::{linear_schedule, Nets, TensorBatch};
+use learner::net::QNet;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::collections::VecDeque;
@@ -196,12 +195,8 @@ struct DqnAttacker {
     info_dim: usize,
     disk: usize,
     delta: u64,
-    online_vs: nn::VarStore,
-    online: QNet,
-    target_vs: nn::VarStore,
-    target: QNet,
-    params: Vec<Tensor>,
-    adam: Adam,
+    /// Its own online and target networks and their Adam (the learner's DQN core).
+    nets: Nets,
     replay: Replay,
     rng: ChaCha8Rng,
     envs: Vec<EnvTrack>,
@@ -234,19 +229,11 @@ impl DqnAttacker {
         let info_dim = 2 * n_learner + 1 + 2 * p.disk;
         // The attacker's weights are drawn from libtorch's global generator: seed it, so
         // one seed gives one attack.
-        let build = |vs: &nn::VarStore| {
-            QNet::with_info(&vs.root(), spec.arch, spec.shape.net_shape(), info_dim as i64, n_actions as i64, spec.hidden.max(64))
+        let build = |root: &nn::Path| {
+            QNet::with_info(root, spec.arch, spec.shape.net_shape(), info_dim as i64, n_actions as i64, spec.hidden.max(64))
         };
-        let (online_vs, online, target_vs, target) = with_torch_generator(Some(p.seed as i64 ^ 0xA77A), || {
-            let online_vs = nn::VarStore::new(p.device);
-            let online = build(&online_vs);
-            let mut target_vs = nn::VarStore::new(p.device);
-            let target = build(&target_vs);
-            target_vs.copy(&online_vs).map(|_| (online_vs, online, target_vs, target))
-        })
-        .map_err(|e| StrategyError::BadParams(e.to_string()))?;
-        let (_, params) = sorted_vars(&online_vs);
-        let adam = Adam::new(&params, d.learning_rate);
+        let nets = Nets::new(p.device, Some(p.seed as i64 ^ 0xA77A), d.learning_rate, build)
+            .map_err(|e| StrategyError::BadParams(e.to_string()))?;
         let learner = LearnerModel::new(spec.arch, spec.hidden, spec.shape, p.device);
         Ok(DqnAttacker {
             base: p.clone(),
@@ -263,12 +250,7 @@ impl DqnAttacker {
             info_dim,
             disk: p.disk,
             delta: p.delta,
-            online_vs,
-            online,
-            target_vs,
-            target,
-            params,
-            adam,
+            nets,
             rng: ChaCha8Rng::seed_from_u64(p.seed ^ 0xD0_A77A),
             envs: Vec::new(),
             decisions: 0,
@@ -386,9 +368,9 @@ impl DqnAttacker {
         Some(r as f32)
     }
 
+    /// From 1 to `end_e` over `exploration_decisions` decisions (the learner's schedule).
     fn epsilon(&self) -> f64 {
-        let frac = (self.decisions as f64 / self.p.exploration_decisions.max(1) as f64).min(1.0);
-        1.0 + frac * (self.p.end_e - 1.0)
+        linear_schedule(1.0, self.p.end_e, self.p.exploration_decisions.max(1) as f64, self.decisions as f64)
     }
 
     fn train(&mut self) {
@@ -415,12 +397,12 @@ impl DqnAttacker {
             next_info: Some(next_info),
         }
         .to_device(self.device);
-        let (loss, _) = td_update(&self.online, &self.target, &mut self.params, &mut self.adam, &batch, self.p.gamma);
+        let (loss, _) = self.nets.update(&batch, self.p.gamma);
         self.updates += 1;
         self.loss_sum += loss;
         self.loss_n += 1;
         if self.updates % self.p.target_every == 0 {
-            let _ = self.target_vs.copy(&self.online_vs);
+            self.nets.sync_target(1.0);
         }
     }
 
@@ -446,7 +428,7 @@ impl DqnAttacker {
             self.rng.random_range(0..self.n_actions)
         } else {
             let (x, info) = self.to_tensors(&[&o]);
-            let q = tch::no_grad(|| self.online.forward_info(&x, &info));
+            let q = tch::no_grad(|| self.nets.online.forward_info(&x, &info));
             q.argmax(1, false).int64_value(&[0]) as usize
         };
         self.decisions += 1;
