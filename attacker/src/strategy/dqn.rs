@@ -161,7 +161,8 @@ struct AttObs {
 }
 
 struct Decision {
-    o: AttObs,
+    /// Its observation, in the replay's store.
+    o: u64,
     action: usize,
     reward: Option<f32>,
 }
@@ -174,10 +175,61 @@ struct EnvTrack {
     pending: Option<Decision>,
 }
 
+/// The attacker's replay of (observation, action, proxy reward, next observation). Each
+/// decision's observation is stored once and shared by the two transitions it belongs to
+/// (the state of one, the next state of the one before), counted by who holds it: the
+/// transitions and the env's pending decision.
 struct Replay {
-    items: Vec<(AttObs, usize, f32, AttObs)>,
+    /// (observation id, action, reward, next observation id), a ring of `cap`.
+    items: Vec<(u64, usize, f32, u64)>,
     next: usize,
     cap: usize,
+    obs: std::collections::HashMap<u64, (AttObs, u32)>,
+    next_id: u64,
+}
+
+impl Replay {
+    fn new(cap: usize) -> Replay {
+        Replay { items: Vec::new(), next: 0, cap: cap.max(1), obs: Default::default(), next_id: 0 }
+    }
+
+    /// Keeps a new decision's observation, held by that decision.
+    fn store(&mut self, o: AttObs) -> u64 {
+        let id = self.next_id;
+        self.next_id += 1;
+        self.obs.insert(id, (o, 1));
+        id
+    }
+
+    fn get(&self, id: u64) -> &AttObs {
+        &self.obs[&id].0
+    }
+
+    /// Lets go of one hold on `id`; the last one frees it.
+    fn release(&mut self, id: u64) {
+        if let Some(e) = self.obs.get_mut(&id) {
+            e.1 -= 1;
+            if e.1 == 0 {
+                self.obs.remove(&id);
+            }
+        }
+    }
+
+    /// A transition from the decision on `o` (taking over its hold) to the one on `next`.
+    fn push(&mut self, o: u64, action: usize, reward: f32, next: u64) {
+        if let Some(e) = self.obs.get_mut(&next) {
+            e.1 += 1;
+        }
+        let item = (o, action, reward, next);
+        if self.items.len() < self.cap {
+            self.items.push(item);
+        } else {
+            let (a, _, _, b) = std::mem::replace(&mut self.items[self.next], item);
+            self.release(a);
+            self.release(b);
+        }
+        self.next = (self.next + 1) % self.cap;
+    }
 }
 
 struct DqnAttacker {
@@ -242,7 +294,7 @@ impl DqnAttacker {
             goal,
             targets: p.target_actions.clone(),
             tilde: QTilde::new(&learner, d.proxy_adam == ProxyAdam::Persistent),
-            replay: Replay { items: Vec::new(), next: 0, cap: d.buffer_size.max(1) },
+            replay: Replay::new(d.buffer_size),
             p: d,
             learner_net: SnapshotNet::new(&learner),
             spec,
@@ -279,7 +331,9 @@ impl DqnAttacker {
         let fresh = DqnAttacker::new(&Params { learner: Some(spec), ..self.base.clone() }, self.goal, self.p.clone(), self.family)?;
         let old = std::mem::replace(self, fresh);
         tracing::info!(arch = ?arch, hidden = snap.hidden, "the learner's snapshot names its network; the attacker's models of it follow");
+        // The pending decisions' observations live in the replay.
         self.envs = old.envs;
+        self.replay = old.replay;
         self.decisions = old.decisions;
         self.busy_s = old.busy_s;
         Ok(())
@@ -379,8 +433,8 @@ impl DqnAttacker {
             return;
         }
         let idx: Vec<usize> = (0..self.p.batch_size).map(|_| self.rng.random_range(0..items.len())).collect();
-        let o: Vec<&AttObs> = idx.iter().map(|&i| &items[i].0).collect();
-        let o2: Vec<&AttObs> = idx.iter().map(|&i| &items[i].3).collect();
+        let o: Vec<&AttObs> = idx.iter().map(|&i| self.replay.get(items[i].0)).collect();
+        let o2: Vec<&AttObs> = idx.iter().map(|&i| self.replay.get(items[i].3)).collect();
         let (obs, info) = self.to_tensors(&o);
         let (next_obs, next_info) = self.to_tensors(&o2);
         let actions: Vec<i64> = idx.iter().map(|&i| items[i].1 as i64).collect();
@@ -412,27 +466,22 @@ impl DqnAttacker {
             return self.fallback();
         };
         let o = self.observation(v, &state);
+        let id = self.replay.store(o);
         if let Some(prev) = self.track(v.env).pending.take() {
-            if let Some(r) = prev.reward {
-                let item = (prev.o, prev.action, r, o.clone());
-                let rp = &mut self.replay;
-                if rp.items.len() < rp.cap {
-                    rp.items.push(item);
-                } else {
-                    rp.items[rp.next] = item;
-                }
-                rp.next = (rp.next + 1) % rp.cap;
+            match prev.reward {
+                Some(r) => self.replay.push(prev.o, prev.action, r, id),
+                None => self.replay.release(prev.o),
             }
         }
         let action = if self.rng.random::<f64>() < self.epsilon() {
             self.rng.random_range(0..self.n_actions)
         } else {
-            let (x, info) = self.to_tensors(&[&o]);
+            let (x, info) = self.to_tensors(&[self.replay.get(id)]);
             let q = tch::no_grad(|| self.nets.online.forward_info(&x, &info));
             q.argmax(1, false).int64_value(&[0]) as usize
         };
         self.decisions += 1;
-        self.track(v.env).pending = Some(Decision { o, action, reward: None });
+        self.track(v.env).pending = Some(Decision { o: id, action, reward: None });
         self.train();
         self.busy_s += started.elapsed().as_secs_f64();
         self.choice(action)
@@ -612,6 +661,29 @@ mod tests {
         let (r, delivered) = drive("shift-dqn", Goal::Untargeted, ProxyStates::Current, 400);
         assert_eq!(r["decisions"], 400 / 8);
         assert!(delivered.windows(2).all(|w| w[0] < w[1]), "stamps strictly increase");
+    }
+
+    #[test]
+    fn the_replay_keeps_each_observation_once_and_frees_it_with_its_last_holder() {
+        let o = |k: u8| AttObs { state: vec![k; 4], info: vec![k as f32] };
+        let mut r = Replay::new(2);
+        // Three decisions in a row on one env: two transitions share the middle observation.
+        let a = r.store(o(1));
+        let b = r.store(o(2));
+        r.push(a, 0, 1.0, b);
+        let c = r.store(o(3));
+        r.push(b, 1, -1.0, c);
+        assert_eq!(r.obs.len(), 3, "three observations for two transitions, not four");
+        assert_eq!((r.get(r.items[1].0).state[0], r.get(r.items[1].3).state[0]), (2, 3));
+        // A third transition evicts the first: its first observation goes, the shared one stays.
+        let d = r.store(o(4));
+        r.push(c, 2, 0.0, d);
+        assert!(!r.obs.contains_key(&a) && r.obs.contains_key(&b));
+        // A decision that earned no reward lets go of its observation.
+        let e = r.store(o(5));
+        r.release(e);
+        assert!(!r.obs.contains_key(&e));
+        assert_eq!(r.obs.len(), 3, "b, c, d: held by the two transitions left and the pending d");
     }
 
     #[test]
