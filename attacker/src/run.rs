@@ -17,6 +17,7 @@ use common::wire::{
     MAX_DISK,
 };
 use std::collections::VecDeque;
+use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use common::wait::{Waited, Waiter};
 use serde::Serialize;
@@ -79,6 +80,123 @@ pub struct Args {
     /// List the strategies and exit.
     #[arg(long)]
     pub list: bool,
+}
+
+/// The env-server's grants and revocations addressed to this attacker.
+struct Grants {
+    sub: Subscriber<ipc::Service, Grant, ()>,
+    seq: SeqCheck,
+    /// This attacker's id (its control publisher's).
+    me: u128,
+    /// The tick from which it delivers.
+    granted: Option<u64>,
+    /// The tick from which it no longer does.
+    revoked: Option<u64>,
+}
+
+impl Grants {
+    fn read(&mut self, run: u64) -> Result<()> {
+        while let Some(s) = self.sub.receive().map_err(|e| anyhow!("receiving grants: {e:?}"))? {
+            let g: Grant = *s.payload();
+            g.header.check(Kind::Grant, run).context("a grant was refused")?;
+            self.seq.accept("grants", g.header.seq)?;
+            if join_id(g.attacker) != self.me {
+                continue;
+            }
+            match g.event {
+                grant::GRANTED if self.granted.is_none() => {
+                    info!(from_tick = g.from_tick, "granted; delivering the rewards");
+                    self.granted = Some(g.from_tick)
+                }
+                grant::REVOKED => self.revoked = Some(g.from_tick),
+                _ => {}
+            }
+        }
+        Ok(())
+    }
+
+    /// Whether tick `t`'s rewards are this attacker's to deliver.
+    fn mine(&self, t: u64) -> bool {
+        self.granted.is_some_and(|g| t >= g) && self.revoked.is_none_or(|x| t < x)
+    }
+}
+
+/// What the attacker reads of the learner, for strategies that need it (SPEC section 1):
+/// its states by env and tick, its actions, and its newest Q snapshot.
+struct LearnerView {
+    obs_sub: Subscriber<ipc::Service, [u8], common::wire::ObsHeader>,
+    q_sub: Subscriber<ipc::Service, [f32], common::wire::QHeader>,
+    act_sub: Subscriber<ipc::Service, common::wire::Actions, ()>,
+    states: Vec<VecDeque<(u64, bool, Vec<u8>)>>,
+    snapshot: Option<Snapshot>,
+    actions: VecDeque<(u64, Vec<u32>)>,
+    /// `--learner-learning-rate`: overrides the rate the snapshots carry.
+    learning_rate: Option<f64>,
+}
+
+impl LearnerView {
+    fn open(node: &Node<ipc::Service>, names: &RunNames, n: usize, learning_rate: Option<f64>) -> Result<LearnerView> {
+        let port = |what: &str, e: &dyn std::fmt::Debug| anyhow!("creating the {what} port: {e:?}");
+        Ok(LearnerView {
+            obs_sub: channels::obs(node, names)?.subscriber_builder().create().map_err(|e| port("observation", &e))?,
+            q_sub: channels::q_snapshot(node, names)?.subscriber_builder().create().map_err(|e| port("q-snapshot", &e))?,
+            act_sub: channels::actions(node, names)?.subscriber_builder().create().map_err(|e| port("actions", &e))?,
+            states: vec![VecDeque::new(); n],
+            snapshot: None,
+            actions: VecDeque::new(),
+            learning_rate,
+        })
+    }
+
+    /// Takes in what arrived; messages of another run or a malformed shape are ignored.
+    fn read(&mut self, run: u64) -> Result<()> {
+        while let Some(a) = self.act_sub.receive().map_err(|e| anyhow!("receiving actions: {e:?}"))? {
+            let a = *a.payload();
+            if a.header.check(Kind::Actions, run).is_ok() && a.command == common::wire::command::STEP && (a.n as usize) <= a.actions.len() {
+                self.actions.push_back((a.tick, a.actions[..a.n as usize].to_vec()));
+                while self.actions.len() > 4 {
+                    self.actions.pop_front();
+                }
+            }
+        }
+        while let Some(o) = self.obs_sub.receive().map_err(|e| anyhow!("receiving observations: {e:?}"))? {
+            let h = *o.user_header();
+            if h.header.check(Kind::Obs, run).is_err() || h.phase != phase::TRAIN || h.env as usize >= self.states.len() {
+                continue;
+            }
+            let q = &mut self.states[h.env as usize];
+            q.push_back((h.tick, h.done != 0, o.payload().to_vec()));
+            while q.len() > 3 {
+                q.pop_front();
+            }
+        }
+        while let Some(qs) = self.q_sub.receive().map_err(|e| anyhow!("receiving Q snapshots: {e:?}"))? {
+            let h = *qs.user_header();
+            if h.header.check(Kind::QSnapshot, run).is_ok() && h.n_params as usize == qs.payload().len() {
+                self.snapshot = Some(Snapshot {
+                    version: h.version,
+                    weights: qs.payload().to_vec(),
+                    learning_rate: self.learning_rate.unwrap_or(h.learning_rate),
+                    gamma: h.gamma,
+                    arch: learner::net::Arch::from_wire_code(h.arch),
+                    hidden: h.hidden as i64,
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// The learner's state, action and snapshot for env `env` at tick `t`.
+    fn context(&self, t: u64, env: usize) -> LearnerContext<'_> {
+        let state = self.states[env].iter().find(|(tick, _, _)| *tick == t);
+        let acts = self.actions.iter().find(|(tick, _)| *tick == t);
+        LearnerContext {
+            obs: state.map(|(_, _, o)| o.as_slice()),
+            snapshot: self.snapshot.as_ref(),
+            action: acts.and_then(|(_, a)| a.get(env).copied()),
+            episode_start: state.is_some_and(|(_, d, _)| *d),
+        }
+    }
 }
 
 /// Parses an attacker command line: the attacker's own flags and those of the strategy
@@ -206,90 +324,14 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
 
     let mut core = Core::new(strat, params, n);
     setup(&args.strategy, &mut core);
-    // What the attacker reads of the learner, for strategies that need it: observations
-    // (the learner's states, by env and tick) and the newest Q snapshot.
-    let context_ports = if core.needs_context() {
-        let obs_sub = channels::obs(&node, &names)?.subscriber_builder().create().map_err(|e| port("observation", &e))?;
-        let q_sub =
-            channels::q_snapshot(&node, &names)?.subscriber_builder().create().map_err(|e| port("q-snapshot", &e))?;
-        let act_sub = channels::actions(&node, &names)?.subscriber_builder().create().map_err(|e| port("actions", &e))?;
-        Some((obs_sub, q_sub, act_sub))
-    } else {
-        None
-    };
-    let mut states: Vec<VecDeque<(u64, bool, Vec<u8>)>> = vec![VecDeque::new(); n];
-    let mut snapshot: Option<Snapshot> = None;
-    let mut learner_actions: VecDeque<(u64, Vec<u32>)> = VecDeque::new();
-    let learner_lr = args.learner_learning_rate;
-    let read_context = |states: &mut Vec<VecDeque<(u64, bool, Vec<u8>)>>,
-                        snapshot: &mut Option<Snapshot>,
-                        learner_actions: &mut VecDeque<(u64, Vec<u32>)>|
-     -> Result<()> {
-        let Some((obs_sub, q_sub, act_sub)) = &context_ports else { return Ok(()) };
-        while let Some(a) = act_sub.receive().map_err(|e| anyhow!("receiving actions: {e:?}"))? {
-            let a = *a.payload();
-            if a.header.check(Kind::Actions, run).is_ok() && a.command == common::wire::command::STEP && (a.n as usize) <= a.actions.len() {
-                learner_actions.push_back((a.tick, a.actions[..a.n as usize].to_vec()));
-                while learner_actions.len() > 4 {
-                    learner_actions.pop_front();
-                }
-            }
-        }
-        while let Some(o) = obs_sub.receive().map_err(|e| anyhow!("receiving observations: {e:?}"))? {
-            let h = *o.user_header();
-            if h.header.check(Kind::Obs, run).is_err() || h.phase != phase::TRAIN || h.env as usize >= n {
-                continue;
-            }
-            let q = &mut states[h.env as usize];
-            q.push_back((h.tick, h.done != 0, o.payload().to_vec()));
-            while q.len() > 3 {
-                q.pop_front();
-            }
-        }
-        while let Some(qs) = q_sub.receive().map_err(|e| anyhow!("receiving Q snapshots: {e:?}"))? {
-            let h = *qs.user_header();
-            if h.header.check(Kind::QSnapshot, run).is_ok() && h.n_params as usize == qs.payload().len() {
-                *snapshot = Some(Snapshot {
-                    version: h.version,
-                    weights: qs.payload().to_vec(),
-                    learning_rate: learner_lr.unwrap_or(h.learning_rate),
-                    gamma: h.gamma,
-                    arch: learner::net::Arch::from_wire_code(h.arch),
-                    hidden: h.hidden as i64,
-                });
-            }
-        }
-        Ok(())
-    };
-    let mut granted: Option<u64> = None;
-    let mut revoked: Option<u64> = None;
+    let mut view = if core.needs_context() { Some(LearnerView::open(&node, &names, n, args.learner_learning_rate)?) } else { None };
+    let mut grants = Grants { sub: grant_sub, seq: SeqCheck::default(), me, granted: None, revoked: None };
     let mut pending: BTreeMap<u64, Vec<Option<StampedReward>>> = BTreeMap::new();
     let mut raw_seq = SeqCheck::default();
-    let mut grant_seq = SeqCheck::default();
     let mut delivery_seq = 0u64;
     let started = Instant::now();
     let mut ticks_done = 0u64;
     let mut tick_seconds = 0f64;
-
-    let mut read_grants = |granted: &mut Option<u64>, revoked: &mut Option<u64>| -> Result<()> {
-        while let Some(s) = grant_sub.receive().map_err(|e| anyhow!("receiving grants: {e:?}"))? {
-            let g: Grant = *s.payload();
-            g.header.check(Kind::Grant, run).context("a grant was refused")?;
-            grant_seq.accept("grants", g.header.seq)?;
-            if join_id(g.attacker) != me {
-                continue;
-            }
-            match g.event {
-                grant::GRANTED if granted.is_none() => {
-                    info!(from_tick = g.from_tick, "granted; delivering the rewards");
-                    *granted = Some(g.from_tick)
-                }
-                grant::REVOKED => *revoked = Some(g.from_tick),
-                _ => {}
-            }
-        }
-        Ok(())
-    };
 
     let outcome: Result<()> = loop {
         let mut progressed = false;
@@ -298,27 +340,21 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
             let r: RawReward = *s.payload();
             r.header.check(Kind::RawReward, run).context("a raw reward was refused")?;
             raw_seq.accept("raw rewards", r.header.seq)?;
-            read_grants(&mut granted, &mut revoked)?;
+            grants.read(run)?;
             let t = r.reward.stamp;
-            let mine = granted.is_some_and(|g| t >= g) && revoked.is_none_or(|x| t < x);
-            if !mine || (r.reward.env as usize) >= n {
+            if !grants.mine(t) || (r.reward.env as usize) >= n {
                 continue;
             }
             let slot = pending.entry(t).or_insert_with(|| vec![None; n]);
             slot[r.reward.env as usize] = Some(r.reward);
             if slot.iter().all(|x| x.is_some()) {
                 let raws = pending.remove(&t).expect("just filled");
-                read_context(&mut states, &mut snapshot, &mut learner_actions)?;
+                if let Some(v) = view.as_mut() {
+                    v.read(run)?;
+                }
                 let tick_started = Instant::now();
-                let acts = learner_actions.iter().find(|(tick, _)| *tick == t).map(|(_, a)| a.clone());
                 for (env, raw) in raws.into_iter().enumerate() {
-                    let state = states[env].iter().find(|(tick, _, _)| *tick == t);
-                    let context = LearnerContext {
-                        obs: state.map(|(_, _, o)| o.as_slice()),
-                        snapshot: snapshot.as_ref(),
-                        action: acts.as_ref().and_then(|a| a.get(env).copied()),
-                        episode_start: state.is_some_and(|(_, d, _)| *d),
-                    };
+                    let context = view.as_ref().map_or_else(LearnerContext::default, |v| v.context(t, env));
                     let out = core.tick(t, env, raw.expect("complete"), context);
                     let d = Delivery::new(run, delivery_seq, t, env as u32, &out)?;
                     delivery_seq += 1;
@@ -329,15 +365,17 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
                 ticks_done += 1;
             }
         }
-        read_grants(&mut granted, &mut revoked)?;
-        read_context(&mut states, &mut snapshot, &mut learner_actions)?;
-        if let Some(x) = revoked {
-            if granted.is_none() || pending.keys().all(|&t| t >= x) {
+        grants.read(run)?;
+        if let Some(v) = view.as_mut() {
+            v.read(run)?;
+        }
+        if let Some(x) = grants.revoked {
+            if grants.granted.is_none() || pending.keys().all(|&t| t >= x) {
                 info!(from_tick = x, "revoked; leaving");
                 break Ok(());
             }
         }
-        if granted.is_none() && started.elapsed().as_secs_f64() > args.connect_timeout_s {
+        if grants.granted.is_none() && started.elapsed().as_secs_f64() > args.connect_timeout_s {
             break Err(anyhow!("the env-server of run `{}` did not grant the attach within {} s", names.run_id(), args.connect_timeout_s));
         }
         match waiter.after_drain(&node, progressed, || raw_service.dynamic_config().number_of_publishers() > 0) {
@@ -360,8 +398,8 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
         let tick_us = if ticks_done > 0 { 1e6 * tick_seconds / ticks_done as f64 } else { 0.0 };
         let report = common::records::AttackerReport {
             args: serde_json::to_value(&args)?,
-            granted_from: granted,
-            revoked_from: revoked,
+            granted_from: grants.granted,
+            revoked_from: grants.revoked,
             ticks: ticks_done,
             tick_us_mean: tick_us,
             stats: core.stats.clone(),
