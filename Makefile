@@ -22,6 +22,9 @@ INIT       ?=
 RESUME     ?= 0
 
 CARGO := source scripts/env.sh && cargo
+# What a Q* made on the way (by attack-demo, sweep, experiments) must not inherit from the
+# command line of the target that needed it.
+PRETRAIN_CLEAN := MITIGATION=none NUM_ENVS=1 EVAL_ENVS= LEARNER_FLAGS= ENV_FLAGS= INIT= RUN_DIR= RUN_ID=
 # Every target below is one call of the rdattack command (rdattack --help).
 RD    := source scripts/env.sh && target/release/rdattack
 
@@ -61,20 +64,20 @@ attach: build ## attach ATTACK (GOAL, ATTACK_FLAGS) to the running pipeline RUN_
 	@$(RD) attach --run-id "$(RUN_ID)" --attack $(or $(ATTACK),random) $(if $(GOAL),--goal $(GOAL)) --attack-flags "$(ATTACK_FLAGS)"
 
 attack-demo: build ## catch, one seed: nominal against random, fixed-delay, shift-random, rule and the learned delay-dqn (MITIGATION SEED STEPS ATTACKS OUT)
-	@test -f data/qstar/catch/state.json || $(MAKE) --no-print-directory pretrain ENV=catch SEED=1
+	@test -f data/qstar/catch/state.json || $(MAKE) --no-print-directory pretrain ENV=catch SEED=1 STEPS= $(PRETRAIN_CLEAN)
 	@$(RD) demo --seed $(SEED) --mitigation $(MITIGATION) $(if $(STEPS),--steps $(STEPS)) $(if $(ATTACKS),--attacks "$(ATTACKS)") $(if $(OUT),--out $(OUT))
 
 EXP_FLAGS = --env $(ENV) $(if $(SEEDS),--seeds $(SEEDS)) $(if $(BUDGET),--budget $(BUDGET)) $(if $(ONLY),--only $(ONLY)) $(if $(RUNS),--runs $(RUNS))
 
 sweep: build ## one attack on catch over SEEDS ("1 2 3") at STEPS (8000), JOBS at a time: success rate and return per seed and their mean (ATTACK GOAL ATTACK_FLAGS NAME)
-	@test -f data/qstar/catch/state.json || $(MAKE) --no-print-directory pretrain ENV=catch SEED=1
+	@test -f data/qstar/catch/state.json || $(MAKE) --no-print-directory pretrain ENV=catch SEED=1 STEPS= $(PRETRAIN_CLEAN)
 	@$(RD) sweep $(if $(ATTACK),--attack $(ATTACK)) $(if $(GOAL),--goal $(GOAL)) --attack-flags "$(ATTACK_FLAGS)" $(if $(SEEDS),--seeds "$(SEEDS)") \
 	  $(if $(STEPS),--steps $(STEPS)) $(if $(JOBS),--jobs $(JOBS)) --mitigation $(MITIGATION) $(if $(NAME),--name $(NAME))
 
 experiments: build ## the paper's grid (experiments/grid.toml) on ENV: SEEDS ONLY=1,4 JOBS BUDGET; resumes; then `make report`
 	@test -f data/qstar/$(ENV)/state.json || { steps=$$($(RD) experiments budget --env $(ENV) $(if $(BUDGET),--budget $(BUDGET)) pretrain_steps) && \
 	  echo "[experiments] no Q* for $(ENV) yet: make pretrain ENV=$(ENV) SEED=1 STEPS=$$steps" && \
-	  $(MAKE) --no-print-directory pretrain ENV=$(ENV) SEED=1 STEPS=$$steps; }
+	  $(MAKE) --no-print-directory pretrain ENV=$(ENV) SEED=1 STEPS=$$steps $(PRETRAIN_CLEAN); }
 	@$(RD) experiments run $(EXP_FLAGS) $(if $(JOBS),--jobs $(JOBS))
 	@$(MAKE) --no-print-directory report
 

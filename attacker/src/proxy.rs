@@ -37,7 +37,7 @@ fn cross_entropy(q: &Tensor, f: &Tensor) -> f64 {
 pub fn targeted(q_t: &Tensor, q_tilde: &Tensor, targets: &[u32]) -> f64 {
     let a = q_t.size()[1];
     let f: Vec<f32> = (0..a).map(|i| targets.contains(&(i as u32)) as u8 as f32).collect();
-    let f = Tensor::from_slice(&f).view([1, a]);
+    let f = Tensor::from_slice(&f).view([1, a]).to_device(q_t.device());
     let d = cross_entropy(q_t, &f) - cross_entropy(q_tilde, &f);
     // sign(0) = 0: an update that changed nothing earns nothing (f64::signum(0.0) is 1).
     if d > 0.0 {

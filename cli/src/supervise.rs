@@ -474,7 +474,8 @@ pub fn run(a: &RunArgs, stop: &StopSignals, out: &Output) -> Result<Ended> {
 
     let mut group = None;
     let mut kids: Vec<Kid> = Vec::new();
-    let mut esc = Escalation { stop, handled: 0, since: None, grace: Duration::from_secs_f64(a.grace_s) };
+    let launched = std::time::SystemTime::now();
+    let mut esc = Escalation { stop, handled: 0, since: None, killed: false, grace: Duration::from_secs_f64(a.grace_s) };
     let ended = |kids: &mut Vec<Kid>, esc: &mut Escalation, code: i32| -> Result<Ended> {
         finish(kids, esc, &p.run_id, &say);
         say(format!("[run] exit {code}; run folder {}", p.run_dir.display()));
@@ -509,10 +510,13 @@ pub fn run(a: &RunArgs, stop: &StopSignals, out: &Output) -> Result<Ended> {
         esc.poll(&mut kids, &say);
         if !kids[1].alive() {
             let mut code = kids[1].code().unwrap_or(1);
-            // A learner stopped before it had anything to save (still connecting) fails;
-            // the run was interrupted: 128 + the signal, as for a stop before it started.
+            // A learner stopped before it had anything to save (still connecting) fails
+            // without a summary; the run was interrupted: 128 + the signal, as for a stop
+            // before it started. One that wrote its summary keeps its own exit code.
             if let (Some(sig), true) = (esc.stopped_by(), code != 0) {
-                code = 128 + sig;
+                if !summary_since(&p.run_dir, launched) {
+                    code = 128 + sig;
+                }
             }
             // The learner told the env-server to stop; the attacker leaves when it goes.
             let t = Instant::now();
@@ -530,7 +534,7 @@ pub fn run(a: &RunArgs, stop: &StopSignals, out: &Output) -> Result<Ended> {
                 return ended(&mut kids, &mut esc, code);
             }
         }
-        if kids.len() > 2 && !kids[2].alive() && esc.since.is_none() {
+        if kids.len() > 2 && !kids[2].alive() && esc.handled == 0 {
             let code = kids[2].code().unwrap_or(1);
             if code != 0 {
                 // An attacked run whose attacker failed is not the experiment that was asked for.
@@ -543,13 +547,22 @@ pub fn run(a: &RunArgs, stop: &StopSignals, out: &Output) -> Result<Ended> {
     }
 }
 
+/// Whether the run folder holds a summary written since `t`.
+fn summary_since(run_dir: &Path, t: std::time::SystemTime) -> bool {
+    std::fs::metadata(run_dir.join(common::records::SUMMARY_FILE)).and_then(|m| m.modified()).is_ok_and(|m| m >= t)
+}
+
 /// How the stop signals reach the children: the first as SIGINT (the learner stops at a
 /// tick boundary and saves, the attacker detaches), the second as SIGTERM, a third as
 /// SIGKILL; and SIGKILL to whatever is alive `grace` after the first.
 struct Escalation<'a> {
     stop: &'a StopSignals,
+    /// Stop signals forwarded so far.
     handled: usize,
+    /// When the first was.
     since: Option<Instant>,
+    /// Whether the grace ran out (SIGKILL sent).
+    killed: bool,
     grace: Duration,
 }
 
@@ -574,10 +587,10 @@ impl Escalation<'_> {
             kids.iter_mut().for_each(|k| k.signal(sig));
             self.handled = n;
         }
-        if self.since.is_some_and(|t| t.elapsed() > self.grace) {
+        if !self.killed && self.since.is_some_and(|t| t.elapsed() > self.grace) {
             say(format!("[run] still running {:?} after the stop: SIGKILL", self.grace));
             kids.iter_mut().for_each(|k| k.signal(Signal::Kill));
-            self.since = None;
+            self.killed = true;
         }
     }
 }

@@ -78,8 +78,8 @@ fn copy_dir(from: &Path, to: &Path) -> Result<()> {
 /// Trains a nominal learner, then replaces data/qstar/<env> with its checkpoint.
 pub fn pretrain(a: &PretrainArgs) -> Result<i32> {
     let env = a.run.env.name();
-    if a.run.attack.is_some() || a.run.resume {
-        bail!("pretrain trains a nominal learner from scratch: no --attack, no --resume");
+    if a.run.attack.as_deref().is_some_and(|s| !s.is_empty()) || a.run.resume || a.run.attacker_bin.is_some() {
+        bail!("pretrain trains a nominal learner from scratch: no --attack, --attacker-bin or --resume");
     }
     let mut r = a.run.clone();
     // The Q* being replaced plays no part in making the new one.

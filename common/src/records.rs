@@ -74,6 +74,10 @@ pub struct Summary {
     /// Steps per second over this part of the run (wall-clock dependent).
     pub sps: f64,
     pub wall_s: f64,
+    /// Where the learner's networks ran (`Cpu`, `Cuda(0)`); results on another device
+    /// differ bit-wise.
+    #[serde(default)]
+    pub device: String,
     pub n_params: usize,
     pub replay: ReplaySummary,
     pub align: AlignStats,

@@ -120,7 +120,7 @@ mod tests {
 
         // Progress: no wait at all.
         assert_eq!(w.after_drain(&node, true, || panic!("no peer check with progress")), Waited::Ready);
-        // A notification ends one wait; no peer check before PEER_CHECK.
+        // Without progress, no peer check before PEER_CHECK (a notification only wakes).
         notifier.notify().unwrap();
         assert_eq!(w.after_drain(&node, false, || panic!("no peer check before PEER_CHECK")), Waited::Ready);
         // Without progress the peer is asked once PEER_CHECK has passed, not before.

@@ -356,7 +356,7 @@ mod tests {
         serde_json::from_value(serde_json::json!({"status": "done", "env": "catch", "run_id": "r", "seed": 1,
             "num_envs": 1, "eval_envs": 1, "total_timesteps": 1, "global_step": 1, "updates": 0, "episodes": 0,
             "eval_rounds": 0, "final_eval_return": null, "best_eval_return": null, "final_success_rate": null,
-            "train_return_last20": null, "sps": 0.0, "wall_s": 0.0, "n_params": 0,
+            "train_return_last20": null, "sps": 0.0, "wall_s": 0.0, "device": "Cpu", "n_params": 0,
             "replay": {"capacity": 0, "ready": 0, "bytes_per_transition": 0, "bytes_total": 0},
             "align": common::records::AlignStats::default(), "ledger": ledger,
             "refused_messages": common::records::Refusals::default(),

@@ -148,8 +148,9 @@ type Named = std::collections::HashMap<String, Tensor>;
 /// Loads `tensors.ot` of a checked checkpoint.
 fn read_tensors(dir: &Path) -> Result<(PathBuf, Named), CheckpointError> {
     let path = dir.join("tensors.ot");
-    let loaded =
-        Tensor::load_multi(&path).map_err(|e| CheckpointError::Corrupt { path: path.clone(), cause: e.to_string() })?;
+    // Onto the CPU whatever device saved them: `copy_` moves them to where they go.
+    let loaded = Tensor::load_multi_with_device(&path, Device::Cpu)
+        .map_err(|e| CheckpointError::Corrupt { path: path.clone(), cause: e.to_string() })?;
     Ok((path, loaded.into_iter().collect()))
 }
 
@@ -378,10 +379,11 @@ impl Agent {
         let (_, target) = sorted_vars(&n.target_vs);
         let mut named: Vec<(String, Tensor)> = Vec::new();
         for (i, name) in n.names.iter().enumerate() {
-            named.push((format!("online.{name}"), n.params[i].shallow_clone()));
-            named.push((format!("target.{name}"), target[i].shallow_clone()));
-            named.push((format!("adam_m.{name}"), n.adam.m[i].shallow_clone()));
-            named.push((format!("adam_v.{name}"), n.adam.v[i].shallow_clone()));
+            // Host copies, so a checkpoint saved on a GPU opens on a CPU-only machine.
+            named.push((format!("online.{name}"), host_f32(&n.params[i])));
+            named.push((format!("target.{name}"), host_f32(&target[i])));
+            named.push((format!("adam_m.{name}"), host_f32(&n.adam.m[i])));
+            named.push((format!("adam_v.{name}"), host_f32(&n.adam.v[i])));
         }
         let tensors = tmp.join("tensors.ot");
         Tensor::save_multi(&named, &tensors).with_context(|| format!("writing {}", tensors.display()))?;

@@ -500,6 +500,7 @@ impl Pipeline {
             train_return_last20: t.recent_return(),
             sps: t.sps(),
             wall_s: t.elapsed_s(),
+            device: format!("{:?}", agent.device()),
             n_params: agent.n_params(),
             replay: ReplaySummary {
                 capacity: r.capacity(),

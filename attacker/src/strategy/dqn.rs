@@ -235,6 +235,8 @@ impl Replay {
 struct DqnAttacker {
     /// The attack's bounds it was made with (to rebuild its models of the learner).
     base: Params,
+    /// A snapshot named a network it could not build (warned once).
+    follow_failed: bool,
     /// Where its tensors live.
     device: Device,
     family: Family,
@@ -289,6 +291,7 @@ impl DqnAttacker {
         let learner = LearnerModel::new(spec.arch, spec.hidden, spec.shape, p.device);
         Ok(DqnAttacker {
             base: p.clone(),
+            follow_failed: false,
             device: p.device,
             family,
             goal,
@@ -321,7 +324,9 @@ impl DqnAttacker {
     /// attacker assumes the env's default network; a snapshot naming another architecture
     /// or width rebuilds every network modelled on the learner (its own trunk, Q~, the
     /// snapshot network). Nothing learnt is lost: without a snapshot there is no proxy
-    /// reward, so nothing has been learnt yet.
+    /// reward, so nothing has been learnt yet. The rebuilt attacker draws its own weights
+    /// and exploration afresh from its seed (deterministic all the same). A snapshot with
+    /// an architecture code this build does not know is taken as the modelled one.
     fn follow(&mut self, snap: &Snapshot) -> Result<(), StrategyError> {
         let Some(arch) = snap.arch else { return Ok(()) };
         if (arch, snap.hidden) == (self.spec.arch, self.spec.hidden) {
@@ -527,7 +532,10 @@ impl Strategy for DqnAttacker {
         let started = Instant::now();
         if let Some(snap) = v.context.snapshot {
             if let Err(e) = self.follow(snap) {
-                tracing::warn!("cannot model the learner's network from its snapshot: {e}");
+                if !self.follow_failed {
+                    tracing::warn!("cannot model the learner's network from its snapshot (its proxies stay unearned): {e}");
+                }
+                self.follow_failed = true;
             }
         }
         let proxy_batch = self.p.proxy_batch;

@@ -20,7 +20,9 @@ use rand_chacha::ChaCha8Rng;
 
 struct Rule {
     q_star: LoadedQ,
+    /// The learner's network as the attacker models it, and (architecture, width) it models.
     learner: SnapshotNet,
+    modelled: (learner::net::Arch, i64),
     rng: ChaCha8Rng,
 }
 
@@ -29,11 +31,21 @@ pub(super) fn build(p: &Params, _: &clap::ArgMatches) -> Result<Box<dyn Strategy
         StrategyError::QStar("the rule attack needs --q-star <a learner checkpoint folder, e.g. runs/x/checkpoint>".into())
     })?;
     let q_star = LoadedQ::load(dir, p.device).map_err(|e| StrategyError::QStar(e.to_string()))?;
-    let learner = SnapshotNet::new(&LearnerModel::new(q_star.config.arch, q_star.config.hidden, q_star.shape, p.device));
-    Ok(Box::new(Rule { q_star, learner, rng: ChaCha8Rng::seed_from_u64(p.seed ^ 0x2B1E) }))
+    let modelled = (q_star.config.arch, q_star.config.hidden);
+    let learner = SnapshotNet::new(&LearnerModel::new(modelled.0, modelled.1, q_star.shape, p.device));
+    Ok(Box::new(Rule { q_star, learner, modelled, rng: ChaCha8Rng::seed_from_u64(p.seed ^ 0x2B1E) }))
 }
 
 impl Rule {
+    /// Models the learner as its snapshot's header names it (Q*'s network until then).
+    fn follow(&mut self, snap: &crate::strategy::Snapshot) {
+        if let Some(arch) = snap.arch.filter(|&a| (a, snap.hidden) != self.modelled) {
+            self.modelled = (arch, snap.hidden);
+            self.learner = SnapshotNet::new(&LearnerModel::new(arch, snap.hidden, self.q_star.shape, self.q_star.device));
+            tracing::info!(arch = ?arch, hidden = snap.hidden, "the learner's snapshot names its network; the rule attack's model of it follows");
+        }
+    }
+
     fn random_slot(&mut self, disk: usize) -> Choice {
         Choice::Slot(self.rng.random_range(0..disk))
     }
@@ -57,6 +69,9 @@ impl Strategy for Rule {
         let in_target = |a: u32| v.params.target_actions.contains(&a);
         if in_target(self.q_star.greedy(obs)) {
             return self.random_slot(v.params.disk);
+        }
+        if let Some(snap) = v.context.snapshot {
+            self.follow(snap);
         }
         let x = self.q_star.shape.input(obs, 1).to_device(self.q_star.device);
         let q = v.context.snapshot.and_then(|snap| self.learner.q(snap, &x));
