@@ -241,8 +241,9 @@ fn a_killed_pipeline_leaves_nothing_that_stops_the_next_one_and_spares_live_runs
     assert_eq!(kids.len(), 2, "the pipeline's env-server and learner are running");
     kids.iter().for_each(|&pid| signal_process(pid, Sig::Stop));
     signal_group(&dead, Sig::Kill);
-    let _ = dead.wait_with_output();
     kids.iter().for_each(|&pid| signal_process(pid, Sig::Kill));
+    // Only now: the children held the output pipes open.
+    let _ = dead.wait_with_output();
     // The same run id again: the dead run's shared memory is cleaned when it is claimed.
     let dir = scratch("stale-again");
     let mut c = pipeline("catch", 8, 2_000, &dir, "stale-again");
