@@ -2,8 +2,9 @@
 //! run ids with a watchdog, read run folders.
 
 use serde_json::Value;
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitStatus, Output, Stdio};
+use std::process::{Child, Command, ExitStatus, Output};
 use std::time::{Duration, Instant};
 
 /// The repository root.
@@ -34,11 +35,37 @@ pub fn run_id(name: &str) -> String {
 /// A valid per-run key for processes started by hand.
 pub const TEST_KEY: &str = "00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff";
 
-/// Starts `cmd` in its own process group so the watchdog can stop it with its children.
+/// Where each spawned child's stdout and stderr go: files, not pipes, so a process that
+/// outlives its parent (an orphan holding the pipe) can never make a test wait forever.
+static OUTPUTS: std::sync::Mutex<BTreeMap<u32, (PathBuf, PathBuf)>> = std::sync::Mutex::new(BTreeMap::new());
+static SPAWNED: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+
+/// Starts `cmd` in its own process group so the watchdog can stop it with its children;
+/// its output goes to files that [`wait_with_watchdog`] reads.
 pub fn spawn(mut cmd: Command) -> Child {
     use std::os::unix::process::CommandExt;
-    cmd.process_group(0).stdout(Stdio::piped()).stderr(Stdio::piped());
-    cmd.spawn().expect("spawning a test process")
+    let n = SPAWNED.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+    let base = std::env::temp_dir().join(format!("rdattack-test-out-{}-{n}", std::process::id()));
+    let (out, err) = (base.with_extension("out"), base.with_extension("err"));
+    let file = |p: &Path| std::fs::File::create(p).expect("an output file for a test process");
+    cmd.process_group(0).stdout(file(&out)).stderr(file(&err));
+    let child = cmd.spawn().expect("spawning a test process");
+    OUTPUTS.lock().expect("outputs").insert(child.id(), (out, err));
+    child
+}
+
+/// The output of a child started by [`spawn`] that has ended with `status`.
+fn collect(child: &Child, status: ExitStatus) -> Output {
+    let files = OUTPUTS.lock().expect("outputs").remove(&child.id());
+    let read = |p: &Path| {
+        let b = std::fs::read(p).unwrap_or_default();
+        let _ = std::fs::remove_file(p);
+        b
+    };
+    match files {
+        Some((out, err)) => Output { status, stdout: read(&out), stderr: read(&err) },
+        None => Output { status, stdout: Vec::new(), stderr: Vec::new() },
+    }
 }
 
 /// Random points in time for the fault tests, from a fixed seed (`RDATTACK_FAULT_SEED`,
@@ -80,10 +107,11 @@ pub fn wait_with_watchdog(mut child: Child, limit: Duration, what: &str) -> Outp
     let start = Instant::now();
     loop {
         match child.try_wait().expect("polling a child") {
-            Some(_) => return child.wait_with_output().expect("collecting output"),
+            Some(status) => return collect(&child, status),
             None if start.elapsed() > limit => {
                 signal_group(&child, Sig::Kill);
-                let out = child.wait_with_output().expect("collecting output");
+                let status = child.wait().expect("reaping a child");
+                let out = collect(&child, status);
                 panic!("{what} ran past its watchdog of {limit:?}; stderr:\n{}", String::from_utf8_lossy(&out.stderr));
             }
             None => std::thread::sleep(Duration::from_millis(50)),
