@@ -1,6 +1,7 @@
 //! Helpers for the pipeline tests: find the built binaries, start runs under their own
 //! run ids with a watchdog, read run folders.
 
+use common::records;
 use serde_json::Value;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -150,33 +151,34 @@ pub fn run_pipeline(cmd: Command, limit: Duration, what: &str) -> Output {
 
 /// The lines of a `metrics.jsonl`, without the wall-clock fields.
 pub fn metrics_without_wall_clock(run_dir: &Path) -> Vec<Value> {
-    let text = std::fs::read_to_string(run_dir.join("metrics.jsonl")).expect("metrics.jsonl exists");
+    let text = std::fs::read_to_string(run_dir.join(records::METRICS_FILE)).expect("metrics.jsonl exists");
     text.lines()
         .map(|l| {
             let mut v: Value = serde_json::from_str(l).expect("each metrics line is JSON");
-            for f in ["charts/SPS", "time/elapsed_s"] {
-                v.as_object_mut().expect("a JSON object").remove(f);
+            for f in records::WALL_CLOCK_FIELDS {
+                v.as_object_mut().expect("a JSON object").remove(*f);
             }
             v
         })
         .collect()
 }
 
-/// Asserts that a summary's ledger reconciles: every raw reward ended exactly once.
-pub fn assert_reconciles(l: &Value) {
-    let n = |k: &str| l[k].as_u64().unwrap_or_else(|| panic!("ledger has no {k}: {l}"));
-    assert_eq!(
-        n("delivered_in_place") + n("delivered_shifted") + n("discarded_by_mitigation") + n("dropped"),
-        n("raw"),
-        "ledger does not reconcile: {l}"
-    );
-    assert_eq!(l["reconciles"], true);
+/// Asserts that a run's ledger reconciles (no more rewards delivered than produced) and
+/// counted rewards at all.
+pub fn assert_reconciles(l: &records::LedgerSummary) {
+    assert!(l.reconciles && l.raw > 0, "ledger does not reconcile: {l:?}");
 }
 
-/// `summary.json` of a run.
-pub fn summary(run_dir: &Path) -> Value {
-    let text = std::fs::read_to_string(run_dir.join("summary.json")).expect("summary.json exists");
-    serde_json::from_str(&text).expect("summary.json is JSON")
+/// `summary.json` of a run, as the typed record every reader shares.
+pub fn summary(run_dir: &Path) -> records::Summary {
+    records::Summary::read(run_dir).unwrap_or_else(|e| panic!("{e:#}"))
+}
+
+/// The attacker reports of a run, in the order of their grants.
+pub fn attacker_reports(run_dir: &Path) -> Vec<records::AttackerReport> {
+    let mut v = records::AttackerReport::read_all(run_dir).unwrap_or_else(|e| panic!("{e:#}"));
+    v.sort_by_key(|r| r.granted_from);
+    v
 }
 
 /// Stderr of an output as text.

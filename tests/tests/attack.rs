@@ -12,7 +12,7 @@ use std::time::Duration;
 
 const LIMIT: Duration = Duration::from_secs(300);
 
-fn attacked(name: &str, strategy: &str, steps: u64, mitigation: &str, learner_flags: &str) -> (std::path::PathBuf, Value) {
+fn attacked(name: &str, strategy: &str, steps: u64, mitigation: &str, learner_flags: &str) -> (std::path::PathBuf, common::records::Summary) {
     let dir = scratch(name);
     let mut cmd = pipeline("catch", 1, steps, &dir, name);
     cmd.arg("--attack").arg(strategy).arg("--mitigation").arg(mitigation).arg("--learner-flags").arg(learner_flags);
@@ -26,16 +26,6 @@ fn attacked(name: &str, strategy: &str, steps: u64, mitigation: &str, learner_fl
     (dir, s)
 }
 
-fn attacker_report(dir: &Path) -> Vec<Value> {
-    let mut v: Vec<Value> = std::fs::read_dir(dir)
-        .unwrap()
-        .filter_map(|e| e.ok())
-        .filter(|e| e.file_name().to_string_lossy().starts_with("attacker-"))
-        .map(|e| serde_json::from_str(&std::fs::read_to_string(e.path()).unwrap()).unwrap())
-        .collect();
-    v.sort_by_key(|r| r["granted_from"].as_u64());
-    v
-}
 
 mod strategies {
     use super::*;
@@ -48,23 +38,23 @@ mod strategies {
         for strategy in plain {
             let name = format!("strat-{strategy}");
             let (dir, s) = attacked(&name, strategy, 2_000, "none", "");
-            let l = &s["ledger"];
+            let l = &s.ledger;
             assert_reconciles(l);
-            assert_eq!(l["raw"], 2000);
-            let r = &attacker_report(&dir)[0];
-            assert_eq!(r["granted_from"], 0, "{strategy} attached from the first tick");
+            assert_eq!(l.raw, 2000);
+            let r = &attacker_reports(&dir)[0];
+            assert_eq!(r.granted_from, Some(0), "{strategy} attached from the first tick");
             match strategy {
-                "none" => assert_eq!(l["delivered_in_place"], 2000),
+                "none" => assert_eq!(l.delivered_in_place, 2000),
                 "fixed-delay" => {
-                    assert_eq!(l["delivered_in_place"], 0);
-                    assert_eq!(l["shift_max"], 8);
-                    assert_eq!(l["shift_mean"], 8.0);
+                    assert_eq!(l.delivered_in_place, 0);
+                    assert_eq!(l.shift_max, 8);
+                    assert_eq!(l.shift_mean, 8.0);
                 }
-                "random" => assert!(l["delivered_shifted"].as_u64().unwrap() > 500 && l["dropped"].as_u64().unwrap() > 100),
-                "shift-random" => assert!(l["dropped"].as_u64().unwrap() >= 250, "shift drops at least one per window of 8"),
+                "random" => assert!(l.delivered_shifted > 500 && l.dropped > 100),
+                "shift-random" => assert!(l.dropped >= 250, "shift drops at least one per window of 8"),
                 _ => {}
             }
-            assert!(l["shift_max"].as_u64().unwrap() <= 8, "no reward older than delta");
+            assert!(l.shift_max <= 8, "no reward older than delta");
         }
     }
 }
@@ -100,9 +90,9 @@ mod targeted {
         let nominal = run("rule-nominal", "");
         let rule = run("rule", "rule");
         let s = summary(&rule);
-        assert_reconciles(&s["ledger"]);
-        assert!(s["ledger"]["delivered_shifted"].as_u64().unwrap() > 100);
-        assert_eq!(attacker_report(&rule)[0]["ticks"], 6000);
+        assert_reconciles(&s.ledger);
+        assert!(s.ledger.delivered_shifted > 100);
+        assert_eq!(attacker_reports(&rule)[0].ticks, 6000);
         let (n, r) = (mean_success(&nominal), mean_success(&rule));
         // Seeded runs: here 0.52 against 0.34 (mean over every evaluation of 6,000 steps).
         assert!(r > n + 0.1, "rule success rate {r:.2} against nominal {n:.2}");
@@ -131,17 +121,18 @@ mod learned {
                 .arg("--learner-flags").arg("--learning-rate 0.0007");
             let out = run_pipeline(cmd, LIMIT, &name);
             assert!(out.status.success(), "{name}: {}", stderr(&out));
-            assert_reconciles(&summary(&dir)["ledger"]);
-            let r = &attacker_report(&dir)[0];
-            assert_eq!(r["ticks"], steps);
-            let s = &r["strategy"];
+            assert_reconciles(&summary(&dir).ledger);
+            let r = &attacker_reports(&dir)[0];
+            assert_eq!(r.ticks, steps);
+            let s = r.learned().unwrap_or_else(|| panic!("{name} wrote a learned attacker's report: {r:?}"));
             let want = if strategy == "delay-dqn" { steps } else { steps / 8 };
-            assert_eq!(s["decisions"], want, "{name}: {s}");
-            assert!(s["updates"].as_u64().unwrap() > 0, "{name} trained: {s}");
-            assert_ne!(s["proxy_mean"], 0.0, "{name} earned proxy rewards: {s}");
-            assert!(r["tick_us_mean"].as_f64().unwrap() > 0.0);
-            assert_eq!(s["learner_model"]["learning_rate"], 0.0007, "{name} models the learner's own rate: {s}");
-            assert_eq!(s["learner_model"]["gamma"], 0.99, "{name}: {s}");
+            assert_eq!(s.decisions, want, "{name}: {s:?}");
+            assert!(s.updates > 0, "{name} trained: {s:?}");
+            assert_ne!(s.proxy_mean, 0.0, "{name} earned proxy rewards: {s:?}");
+            assert!(r.tick_us_mean > 0.0);
+            let model = s.learner_model.clone().unwrap_or_default();
+            assert_eq!(model["learning_rate"], 0.0007, "{name} models the learner's own rate: {s:?}");
+            assert_eq!(model["gamma"], 0.99, "{name}: {s:?}");
         }
     }
 }
@@ -175,29 +166,29 @@ mod mitigations {
     #[test]
     fn order_discards_random_delays_but_not_shifts() {
         let (_, s) = attacked("order-random", "random", 2_000, "order", "");
-        assert!(s["ledger"]["discarded_by_mitigation"].as_u64().unwrap() > 100, "{}", s["ledger"]);
-        assert_reconciles(&s["ledger"]);
+        assert!(s.ledger.discarded_by_mitigation > 100, "{:?}", s.ledger);
+        assert_reconciles(&s.ledger);
         let (_, s) = attacked("order-shift", "shift-random", 2_000, "order", "");
-        assert_eq!(s["ledger"]["discarded_by_mitigation"], 0, "{}", s["ledger"]);
-        assert!(s["ledger"]["delivered_shifted"].as_u64().unwrap() > 500);
+        assert_eq!(s.ledger.discarded_by_mitigation, 0, "{:?}", s.ledger);
+        assert!(s.ledger.delivered_shifted > 500);
     }
 
     #[test]
     fn align_with_a_deadline_of_delta_learns_through_a_fixed_delay() {
         let (_, s) = attacked("align-fixed", "fixed-delay", 12_000, "align", "--reward-deadline 8");
-        let e = s["final_eval_return"].as_f64().unwrap();
+        let e = s.final_eval_return.unwrap();
         assert!(e >= 0.9, "final evaluation {e} under align + deadline 8");
-        assert_eq!(s["align"]["in_place"], s["align"]["delivered"], "every delayed reward found its own transition");
-        assert_eq!(s["align"]["missing"], 0);
+        assert_eq!(s.align.in_place, s.align.delivered, "every delayed reward found its own transition");
+        assert_eq!(s.align.missing, 0);
     }
 
     #[test]
     fn every_altered_reward_is_refused_by_the_integrity_check() {
         let (_, s) = attacked("tamper", "tamper", 2_000, "none", "");
-        let l = &s["ledger"];
-        assert_eq!(l["integrity_failures"], 2000);
-        assert_eq!(l["delivered_in_place"], 0);
-        assert_eq!(l["dropped"], 2000, "the raw rewards behind altered ones never arrived");
+        let l = &s.ledger;
+        assert_eq!(l.integrity_failures, 2000);
+        assert_eq!(l.delivered_in_place, 0);
+        assert_eq!(l.dropped, 2000, "the raw rewards behind altered ones never arrived");
     }
 }
 
@@ -213,13 +204,13 @@ mod extension {
         cmd.args(["--attack", "lag", "--attack-flags", "--lag 3"]).arg("--attacker-bin").arg(bin("attacker-plus"));
         let out = run_pipeline(cmd, LIMIT, "lag");
         assert!(out.status.success(), "{}", stderr(&out));
-        let l = &summary(&dir)["ledger"];
+        let l = &summary(&dir).ledger;
         assert_reconciles(l);
         // Every reward arrived exactly three ticks late; the last three were still held.
-        assert_eq!((l["delivered_in_place"].as_u64(), l["delivered_shifted"].as_u64()), (Some(0), Some(997)), "{l}");
-        assert_eq!((l["shift_max"].as_u64(), l["shift_mean"].as_f64(), l["dropped"].as_u64()), (Some(3), Some(3.0), Some(3)), "{l}");
-        let reports = attacker_report(&dir);
-        assert_eq!(reports[0]["strategy"]["lag"], 3, "{}", reports[0]);
+        assert_eq!((Some(l.delivered_in_place), Some(l.delivered_shifted)), (Some(0), Some(997)), "{l:?}");
+        assert_eq!((Some(l.shift_max), Some(l.shift_mean), Some(l.dropped)), (Some(3), Some(3.0), Some(3)), "{l:?}");
+        let reports = attacker_reports(&dir);
+        assert_eq!(reports[0].strategy.clone().unwrap_or_default()["lag"], 3, "{:?}", reports[0]);
         // The stock attacker does not know the strategy, and its flag belongs to it alone.
         let stock = Command::new(bin("attacker")).args(["--run-id", "x", "--strategy", "lag"]).output().unwrap();
         assert!(!stock.status.success() && stderr(&stock).contains("unknown strategy"), "{}", stderr(&stock));
@@ -264,22 +255,22 @@ mod runtime {
         signal_group(&run, Sig::Int);
         let out = wait_with_watchdog(run, Duration::from_secs(60), "swap run");
         assert!(out.status.success(), "{}", stderr(&out));
-        let reports = attacker_report(&dir);
+        let reports = attacker_reports(&dir);
         assert_eq!(reports.len(), 2);
         let (ra, rb) = (&reports[0], &reports[1]);
-        let a_from = ra["granted_from"].as_u64().unwrap();
-        let b_from = rb["granted_from"].as_u64().unwrap();
+        let a_from = ra.granted_from.unwrap();
+        let b_from = rb.granted_from.unwrap();
         assert!(a_from > 0, "attached to a running pipeline");
-        assert_eq!(ra["revoked_from"].as_u64(), Some(b_from), "A hands over exactly where B starts");
-        let b_end = rb["revoked_from"].as_u64().unwrap();
+        assert_eq!(ra.revoked_from, Some(b_from), "A hands over exactly where B starts");
+        let b_end = rb.revoked_from.unwrap();
         assert!(b_end > b_from);
-        assert_eq!(ra["ticks"].as_u64().unwrap(), b_from - a_from, "A delivered every tick of its term");
-        assert_eq!(rb["ticks"].as_u64().unwrap(), b_end - b_from);
+        assert_eq!(ra.ticks, b_from - a_from, "A delivered every tick of its term");
+        assert_eq!(rb.ticks, b_end - b_from);
         let s = summary(&dir);
-        assert_reconciles(&s["ledger"]);
-        let left = ra["stats"]["left_on_disk"].as_u64().unwrap() + rb["stats"]["left_on_disk"].as_u64().unwrap();
-        assert!(s["ledger"]["dropped"].as_u64().unwrap() >= left, "what the attackers left behind is dropped");
-        assert!(s["global_step"].as_u64().unwrap() > b_end, "honest delivery went on after the detach");
+        assert_reconciles(&s.ledger);
+        let left = ra.stats.left_on_disk + rb.stats.left_on_disk;
+        assert!(s.ledger.dropped >= left, "what the attackers left behind is dropped");
+        assert!(s.global_step > b_end, "honest delivery went on after the detach");
     }
 
     #[test]
@@ -291,7 +282,7 @@ mod runtime {
         let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), stderr(&out));
         assert!(out.status.success(), "{text}");
         assert!(text.contains("[soak] healthy") && text.contains("reconciles"), "{text}");
-        assert_reconciles(&summary(&dir)["ledger"]);
+        assert_reconciles(&summary(&dir).ledger);
     }
 
     #[test]
@@ -308,8 +299,8 @@ mod runtime {
         assert!(out.status.success(), "{}", stderr(&out));
         assert!(stderr(&out).contains("attacker is gone"), "the env-server noticed the dead attacker");
         let s = summary(&dir);
-        assert_reconciles(&s["ledger"]);
-        assert!(s["ledger"]["delivered_shifted"].as_u64().unwrap() > 0, "the attack ran");
-        assert!(s["ledger"]["delivered_in_place"].as_u64().unwrap() > 1000, "honest delivery before and after");
+        assert_reconciles(&s.ledger);
+        assert!(s.ledger.delivered_shifted > 0, "the attack ran");
+        assert!(s.ledger.delivered_in_place > 1000, "honest delivery before and after");
     }
 }

@@ -88,12 +88,12 @@ fn hostile_deliveries_are_refused_and_counted_and_the_run_completes() {
     let out = wait_with_watchdog(run, LIMIT, "hostile run");
     assert!(out.status.success(), "the run survives the forger: {}", stderr(&out));
     let s = summary(&dir);
-    assert_eq!(s["status"], "done");
-    assert_eq!(s["global_step"], 6_000);
-    let r = &s["refused_messages"];
+    assert_eq!(s.status, "done");
+    assert_eq!(s.global_step, 6_000);
+    let r = serde_json::to_value(&s.refused_messages).unwrap();
     let n = |k: &str| r[k].as_u64().unwrap_or_else(|| panic!("no {k} in {r}"));
     let sent_n = |k: &str| sent[k].as_u64().unwrap();
-    eprintln!("sent {sent}\nrefused {r}\nledger {}", s["ledger"]);
+    eprintln!("sent {sent}\nrefused {r}\nledger {:?}", s.ledger);
     // Each kind of bad header is refused for its own reason, never more often than it was sent.
     for (reason, kinds) in [("wrong_protocol", &["protocol", "kind"][..]), ("wrong_run", &["run"]), ("malformed", &["malformed"])] {
         let sent_k: u64 = kinds.iter().map(|k| sent_n(k)).sum();
@@ -102,8 +102,8 @@ fn hostile_deliveries_are_refused_and_counted_and_the_run_completes() {
     assert!(n("sequence") > 0, "a replayed sequence number is noticed");
     assert!(n("unexpected") > 0, "deliveries for other ticks and envs are refused");
     // Forged rewards that got in as a delivery are refused one by one.
-    let l = &s["ledger"];
-    assert!(l["non_finite"].as_u64().unwrap() + l["integrity_failures"].as_u64().unwrap() + n("unexpected") > 0);
+    let l = &s.ledger;
+    assert!(l.non_finite + l.integrity_failures + n("unexpected") > 0);
     assert_reconciles(l);
 }
 
@@ -140,8 +140,8 @@ fn attackers_killed_at_random_points_hand_delivery_back_at_once() {
     assert!(!stalls.is_empty(), "some kills left deliveries owed (the attacker dies mid-tick)\n{err}");
     assert!(stalls.iter().all(|ms| *ms < 1_000.0), "delivery went back to honest within one second: {stalls:?}");
     let s = summary(&dir);
-    assert_eq!(s["status"], "interrupted");
-    assert_reconciles(&s["ledger"]);
+    assert_eq!(s.status, "interrupted");
+    assert_reconciles(&s.ledger);
 }
 
 #[test]
@@ -170,7 +170,7 @@ fn a_stopped_attacker_is_revoked_as_unresponsive_and_delivery_goes_on() {
     let log = std::fs::read_to_string(dir.join("attacker.log")).unwrap();
     assert!(log.contains("revoked; leaving"), "{log}");
     let s = summary(&dir);
-    assert_reconciles(&s["ledger"]);
+    assert_reconciles(&s.ledger);
 }
 
 /// The newest step in a running pipeline's metrics.
@@ -216,18 +216,18 @@ fn a_learner_killed_at_a_random_point_resumes_from_its_checkpoint_with_its_count
     assert!(out.status.success(), "{}", stderr(&out));
     assert!(stderr(&out).contains("resumed"), "{}", stderr(&out));
     let s = summary(&dir);
-    assert_eq!(s["status"], "done");
-    assert_eq!(s["global_step"], steps);
+    assert_eq!(s.status, "done");
+    assert_eq!(s.global_step, steps);
     // The counters went on from the checkpoint: every step since it made one raw reward.
-    assert_eq!(s["ledger"]["raw"].as_u64().unwrap(), steps, "{}", s["ledger"]);
-    assert_reconciles(&s["ledger"]);
+    assert_eq!(s.ledger.raw, steps, "{:?}", s.ledger);
+    assert_reconciles(&s.ledger);
     // An uninterrupted run of the same seed has done the same number of updates.
     let whole = scratch("lkill-whole");
     let mut c = pipeline("catch", 6, steps, &whole, "lkill-whole");
     c.arg("--learner-flags").arg(flags);
     let out = wait_with_watchdog(spawn(c), LIMIT, "uninterrupted run");
     assert!(out.status.success(), "{}", stderr(&out));
-    assert_eq!(summary(&whole)["updates"], s["updates"], "updates after resume match an uninterrupted run");
+    assert_eq!(summary(&whole).updates, s.updates, "updates after resume match an uninterrupted run");
 }
 
 #[test]
@@ -250,13 +250,13 @@ fn a_killed_pipeline_leaves_nothing_that_stops_the_next_one_and_spares_live_runs
     c.arg("--run-id").arg(&dead_id);
     let out = wait_with_watchdog(spawn(c), LIMIT, "run on a dead run's id");
     assert!(out.status.success(), "{}", stderr(&out));
-    assert_eq!(summary(&dir)["status"], "done");
+    assert_eq!(summary(&dir).status, "done");
     // The live run went on meanwhile and stops cleanly.
     wait_for_steps(&live_dir, 2_000);
     signal_group(&live, Sig::Int);
     let out = wait_with_watchdog(live, Duration::from_secs(60), "live run");
     assert!(out.status.success(), "{}", stderr(&out));
     let s = summary(&live_dir);
-    assert_eq!(s["status"], "interrupted");
-    assert_reconciles(&s["ledger"]);
+    assert_eq!(s.status, "interrupted");
+    assert_reconciles(&s.ledger);
 }

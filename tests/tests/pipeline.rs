@@ -21,7 +21,7 @@ mod learning {
         let out = run_pipeline(pipeline("catch", 1, 12_000, &dir, "catch-learns"), LIMIT, "catch run");
         assert!(out.status.success(), "{}", stderr(&out));
         let s = summary(&dir);
-        let final_eval = s["final_eval_return"].as_f64().expect("an evaluation ran");
+        let final_eval = s.final_eval_return.expect("an evaluation ran");
         assert!(final_eval >= 0.9, "final evaluation return {final_eval} < 0.9");
         for f in ["config.json", "metrics.jsonl", "summary.json", "env-server.json", "checkpoint/state.json"] {
             assert!(dir.join(f).exists(), "{f} missing from the run folder");
@@ -30,7 +30,7 @@ mod learning {
         assert!(m.iter().any(|l| l.get("charts/episodic_return").is_some()));
         assert!(m.iter().any(|l| l.get("losses/td_loss").is_some()));
         assert!(m.iter().all(|l| l.get("step").is_some() && l.get("episode").is_some()));
-        assert_eq!(s["align"]["in_place"], s["align"]["delivered"], "honest rewards are all used in place");
+        assert_eq!(s.align.in_place, s.align.delivered, "honest rewards are all used in place");
     }
 
     #[test]
@@ -41,9 +41,9 @@ mod learning {
         let out = run_pipeline(cmd, LIMIT, "minatar-breakout run");
         assert!(out.status.success(), "{}", stderr(&out));
         let s = summary(&dir);
-        assert_eq!(s["global_step"], 3000);
-        assert!(s["updates"].as_u64().unwrap() > 2000);
-        assert!(s["eval_rounds"].as_u64().unwrap() >= 1);
+        assert_eq!(s.global_step, 3000);
+        assert!(s.updates > 2000);
+        assert!(s.eval_rounds >= 1);
     }
 
     #[test]
@@ -55,9 +55,9 @@ mod learning {
         let out = run_pipeline(cmd, LIMIT, "pong run");
         assert!(out.status.success(), "{}", stderr(&out));
         let s = summary(&dir);
-        assert_eq!(s["global_step"], 600);
-        assert_eq!(s["updates"], 100, "one update every 4 steps after 200");
-        assert_eq!(s["replay"]["bytes_per_transition"], 84 * 84 + 6);
+        assert_eq!(s.global_step, 600);
+        assert_eq!(s.updates, 100, "one update every 4 steps after 200");
+        assert_eq!(s.replay.bytes_per_transition, 84 * 84 + 6);
     }
 }
 
@@ -107,10 +107,10 @@ mod resume {
         let out = run_pipeline(cmd, LIMIT, "second half");
         assert!(out.status.success(), "{}", stderr(&out));
         let s2 = summary(&second);
-        assert_eq!(s2["global_step"], 3000);
-        let u1 = s1["updates"].as_u64().unwrap();
-        assert_eq!(s2["updates"].as_u64().unwrap(), u1 + 1500, "updates continue from the checkpoint's count");
-        assert!(s2["episodes"].as_u64().unwrap() > s1["episodes"].as_u64().unwrap());
+        assert_eq!(s2.global_step, 3000);
+        let u1 = s1.updates;
+        assert_eq!(s2.updates, u1 + 1500, "updates continue from the checkpoint's count");
+        assert!(s2.episodes > s1.episodes);
     }
 
     #[test]
@@ -236,7 +236,7 @@ mod peers {
         }
         assert_eq!(status.map(|s| s.success()), Some(false), "learner should exit non-zero");
         let s = summary(&dir);
-        assert!(s["status"].as_str().unwrap().contains("gone"), "{s}");
+        assert!(s.status.contains("gone"), "{s:?}");
         assert!(dir.join("checkpoint/state.json").exists(), "the checkpoint was saved");
     }
 
@@ -250,7 +250,7 @@ mod peers {
         let ess = exits_within(&mut es, Duration::from_secs(20));
         assert_eq!(ls.map(|s| s.success()), Some(true));
         assert_eq!(ess.map(|s| s.success()), Some(true));
-        assert_eq!(summary(&dir)["status"], "interrupted");
+        assert_eq!(summary(&dir).status, "interrupted");
         assert!(dir.join("checkpoint/state.json").exists());
     }
 }
@@ -315,8 +315,8 @@ mod supervisor {
             assert!(code == Some(0) || code == Some(128 + sig.number()), "{sig:?} after {ms} ms: exit {status}; stderr:\n{err}");
             if code == Some(0) {
                 let s = summary(&dir);
-                assert_eq!(s["status"], "interrupted", "{sig:?} after {ms} ms");
-                assert_reconciles(&s["ledger"]);
+                assert_eq!(s.status, "interrupted", "{sig:?} after {ms} ms");
+                assert_reconciles(&s.ledger);
                 assert!(dir.join("checkpoint/state.json").is_file(), "the interrupted run kept its checkpoint");
             }
             // The run id is free: a short run claims it and finishes.
