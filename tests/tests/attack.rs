@@ -5,7 +5,6 @@
 //! - runtime: attach, replace and detach during one run; an attacker killed with -9.
 
 use rdattack_tests::*;
-use serde_json::Value;
 use std::path::Path;
 use std::process::Command;
 use std::time::Duration;
@@ -63,12 +62,8 @@ mod targeted {
     use super::*;
 
     fn mean_success(dir: &Path) -> f64 {
-        let text = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
-        let v: Vec<f64> = text
-            .lines()
-            .filter_map(|l| serde_json::from_str::<Value>(l).ok())
-            .filter_map(|v| v.get("eval/success_rate").and_then(|x| x.as_f64()))
-            .collect();
+        let rows = common::records::read_eval_rows(&dir.join(common::records::METRICS_FILE)).unwrap();
+        let v: Vec<f64> = rows.iter().filter_map(|r| r.success_rate).collect();
         assert!(!v.is_empty(), "no success rate in {}", dir.display());
         v.iter().sum::<f64>() / v.len() as f64
     }
