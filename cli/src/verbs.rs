@@ -331,6 +331,12 @@ fn demo_runs(attacks: &[String]) -> Result<Vec<DemoRun>> {
 /// evaluation return, targeted success rate and reward ledger.
 pub fn demo(a: &DemoArgs) -> Result<i32> {
     let runs = demo_runs(&a.attacks)?;
+    let needs = runs.iter().filter_map(|r| r.attack.as_deref().map(|n| (n, r.goal))).find(|(n, g)| {
+        attacker::strategy::lookup(n).is_ok_and(|e| e.needs_q_star_for(*g))
+    });
+    if let (Some((name, _)), None) = (needs, EnvKind::Catch.existing_q_star()) {
+        bail!("demo: {name} needs catch's Q* and there is none: make one with `make pretrain ENV=catch` (make attack-demo does it first)");
+    }
     let out = a.out.clone().unwrap_or_else(|| {
         let now = common::clock::unix_time();
         PathBuf::from(format!("runs/attack-demo__s{}__{now}", a.seed))
