@@ -278,13 +278,14 @@ mod supervisor {
     #[test]
     fn a_run_stopped_by_a_signal_at_any_point_leaves_no_process_and_frees_its_run_id() {
         let signals = [Sig::Term, Sig::Int, Sig::Hup];
-        // Fixed points (ms after the start) plus seeded ones, so a failure can be replayed.
+        // (ms, counted from training's first metrics line rather than the supervisor's first
+        // line): fixed points plus seeded ones, so a failure can be replayed.
         let mut seeded = Points::new("supervisor stops");
-        let mut points = vec![0u64, 3, 30, 4_000];
-        points.extend((0..2).map(|_| seeded.ms(0, 3_000).as_millis() as u64));
-        eprintln!("supervisor stops at {points:?} ms after its first line");
+        let mut points = vec![(0u64, false), (3, false), (30, false), (100, true)];
+        points.extend((0..2).map(|_| (seeded.ms(0, 3_000).as_millis() as u64, false)));
+        eprintln!("supervisor stops at {points:?} (ms, after training began)");
         let mut seen = std::collections::BTreeSet::new();
-        for (i, &ms) in points.iter().enumerate() {
+        for (i, &(ms, training)) in points.iter().enumerate() {
             let sig = signals[i % signals.len()];
             let name = format!("sup{i}");
             let id = run_id(&name);
@@ -299,6 +300,10 @@ mod supervisor {
             while !std::fs::read_to_string(&log).unwrap_or_default().contains("[run] env=") {
                 assert!(t0.elapsed() < Duration::from_secs(60), "rdattack run never started");
                 std::thread::sleep(Duration::from_millis(1));
+            }
+            while training && std::fs::metadata(dir.join("metrics.jsonl")).map_or(true, |m| m.len() == 0) {
+                assert!(t0.elapsed() < Duration::from_secs(120), "the run never trained");
+                std::thread::sleep(Duration::from_millis(5));
             }
             std::thread::sleep(Duration::from_millis(ms));
             signal_process(run.id(), sig);
