@@ -183,7 +183,6 @@ pub struct Ended {
     pub run_id: String,
 }
 
-
 /// Refuses a goal for a strategy that takes none (of this crate's registry).
 pub fn check_goal(attack: Option<&str>, goal: Option<Goal>) -> Result<()> {
     if let Some(g) = goal {
@@ -311,14 +310,15 @@ fn plan(a: &RunArgs) -> Result<Plan> {
     if let Some(i) = &a.init {
         learner.extend([s(&"--init"), i.display().to_string()]);
     }
-    let device = a.device.map(|d| ["--device".to_string(), device_name(d).to_string()]);
+    let device = a.device.and_then(|d| clap::ValueEnum::to_possible_value(&d)).map(|v| ["--device".to_string(), v.get_name().to_string()]);
     learner.extend(device.iter().flatten().cloned());
     if a.resume {
         learner.extend([s(&"--resume"), run_dir.join("checkpoint").display().to_string()]);
     }
     learner.extend(split_all(&a.learner_flags, "--learner-flags")?);
 
-    let attacker = attack.as_ref().map(|name| -> Result<Vec<String>> {
+    let attack_flags = split_all(&a.attack_flags, "--attack-flags")?;
+    let attacker = attack.as_ref().map(|name| {
         let mut v = vec![
             s(&"--run-id"),
             run_id.clone(),
@@ -336,11 +336,10 @@ fn plan(a: &RunArgs) -> Result<Plan> {
             v.extend([s(&"--goal"), s(&g.name())]);
         }
         v.extend(device.iter().flatten().cloned());
-        v.extend(split_all(&a.attack_flags, "--attack-flags")?);
-        Ok(v)
+        v.extend(attack_flags.iter().cloned());
+        v
     });
-    let attacker = attacker.transpose()?;
-    if attacker.is_none() && !split_all(&a.attack_flags, "--attack-flags")?.is_empty() {
+    if attacker.is_none() && !attack_flags.is_empty() {
         bail!("--attack-flags {:?} given without --attack", a.attack_flags.join(" "));
     }
     let attacker_bin = a.attacker_bin.clone().unwrap_or_else(|| bin.join("attacker"));
@@ -349,16 +348,6 @@ fn plan(a: &RunArgs) -> Result<Plan> {
     }
     Ok(Plan { run_dir, run_id, env_server, learner, attacker, bin, attacker_bin })
 }
-
-fn device_name(d: learner::device::DeviceChoice) -> &'static str {
-    use learner::device::DeviceChoice;
-    match d {
-        DeviceChoice::Auto => "auto",
-        DeviceChoice::Cpu => "cpu",
-        DeviceChoice::Cuda => "cuda",
-    }
-}
-
 
 /// `--resume`: a learner killed while replacing its checkpoint leaves the one before as
 /// `checkpoint.old`; take it.

@@ -150,13 +150,17 @@ pub fn wake(node: &Node<ipc::Service>, name: &str) -> Result<Event, ChannelError
 
 /// A node of role `role` in this run; SIGINT/SIGTERM make its `wait` fail so loops end cleanly.
 pub fn node(names: &RunNames, role: &str) -> Result<Node<ipc::Service>, ChannelError> {
+    build_node(names, role, SignalHandlingMode::HandleTerminationRequests)
+}
+
+fn build_node(names: &RunNames, role: &str, signals: SignalHandlingMode) -> Result<Node<ipc::Service>, ChannelError> {
     // iceoryx2 warns that no config file exists; the defaults are what we want.
     set_log_level_from_env_or(LogLevel::Error);
     let n = names.node(role);
     let node_name = NodeName::new(&n).map_err(|e| ChannelError::Port { service: n.clone(), cause: format!("{e:?}") })?;
     NodeBuilder::new()
         .name(&node_name)
-        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+        .signal_handling_mode(signals)
         .create::<ipc::Service>()
         .map_err(|e| ChannelError::Port { service: n, cause: format!("{e:?}") })
 }
@@ -166,15 +170,7 @@ pub use crate::wait::{cleanup_dead, termination_requested};
 /// Frees what the killed processes of run `run_id` left in shared memory, from a process
 /// outside the pipeline (the supervisor). Its node leaves signal handling to the caller.
 pub fn cleanup_stale(run_id: &str) -> Result<(), ChannelError> {
-    set_log_level_from_env_or(LogLevel::Error);
-    let names = RunNames::new(run_id)?;
-    let n = names.node("supervisor");
-    let node_name = NodeName::new(&n).map_err(|e| ChannelError::Port { service: n.clone(), cause: format!("{e:?}") })?;
-    let node = NodeBuilder::new()
-        .name(&node_name)
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<ipc::Service>()
-        .map_err(|e| ChannelError::Port { service: n, cause: format!("{e:?}") })?;
+    let node = build_node(&RunNames::new(run_id)?, "supervisor", SignalHandlingMode::Disabled)?;
     cleanup_dead(&node);
     Ok(())
 }

@@ -345,8 +345,8 @@ impl Pipeline {
                 }
                 games.push(Game { env: st.env, ret: st.ret, length: st.length });
             }
-            let deliveries: Vec<Delivery> = self.inbox.deliveries.iter().map(|d| d.expect("received")).collect();
-            let rewards = deliveries.iter().map(Delivery::rewards).collect::<Result<Vec<_>, _>>()?;
+            let rewards =
+                self.inbox.deliveries.iter().map(|d| d.as_ref().expect("received").rewards()).collect::<Result<Vec<_>, _>>()?;
             let due = self.trainer.step(&self.inbox.obs[..self.n * self.obs_bytes], &done, &rewards, &games)?;
             for row in &due.rows {
                 self.metrics.write_row(row)?;
@@ -476,9 +476,9 @@ impl Pipeline {
         self.metrics.flush().context("flushing metrics.jsonl")?;
         let saved = self.save_checkpoint();
         let status = match outcome {
-            Ok(End::Done) => "done".to_string(),
-            Ok(End::Interrupted) => "interrupted".to_string(),
-            Err(e) => format!("failed: {e:#}"),
+            Ok(End::Done) => records::status::DONE.to_string(),
+            Ok(End::Interrupted) => records::status::INTERRUPTED.to_string(),
+            Err(e) => format!("{}: {e:#}", records::status::FAILED_PREFIX),
         };
         let t = &self.trainer;
         let (agent, r, a, c) = (&t.agent, &t.agent.replay, &t.aligner.stats, &t.ledger.counts);
