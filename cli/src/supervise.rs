@@ -179,8 +179,6 @@ pub struct Ended {
     pub code: i32,
     /// The run folder.
     pub run_dir: PathBuf,
-    /// The run id.
-    pub run_id: String,
 }
 
 /// Refuses a goal for a strategy that takes none (of this crate's registry).
@@ -468,7 +466,7 @@ pub fn run(a: &RunArgs, stop: &StopSignals, out: &Output) -> Result<Ended> {
     let ended = |kids: &mut Vec<Kid>, esc: &mut Escalation, code: i32| -> Result<Ended> {
         finish(kids, esc, &p.run_id, &say);
         say(format!("[run] exit {code}; run folder {}", p.run_dir.display()));
-        Ok(Ended { code, run_dir: p.run_dir.clone(), run_id: p.run_id.clone() })
+        Ok(Ended { code, run_dir: p.run_dir.clone() })
     };
     // A stop before or between the spawns: nothing more is started.
     let steps: [(&'static str, Option<&Vec<String>>, bool); 3] =

@@ -49,12 +49,6 @@ pub fn signal_group(pgid: u32, sig: Signal) -> bool {
     unsafe { libc::kill(-(pgid as libc::pid_t), sig.number()) == 0 }
 }
 
-/// Whether a process `pid` exists (a zombie counts until it is reaped).
-pub fn alive(pid: u32) -> bool {
-    // SAFETY: signal 0 checks for existence and delivers nothing.
-    pid > 1 && unsafe { libc::kill(pid as libc::pid_t, 0) == 0 }
-}
-
 /// For `Command::pre_exec` in a supervisor: the child gets SIGTERM when the supervisor
 /// dies (even by SIGKILL), so no pipeline process outlives it. Fails if the supervisor
 /// is already gone.

@@ -76,12 +76,6 @@ impl Waiter {
     pub fn progressed(&mut self) {
         self.last_progress = Instant::now();
     }
-
-    /// Whether a termination signal has been seen (by this waiter or now).
-    pub fn interrupted(&mut self, node: &Node<ipc::Service>) -> bool {
-        self.interrupted = self.interrupted || termination_requested(node);
-        self.interrupted
-    }
 }
 
 /// Whether a SIGINT or SIGTERM reached this process.

@@ -1,13 +1,11 @@
 //! Metrics as JSON lines with CleanRL-style grouped names (`charts/episodic_return`,
 //! `losses/td_loss`, `eval/return`, ...). Every line carries `step` and `episode`.
-//! Fields that depend on wall-clock time are named in [`WALL_CLOCK_FIELDS`], so a
-//! determinism check can leave them out.
+//! Fields that depend on wall-clock time are named in
+//! [`common::records::WALL_CLOCK_FIELDS`], so a determinism check can leave them out.
 
 use std::fs::{File, OpenOptions};
 use std::io::{BufWriter, Write};
 use std::path::Path;
-
-pub use common::records::WALL_CLOCK_FIELDS;
 
 /// Appends JSON lines to `metrics.jsonl`.
 pub struct Metrics {

@@ -110,11 +110,6 @@ impl Trainer {
         }
     }
 
-    /// Training envs.
-    pub fn num_envs(&self) -> usize {
-        self.n
-    }
-
     /// The tick the next actions are for.
     pub fn tick(&self) -> u64 {
         self.tick
