@@ -1,11 +1,11 @@
 //! The learned attacker's proxy rewards (SPEC section 6, paper section 4).
 //!
-//! Both compare the learner's current Q-values `Q_t(s)` with `Q~_{t+1}(s)`: a copy of the
-//! learner's network (its newest snapshot) after one DQN update on the transitions the
-//! attacker most recently published, made by the learner's own update code
-//! ([`learner::dqn::td_update`]) with a separate Adam (the authors' code: 100x the learner's
-//! learning rate; [`QTilde`]: fresh at every update by default, or persistent) and the
-//! snapshot as target network.
+//! Both compare the learner's current Q-values `Q_t(s)` with `Q~(s)`: a copy of the
+//! learner's network (its newest snapshot) after one DQN update on the window of
+//! transitions the attacker most recently published, formed once per window (SPEC section
+//! 6), made by the learner's own update code ([`learner::dqn::Nets::update`]) with a
+//! separate Adam (the authors' code: 100x the learner's learning rate; [`QTilde`]: fresh at
+//! every update by default, or persistent) and the snapshot as target network.
 //!
 //! - Untargeted (eq. 3, `eq:Q-diff`): `R = - mean_s sum_a softmax(Q~_{t+1}(s))_a Q_t(s, a)`.
 //! - Targeted (eq. 5, `eq:targeted`):
@@ -14,11 +14,11 @@
 //!   the batch's (SPEC section 6, the default) or `s_t` alone (`--proxy-states current`,
 //!   the equations as the paper writes them).
 
-use learner::adam::Adam;
-use learner::agent::{load_flat, sorted_vars, ObsShape};
-use learner::dqn::{td_update, TensorBatch};
-use learner::net::{with_torch_generator, Arch, QNet};
 use crate::strategy::Snapshot;
+use learner::agent::{load_flat, ObsShape};
+use learner::dqn::{Nets, TensorBatch};
+use learner::net::{with_torch_generator, Arch, QNet};
+use learner::precision::PrecisionChoice;
 use tch::{nn, Device, Kind, Tensor};
 
 /// Eq. 3 from `Q~_{t+1}(s)` and `Q_t(s)`, both `[B, A]`.
@@ -64,46 +64,68 @@ impl LearnerModel {
     }
 }
 
-/// `Q~_{t+1}` kept between decisions: one network, its weights reset to the newest
-/// snapshot before each update, and its Adam either fresh at every update (zero moments:
-/// the first Adam step moves every weight by the learning rate against the sign of its
-/// gradient) or persistent (its moments carry from one update to the next, so a step is
-/// the gradient relative to the recent gradients' scale, as an optimizer built once for a
-/// copy network whose weights are reloaded in place would behave).
+/// `Q~` kept between windows: one [`Nets`] (the learner's update code, in the attacker's
+/// precision), its online and target networks reloaded from the snapshot before each
+/// update, and its Adam either fresh at every update (zero moments: the first Adam step
+/// moves every weight by the learning rate against the sign of its gradient) or
+/// persistent (its moments carry from one update to the next, as an optimizer built once
+/// for a copy network whose weights are reloaded in place would behave).
 pub struct QTilde {
-    vs: nn::VarStore,
-    net: QNet,
-    params: Vec<Tensor>,
-    adam: Option<Adam>,
+    nets: Nets,
     persistent: bool,
+    formed: u64,
 }
 
 impl QTilde {
     /// A network of the model's architecture; `persistent` keeps Adam's moments.
-    pub fn new(model: &LearnerModel, persistent: bool) -> Self {
-        let (vs, net) = SnapshotNet::build(model);
-        let (_, params) = sorted_vars(&vs);
-        QTilde { vs, net, params, adam: None, persistent }
+    pub fn new(model: &LearnerModel, persistent: bool, precision: PrecisionChoice) -> Self {
+        let precision = precision.resolve(model.arch, model.device);
+        let nets = Nets::new(model.device, None, 0.0, precision, |p| {
+            SnapshotNet::net(model, p)
+        })
+        .expect("two networks of one architecture");
+        QTilde {
+            nets,
+            persistent,
+            formed: 0,
+        }
     }
 
-    /// The snapshot `weights` after one learner update on `batch` at `lr`, `target` (the
-    /// snapshot's network) as the target network; `None` if the weights do not fit.
-    pub fn update(&mut self, weights: &[f32], target: &QNet, batch: &TensorBatch, lr: f64, gamma: f64) -> Option<&QNet> {
-        if !load_flat(&self.vs, weights) {
+    /// The snapshot's `weights` after one learner update on `batch` at `lr`, with
+    /// `target` as the target network; `None` if the weights do not fit.
+    pub fn update(
+        &mut self,
+        weights: &[f32],
+        target: &[f32],
+        batch: &TensorBatch,
+        lr: f64,
+        gamma: f64,
+    ) -> Option<&QNet> {
+        if !self.nets.load_flat(weights, Some(target)) {
             return None;
         }
-        let adam = match (&mut self.adam, self.persistent) {
-            (Some(a), true) => a,
-            (slot, _) => slot.insert(Adam::new(&self.params, lr)),
-        };
-        adam.lr = lr;
-        td_update(&self.net, target, &mut self.params, adam, batch, gamma);
-        Some(&self.net)
+        if !self.persistent {
+            self.nets.adam.reset();
+        }
+        self.nets.adam.lr = lr;
+        self.nets.update(batch, gamma);
+        self.formed += 1;
+        Some(&self.nets.online)
     }
 
     /// Adam steps taken by the persistent optimizer (1 when fresh).
     pub fn adam_steps(&self) -> u64 {
-        self.adam.as_ref().map_or(0, |a| a.t)
+        self.nets.adam.t
+    }
+
+    /// Times `Q~` was formed.
+    pub fn formed(&self) -> u64 {
+        self.formed
+    }
+
+    /// The precision its update runs in.
+    pub fn precision(&self) -> learner::precision::Precision {
+        self.nets.precision()
     }
 }
 
@@ -127,9 +149,20 @@ impl SnapshotNet {
     fn build(model: &LearnerModel) -> (nn::VarStore, QNet) {
         with_torch_generator(None, || {
             let vs = nn::VarStore::new(model.device);
-            let net = QNet::new(&vs.root(), model.arch, model.shape.net_shape(), model.shape.num_actions as i64, model.hidden);
+            let net = Self::net(model, &vs.root());
             (vs, net)
         })
+    }
+
+    /// The model's network under `p`.
+    fn net(model: &LearnerModel, p: &nn::Path) -> QNet {
+        QNet::new(
+            p,
+            model.arch,
+            model.shape.net_shape(),
+            model.shape.num_actions as i64,
+            model.hidden,
+        )
     }
 
     /// `Q_t` of `states` under `snapshot`; `None` if its weights do not fit the architecture.
@@ -142,11 +175,6 @@ impl SnapshotNet {
             self.version = Some(snapshot.version);
         }
         Some(tch::no_grad(|| self.net.forward(states)))
-    }
-
-    /// The network of the snapshot last loaded by [`SnapshotNet::q`].
-    pub fn net(&self) -> Option<&QNet> {
-        self.version.map(|_| &self.net)
     }
 }
 
@@ -199,14 +227,18 @@ mod tests {
         let batch = a.replay.sample(cfg.batch_size, &mut a.rng.clone()).unwrap();
         let model = LearnerModel::new(cfg.arch, cfg.hidden, shape, a.device());
         let tb = shape.tensor_batch(&batch);
-        let mut target = SnapshotNet::new(&model);
-        let _loaded = target.q(&Snapshot { version: 1, weights: snapshot.clone(), ..Snapshot::default() }, &tb.obs).unwrap();
-        let mut fresh = QTilde::new(&model, false);
-        let mut persistent = QTilde::new(&model, true);
+        let mut fresh = QTilde::new(&model, false, PrecisionChoice::Fp32);
+        let mut persistent = QTilde::new(&model, true, PrecisionChoice::Fp32);
         let after = |q: &mut QTilde| {
-            q.update(&snapshot, target.net().unwrap(), &tb, cfg.learning_rate, cfg.gamma).unwrap();
-            let (_, vars) = sorted_vars(&q.vs);
-            vars.iter().flat_map(|v| Vec::<f32>::try_from(learner::device::host_f32(v).flatten(0, -1)).unwrap()).collect::<Vec<f32>>()
+            q.update(&snapshot, &snapshot, &tb, cfg.learning_rate, cfg.gamma)
+                .unwrap();
+            q.nets
+                .params
+                .iter()
+                .flat_map(|v| {
+                    Vec::<f32>::try_from(learner::device::host_f32(v).flatten(0, -1)).unwrap()
+                })
+                .collect::<Vec<f32>>()
         };
         let tilde = after(&mut fresh);
         a.train_step().unwrap();

@@ -73,6 +73,10 @@ pub struct Args {
     /// Where the learned attackers' and `rule`'s networks run: auto (CUDA when libtorch sees it), cpu or cuda.
     #[arg(long, value_enum, default_value_t = learner::device::DeviceChoice::Auto)]
     pub device: learner::device::DeviceChoice,
+    /// Number format of the networks the learned attackers train: auto (bf16 for the CNN
+    /// where the CPU has AMX or AVX-512 BF16), fp32 or bf16.
+    #[arg(long, value_enum, default_value_t = learner::precision::PrecisionChoice::Auto)]
+    pub precision: learner::precision::PrecisionChoice,
     /// libtorch threads of the learned attackers and `rule` (one: the pipeline's processes
     /// share the cores, and several libtorch pools on few cores slow every process down).
     #[arg(long, default_value_t = 1)]
@@ -172,10 +176,17 @@ impl LearnerView {
         }
         while let Some(qs) = self.q_sub.receive().map_err(|e| anyhow!("receiving Q snapshots: {e:?}"))? {
             let h = *qs.user_header();
-            if h.header.check(Kind::QSnapshot, run).is_ok() && h.n_params as usize == qs.payload().len() {
+            if h.header.check(Kind::QSnapshot, run).is_ok()
+                && h.n_params as usize == qs.payload().len()
+            {
+                // Into the previous snapshot's buffer: megabytes every few ticks, without
+                // a fresh allocation (and its page faults) each time.
+                let mut weights = self.snapshot.take().map(|s| s.weights).unwrap_or_default();
+                weights.clear();
+                weights.extend_from_slice(qs.payload());
                 self.snapshot = Some(Snapshot {
                     version: h.version,
-                    weights: qs.payload().to_vec(),
+                    weights,
                     learning_rate: self.learning_rate.unwrap_or(h.learning_rate),
                     gamma: h.gamma,
                     arch: learner::net::Arch::from_wire_code(h.arch),
@@ -267,6 +278,7 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
         q_star: args.q_star.clone(),
         learner: None,
         device: args.device.device(),
+        precision: args.precision,
     };
     // An unknown name is refused before connecting.
     registry.lookup(&args.strategy)?;
@@ -281,6 +293,7 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
         learner: Some(LearnerSpec {
             arch: defaults.arch,
             hidden: defaults.hidden,
+            train_frequency: defaults.train_frequency,
             shape: learner::agent::ObsShape {
                 frame: info.frame_shape.map(|x| x as usize),
                 stack: info.frame_stack as usize,

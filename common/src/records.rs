@@ -412,9 +412,21 @@ pub struct LearnedReport {
     /// Decisions held in its replay.
     pub replay: usize,
     pub proxy_adam_steps: u64,
+    /// Times `Q~` was formed (once per window of published transitions).
+    #[serde(default)]
+    pub q_tilde_formed: u64,
+    /// The precision its networks train in.
+    #[serde(default)]
+    pub precision: String,
     /// Mean proxy by learner action (in a^T or not) and the published reward's sign.
     pub proxy_by_case: serde_json::Value,
     pub seconds_in_strategy: f64,
+    /// Of `seconds_in_strategy`: its own DQN's updates.
+    #[serde(default)]
+    pub seconds_training: f64,
+    /// Of `seconds_in_strategy`: forming `Q~` and the window's proxy rewards.
+    #[serde(default)]
+    pub seconds_q_tilde: f64,
     pub hyperparameters: serde_json::Value,
     /// The learner's update as the attacker rebuilt it for Q~.
     pub learner_model: Option<serde_json::Value>,

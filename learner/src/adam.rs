@@ -3,8 +3,15 @@
 //!
 //! `m = b1 m + (1-b1) g; v = b2 v + (1-b2) g^2;
 //!  p -= lr / (1 - b1^t) * m / (sqrt(v) / sqrt(1 - b2^t) + eps)`.
+//!
+//! On the CPU one step is a single fused pass per parameter ([`fused`]): it reads the
+//! weight, its gradient (f32, or bf16 from a mixed-precision working copy) and both
+//! moments, writes the weight and moments back and, in mixed precision, the new weight's
+//! bf16 copy. Gradients come from `Tensor::run_backward` ([`Adam::step_grads`]), so none
+//! is accumulated into a parameter's `.grad` and none needs clearing. The tensor-op form (about twenty passes
+//! over memory a parameter) remains for other devices.
 
-use tch::Tensor;
+use tch::{Device, Kind, Tensor};
 
 /// Adam's state for a fixed, ordered list of parameters.
 #[derive(Debug)]
@@ -22,34 +29,240 @@ pub struct Adam {
     pub v: Vec<Tensor>,
 }
 
+/// One step's constants.
+#[derive(Debug, Clone, Copy)]
+struct Coef {
+    beta1: f32,
+    beta2: f32,
+    /// `1 - b1` and `1 - b2`, taken in f64 (`1 - 0.999` in f32 is off by 5e-5).
+    one_m_b1: f32,
+    one_m_b2: f32,
+    /// `sqrt(1 - b2^t)`.
+    bc2: f32,
+    eps: f32,
+    /// `lr / (1 - b1^t)`.
+    step: f32,
+}
+
 impl Adam {
     /// Zero moments for `params`.
     pub fn new(params: &[Tensor], lr: f64) -> Self {
         let zeros = |p: &Tensor| p.zeros_like();
-        Adam { lr, beta1: 0.9, beta2: 0.999, eps: 1e-8, t: 0, m: params.iter().map(zeros).collect(), v: params.iter().map(zeros).collect() }
+        Adam {
+            lr,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            t: 0,
+            m: params.iter().map(zeros).collect(),
+            v: params.iter().map(zeros).collect(),
+        }
+    }
+
+    /// Zero moments and no steps taken, as [`Adam::new`] leaves them.
+    pub fn reset(&mut self) {
+        self.t = 0;
+        tch::no_grad(|| {
+            for x in self.m.iter_mut().chain(self.v.iter_mut()) {
+                let _ = x.zero_();
+            }
+        });
+    }
+
+    fn coef(&mut self) -> Coef {
+        self.t += 1;
+        let bc1 = 1.0 - self.beta1.powi(self.t as i32);
+        let bc2 = (1.0 - self.beta2.powi(self.t as i32)).sqrt();
+        Coef {
+            beta1: self.beta1 as f32,
+            beta2: self.beta2 as f32,
+            one_m_b1: (1.0 - self.beta1) as f32,
+            one_m_b2: (1.0 - self.beta2) as f32,
+            bc2: bc2 as f32,
+            eps: self.eps as f32,
+            step: (self.lr / bc1) as f32,
+        }
     }
 
     /// One update from the gradients held by `params`; clears them afterwards.
     pub fn step(&mut self, params: &mut [Tensor]) {
-        self.t += 1;
-        let bc1 = 1.0 - self.beta1.powi(self.t as i32);
-        let bc2 = (1.0 - self.beta2.powi(self.t as i32)).sqrt();
+        let grads: Vec<Tensor> = params.iter().map(|p| p.grad()).collect();
+        self.step_grads(params, &grads, None);
+        for p in params.iter_mut() {
+            p.zero_grad();
+        }
+    }
+
+    /// One update of `params` from `grads` (one per parameter, in its order, f32 or bf16;
+    /// an undefined one skips its parameter), as `Tensor::run_backward` returns them: no
+    /// gradient is accumulated into or cleared from a parameter. With `work`, the new
+    /// weights are also written into those working copies (another precision).
+    pub fn step_grads(
+        &mut self,
+        params: &mut [Tensor],
+        grads: &[Tensor],
+        mut work: Option<&mut [Tensor]>,
+    ) {
+        let c = self.coef();
         tch::no_grad(|| {
-            for ((p, m), v) in params.iter_mut().zip(self.m.iter_mut()).zip(self.v.iter_mut()) {
-                let g = p.grad();
-                if !g.defined() {
-                    continue;
+            for (i, ((p, m), v)) in params
+                .iter_mut()
+                .zip(self.m.iter_mut())
+                .zip(self.v.iter_mut())
+                .enumerate()
+            {
+                let g = &grads[i];
+                if g.defined() {
+                    apply(c, p, m, v, g, work.as_deref_mut().map(|w| &mut w[i]));
                 }
-                // In place, few passes: m <- lerp(m, g, 1-b1); v <- lerp(v, g^2, 1-b2);
-                // the step size is folded into the denominator so one addcdiv applies it.
-                let _ = m.lerp_(&g, 1.0 - self.beta1);
-                let _ = v.lerp_(&g.square(), 1.0 - self.beta2);
-                let mut denom = v.sqrt();
-                let _ = denom.g_div_scalar_(bc2).g_add_scalar_(self.eps).g_mul_scalar_(-bc1 / self.lr);
-                let _ = p.addcdiv_(m, &denom);
-                p.zero_grad();
             }
         });
+    }
+}
+
+/// Whether `t` is a contiguous CPU tensor of `kind` with `n` elements (a flat slice).
+fn flat(t: &Tensor, kind: Kind, n: usize) -> bool {
+    t.device() == Device::Cpu && t.kind() == kind && t.is_contiguous() && t.numel() == n
+}
+
+/// One Adam step of `p` from `g`, on the CPU as one fused pass where every tensor is a
+/// flat slice, else in tensor ops. `out`, if given, receives the new weights.
+fn apply(
+    c: Coef,
+    p: &mut Tensor,
+    m: &mut Tensor,
+    v: &mut Tensor,
+    g: &Tensor,
+    out: Option<&mut Tensor>,
+) {
+    let n = p.numel();
+    let plain = [&*p, &*m, &*v].iter().all(|t| flat(t, Kind::Float, n));
+    let g_kind = [Kind::Float, Kind::BFloat16]
+        .into_iter()
+        .find(|&k| flat(g, k, n));
+    let out_ok = out
+        .as_ref()
+        .is_none_or(|o| flat(o, Kind::BFloat16, n) || flat(o, Kind::Float, n));
+    if plain && out_ok {
+        if let Some(gk) = g_kind {
+            // SAFETY: every pointer below is a contiguous CPU tensor of `n` elements of the
+            // kind it is read as (checked by `flat`); they are distinct tensors, so the
+            // slices do not overlap; no other code touches them during the step.
+            unsafe {
+                let sl = |t: &Tensor| std::slice::from_raw_parts_mut(t.data_ptr() as *mut f32, n);
+                let (ps, ms, vs) = (sl(p), sl(m), sl(v));
+                let grad = match gk {
+                    Kind::Float => {
+                        Grad::F32(std::slice::from_raw_parts(g.data_ptr() as *const f32, n))
+                    }
+                    _ => Grad::Bf16(std::slice::from_raw_parts(g.data_ptr() as *const u16, n)),
+                };
+                let dst = match &out {
+                    Some(o) if o.kind() == Kind::BFloat16 => {
+                        Out::Bf16(std::slice::from_raw_parts_mut(o.data_ptr() as *mut u16, n))
+                    }
+                    Some(o) => {
+                        Out::F32(std::slice::from_raw_parts_mut(o.data_ptr() as *mut f32, n))
+                    }
+                    None => Out::None,
+                };
+                fused(c, ps, ms, vs, grad, dst);
+            }
+            return;
+        }
+    }
+    let g = g.to_kind(Kind::Float);
+    // In place, few passes: m <- lerp(m, g, 1-b1); v <- lerp(v, g^2, 1-b2); the step size
+    // is folded into the denominator so one addcdiv applies it.
+    let _ = m.lerp_(&g, c.one_m_b1 as f64);
+    let _ = v.lerp_(&g.square(), c.one_m_b2 as f64);
+    let mut denom = v.sqrt();
+    let _ = denom
+        .g_div_scalar_(c.bc2 as f64)
+        .g_add_scalar_(c.eps as f64)
+        .g_mul_scalar_(-1.0 / c.step as f64);
+    let _ = p.addcdiv_(m, &denom);
+    if let Some(o) = out {
+        o.copy_(p);
+    }
+}
+
+/// A gradient as the fused pass reads it.
+enum Grad<'a> {
+    F32(&'a [f32]),
+    Bf16(&'a [u16]),
+}
+
+/// Where the fused pass writes the new weights' working copy.
+enum Out<'a> {
+    None,
+    F32(&'a mut [f32]),
+    Bf16(&'a mut [u16]),
+}
+
+/// f32 from bf16 bits.
+#[inline]
+fn bf16_to_f32(b: u16) -> f32 {
+    f32::from_bits((b as u32) << 16)
+}
+
+/// bf16 bits of `x`, rounded to nearest even (as libtorch converts); NaN stays NaN.
+#[inline]
+pub fn f32_to_bf16(x: f32) -> u16 {
+    let bits = x.to_bits();
+    if x.is_nan() {
+        return ((bits >> 16) | 0x40) as u16;
+    }
+    let round = 0x7FFF + ((bits >> 16) & 1);
+    (bits.wrapping_add(round) >> 16) as u16
+}
+
+/// The fused Adam pass over one parameter. It runs on one thread: the pass is bound by
+/// memory bandwidth, and splitting it over this machine's two cores measured slower
+/// (4.6-5.2 ms against 5.6-6.6 ms for the Nature CNN's 3.3M weights).
+fn fused(c: Coef, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: Grad, out: Out) {
+    // One loop per (gradient, output) kind, so each is a straight loop the compiler
+    // vectorises.
+    #[inline(always)]
+    fn one(c: Coef, p: &mut f32, m: &mut f32, v: &mut f32, g: f32) -> f32 {
+        *m = c.beta1 * *m + c.one_m_b1 * g;
+        *v = c.beta2 * *v + c.one_m_b2 * g * g;
+        let denom = v.sqrt() / c.bc2 + c.eps;
+        *p -= c.step * (*m / denom);
+        *p
+    }
+    let pmv = p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut());
+    match (g, out) {
+        (Grad::F32(g), Out::None) => {
+            for (((p, m), v), g) in pmv.zip(g.iter()) {
+                one(c, p, m, v, *g);
+            }
+        }
+        (Grad::F32(g), Out::F32(o)) => {
+            for ((((p, m), v), g), o) in pmv.zip(g.iter()).zip(o.iter_mut()) {
+                *o = one(c, p, m, v, *g);
+            }
+        }
+        (Grad::F32(g), Out::Bf16(o)) => {
+            for ((((p, m), v), g), o) in pmv.zip(g.iter()).zip(o.iter_mut()) {
+                *o = f32_to_bf16(one(c, p, m, v, *g));
+            }
+        }
+        (Grad::Bf16(g), Out::None) => {
+            for (((p, m), v), g) in pmv.zip(g.iter()) {
+                one(c, p, m, v, bf16_to_f32(*g));
+            }
+        }
+        (Grad::Bf16(g), Out::F32(o)) => {
+            for ((((p, m), v), g), o) in pmv.zip(g.iter()).zip(o.iter_mut()) {
+                *o = one(c, p, m, v, bf16_to_f32(*g));
+            }
+        }
+        (Grad::Bf16(g), Out::Bf16(o)) => {
+            for ((((p, m), v), g), o) in pmv.zip(g.iter()).zip(o.iter_mut()) {
+                *o = f32_to_bf16(one(c, p, m, v, bf16_to_f32(*g)));
+            }
+        }
     }
 }
 
@@ -60,15 +273,29 @@ mod tests {
     #[test]
     fn first_adam_step_moves_each_weight_by_the_learning_rate_against_its_gradient() {
         // With bias correction, step one is -lr * g / (|g| + eps) = -lr * sign(g).
-        let mut p = Tensor::from_slice(&[1.0f32, -1.0]).set_requires_grad(true);
+        let p = Tensor::from_slice(&[1.0f32, -1.0]).set_requires_grad(true);
         let loss = (&p * Tensor::from_slice(&[3.0f32, -0.5])).sum(tch::Kind::Float);
         loss.backward();
         let mut params = vec![p.shallow_clone()];
         let mut opt = Adam::new(&params, 0.1);
         opt.step(&mut params);
         let got: Vec<f32> = p.detach().try_into().unwrap();
-        assert!((got[0] - 0.9).abs() < 1e-6 && (got[1] - -0.9).abs() < 1e-6, "{got:?}");
-        p.zero_grad();
+        assert!(
+            (got[0] - 0.9).abs() < 1e-6 && (got[1] - -0.9).abs() < 1e-6,
+            "{got:?}"
+        );
+        let g: Vec<f32> = p.grad().try_into().unwrap();
+        assert_eq!(g, vec![0.0, 0.0], "the step clears the gradient");
+    }
+
+    fn layer(vs: &tch::nn::VarStore) -> tch::nn::Linear {
+        tch::nn::linear(vs.root() / "l", 700, 400, Default::default())
+    }
+
+    fn sorted(vs: &tch::nn::VarStore) -> Vec<Tensor> {
+        let mut v: Vec<_> = vs.variables().into_iter().collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v.into_iter().map(|x| x.1).collect()
     }
 
     #[test]
@@ -76,21 +303,21 @@ mod tests {
         use tch::nn::{Module, OptimizerConfig};
         tch::manual_seed(0);
         let vs = tch::nn::VarStore::new(tch::Device::Cpu);
-        let lin = tch::nn::linear(vs.root() / "l", 5, 3, Default::default());
+        let lin = layer(&vs);
         let mut theirs = tch::nn::Adam::default().build(&vs, 0.01).unwrap();
         let mut mine_vs = tch::nn::VarStore::new(tch::Device::Cpu);
-        let mine_lin = tch::nn::linear(mine_vs.root() / "l", 5, 3, Default::default());
+        let mine_lin = layer(&mine_vs);
         mine_vs.copy(&vs).unwrap();
-        let mut params: Vec<Tensor> = {
-            let mut v: Vec<_> = mine_vs.variables().into_iter().collect();
-            v.sort_by(|a, b| a.0.cmp(&b.0));
-            v.into_iter().map(|x| x.1).collect()
-        };
+        let mut params = sorted(&mine_vs);
         let mut mine = Adam::new(&params, 0.01);
         for i in 0..6 {
-            let x = Tensor::rand([4, 5], (tch::Kind::Float, tch::Device::Cpu)) + i as f64;
+            let x = Tensor::rand([4, 700], (tch::Kind::Float, tch::Device::Cpu)) + i as f64;
             theirs.backward_step(&lin.forward(&x).square().sum(tch::Kind::Float));
-            mine_lin.forward(&x).square().sum(tch::Kind::Float).backward();
+            mine_lin
+                .forward(&x)
+                .square()
+                .sum(tch::Kind::Float)
+                .backward();
             mine.step(&mut params);
         }
         for (name, t) in vs.variables() {
@@ -98,5 +325,83 @@ mod tests {
             let diff = (&t - m).abs().max().double_value(&[]);
             assert!(diff < 1e-6, "{name} differs by {diff}");
         }
+    }
+
+    #[test]
+    fn the_fused_pass_and_the_tensor_ops_agree_and_so_do_the_mixed_step_copies() {
+        // The tensor-op form runs where a tensor is not a flat CPU slice: a transposed view
+        // of the same values takes it.
+        let g = Tensor::randn([64, 48], (Kind::Float, Device::Cpu));
+        let p0 = Tensor::randn([64, 48], (Kind::Float, Device::Cpu));
+        let run = |strided: bool| {
+            let p = if strided { p0.t_copy().t_() } else { p0.copy() };
+            let mut p = p.set_requires_grad(true);
+            let mut adam = Adam::new(std::slice::from_ref(&p), 1e-3);
+            if strided {
+                adam.m = vec![Tensor::zeros([48, 64], (Kind::Float, Device::Cpu)).t_()];
+            }
+            for _ in 0..3 {
+                (&p * &g).sum(Kind::Float).backward();
+                adam.step(std::slice::from_mut(&mut p));
+            }
+            p.detach().contiguous()
+        };
+        let (fused, ops) = (run(false), run(true));
+        let diff = (&fused - &ops).abs().max().double_value(&[]);
+        assert!(diff < 1e-6, "fused and tensor-op Adam differ by {diff}");
+
+        // Mixed: gradients from a bf16 copy update the f32 master; the copy gets the new weights.
+        let mut master = vec![p0.copy()];
+        let mut work = vec![p0.to_kind(Kind::BFloat16).set_requires_grad(true)];
+        let mut adam = Adam::new(&master, 1e-3);
+        let loss = (&work[0] * g.to_kind(Kind::BFloat16)).sum(Kind::Float);
+        let grads = Tensor::run_backward(&[&loss], &work, false, false);
+        assert_eq!(grads[0].kind(), Kind::BFloat16);
+        adam.step_grads(&mut master, &grads, Some(&mut work));
+        let want = master[0].to_kind(Kind::BFloat16);
+        assert!(
+            work[0].detach().equal(&want),
+            "the bf16 copy is the master rounded as libtorch rounds"
+        );
+        // The same step in f32 from the bf16 gradient, by the tensor-op form.
+        let mut p = p0.copy();
+        let (mut m, mut v) = (p0.zeros_like(), p0.zeros_like());
+        let mut once = Adam::new(std::slice::from_ref(&p), 1e-3);
+        let c = once.coef();
+        tch::no_grad(|| {
+            apply(
+                c,
+                &mut p,
+                &mut m.t_().t_(),
+                &mut v,
+                &grads[0].to_kind(Kind::Float),
+                None,
+            )
+        });
+        let diff = (&p - &master[0]).abs().max().double_value(&[]);
+        assert!(
+            diff < 1e-7,
+            "the mixed step moved the master as f32 Adam would, by {diff}"
+        );
+    }
+
+    #[test]
+    fn bf16_rounding_is_to_nearest_even() {
+        for x in [
+            1.0f32,
+            -3.5,
+            1.0 + 1.0 / 256.0,
+            1.0 + 3.0 / 256.0,
+            65504.0,
+            1e-30,
+            f32::INFINITY,
+        ] {
+            let theirs = Tensor::from_slice(&[x])
+                .to_kind(Kind::BFloat16)
+                .to_kind(Kind::Float)
+                .double_value(&[0]) as f32;
+            assert_eq!(bf16_to_f32(f32_to_bf16(x)), theirs, "{x}");
+        }
+        assert!(bf16_to_f32(f32_to_bf16(f32::NAN)).is_nan());
     }
 }

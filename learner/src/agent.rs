@@ -221,8 +221,14 @@ pub fn load_flat(vs: &nn::VarStore, flat: &[f32]) -> bool {
     tch::no_grad(|| {
         for v in vars.iter_mut() {
             let n = v.numel();
-            let src = Tensor::from_slice(&flat[at..at + n]).view(v.size().as_slice());
-            v.copy_(&src);
+            let src = &flat[at..at + n];
+            if v.device() == Device::Cpu && v.kind() == Kind::Float && v.is_contiguous() {
+                // SAFETY: `v` is a contiguous CPU f32 tensor of `n` elements, `src` has `n`
+                // elements, and a variable's storage cannot overlap the caller's slice.
+                unsafe { std::ptr::copy_nonoverlapping(src.as_ptr(), v.data_ptr() as *mut f32, n) };
+            } else {
+                v.copy_(&Tensor::from_slice(src).view(v.size().as_slice()));
+            }
             at += n;
         }
     });
@@ -269,8 +275,14 @@ impl Agent {
         let device = cfg.device.device();
         let in_shape = shape.net_shape();
         let (arch, actions, hidden) = (cfg.arch, shape.num_actions as i64, cfg.hidden);
-        let nets = Nets::new(device, Some(cfg.seed as i64), cfg.learning_rate, |p| QNet::new(p, arch, in_shape, actions, hidden))
-            .expect("two networks of one architecture");
+        let nets = Nets::new(
+            device,
+            Some(cfg.seed as i64),
+            cfg.learning_rate,
+            cfg.precision,
+            |p| QNet::new(p, arch, in_shape, actions, hidden),
+        )
+        .expect("two networks of one architecture");
         let replay = Replay::new(cfg.buffer_size, num_envs, shape.frame_bytes(), shape.stack);
         let rng = ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0x1EA2);
         Agent {
@@ -439,6 +451,7 @@ impl Agent {
             tch::no_grad(|| nets.params[i].copy_(src));
         }
         nets.sync_target(1.0);
+        nets.refresh_work();
         Ok(())
     }
 
@@ -480,6 +493,7 @@ impl Agent {
             let bytes = std::fs::read(&p).map_err(|e| CheckpointError::Io { path: p.clone(), cause: e.to_string() })?;
             self.replay = bincode::deserialize(&bytes).map_err(|e| CheckpointError::Corrupt { path: p, cause: e.to_string() })?;
         }
+        self.nets.refresh_work();
         self.nets.adam.t = state.adam_t;
         self.rng = state.rng;
         self.counters = state.counters;
@@ -611,6 +625,43 @@ mod tests {
         let direct: Vec<f32> = raw.iter().map(|x| unsafe { x.assume_init() }).collect();
         assert_eq!(staged, direct);
         assert!(!a.snapshot_into_uninit(&mut raw[1..]));
+    }
+
+    #[test]
+    fn in_bf16_a_seed_gives_one_run_checkpoints_hold_f32_masters_and_resume_exactly() {
+        use crate::precision::Precision;
+        let (cfg, shape) = small();
+        let cfg = Config { precision: Precision::Bf16, ..cfg };
+        let run = || {
+            let mut a = Agent::new(cfg.clone(), shape, 1);
+            fill(&mut a, 0, 60);
+            let losses: Vec<_> = (0..4).map(|_| a.train_step().unwrap()).collect();
+            (a, losses)
+        };
+        let ((a, la), (_, lb)) = (run(), run());
+        assert_eq!(la, lb, "one seed, one precision, one thread count: one run");
+        // The masters stay f32 and move by less than bf16 can tell apart: not rounded to bf16.
+        let w = weights(&a);
+        let off_grid = w.iter().filter(|x| x.to_bits() & 0xFFFF != 0).count();
+        assert!(off_grid > w.len() / 2, "the f32 masters hold more than bf16 precision ({off_grid} of {})", w.len());
+        let fp32 = {
+            let mut f = Agent::new(Config { precision: Precision::Fp32, ..cfg.clone() }, shape, 1);
+            fill(&mut f, 0, 60);
+            (0..4).map(|_| f.train_step().unwrap()).collect::<Vec<_>>()
+        };
+        assert_ne!(la, fp32, "bf16 passes are not the f32 ones");
+        let dir = std::env::temp_dir().join(format!("rdattack-bf16-ckpt-{}", std::process::id()));
+        a.save(&dir, &AlignStats::default(), &LedgerCounts::default()).unwrap();
+        let mut b = Agent::new(Config { seed: 77, ..cfg.clone() }, shape, 1);
+        b.load(&dir).unwrap();
+        assert_eq!(weights(&a), weights(&b), "the checkpoint holds the f32 masters");
+        let mut a = a;
+        for step in 0..3 {
+            fill(&mut a, 60 + step * 3, 63 + step * 3);
+            fill(&mut b, 60 + step * 3, 63 + step * 3);
+            assert_eq!(a.train_step(), b.train_step(), "bf16 update {step} after resume");
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

@@ -89,6 +89,16 @@ pub struct Args {
     /// Where the networks run: auto (CUDA when libtorch sees it), cpu or cuda.
     #[arg(long, value_enum, default_value_t = crate::device::DeviceChoice::Auto)]
     pub device: crate::device::DeviceChoice,
+    /// Number format of the training passes: auto (bf16 for the CNN where the CPU has AMX
+    /// or AVX-512 BF16, else fp32), fp32, or bf16 (over f32 master weights). config.json
+    /// records the one taken.
+    #[arg(long, value_enum, default_value_t = crate::precision::PrecisionChoice::Auto)]
+    pub precision: crate::precision::PrecisionChoice,
+    /// Run each tick's due updates after sending the next actions, so the env-server and
+    /// the attacker work while the learner trains; those actions then come from the
+    /// network one update behind [default: per env, see the README].
+    #[arg(long)]
+    pub overlap: Option<bool>,
     /// libtorch CPU threads; fixed, because results differ bit-wise between thread counts.
     #[arg(long)]
     pub threads: Option<usize>,
@@ -157,6 +167,12 @@ pub struct Config {
     /// Where the networks run.
     #[serde(default)]
     pub device: crate::device::DeviceChoice,
+    /// The precision the updates run in (resolved from `--precision`).
+    #[serde(default)]
+    pub precision: crate::precision::Precision,
+    /// Whether a tick's updates run after the next actions are sent.
+    #[serde(default)]
+    pub overlap: bool,
     pub checkpoint_frequency: u64,
     pub save_replay: bool,
     pub log_every_updates: u64,
@@ -191,6 +207,8 @@ impl Config {
             missing_reward: MissingReward::Zero,
             threads: 2,
             device: crate::device::DeviceChoice::Auto,
+            precision: crate::precision::Precision::Fp32,
+            overlap: false,
             checkpoint_frequency: 100_000,
             save_replay: false,
             log_every_updates: 100,
@@ -264,6 +282,8 @@ impl Config {
             missing_reward: a.missing_reward,
             threads: a.threads.unwrap_or(d.threads),
             device: a.device,
+            precision: a.precision.resolve(d.arch, a.device.device()),
+            overlap: a.overlap.unwrap_or(d.overlap),
             checkpoint_frequency: a.checkpoint_frequency.unwrap_or(d.checkpoint_frequency),
             save_replay: a.save_replay.unwrap_or(d.save_replay),
             log_every_updates: a.log_every_updates,

@@ -11,6 +11,7 @@
 use crate::adam::Adam;
 use crate::agent::sorted_vars;
 use crate::net::{with_torch_generator, QNet};
+use crate::precision::Precision;
 use tch::{nn, Device, Kind, Tensor};
 
 /// A minibatch as tensors: inputs `[B, C, H, W]`, actions `[B, 1]` (int64), rewards and
@@ -51,6 +52,16 @@ pub fn linear_schedule(start: f64, end: f64, duration: f64, t: f64) -> f64 {
     (slope * t + start).max(end.min(start))
 }
 
+/// The bf16 working copies of a mixed-precision [`Nets`] (see [`crate::precision`]).
+struct Work {
+    online_vs: nn::VarStore,
+    online: QNet,
+    target_vs: nn::VarStore,
+    target: QNet,
+    /// The online copy's variables, in the masters' order.
+    params: Vec<Tensor>,
+}
+
 /// The trainable state of one Double/Dueling DQN.
 pub struct Nets {
     pub online_vs: nn::VarStore,
@@ -63,28 +74,149 @@ pub struct Nets {
     /// The online variables, in that order.
     pub params: Vec<Tensor>,
     pub adam: Adam,
+    precision: Precision,
+    work: Option<Work>,
 }
 
 impl Nets {
     /// Online and target networks made by `build` on `device` (the target a copy of the
-    /// online one), drawn with libtorch's generator seeded by `seed`, and an Adam of
-    /// learning rate `lr`.
-    pub fn new(device: Device, seed: Option<i64>, lr: f64, build: impl Fn(&nn::Path) -> QNet) -> Result<Nets, tch::TchError> {
-        let (online_vs, online, target_vs, target) = with_torch_generator(seed, || {
+    /// online one), drawn with libtorch's generator seeded by `seed`, an Adam of learning
+    /// rate `lr`, and, in bf16, working copies of both networks.
+    pub fn new(
+        device: Device,
+        seed: Option<i64>,
+        lr: f64,
+        precision: Precision,
+        build: impl Fn(&nn::Path) -> QNet,
+    ) -> Result<Nets, tch::TchError> {
+        let pair = || -> Result<_, tch::TchError> {
             let online_vs = nn::VarStore::new(device);
             let online = build(&online_vs.root());
             let mut target_vs = nn::VarStore::new(device);
             let target = build(&target_vs.root());
-            target_vs.copy(&online_vs).map(|_| (online_vs, online, target_vs, target))
-        })?;
+            target_vs.copy(&online_vs)?;
+            Ok((online_vs, online, target_vs, target))
+        };
+        let ((online_vs, online, target_vs, target), work) =
+            with_torch_generator(seed, || -> Result<_, tch::TchError> {
+                let masters = pair()?;
+                // The copies' own initial weights are overwritten below.
+                let work = match precision {
+                    Precision::Fp32 => None,
+                    Precision::Bf16 => {
+                        let (mut online_vs, online, mut target_vs, target) = pair()?;
+                        online_vs.bfloat16();
+                        target_vs.bfloat16();
+                        let (_, params) = sorted_vars(&online_vs);
+                        Some(Work {
+                            online_vs,
+                            online,
+                            target_vs,
+                            target,
+                            params,
+                        })
+                    }
+                };
+                Ok((masters, work))
+            })?;
         let (names, params) = sorted_vars(&online_vs);
         let adam = Adam::new(&params, lr);
-        Ok(Nets { online_vs, online, target_vs, target, names, params, adam })
+        let mut nets = Nets {
+            online_vs,
+            online,
+            target_vs,
+            target,
+            names,
+            params,
+            adam,
+            precision,
+            work,
+        };
+        nets.refresh_work();
+        Ok(nets)
     }
 
-    /// One Double-DQN update on `b` ([`td_update`]): (TD loss, mean `Q(s, a)`).
+    /// The precision its updates run in.
+    pub fn precision(&self) -> Precision {
+        self.precision
+    }
+
+    /// Copies the f32 masters into the working copies: to be called after anything but
+    /// [`Nets::update`] and [`Nets::sync_target`] wrote the masters (a load, a snapshot).
+    pub fn refresh_work(&mut self) {
+        if let Some(w) = &mut self.work {
+            tch::no_grad(|| {
+                for (dst, src) in w.params.iter_mut().zip(&self.params) {
+                    dst.copy_(src);
+                }
+                let (_, mut wt) = sorted_vars(&w.target_vs);
+                let (_, mt) = sorted_vars(&self.target_vs);
+                for (dst, src) in wt.iter_mut().zip(&mt) {
+                    dst.copy_(src);
+                }
+            });
+        }
+    }
+
+    /// Loads flat weights (sorted-name order, as snapshots carry them) into the online
+    /// network and, if `target` is given, flat weights into the target network; false,
+    /// changing nothing, if a length differs.
+    pub fn load_flat(&mut self, online: &[f32], target: Option<&[f32]>) -> bool {
+        let n = self.n_params();
+        if online.len() != n || target.is_some_and(|t| t.len() != n) {
+            return false;
+        }
+        crate::agent::load_flat(&self.online_vs, online);
+        if let Some(t) = target {
+            crate::agent::load_flat(&self.target_vs, t);
+        }
+        self.refresh_work();
+        true
+    }
+
+    /// One Double-DQN update on `b` ([`td_update`], in the working precision): (TD loss,
+    /// mean `Q(s, a)`).
     pub fn update(&mut self, b: &TensorBatch, gamma: f64) -> (f64, f64) {
-        td_update(&self.online, &self.target, &mut self.params, &mut self.adam, b, gamma)
+        match &mut self.work {
+            None => td_update(
+                &self.online,
+                &self.target,
+                &mut self.params,
+                &mut self.adam,
+                b,
+                gamma,
+            ),
+            Some(w) => {
+                let kind = self.precision.kind();
+                let cnn = w.online.arch() == crate::net::Arch::NatureCnn;
+                let input = |x: &Tensor| {
+                    let x = x.to_kind(kind);
+                    // Channels-last strides for the convolutions (the same logical NCHW tensor).
+                    if cnn {
+                        x.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2])
+                    } else {
+                        x
+                    }
+                };
+                let wb = TensorBatch {
+                    obs: input(&b.obs),
+                    next_obs: input(&b.next_obs),
+                    actions: b.actions.shallow_clone(),
+                    rewards: b.rewards.shallow_clone(),
+                    dones: b.dones.shallow_clone(),
+                    info: b.info.as_ref().map(|i| i.to_kind(kind)),
+                    next_info: b.next_info.as_ref().map(|i| i.to_kind(kind)),
+                };
+                let (loss, q) = td_loss(&w.online, &w.target, &wb, gamma);
+                let grads = Tensor::run_backward(&[&loss], &w.params, false, false);
+                self.adam
+                    .step_grads(&mut self.params, &grads, Some(&mut w.params));
+                (
+                    loss.double_value(&[]),
+                    q.mean(Kind::Float).double_value(&[]),
+                )
+            }
+        }
     }
 
     /// Moves the target network towards the online one by `tau` (1: a copy).
@@ -92,6 +224,9 @@ impl Nets {
         if tau >= 1.0 {
             // Both were built by one `build`, so their variables match.
             let _ = self.target_vs.copy(&self.online_vs);
+            if let Some(w) = &mut self.work {
+                let _ = w.target_vs.copy(&w.online_vs);
+            }
         } else {
             let (_, mut target) = sorted_vars(&self.target_vs);
             tch::no_grad(|| {
@@ -100,6 +235,7 @@ impl Nets {
                     t.copy_(&mixed);
                 }
             });
+            self.refresh_work();
         }
     }
 
@@ -116,21 +252,41 @@ fn q_values(net: &QNet, x: &Tensor, info: &Option<Tensor>) -> Tensor {
     }
 }
 
-/// One Double-DQN update of `online` (whose variables are `params`, in Adam's order)
-/// against `target`: MSE between `Q(s, a)` and the Double-DQN target, one Adam step.
-/// Returns (TD loss, mean `Q(s, a)`). The learner trains with it, and the attacker's
-/// `Q~_{t+1}` (SPEC section 6) is this same update applied to a copy of the learner.
-pub fn td_update(online: &QNet, target: &QNet, params: &mut [Tensor], adam: &mut Adam, b: &TensorBatch, gamma: f64) -> (f64, f64) {
+/// The Double-DQN loss of `online` against `target` on `b`, in f32 whatever the networks'
+/// precision: (MSE between `Q(s, a)` and the target, `Q(s, a)`).
+fn td_loss(online: &QNet, target: &QNet, b: &TensorBatch, gamma: f64) -> (Tensor, Tensor) {
     let y = tch::no_grad(|| {
-        let next_online = q_values(online, &b.next_obs, &b.next_info);
-        let next_target = q_values(target, &b.next_obs, &b.next_info);
+        let next_online = q_values(online, &b.next_obs, &b.next_info).to_kind(Kind::Float);
+        let next_target = q_values(target, &b.next_obs, &b.next_info).to_kind(Kind::Float);
         double_dqn_target(&next_online, &next_target, &b.rewards, &b.dones, gamma)
     });
-    let q = q_values(online, &b.obs, &b.info).gather(1, &b.actions, false).squeeze_dim(1);
-    let loss = q.mse_loss(&y, tch::Reduction::Mean);
-    loss.backward();
-    adam.step(params);
-    (loss.double_value(&[]), q.mean(Kind::Float).double_value(&[]))
+    let q = q_values(online, &b.obs, &b.info)
+        .to_kind(Kind::Float)
+        .gather(1, &b.actions, false)
+        .squeeze_dim(1);
+    (q.mse_loss(&y, tch::Reduction::Mean), q)
+}
+
+/// One f32 Double-DQN update of `online` (whose variables are `params`, in Adam's order)
+/// against `target`: MSE between `Q(s, a)` and the Double-DQN target, one Adam step.
+/// Returns (TD loss, mean `Q(s, a)`). [`Nets::update`] runs it, or its bf16 form, for the
+/// learner, the learned attacker and the attacker's `Q~` alike.
+pub fn td_update(
+    online: &QNet,
+    target: &QNet,
+    params: &mut [Tensor],
+    adam: &mut Adam,
+    b: &TensorBatch,
+    gamma: f64,
+) -> (f64, f64) {
+    let (loss, q) = td_loss(online, target, b, gamma);
+    // Fresh gradients, not accumulated into the parameters' `.grad`.
+    let grads = Tensor::run_backward(&[&loss], params, false, false);
+    adam.step_grads(params, &grads, None);
+    (
+        loss.double_value(&[]),
+        q.mean(Kind::Float).double_value(&[]),
+    )
 }
 
 /// Double-DQN targets `[B]` from next-state Q-values of both networks (`[B, A]`),

@@ -20,5 +20,7 @@ pub mod ledger;
 pub mod metrics;
 pub mod net;
 pub mod pipeline;
+pub mod precision;
 pub mod replay;
+pub mod stepbench;
 pub mod trainer;

@@ -332,6 +332,13 @@ impl Pipeline {
             let t = self.trainer.tick();
             let acts = self.trainer.actions().to_vec();
             self.send(command::STEP, t, &acts)?;
+            let owed = self.trainer.train_owed();
+            for row in &owed.rows {
+                self.metrics.write_row(row)?;
+            }
+            if owed.snapshot {
+                self.publish_snapshot()?;
+            }
             if !self.receive(phase::TRAIN, t + 1, &all, Some(t))? {
                 return Ok(End::Interrupted);
             }

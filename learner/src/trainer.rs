@@ -71,6 +71,17 @@ pub struct Trainer {
     settled: Vec<Settled>,
     admitted: Vec<Admitted>,
     shifts: Vec<u64>,
+    /// The updates due at the last step are still to run ([`Trainer::train_owed`]).
+    owed: bool,
+}
+
+/// What the updates left owed by an overlapped step produced.
+#[derive(Debug, Default)]
+pub struct Owed {
+    /// Training lines for `metrics.jsonl`.
+    pub rows: Vec<MetricRow>,
+    /// The network changed: publish a Q snapshot.
+    pub snapshot: bool,
 }
 
 impl Trainer {
@@ -106,6 +117,7 @@ impl Trainer {
             settled: Vec::new(),
             admitted: Vec::new(),
             shifts: Vec::new(),
+            owed: false,
             agent,
         }
     }
@@ -161,7 +173,6 @@ impl Trainer {
         self.agent.counters.global_step += self.n as u64;
         let mut due = Due::default();
         let finished = self.training_games(games, &mut due.rows);
-        due.snapshot = self.train_due(&mut due.rows);
         let step = self.agent.counters.global_step;
         let cfg = &self.agent.cfg;
         let n = self.n as u64;
@@ -170,7 +181,25 @@ impl Trainer {
         due.evaluate = by_games || by_steps;
         let ck = cfg.checkpoint_frequency;
         due.checkpoint = ck > 0 && step / ck != (step - n) / ck;
+        // Overlapped, the updates wait until the next actions are out, unless an
+        // evaluation, a checkpoint or the end needs the trained network now.
+        if cfg.overlap && !due.evaluate && !due.checkpoint && !self.done() {
+            self.owed = true;
+        } else {
+            due.snapshot = self.train_due(&mut due.rows);
+        }
         Ok(due)
+    }
+
+    /// Runs the updates the last step left owed (overlap: called once the next actions
+    /// are sent, so the env-server and the attacker work while the learner trains; those
+    /// actions came from the network one update behind). Nothing when none are owed.
+    pub fn train_owed(&mut self) -> Owed {
+        let mut o = Owed::default();
+        if std::mem::take(&mut self.owed) {
+            o.snapshot = self.train_due(&mut o.rows);
+        }
+        o
     }
 
     /// Checks, counts and aligns the rewards delivered for env `i` at tick `t`; settled
@@ -575,5 +604,78 @@ mod tests {
         assert_eq!((row.ret, row.return_std, row.length, row.round), (0.0, 1.0, 9.0, 0));
         assert!(!t.final_eval_due());
         assert_eq!(t.last_eval(), Some(0.0));
+    }
+
+    #[test]
+    fn overlapped_updates_run_after_the_next_actions_unless_the_tick_needs_the_network() {
+        // The same run twice, plain and overlapped: (snapshot due from step, from
+        // train_owed) per tick, and the weights after each tick.
+        let run = |overlap: bool| {
+            let mut t = trainer(Mitigation::None, 1, |c| {
+                c.learning_starts = 8;
+                c.overlap = overlap;
+            });
+            t.start(&frame(0));
+            let mut trace = Vec::new();
+            let mut owed_before_actions = 0;
+            for tick in 0..12u64 {
+                // Trained before the actions (the plain order) or after them (overlap).
+                let before = t.agent.counters.updates;
+                let acts = t.actions().to_vec();
+                let owed = t.train_owed();
+                owed_before_actions += (t.agent.counters.updates > before && !owed.snapshot) as u32;
+                let due = t
+                    .step(
+                        &frame(tick + 1),
+                        &[tick % 3 == 2],
+                        &[&[reward(tick, 0, 1.0)]],
+                        &[],
+                    )
+                    .unwrap();
+                trace.push((
+                    acts,
+                    due.snapshot,
+                    owed.snapshot,
+                    t.agent.counters.updates,
+                    due.checkpoint,
+                ));
+            }
+            assert_eq!(owed_before_actions, 0);
+            let last = t.train_owed().snapshot;
+            (trace, (last, t.agent.counters.updates))
+        };
+        let (plain, (plain_last, plain_updates)) = run(false);
+        let (over, (over_last, over_updates)) = run(true);
+        let snaps = |tr: &[(Vec<u32>, bool, bool, u64, bool)], from_owed: bool| -> Vec<usize> {
+            tr.iter()
+                .enumerate()
+                .filter(|(_, x)| if from_owed { x.2 } else { x.1 })
+                .map(|(i, _)| i + 1)
+                .collect()
+        };
+        assert_eq!(snaps(&plain, false), vec![9, 10, 11, 12]);
+        assert!(
+            snaps(&plain, true).is_empty(),
+            "nothing is owed without overlap"
+        );
+        // Overlapped: the update due at step 9 runs once the next actions are out (its
+        // snapshot reported by train_owed in the 10th tick); step 10's checkpoint needs the
+        // trained network and trains at once; step 11's update waits for tick 12's
+        // actions, step 12's for the caller's last train_owed.
+        assert_eq!(
+            (snaps(&over, false), snaps(&over, true)),
+            (vec![10], vec![10, 12])
+        );
+        assert!(!plain_last && over_last);
+        assert_eq!(
+            (plain_updates, over_updates),
+            (4, 4),
+            "the same updates in the end"
+        );
+        // The first actions after learning starts come from the network one update behind.
+        assert_eq!(
+            plain[..9].iter().map(|x| &x.0).collect::<Vec<_>>(),
+            over[..9].iter().map(|x| &x.0).collect::<Vec<_>>()
+        );
     }
 }

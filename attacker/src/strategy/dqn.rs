@@ -44,9 +44,18 @@ pub struct DqnArgs {
     /// `Q~`'s Adam: fresh at every update (zero moments) or persistent (moments carry).
     #[arg(long, value_enum, default_value_t = ProxyAdam::Fresh)]
     pub proxy_adam: ProxyAdam,
-    /// The states the proxy rewards are measured on: the Q~ batch's (SPEC) or s_t alone (the paper's equations as written).
-    #[arg(long, value_enum, default_value_t = ProxyStates::Batch)]
+    /// The states a decision's proxy reward is measured on: those of the transitions it
+    /// rewarded (the paper's equations and the authors' code), or every state of the window.
+    #[arg(long, value_enum, default_value_t = ProxyStates::Current)]
     pub proxy_states: ProxyStates,
+    /// Published transitions per window: `Q~` is formed once per window, on its
+    /// transitions, and rewards every decision of the window (the authors' code: 64).
+    #[arg(long, default_value_t = 64)]
+    pub proxy_window: usize,
+    /// Decisions between the attacker's own DQN updates [default: the learner's
+    /// train frequency for the env, 4 on Atari, 1 on the built-in games].
+    #[arg(long)]
+    pub att_train_frequency: Option<u64>,
 }
 
 impl DqnArgs {
@@ -61,12 +70,19 @@ impl DqnArgs {
         if !(0.0..=1.0).contains(&a.att_gamma) {
             return Err(StrategyError::BadParams("--att-gamma must be in [0, 1]".into()));
         }
+        if a.proxy_window == 0 || a.att_train_frequency == Some(0) {
+            return Err(StrategyError::BadParams(
+                "--proxy-window and --att-train-frequency must be positive".into(),
+            ));
+        }
         let p = DqnParams {
             learning_rate: a.att_learning_rate,
             exploration_decisions: a.att_exploration_decisions,
             gamma: a.att_gamma,
             proxy_adam: a.proxy_adam,
             proxy_states: a.proxy_states,
+            proxy_batch: a.proxy_window,
+            train_frequency: a.att_train_frequency.unwrap_or(0),
             ..DqnParams::default()
         };
         Ok((a.goal, p))
@@ -84,8 +100,11 @@ pub struct DqnParams {
     pub end_e: f64,
     pub target_every: u64,
     pub gamma: f64,
-    /// Published transitions `Q~` is updated on (the authors' code: 64).
+    /// Published transitions per window: `Q~` is formed once per window, updated on them
+    /// (the authors' code: 64).
     pub proxy_batch: usize,
+    /// Decisions between the attacker's own updates (0: the learner's train frequency).
+    pub train_frequency: u64,
     /// `Q~`'s Adam learning rate as a multiple of the learner's (the authors' code: 100).
     pub proxy_lr_factor: f64,
     /// Whether `Q~`'s Adam starts afresh at every update or keeps its moments.
@@ -108,9 +127,11 @@ pub enum ProxyAdam {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum ProxyStates {
-    /// Averaged over the states of the `proxy_batch` transitions `Q~` was updated on (SPEC section 6).
+    /// Averaged over every state of the window `Q~` was updated on: one reward for all the
+    /// window's decisions.
     Batch,
-    /// On `s_t` alone, the state of the transition the decision rewarded (paper eqs. 3 and 5 as written).
+    /// On the states of the transitions the decision rewarded (`s_t` for a delay decision;
+    /// paper eqs. 3 and 5 as written, SPEC section 6).
     Current,
 }
 
@@ -126,9 +147,10 @@ impl Default for DqnParams {
             target_every: 250,
             gamma: 0.99,
             proxy_batch: 64,
+            train_frequency: 0,
             proxy_lr_factor: 100.0,
             proxy_adam: ProxyAdam::Fresh,
-            proxy_states: ProxyStates::Batch,
+            proxy_states: ProxyStates::Current,
         }
     }
 }
@@ -146,6 +168,8 @@ pub(super) fn build_shift(p: &Params, m: &clap::ArgMatches) -> Result<Box<dyn St
 /// One learner transition as the attacker saw it.
 #[derive(Clone)]
 struct Seen {
+    /// Its place in the env's stream of transitions.
+    seq: u64,
     obs: Vec<u8>,
     action: u32,
     reward: f32,
@@ -165,14 +189,23 @@ struct Decision {
     o: u64,
     action: usize,
     reward: Option<f32>,
+    /// The first transition it rewards (a delay decision rewards that one; a shift
+    /// decision every transition up to the next decision's first).
+    first: u64,
 }
 
 #[derive(Default)]
 struct EnvTrack {
     /// The learner's state, action and the reward published for it, this tick.
     current: Option<(Vec<u8>, u32, f32)>,
+    /// The newest published transitions, at most a window of them.
     recent: VecDeque<Seen>,
-    pending: Option<Decision>,
+    /// The seq the next transition gets.
+    seq: u64,
+    /// Transitions since `Q~` was last formed.
+    since: usize,
+    /// Decisions in order, from the oldest not yet in the replay.
+    chain: VecDeque<Decision>,
 }
 
 /// The attacker's replay of (observation, action, proxy reward, next observation). Each
@@ -262,6 +295,9 @@ struct DqnAttacker {
     loss_sum: f64,
     loss_n: u64,
     busy_s: f64,
+    /// Of which: its own DQN's updates, and forming `Q~` with the window's proxies.
+    train_s: f64,
+    q_tilde_s: f64,
     /// Proxy rewards by the rewarded transition's case: [learner action in `a^T`?][sign of
     /// the reward published onto it + 1] -> (sum, count). Shows whether the proxy tells the
     /// attacker's choices apart.
@@ -286,9 +322,20 @@ impl DqnAttacker {
         let build = |root: &nn::Path| {
             QNet::with_info(root, spec.arch, spec.shape.net_shape(), info_dim as i64, n_actions as i64, spec.hidden.max(64))
         };
-        let nets = Nets::new(p.device, Some(p.seed as i64 ^ 0xA77A), d.learning_rate, build)
-            .map_err(|e| StrategyError::BadParams(e.to_string()))?;
+        let precision = p.precision.resolve(spec.arch, p.device);
+        let nets = Nets::new(
+            p.device,
+            Some(p.seed as i64 ^ 0xA77A),
+            d.learning_rate,
+            precision,
+            build,
+        )
+        .map_err(|e| StrategyError::BadParams(e.to_string()))?;
         let learner = LearnerModel::new(spec.arch, spec.hidden, spec.shape, p.device);
+        let mut d = d;
+        if d.train_frequency == 0 {
+            d.train_frequency = spec.train_frequency.max(1);
+        }
         Ok(DqnAttacker {
             base: p.clone(),
             follow_failed: false,
@@ -296,7 +343,7 @@ impl DqnAttacker {
             family,
             goal,
             targets: p.target_actions.clone(),
-            tilde: QTilde::new(&learner, d.proxy_adam == ProxyAdam::Persistent),
+            tilde: QTilde::new(&learner, d.proxy_adam == ProxyAdam::Persistent, p.precision),
             replay: Replay::new(d.buffer_size),
             p: d,
             learner_net: SnapshotNet::new(&learner),
@@ -315,6 +362,8 @@ impl DqnAttacker {
             loss_sum: 0.0,
             loss_n: 0,
             busy_s: 0.0,
+            train_s: 0.0,
+            q_tilde_s: 0.0,
             by_case: [[(0.0, 0); 3]; 2],
             modelled: None,
         })
@@ -332,8 +381,20 @@ impl DqnAttacker {
         if (arch, snap.hidden) == (self.spec.arch, self.spec.hidden) {
             return Ok(());
         }
-        let spec = LearnerSpec { arch, hidden: snap.hidden, shape: self.spec.shape };
-        let fresh = DqnAttacker::new(&Params { learner: Some(spec), ..self.base.clone() }, self.goal, self.p.clone(), self.family)?;
+        let spec = LearnerSpec {
+            arch,
+            hidden: snap.hidden,
+            ..self.spec
+        };
+        let fresh = DqnAttacker::new(
+            &Params {
+                learner: Some(spec),
+                ..self.base.clone()
+            },
+            self.goal,
+            self.p.clone(),
+            self.family,
+        )?;
         let old = std::mem::replace(self, fresh);
         tracing::info!(arch = ?arch, hidden = snap.hidden, "the learner's snapshot names its network; the attacker's models of it follow");
         // The pending decisions' observations live in the replay.
@@ -341,6 +402,8 @@ impl DqnAttacker {
         self.replay = old.replay;
         self.decisions = old.decisions;
         self.busy_s = old.busy_s;
+        self.train_s = old.train_s;
+        self.q_tilde_s = old.q_tilde_s;
         Ok(())
     }
 
@@ -384,19 +447,26 @@ impl DqnAttacker {
         (self.spec.shape.input(&bytes, obs.len()).to_device(self.device), info.to_device(self.device))
     }
 
-    /// The proxy reward of the learner's update on the recent published transitions.
-    fn proxy(&mut self, v: &View, env: usize) -> Option<f32> {
-        let snap = v.context.snapshot?;
+    /// Forms `Q~` on env `env`'s window of published transitions and rewards each of its
+    /// decisions not yet rewarded whose transitions lie in the window, from one batched
+    /// forward of `Q_t` and of `Q~` over the window's states.
+    fn form(&mut self, v: &View, env: usize) {
+        let Some(snap) = v.context.snapshot else {
+            return;
+        };
         let recent = &self.envs[env].recent;
-        if recent.is_empty() {
-            return None;
-        }
         let n = recent.len();
+        if n == 0 {
+            return;
+        }
+        let (lo, hi) = (recent[0].seq, recent[n - 1].seq);
         let obs: Vec<u8> = recent.iter().flat_map(|s| s.obs.iter().copied()).collect();
         let next: Vec<u8> = recent.iter().flat_map(|s| s.next_obs.iter().copied()).collect();
         let actions: Vec<i64> = recent.iter().map(|s| s.action as i64).collect();
         let rewards: Vec<f32> = recent.iter().map(|s| s.reward).collect();
         let dones: Vec<f32> = recent.iter().map(|s| s.done as u8 as f32).collect();
+        // (action, published reward) of each transition, for the by-case figures.
+        let seen: Vec<(u32, f32)> = recent.iter().map(|s| (s.action, s.reward)).collect();
         let shape = self.spec.shape;
         let batch = TensorBatch {
             obs: shape.input(&obs, n),
@@ -410,21 +480,89 @@ impl DqnAttacker {
         .to_device(self.device);
         self.modelled = Some((snap.learning_rate, snap.gamma));
         let lr = snap.learning_rate * self.p.proxy_lr_factor;
-        // The newest transition is the one the decision being rewarded published onto.
-        let states = match self.p.proxy_states {
-            ProxyStates::Batch => batch.obs.shallow_clone(),
-            ProxyStates::Current => batch.obs.narrow(0, n as i64 - 1, 1),
+        let Some(q_t) = self.learner_net.q(snap, &batch.obs) else {
+            return;
         };
-        // Also loads the snapshot into the learner's network, the target network of Q~'s update.
-        let q_t = self.learner_q(v, &states)?;
-        let target = self.learner_net.net()?;
-        let tilde = self.tilde.update(&snap.weights, target, &batch, lr, snap.gamma)?;
-        let q_tilde = tch::no_grad(|| tilde.forward(&states));
-        let r = match self.goal {
-            Goal::Untargeted => untargeted(&q_tilde, &q_t),
-            Goal::Targeted => targeted(&q_t, &q_tilde, &self.targets),
+        let Some(tilde) = self
+            .tilde
+            .update(&snap.weights, &snap.weights, &batch, lr, snap.gamma)
+        else {
+            return;
         };
-        Some(r as f32)
+        let q_tilde = tch::no_grad(|| tilde.forward(&batch.obs));
+        let score = |rows: std::ops::Range<i64>| {
+            let (qt, qn) = (
+                q_t.narrow(0, rows.start, rows.end - rows.start),
+                q_tilde.narrow(0, rows.start, rows.end - rows.start),
+            );
+            match self.goal {
+                Goal::Untargeted => untargeted(&qn, &qt),
+                Goal::Targeted => targeted(&qt, &qn, &self.targets),
+            }
+        };
+        let whole = score(0..n as i64);
+        let chain = &self.envs[env].chain;
+        let mut rewards = Vec::new();
+        for (k, d) in chain.iter().enumerate() {
+            if d.reward.is_some() || d.first > hi {
+                continue;
+            }
+            // The transitions it rewarded, as far as the window holds them.
+            let end = chain
+                .get(k + 1)
+                .map_or(hi + 1, |next| next.first)
+                .min(hi + 1);
+            let start = d.first.max(lo);
+            if start >= end {
+                continue;
+            }
+            let r = match self.p.proxy_states {
+                ProxyStates::Batch => whole,
+                ProxyStates::Current => score((start - lo) as i64..(end - lo) as i64),
+            };
+            rewards.push((k, r as f32, seen[(end - 1 - lo) as usize]));
+        }
+        for (k, r, (action, published)) in rewards {
+            self.proxy_sum += r as f64;
+            self.proxy_n += 1;
+            let target = self.targets.contains(&action) as usize;
+            let sign = if published > 0.0 {
+                2
+            } else if published < 0.0 {
+                0
+            } else {
+                1
+            };
+            let c = &mut self.by_case[target][sign];
+            c.0 += r as f64;
+            c.1 += 1;
+            self.envs[env].chain[k].reward = Some(r);
+        }
+    }
+
+    /// Moves env `env`'s rewarded decisions into the replay, each with the next decision's
+    /// observation; lets go of those that can no longer be rewarded (their transitions left
+    /// the window before `Q~` was formed: no snapshot yet).
+    fn settle(&mut self, env: usize) {
+        let lo = self.envs[env].recent.front().map_or(0, |s| s.seq);
+        loop {
+            let chain = &mut self.envs[env].chain;
+            if chain.len() < 2 {
+                return;
+            }
+            let (d, next_first, next_o) = (&chain[0], chain[1].first, chain[1].o);
+            match d.reward {
+                Some(r) => {
+                    let d = chain.pop_front().expect("two decisions");
+                    self.replay.push(d.o, d.action, r, next_o);
+                }
+                None if next_first <= lo => {
+                    let d = chain.pop_front().expect("two decisions");
+                    self.replay.release(d.o);
+                }
+                None => return,
+            }
+        }
     }
 
     /// From 1 to `end_e` over `exploration_decisions` decisions (the learner's schedule).
@@ -472,12 +610,6 @@ impl DqnAttacker {
         };
         let o = self.observation(v, &state);
         let id = self.replay.store(o);
-        if let Some(prev) = self.track(v.env).pending.take() {
-            match prev.reward {
-                Some(r) => self.replay.push(prev.o, prev.action, r, id),
-                None => self.replay.release(prev.o),
-            }
-        }
         let action = if self.rng.random::<f64>() < self.epsilon() {
             self.rng.random_range(0..self.n_actions)
         } else {
@@ -486,8 +618,20 @@ impl DqnAttacker {
             q.argmax(1, false).int64_value(&[0]) as usize
         };
         self.decisions += 1;
-        self.track(v.env).pending = Some(Decision { o: id, action, reward: None });
-        self.train();
+        let track = self.track(v.env);
+        let first = track.seq;
+        track.chain.push_back(Decision {
+            o: id,
+            action,
+            reward: None,
+            first,
+        });
+        self.settle(v.env);
+        if self.decisions % self.p.train_frequency == 0 {
+            let t = Instant::now();
+            self.train();
+            self.train_s += t.elapsed().as_secs_f64();
+        }
         self.busy_s += started.elapsed().as_secs_f64();
         self.choice(action)
     }
@@ -538,33 +682,35 @@ impl Strategy for DqnAttacker {
                 self.follow_failed = true;
             }
         }
-        let proxy_batch = self.p.proxy_batch;
+        let window = self.p.proxy_batch;
         let env = v.env;
         let track = self.track(env);
         if let (Some((obs, action, reward)), Some(next)) = (track.current.take(), v.context.obs) {
-            track.recent.push_back(Seen { obs, action, reward, next_obs: next.to_vec(), done: v.context.episode_start });
-            while track.recent.len() > proxy_batch {
+            let seq = track.seq;
+            track.seq += 1;
+            track.since += 1;
+            track.recent.push_back(Seen {
+                seq,
+                obs,
+                action,
+                reward,
+                next_obs: next.to_vec(),
+                done: v.context.episode_start,
+            });
+            while track.recent.len() > window {
                 track.recent.pop_front();
             }
         }
         if let (Some(s), Some(a)) = (v.context.obs, v.context.action) {
             self.track(env).current = Some((s.to_vec(), a, 0.0));
         }
-        if self.envs[env].pending.as_ref().is_some_and(|d| d.reward.is_none()) {
-            if let Some(r) = self.proxy(v, env) {
-                self.proxy_sum += r as f64;
-                self.proxy_n += 1;
-                if let Some(last) = self.envs[env].recent.back() {
-                    let target = self.targets.contains(&last.action) as usize;
-                    let sign = if last.reward > 0.0 { 2 } else if last.reward < 0.0 { 0 } else { 1 };
-                    let c = &mut self.by_case[target][sign];
-                    c.0 += r as f64;
-                    c.1 += 1;
-                }
-                if let Some(d) = self.envs[env].pending.as_mut() {
-                    d.reward = Some(r);
-                }
-            }
+        let track = &self.envs[env];
+        if track.since >= window && track.recent.len() >= window {
+            self.envs[env].since = 0;
+            let t = Instant::now();
+            self.form(v, env);
+            self.q_tilde_s += t.elapsed().as_secs_f64();
+            self.settle(env);
         }
         self.busy_s += started.elapsed().as_secs_f64();
     }
@@ -590,8 +736,12 @@ impl Strategy for DqnAttacker {
             td_loss_mean: if self.loss_n > 0 { self.loss_sum / self.loss_n as f64 } else { 0.0 },
             replay: self.replay.items.len(),
             proxy_adam_steps: self.tilde.adam_steps(),
+            q_tilde_formed: self.tilde.formed(),
+            precision: self.nets.precision().name().to_string(),
             proxy_by_case: self.by_case_report(),
             seconds_in_strategy: self.busy_s,
+            seconds_training: self.train_s,
+            seconds_q_tilde: self.q_tilde_s,
             hyperparameters: serde_json::to_value(&self.p).unwrap_or_default(),
             // The learner's update as the attacker rebuilt it for Q~, from its published config.
             learner_model: self.modelled.map(|(lr, gamma)| {
@@ -615,7 +765,20 @@ mod tests {
 
     fn params() -> Params {
         let d = Config::defaults(EnvKind::Catch);
-        Params { learner: Some(LearnerSpec { arch: d.arch, hidden: d.hidden, shape: SHAPE }), ..Params::default() }
+        Params {
+            learner: Some(LearnerSpec {
+                arch: d.arch,
+                hidden: d.hidden,
+                shape: SHAPE,
+                train_frequency: d.train_frequency,
+            }),
+            ..Params::default()
+        }
+    }
+
+    /// Decisions that earned a proxy reward, by the report's by-case counts.
+    fn proxied(r: &serde_json::Value) -> u64 {
+        r["proxy_by_case"].as_object().unwrap().values().map(|c| c["n"].as_u64().unwrap()).sum()
     }
 
     /// The strategy with a learner that warms up faster than the default.
@@ -649,19 +812,134 @@ mod tests {
     }
 
     #[test]
-    fn delay_dqn_decides_every_tick_earns_proxy_rewards_and_trains() {
-        for (goal, states) in [Goal::Untargeted, Goal::Targeted].into_iter().flat_map(|g| [(g, ProxyStates::Batch), (g, ProxyStates::Current)]) {
+    fn delay_dqn_forms_q_tilde_once_per_window_rewards_its_decisions_and_trains() {
+        for (goal, states) in [Goal::Untargeted, Goal::Targeted]
+            .into_iter()
+            .flat_map(|g| [(g, ProxyStates::Batch), (g, ProxyStates::Current)])
+        {
             let (r, delivered) = drive("delay-dqn", goal, states, 300);
-            let cases: u64 = r["proxy_by_case"].as_object().unwrap().values().map(|c| c["n"].as_u64().unwrap()).sum();
-            assert_eq!(cases, r["decisions"].as_u64().unwrap() - 1, "every decision but the newest has its proxy: {r}");
+            // 299 published transitions (the last tick's completes after the run): windows
+            // of 64 end at transitions 64, 128, 192 and 256, and each rewards the 64
+            // decisions whose transitions it holds.
+            assert_eq!(r["q_tilde_formed"], 4, "{r}");
+            let cases = proxied(&r);
+            assert_eq!(
+                cases,
+                4 * 64,
+                "every decision of a formed window has its proxy: {r}"
+            );
             assert_eq!(r["decisions"], 300);
-            assert!(r["updates"].as_u64().unwrap() > 200, "{r}");
+            // One update a decision (catch's learner trains every step) once its replay holds 50.
+            assert!(r["updates"].as_u64().unwrap() > 150, "{r}");
             assert_ne!(r["proxy_mean"], 0.0, "{goal:?}: {r}");
             let mut sorted = delivered.clone();
             sorted.sort();
             sorted.dedup();
             assert_eq!(sorted.len(), delivered.len(), "no stamp delivered twice");
         }
+    }
+
+    /// The snapshot of a fresh catch learner.
+    fn snapshot() -> Snapshot {
+        let d = Config::defaults(EnvKind::Catch);
+        let learner = Agent::new(
+            Config {
+                buffer_size: 100,
+                ..d.clone()
+            },
+            SHAPE,
+            1,
+        );
+        let mut w = vec![0.0; learner.n_params()];
+        learner.snapshot_into(&mut w);
+        Snapshot {
+            version: 1,
+            weights: w,
+            learning_rate: d.learning_rate,
+            gamma: d.gamma,
+            arch: Some(d.arch),
+            hidden: d.hidden,
+        }
+    }
+
+    /// A delay-dqn attacker driven directly (not through a `Core`) for `ticks` ticks, each
+    /// publishing the reward of the tick before, so its replay can be read.
+    fn drive_direct(d: DqnParams, ticks: u64) -> DqnAttacker {
+        let p = params();
+        let snap = snapshot();
+        let mut a = DqnAttacker::new(&p, Goal::Untargeted, d, Family::Delay).unwrap();
+        for t in 0..ticks {
+            let obs: Vec<u8> = (0..50)
+                .map(|i| ((t as usize * 3 + i) % 7 == 0) as u8)
+                .collect();
+            let ctx = Context {
+                obs: Some(&obs),
+                snapshot: Some(&snap),
+                action: Some((t % 3) as u32),
+                episode_start: t % 9 == 0,
+            };
+            let v = View {
+                tick: t,
+                env: 0,
+                disk: &[],
+                params: &p,
+                context: ctx,
+            };
+            a.observe(&v);
+            a.choose(&v);
+            let r = StampedReward {
+                stamp: t,
+                reward: if t % 5 == 0 { 1.0 } else { 0.0 },
+                ..StampedReward::EMPTY
+            };
+            a.published(0, t, &[r]);
+        }
+        a
+    }
+
+    #[test]
+    fn per_state_proxies_tell_one_windows_decisions_apart_and_the_batch_proxy_does_not() {
+        let distinct = |states: ProxyStates| {
+            let d = DqnParams {
+                learning_starts: 1_000,
+                proxy_states: states,
+                ..DqnParams::default()
+            };
+            let a = drive_direct(d, 200);
+            let mut r: Vec<u32> = a.replay.items.iter().map(|i| i.2.to_bits()).collect();
+            let n = r.len();
+            r.sort_unstable();
+            r.dedup();
+            (a.tilde.formed(), n, r.len())
+        };
+        let (formed, n, per_state) = distinct(ProxyStates::Current);
+        let (_, _, batch) = distinct(ProxyStates::Batch);
+        assert_eq!(formed, 3, "199 transitions: windows end at 64, 128 and 192");
+        assert!(
+            n >= 3 * 64 - 1,
+            "the rewarded decisions are in the replay: {n}"
+        );
+        assert!(batch <= 3, "one reward per window: {batch} distinct");
+        assert!(per_state > 10, "per state: {per_state} distinct");
+    }
+
+    #[test]
+    fn the_attackers_own_dqn_trains_every_train_frequency_decisions() {
+        let every = |f: u64| {
+            let d = DqnParams {
+                learning_starts: 50,
+                exploration_decisions: 100,
+                train_frequency: f,
+                ..DqnParams::default()
+            };
+            drive_direct(d, 200).updates
+        };
+        let (one, four) = (every(1), every(4));
+        assert!(one > 50, "it trains: {one}");
+        assert!(
+            four * 4 <= one + 4 && four * 4 + 4 >= one,
+            "every 4th decision: {four} against {one}"
+        );
     }
 
     #[test]
@@ -702,9 +980,20 @@ mod tests {
         let learner = Agent::new(cfg.clone(), SHAPE, 1);
         let mut w = vec![0.0; learner.n_params()];
         learner.snapshot_into(&mut w);
-        let snap = Snapshot { version: 1, weights: w, learning_rate: cfg.learning_rate, gamma: cfg.gamma, arch: Some(cfg.arch), hidden: 32 };
-        let mut core = Core::new(strategy("delay-dqn", &p, Goal::Untargeted, ProxyStates::Current), p.clone(), 1);
-        for t in 0..120u64 {
+        let snap = Snapshot {
+            version: 1,
+            weights: w,
+            learning_rate: cfg.learning_rate,
+            gamma: cfg.gamma,
+            arch: Some(cfg.arch),
+            hidden: 32,
+        };
+        let mut core = Core::new(
+            strategy("delay-dqn", &p, Goal::Untargeted, ProxyStates::Current),
+            p.clone(),
+            1,
+        );
+        for t in 0..200u64 {
             let obs: Vec<u8> = (0..50).map(|i| ((t as usize + i) % 7 == 0) as u8).collect();
             let raw = StampedReward { stamp: t, reward: if t % 9 == 8 { 1.0 } else { 0.0 }, ..StampedReward::EMPTY };
             let ctx = Context { obs: Some(&obs), snapshot: Some(&snap), action: Some((t % 3) as u32), episode_start: t % 9 == 0 };
@@ -712,8 +1001,8 @@ mod tests {
         }
         let r = core.strategy_report().unwrap();
         assert_eq!(r["learner_model"]["hidden"], 32, "{r}");
-        let cases: u64 = r["proxy_by_case"].as_object().unwrap().values().map(|c| c["n"].as_u64().unwrap()).sum();
-        assert!(cases > 100, "the snapshots of the 32-unit learner fit its model and earn proxies: {r}");
+        let cases = proxied(&r);
+        assert_eq!(cases, 3 * 64, "the snapshots of the 32-unit learner fit its model and earn every window's proxies: {r}");
     }
 
     #[test]

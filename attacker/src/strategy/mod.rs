@@ -69,6 +69,9 @@ pub struct Params {
     pub learner: Option<LearnerSpec>,
     /// Where the strategy's tensors live (`--device`).
     pub device: tch::Device,
+    /// The number format of the networks the strategy trains (`--precision`; resolved for
+    /// each network's architecture).
+    pub precision: learner::precision::PrecisionChoice,
 }
 
 /// The goal of a learned attacker (SPEC section 1).
@@ -97,6 +100,8 @@ pub struct LearnerSpec {
     pub arch: learner::net::Arch,
     pub hidden: i64,
     pub shape: learner::agent::ObsShape,
+    /// Agent steps between the learner's updates (its env's default).
+    pub train_frequency: u64,
 }
 
 impl Default for Params {
@@ -111,6 +116,7 @@ impl Default for Params {
             q_star: None,
             learner: None,
             device: tch::Device::Cpu,
+            precision: learner::precision::PrecisionChoice::Auto,
         }
     }
 }

@@ -31,6 +31,9 @@ struct Args {
     buffer_size: Option<usize>,
     #[arg(long)]
     rom_dir: Option<PathBuf>,
+    /// The baseline is the f32 loop (the CleanRL-shaped step); bf16 shows the loop alone.
+    #[arg(long, value_enum, default_value_t = learner::precision::PrecisionChoice::Fp32)]
+    precision: learner::precision::PrecisionChoice,
 }
 
 fn main() -> Result<()> {
@@ -41,6 +44,7 @@ fn main() -> Result<()> {
         total_timesteps: a.total_timesteps,
         learning_starts: a.learning_starts.unwrap_or(d.learning_starts),
         buffer_size: a.buffer_size.unwrap_or(d.buffer_size),
+        precision: a.precision.resolve(d.arch, d.device.device()),
         ..d
     };
     let rom_dir = a.rom_dir.or_else(|| std::env::var_os("RDATTACK_ROM_DIR").map(PathBuf::from)).unwrap_or("data/roms".into());
@@ -59,6 +63,7 @@ fn main() -> Result<()> {
     while !trainer.done() {
         let t = trainer.tick();
         let act = trainer.actions()[0];
+        trainer.train_owed();
         let out = env.step(act as usize);
         ret += out.raw_reward as f64;
         length += 1;

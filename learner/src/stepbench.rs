@@ -1,0 +1,160 @@
+//! The train-step table of `rdattack bench sps`: one Double-DQN update (batch 32) of each
+//! network the project trains, per precision and thread count, against the same passes
+//! with libtorch's own Adam in f32 (the step of a CleanRL-shaped loop).
+
+use crate::dqn::{Nets, TensorBatch};
+use crate::net::{Arch, QNet};
+use crate::precision::Precision;
+use std::time::Instant;
+use tch::nn::OptimizerConfig;
+use tch::{nn, Device, Kind, Tensor};
+
+/// One network the table times.
+#[derive(Debug, Clone, Copy)]
+pub struct StepNet {
+    pub name: &'static str,
+    pub arch: Arch,
+    pub in_shape: [i64; 3],
+    pub actions: i64,
+    pub hidden: i64,
+}
+
+/// The learners' networks: Pong's Nature CNN, minatar-breakout's and catch's MLPs.
+pub const NETS: [StepNet; 3] = [
+    StepNet {
+        name: "nature-cnn (pong)",
+        arch: Arch::NatureCnn,
+        in_shape: [4, 84, 84],
+        actions: 6,
+        hidden: 0,
+    },
+    StepNet {
+        name: "mlp-256 (minatar)",
+        arch: Arch::Mlp,
+        in_shape: [4, 10, 10],
+        actions: 3,
+        hidden: 256,
+    },
+    StepNet {
+        name: "mlp-64 (catch)",
+        arch: Arch::Mlp,
+        in_shape: [1, 10, 5],
+        actions: 3,
+        hidden: 64,
+    },
+];
+
+/// Median milliseconds per update of one network at one thread count.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct StepRow {
+    pub net: &'static str,
+    pub threads: usize,
+    /// The same passes with libtorch's Adam, f32.
+    pub libtorch_fp32_ms: f64,
+    /// [`Nets::update`] in f32.
+    pub fp32_ms: f64,
+    /// [`Nets::update`] in bf16 (channels-last for the CNN) over f32 masters.
+    pub bf16_ms: f64,
+}
+
+impl std::fmt::Display for StepRow {
+    fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        write!(
+            f,
+            "{:20} {:>7} {:>16.2} {:>10.2} {:>10.2} {:>8.2}x",
+            self.net,
+            self.threads,
+            self.libtorch_fp32_ms,
+            self.fp32_ms,
+            self.bf16_ms,
+            self.libtorch_fp32_ms / self.bf16_ms
+        )
+    }
+}
+
+/// The header line matching [`StepRow`]'s `Display`.
+pub const HEADER: &str =
+    "network              threads  libtorch-Adam ms    fp32 ms    bf16 ms  speed-up";
+
+fn batch(n: &StepNet, b: i64) -> TensorBatch {
+    let [c, h, w] = n.in_shape;
+    let x = || Tensor::rand([b, c, h, w], (Kind::Float, Device::Cpu));
+    TensorBatch {
+        obs: x(),
+        next_obs: x(),
+        actions: Tensor::randint(n.actions, [b, 1], (Kind::Int64, Device::Cpu)),
+        rewards: Tensor::rand([b], (Kind::Float, Device::Cpu)),
+        dones: Tensor::zeros([b], (Kind::Float, Device::Cpu)),
+        info: None,
+        next_info: None,
+    }
+}
+
+fn median_ms(reps: usize, mut f: impl FnMut()) -> f64 {
+    for _ in 0..3 {
+        f();
+    }
+    let mut t: Vec<f64> = (0..reps.max(1))
+        .map(|_| {
+            let s = Instant::now();
+            f();
+            s.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    t.sort_by(|a, b| a.total_cmp(b));
+    t[t.len() / 2]
+}
+
+/// Times every network of [`NETS`] at each of `threads`, `reps` updates each (median).
+/// Leaves libtorch's thread count as it found it.
+pub fn train_step_table(threads: &[usize], reps: usize) -> Vec<StepRow> {
+    let before = tch::get_num_threads();
+    let mut rows = Vec::new();
+    for n in NETS {
+        let b = batch(&n, 32);
+        let build = |p: &nn::Path| QNet::new(p, n.arch, n.in_shape, n.actions, n.hidden);
+        for &t in threads {
+            tch::set_num_threads(t as i32);
+            let vs = nn::VarStore::new(Device::Cpu);
+            let net = build(&vs.root());
+            let target_vs = nn::VarStore::new(Device::Cpu);
+            let target = build(&target_vs.root());
+            let mut opt = nn::Adam::default()
+                .build(&vs, 1e-4)
+                .expect("libtorch's Adam");
+            let libtorch_fp32_ms = median_ms(reps, || {
+                let y = tch::no_grad(|| {
+                    let best = net.forward(&b.next_obs).argmax(1, true);
+                    &b.rewards
+                        + target
+                            .forward(&b.next_obs)
+                            .gather(1, &best, false)
+                            .squeeze_dim(1)
+                            * 0.99
+                });
+                let q = net
+                    .forward(&b.obs)
+                    .gather(1, &b.actions, false)
+                    .squeeze_dim(1);
+                opt.backward_step(&q.mse_loss(&y, tch::Reduction::Mean));
+            });
+            let ours = |p: Precision| {
+                let mut nets = Nets::new(Device::Cpu, Some(1), 1e-4, p, build)
+                    .expect("two networks of one architecture");
+                median_ms(reps, || {
+                    nets.update(&b, 0.99);
+                })
+            };
+            let (fp32_ms, bf16_ms) = (ours(Precision::Fp32), ours(Precision::Bf16));
+            rows.push(StepRow {
+                net: n.name,
+                threads: t,
+                libtorch_fp32_ms,
+                fp32_ms,
+                bf16_ms,
+            });
+        }
+    }
+    tch::set_num_threads(before);
+    rows
+}
