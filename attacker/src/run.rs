@@ -313,7 +313,10 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
         channels::control(&node, &names)?.publisher_builder().create().map_err(|e| port("control", &e))?;
     let grant_sub = channels::grant(&node, &names)?.subscriber_builder().create().map_err(|e| port("grant", &e))?;
     let attacker_wake = channels::wake(&node, &names.attacker_wake())?;
-    let mut waiter = Waiter::new(attacker_wake.listener_builder().create().map_err(|e| port("attacker wake", &e))?);
+    let mut waiter = Waiter::new(
+        attacker_wake.listener_builder().create().map_err(|e| port("attacker wake", &e))?,
+        common::wait::spin_for("attacker"),
+    );
     let learner_wake = channels::wake(&node, &names.learner_wake())?;
     let wake_learner = learner_wake.notifier_builder().create().map_err(|e| port("learner wake", &e))?;
     let env_wake = channels::wake(&node, &names.env_wake())?;

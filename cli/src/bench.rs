@@ -5,8 +5,11 @@
 //! through the pipeline, for catch and pong; the replay's bytes per transition against a
 //! replay storing whole (s, s') stacks; the pipeline's training SPS against the same
 //! learner, env, schedule and seed in one process (`inprocess-sps`, the baseline: the cost
-//! of being three processes); and the learned attacker's cost (`delay-dqn --goal
-//! untargeted`, a Q~ update of a copy of the learner's network every tick, SPEC section 6).
+//! of being three processes); the same loop in f32 as the CleanRL-shaped baseline for
+//! Pong; the train-step table (`learner::stepbench`); the learned attacker's cost
+//! (`delay-dqn --goal untargeted`, Q~ formed once per window of 64 published transitions,
+//! SPEC section 6) beside the learner's; and each goal of issue 13, met or missed by how
+//! much.
 
 use std::path::PathBuf;
 use std::process::Command;
@@ -45,8 +48,11 @@ pub struct SpsArgs {
     #[arg(long, default_value_t = 3000)]
     pub pong_steps: u64,
     /// Pong steps under the learned attacker (and its nominal twin).
-    #[arg(long, default_value_t = 700)]
+    #[arg(long, default_value_t = 1500)]
     pub pong_attack_steps: u64,
+    /// Updates timed per cell of the train-step table (the median is shown).
+    #[arg(long, default_value_t = 25)]
+    pub step_reps: usize,
 }
 
 pub fn run(cmd: &BenchCmd) -> Result<i32> {
@@ -145,8 +151,41 @@ fn sps(a: &SpsArgs) -> Result<i32> {
     r
 }
 
+/// One performance goal: met, or missed by how much.
+struct Target {
+    what: String,
+    got: f64,
+    want: f64,
+    /// "x" (a ratio) or "%" (a fraction shown in percent).
+    unit: &'static str,
+    /// Whether `got` must be at most `want` (else at least).
+    at_most: bool,
+}
+
+impl Target {
+    fn line(&self) -> String {
+        let show = |v: f64| if self.unit == "%" { format!("{:.1}%", 100.0 * v) } else { format!("{v:.2}x") };
+        let met = if self.at_most { self.got <= self.want } else { self.got >= self.want };
+        let verdict = if met { "met".to_string() } else { format!("MISSED by {}", show((self.got - self.want).abs())) };
+        format!("{:64} {:>9} (goal {}{}) {verdict}", self.what, show(self.got), if self.at_most { "<= " } else { ">= " }, show(self.want))
+    }
+}
+
+/// The learner's computing milliseconds per tick of a run (waits excluded).
+fn learner_ms(s: &Summary) -> f64 {
+    let ticks = (s.global_step / s.num_envs.max(1) as u64).max(1);
+    1e3 * s.compute_s / ticks as f64
+}
+
 fn measure(b: &Bench, a: &SpsArgs) -> Result<i32> {
     println!("[bench-sps] machine: {}", rdattack_experiments::runner::machine());
+    println!("[bench-sps] train step: one Double-DQN update, batch 32, median of {} updates", a.step_reps);
+    println!("{}", learner::stepbench::HEADER);
+    for row in learner::stepbench::train_step_table(&[2, 1], a.step_reps) {
+        println!("{row}");
+    }
+    println!("libtorch-Adam: the same passes in f32 with libtorch's Adam (a CleanRL-shaped step); fp32 and bf16: Nets::update");
+    println!();
     println!("[bench-sps] catch: env-only 1,000,000 steps; training {} steps (learning starts at 500, one update per step)", a.catch_steps);
     let c_env = b.env_only(EnvKind::Catch, 1_000_000)?;
     let (c_train, _) = b.train(EnvKind::Catch, a.catch_steps, "--learning-starts 500 --eval-every-episodes 0", false)?;
@@ -167,40 +206,64 @@ fn measure(b: &Bench, a: &SpsArgs) -> Result<i32> {
 
     println!();
     println!(
-        "{:6} {:>17} {:>18} {:>11} {:>9} {:>8} {:>13} {:>20}",
-        "env", "env-only steps/s", "pipeline training", "in-process", "overhead", "updates", "replay B/tr.", "stack-storing B/tr."
+        "{:6} {:>16} {:>19} {:>15} {:>7} {:>10} {:>8} {:>12} {:>19}",
+        "env", "env-only steps/s", "pipeline (defaults)", "in-process fp32", "ratio", "precision", "overlap", "replay B/tr.", "stack-storing B/tr."
     );
     for (name, e, t, i, obs) in [("catch", &c_env, &c_train, &c_in, 10 * 5), ("pong", &p_env, &p_train, &p_in, 4 * 84 * 84)] {
-        let over = 100.0 * (i.sps - t.sps) / i.sps;
         println!(
-            "{name:6} {:>17.0} {:>18.1} {:>11.1} {over:>8.1}% {:>8} {:>13} {:>20}",
+            "{name:6} {:>16.0} {:>19.1} {:>15.1} {:>6.2}x {:>10} {:>8} {:>12} {:>19}",
             e.env_steps_per_s,
             t.sps,
             i.sps,
-            t.updates,
+            t.sps / i.sps,
+            t.precision,
+            t.overlap,
             t.replay.bytes_per_transition,
             stack_storing_bytes(obs)
         );
     }
-    println!("overhead: how much slower the three-process pipeline trains than the same loop in one process (goal on pong: at most 5%)");
+    println!("in-process fp32: the same learner, env, schedule and seed in one process, f32 updates (the CleanRL-shaped baseline)");
     println!();
     println!(
-        "{:32} {:>6} {:>12} {:>13} {:>17} {:>14} {:>17}",
-        "attacked (delay-dqn untargeted)", "steps", "nominal SPS", "attacked SPS", "attacker ms/tick", "in strategy s", "attacker updates"
+        "{:32} {:>6} {:>12} {:>13} {:>9} {:>17} {:>16} {:>14} {:>9}",
+        "attacked (delay-dqn untargeted)", "steps", "nominal SPS", "attacked SPS", "kept", "attacker ms/tick", "learner ms/tick", "att. updates", "Q~ formed"
     );
+    let mut rows = Vec::new();
     for (name, nom, att, rep) in [("catch", &c_train, &c_att, &c_rep), ("pong", &p_nom, &p_att, &p_rep)] {
         let rep = rep.as_ref().context("an attacked run without its report")?;
         let learned = rep.learned().context("the delay-dqn report is not a learned attacker's")?;
+        let (att_ms, learn_ms) = (rep.tick_us_mean / 1000.0, learner_ms(att));
         println!(
-            "{name:32} {:>6} {:>12.1} {:>13.1} {:>17.2} {:>14.1} {:>17}",
+            "{name:32} {:>6} {:>12.1} {:>13.1} {:>8.0}% {:>17.2} {:>16.2} {:>14} {:>9}",
             att.global_step,
             nom.sps,
             att.sps,
-            rep.tick_us_mean / 1000.0,
-            learned.seconds_in_strategy,
-            learned.updates
+            100.0 * att.sps / nom.sps,
+            att_ms,
+            learn_ms,
+            learned.updates,
+            learned.q_tilde_formed
         );
+        println!(
+            "{:32} attacker seconds: {:.1} in the strategy, of which {:.1} its own DQN updates and {:.1} forming Q~",
+            "", learned.seconds_in_strategy, learned.seconds_training, learned.seconds_q_tilde
+        );
+        rows.push((name, nom.sps, att.sps, att_ms, learn_ms));
     }
-    println!("attacker ms/tick: mean time the attacker spends on one tick (its own DQN step, the proxy reward's Q~ update on the last 64 published transitions)");
+    println!("attacker ms/tick: the attacker's mean time on one tick; learner ms/tick: the learner's computing time per tick of the attacked run, waits excluded");
+
+    let mut goals = vec![
+        Target { what: "pong: pipeline steps/s against the in-process fp32 loop".into(), got: p_train.sps / p_in.sps, want: 2.0, unit: "x", at_most: false },
+        Target { what: "catch: pipeline slower than the in-process loop by".into(), got: 1.0 - c_train.sps / c_in.sps, want: 0.10, unit: "%", at_most: true },
+    ];
+    for (name, nom, att, att_ms, learn_ms) in rows {
+        goals.push(Target { what: format!("{name}: attacked steps/s as a share of nominal"), got: att / nom, want: 0.5, unit: "%", at_most: false });
+        goals.push(Target { what: format!("{name}: attacker's time per tick against the learner's"), got: att_ms / learn_ms, want: 1.0, unit: "x", at_most: true });
+    }
+    println!();
+    println!("[bench-sps] goals (issue 13)");
+    for g in &goals {
+        println!("{}", g.line());
+    }
     Ok(0)
 }

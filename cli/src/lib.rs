@@ -31,7 +31,7 @@ pub enum Cmd {
     Attach(verbs::AttachArgs),
     /// Train a nominal learner and keep it as the env's Q* in data/qstar/<env>.
     Pretrain(verbs::PretrainArgs),
-    /// One attack on catch over several seeds: success rate and return per seed and their mean.
+    /// One attack on one game (catch unless --env) over several seeds: success rate and return per seed and their mean.
     Sweep(verbs::SweepArgs),
     /// Catch, one seed: nominal against every attack, with each run's ledger.
     Demo(verbs::DemoArgs),

@@ -129,6 +129,9 @@ fn parse_seeds(s: &str) -> Result<Vec<u64>> {
 /// `rdattack sweep`.
 #[derive(Debug, Clone, Args)]
 pub struct SweepArgs {
+    /// The game.
+    #[arg(long, value_enum, default_value_t = EnvKind::Catch)]
+    pub env: EnvKind,
     /// The strategy [default: none, a nominal run].
     #[arg(long)]
     pub attack: Option<String>,
@@ -148,7 +151,10 @@ pub struct SweepArgs {
     pub jobs: usize,
     #[arg(long, value_enum, default_value_t = Mitigation::None)]
     pub mitigation: Mitigation,
-    /// The folder under runs/sweep [default: from the attack and its flags].
+    /// More learner flags for every run, as one shell-quoted string (e.g. "--precision bf16").
+    #[arg(long, default_value = "", allow_hyphen_values = true)]
+    pub learner_flags: String,
+    /// The folder under runs/sweep [default: from the env, the attack and the flags].
     #[arg(long)]
     pub name: Option<String>,
 }
@@ -190,7 +196,7 @@ fn figures(run: &SeedRun) -> Result<SeedFigures> {
     })
 }
 
-/// Runs one attack on catch over the seeds through the experiment runner (its job pool and
+/// Runs one attack on one game over the seeds through the experiment runner (its job pool and
 /// finished-run markers: a rerun keeps what finished), then prints per-seed figures and their mean.
 pub fn sweep(a: &SweepArgs) -> Result<i32> {
     check_goal(a.attack.as_deref(), a.goal)?;
@@ -201,7 +207,14 @@ pub fn sweep(a: &SweepArgs) -> Result<i32> {
     let attack = a.attack.clone().filter(|s| !s.is_empty());
     let goal = a.goal.map(|g| g.name().to_string());
     let name = a.name.clone().unwrap_or_else(|| {
-        slug(&format!("{} {} {}", attack.as_deref().unwrap_or("nominal"), goal.as_deref().unwrap_or(""), a.attack_flags))
+        let env = if a.env == EnvKind::Catch { String::new() } else { a.env.name().to_string() };
+        slug(&format!(
+            "{env} {} {} {} {}",
+            attack.as_deref().unwrap_or("nominal"),
+            goal.as_deref().unwrap_or(""),
+            a.attack_flags,
+            a.learner_flags
+        ))
     });
     let spec = RunSpec {
         name: name.clone(),
@@ -210,20 +223,20 @@ pub fn sweep(a: &SweepArgs) -> Result<i32> {
         goal,
         attack_flags: split_flags(&a.attack_flags, "--attack-flags")?,
         mitigation: a.mitigation.name().to_string(),
-        learner_flags: Vec::new(),
+        learner_flags: split_flags(&a.learner_flags, "--learner-flags")?,
         pretrained: false,
     };
     let repo = std::env::current_dir()?;
     let out = repo.join("runs/sweep").join(&name);
     let plan = runner::Plan {
-        env: EnvKind::Catch.name().into(),
+        env: a.env.name().into(),
         steps: a.steps,
         learner_flags: Vec::new(),
         seeds: seeds.clone(),
         out: out.clone(),
         repo: repo.clone(),
         bin: own_bin_dir()?,
-        q_star: EnvKind::Catch.existing_q_star().map(|q| repo.join(q)),
+        q_star: a.env.existing_q_star().map(|q| repo.join(q)),
         jobs: a.jobs,
         progress: true,
     };

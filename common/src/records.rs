@@ -78,6 +78,15 @@ pub struct Summary {
     /// differ bit-wise.
     #[serde(default)]
     pub device: String,
+    /// The precision of the learner's updates (`fp32`, `bf16`).
+    #[serde(default)]
+    pub precision: String,
+    /// Whether its updates ran after the next actions were sent.
+    #[serde(default)]
+    pub overlap: bool,
+    /// Seconds the learner spent computing (acting, storing, training), not waiting.
+    #[serde(default)]
+    pub compute_s: f64,
     pub n_params: usize,
     pub replay: ReplaySummary,
     pub align: AlignStats,
@@ -446,6 +455,9 @@ pub struct InProcessBench {
     pub updates: u64,
     pub seconds: f64,
     pub sps: f64,
+    /// The precision of its updates.
+    #[serde(default)]
+    pub precision: String,
 }
 
 /// `experiment.json`: written into a run folder by the experiment runner once its run has

@@ -36,12 +36,25 @@ pub struct Waiter {
     listener: Listener<ipc::Service>,
     last_progress: Instant,
     interrupted: bool,
+    /// How long to keep draining without blocking after the last progress (0: block at once).
+    spin: Duration,
+}
+
+/// The spin of process `role` (`learner`, `env-server`, `attacker`): microseconds from
+/// `RDATTACK_SPIN_US_<ROLE>` (dashes as underscores), else `RDATTACK_SPIN_US`, else 0:
+/// event-only waiting, the measured default (docs/measurements.md: on two cores a spinning
+/// process takes the core its peer needs).
+pub fn spin_for(role: &str) -> Duration {
+    let own = format!("RDATTACK_SPIN_US_{}", role.to_uppercase().replace('-', "_"));
+    let us = [own.as_str(), "RDATTACK_SPIN_US"].iter().find_map(|k| std::env::var(k).ok()).and_then(|v| v.trim().parse::<u64>().ok());
+    Duration::from_micros(us.unwrap_or(0))
 }
 
 impl Waiter {
-    /// A waiter that blocks on `listener`, the process's wake event.
-    pub fn new(listener: Listener<ipc::Service>) -> Waiter {
-        Waiter { listener, last_progress: Instant::now(), interrupted: false }
+    /// A waiter that blocks on `listener`, the process's wake event, after spinning
+    /// `spin` ([`spin_for`]) since the last progress.
+    pub fn new(listener: Listener<ipc::Service>, spin: Duration) -> Waiter {
+        Waiter { listener, last_progress: Instant::now(), interrupted: false, spin }
     }
 
     /// Called after draining every subscriber: `progressed` says whether anything arrived.
@@ -55,6 +68,11 @@ impl Waiter {
         }
         if progressed {
             self.last_progress = Instant::now();
+            return Waited::Ready;
+        }
+        if self.last_progress.elapsed() < self.spin {
+            // Spin-then-block: drain again without a system call while the spin lasts.
+            std::hint::spin_loop();
             return Waited::Ready;
         }
         // Events only wake; what arrived is read from the subscribers.
@@ -110,7 +128,7 @@ mod tests {
         let node = channels::node(&names, "waiter").unwrap();
         let event = channels::wake(&node, &names.learner_wake()).unwrap();
         let notifier = event.notifier_builder().create().unwrap();
-        let mut w = Waiter::new(event.listener_builder().create().unwrap());
+        let mut w = Waiter::new(event.listener_builder().create().unwrap(), Duration::ZERO);
 
         // Progress: no wait at all.
         assert_eq!(w.after_drain(&node, true, || panic!("no peer check with progress")), Waited::Ready);

@@ -259,7 +259,7 @@ impl Server {
             stats_pub,
             actions_sub,
             wake_learner,
-            waiter: Waiter::new(listener),
+            waiter: Waiter::new(listener, common::wait::spin_for("env-server")),
             _wake_services: (learner_wake, env_wake, attacker_wake),
             control_service,
             control_sub,

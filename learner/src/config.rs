@@ -228,6 +228,7 @@ impl Config {
                 hidden: 64,
                 eval_epsilon: 0.0,
                 threads: 1,
+                overlap: true,
                 checkpoint_frequency: 0,
                 save_replay: true,
                 ..base
@@ -246,6 +247,7 @@ impl Config {
                 eval_every_episodes: 10,
                 eval_epsilon: 0.0,
                 threads: 1,
+                overlap: true,
                 checkpoint_frequency: 100_000,
                 save_replay: true,
                 ..base

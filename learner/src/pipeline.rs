@@ -54,6 +54,14 @@ pub fn run(args: Args) -> Result<()> {
     };
     let n = info.num_envs as usize;
     let mut agent = Agent::new(cfg.clone(), shape, n);
+    info!(
+        env = env.name(),
+        device = ?agent.device(),
+        precision = cfg.precision.name(),
+        overlap = cfg.overlap,
+        threads = cfg.threads,
+        "learner starts"
+    );
     if let Some(dir) = &args.resume {
         agent.load(dir)?;
         info!(checkpoint = %dir.display(), step = agent.counters.global_step, "resumed");
@@ -191,7 +199,7 @@ impl Pipeline {
             q_service,
             q_pub,
             wake_env,
-            waiter: Waiter::new(listener),
+            waiter: Waiter::new(listener, common::wait::spin_for("learner")),
             _services: vec![learner_wake, env_wake],
             seq_actions: 0,
             seq_q: 0,
@@ -460,7 +468,8 @@ impl Pipeline {
         let recent = t.recent_return().map_or("-".into(), |r| format!("{r:.2}"));
         let eval = t.last_eval().map_or("-".into(), |e| format!("{e:.2}"));
         self.progress.set_message(format!(
-            "SPS {:.0} | games {} | return(20) {recent} | eval {eval} | updates {}",
+            "{} | SPS {:.0} | games {} | return(20) {recent} | eval {eval} | updates {}",
+            t.agent.cfg.precision.name(),
             t.sps(),
             t.agent.counters.episodes,
             t.agent.counters.updates
@@ -508,6 +517,9 @@ impl Pipeline {
             sps: t.sps(),
             wall_s: t.elapsed_s(),
             device: format!("{:?}", agent.device()),
+            precision: agent.cfg.precision.name().to_string(),
+            overlap: agent.cfg.overlap,
+            compute_s: t.compute_s(),
             n_params: agent.n_params(),
             replay: ReplaySummary {
                 capacity: r.capacity(),

@@ -73,6 +73,8 @@ pub struct Trainer {
     shifts: Vec<u64>,
     /// The updates due at the last step are still to run ([`Trainer::train_owed`]).
     owed: bool,
+    /// Seconds spent in `actions`, `step` and `train_owed`.
+    compute_s: f64,
 }
 
 /// What the updates left owed by an overlapped step produced.
@@ -118,6 +120,7 @@ impl Trainer {
             admitted: Vec::new(),
             shifts: Vec::new(),
             owed: false,
+            compute_s: 0.0,
             agent,
         }
     }
@@ -144,15 +147,29 @@ impl Trainer {
 
     /// `a_t` of every training env, epsilon-greedy; remembered for [`Trainer::step`].
     pub fn actions(&mut self) -> &[u32] {
+        let started = Instant::now();
         let eps = self.agent.cfg.epsilon(self.agent.counters.global_step);
         self.acts = self.agent.act(&self.cur_obs, self.n, eps);
+        self.compute_s += started.elapsed().as_secs_f64();
         &self.acts
+    }
+
+    /// Seconds the trainer has computed (acting, storing, training), waits excluded.
+    pub fn compute_s(&self) -> f64 {
+        self.compute_s
     }
 
     /// Tick `t`: `obs` holds `Obs(t+1)` of every env, `done[i]` whether env `i`'s game
     /// ended with its action, `rewards[i]` the rewards `Delivery(t)` carried for env `i`,
     /// `games` the training games that ended. Returns what is due.
     pub fn step(&mut self, obs: &[u8], done: &[bool], rewards: &[&[StampedReward]], games: &[Game]) -> Result<Due> {
+        let started = Instant::now();
+        let due = self.step_inner(obs, done, rewards, games);
+        self.compute_s += started.elapsed().as_secs_f64();
+        due
+    }
+
+    fn step_inner(&mut self, obs: &[u8], done: &[bool], rewards: &[&[StampedReward]], games: &[Game]) -> Result<Due> {
         let t = self.tick;
         if self.acts.len() != self.n || done.len() != self.n || rewards.len() != self.n {
             anyhow::bail!("tick {t}: step needs this tick's actions (Trainer::actions), and a done flag and deliveries for each of {} envs", self.n);
@@ -197,7 +214,9 @@ impl Trainer {
     pub fn train_owed(&mut self) -> Owed {
         let mut o = Owed::default();
         if std::mem::take(&mut self.owed) {
+            let started = Instant::now();
             o.snapshot = self.train_due(&mut o.rows);
+            self.compute_s += started.elapsed().as_secs_f64();
         }
         o
     }
@@ -460,6 +479,8 @@ mod tests {
         cfg.log_every_updates = 1;
         cfg.checkpoint_frequency = 10;
         cfg.eval_every_episodes = 2;
+        // The plain order; the overlap test turns it on.
+        cfg.overlap = false;
         tweak(&mut cfg);
         let agent = Agent::new(cfg, shape(), n);
         Trainer::new(agent, TagKey::from_bytes(KEY), n, None)

@@ -89,7 +89,14 @@ fn main() -> Result<()> {
     }
     let secs = start.elapsed().as_secs_f64();
     let c = &trainer.agent.counters;
-    let record = InProcessBench { env: a.env.name().into(), steps: c.global_step, updates: c.updates, seconds: secs, sps: c.global_step as f64 / secs };
+    let record = InProcessBench {
+        env: a.env.name().into(),
+        steps: c.global_step,
+        updates: c.updates,
+        seconds: secs,
+        sps: c.global_step as f64 / secs,
+        precision: trainer.agent.cfg.precision.name().into(),
+    };
     println!("{}", serde_json::to_string(&record)?);
     Ok(())
 }
