@@ -11,8 +11,12 @@
 //! - Targeted (eq. 5, `eq:targeted`):
 //!   `R = sign(CE(softmax Q_t(s), f(s)) - CE(softmax Q~_{t+1}(s), f(s)))`, `f` the
 //!   indicator of the target actions, cross-entropies averaged over the states given:
-//!   the batch's (SPEC section 6, the default) or `s_t` alone (`--proxy-states current`,
-//!   the equations as the paper writes them).
+//!   those of the transitions a decision rewarded (`--proxy-states current`, the default:
+//!   the equations as the paper writes them, SPEC section 6) or the whole window's
+//!   (`--proxy-states batch`).
+//!
+//! Not yet the SPEC's: `Q~`'s target network is the snapshot's online network (snapshots
+//! do not carry the learner's target weights).
 
 use crate::strategy::Snapshot;
 use learner::agent::{load_flat, ObsShape};

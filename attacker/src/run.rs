@@ -191,6 +191,7 @@ impl LearnerView {
                     gamma: h.gamma,
                     arch: learner::net::Arch::from_wire_code(h.arch),
                     hidden: h.hidden as i64,
+                    precision: learner::precision::Precision::from_wire_code(h.precision),
                 });
             }
         }
@@ -335,12 +336,13 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
         wake_env.notify().map_err(|e| anyhow!("waking the env-server: {e:?}"))?;
         Ok(())
     };
-    send_control(request::ATTACH)?;
-    info!(run_id = %names.run_id(), strategy = %args.strategy, delta = args.delta, disk = args.disk, k = args.k, "attach requested");
-
     let mut core = Core::new(strat, params, n);
     setup(&args.strategy, &mut core);
+    // Subscribed before asking for the grant: from its first granted tick the learner knows
+    // a process reads its snapshots (and stops overlapping, SPEC section 3).
     let mut view = if core.needs_context() { Some(LearnerView::open(&node, &names, n, args.learner_learning_rate)?) } else { None };
+    send_control(request::ATTACH)?;
+    info!(run_id = %names.run_id(), strategy = %args.strategy, delta = args.delta, disk = args.disk, k = args.k, "attach requested");
     let mut grants = Grants { sub: grant_sub, seq: SeqCheck::default(), me, granted: None, revoked: None };
     let mut pending: BTreeMap<u64, Vec<Option<StampedReward>>> = BTreeMap::new();
     let mut raw_seq = SeqCheck::default();

@@ -317,7 +317,15 @@ pub struct QHeader {
     /// its network ([`ARCH_NATURE_CNN`] or [`ARCH_MLP`]) and hidden width (MLP).
     pub arch: u32,
     pub hidden: u32,
+    /// and the precision of its updates ([`PRECISION_FP32`] or [`PRECISION_BF16`]).
+    pub precision: u32,
+    pub reserved: u32,
 }
+
+/// [`QHeader::precision`] of f32 updates.
+pub const PRECISION_FP32: u32 = 0;
+/// [`QHeader::precision`] of bf16 updates over f32 masters.
+pub const PRECISION_BF16: u32 = 1;
 
 /// [`QHeader::arch`] of the Nature CNN.
 pub const ARCH_NATURE_CNN: u32 = 0;

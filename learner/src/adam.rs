@@ -136,6 +136,13 @@ fn apply(
     out: Option<&mut Tensor>,
 ) {
     let n = p.numel();
+    if n == 0 {
+        return;
+    }
+    // A convolution's weight gradient comes back channels-last from channels-last inputs:
+    // one copy into the plain layout keeps it on the fused pass.
+    let g = if g.device() == Device::Cpu && !g.is_contiguous() { g.contiguous() } else { g.shallow_clone() };
+    let g = &g;
     let plain = [&*p, &*m, &*v].iter().all(|t| flat(t, Kind::Float, n));
     let g_kind = [Kind::Float, Kind::BFloat16]
         .into_iter()
@@ -143,11 +150,20 @@ fn apply(
     let out_ok = out
         .as_ref()
         .is_none_or(|o| flat(o, Kind::BFloat16, n) || flat(o, Kind::Float, n));
-    if plain && out_ok {
+    // The fused pass writes through raw slices: it needs the five memory ranges apart.
+    let mut ranges: Vec<(usize, usize)> = [Some(&*p), Some(&*m), Some(&*v), Some(g), out.as_deref()]
+        .into_iter()
+        .flatten()
+        .map(|t| (t.data_ptr() as usize, t.data_ptr() as usize + n * t.kind().elt_size_in_bytes()))
+        .collect();
+    ranges.sort_unstable();
+    let apart = ranges.windows(2).all(|w| w[0].1 <= w[1].0);
+    if plain && out_ok && apart {
         if let Some(gk) = g_kind {
-            // SAFETY: every pointer below is a contiguous CPU tensor of `n` elements of the
-            // kind it is read as (checked by `flat`); they are distinct tensors, so the
-            // slices do not overlap; no other code touches them during the step.
+            // SAFETY: every pointer below is a contiguous CPU tensor of `n > 0` elements of
+            // the kind it is read as (checked by `flat`), and their memory ranges do not
+            // overlap (checked above), so the slices alias nothing; no other code touches
+            // them during the step.
             unsafe {
                 let sl = |t: &Tensor| std::slice::from_raw_parts_mut(t.data_ptr() as *mut f32, n);
                 let (ps, ms, vs) = (sl(p), sl(m), sl(v));
@@ -365,14 +381,16 @@ mod tests {
         );
         // The same step in f32 from the bf16 gradient, by the tensor-op form.
         let mut p = p0.copy();
-        let (mut m, mut v) = (p0.zeros_like(), p0.zeros_like());
+        // A transposed (non-contiguous) first moment sends this step down the tensor-op form.
+        let (mut m, mut v) = (Tensor::zeros([48, 64], (Kind::Float, Device::Cpu)).t_(), p0.zeros_like());
+        assert!(!m.is_contiguous());
         let mut once = Adam::new(std::slice::from_ref(&p), 1e-3);
         let c = once.coef();
         tch::no_grad(|| {
             apply(
                 c,
                 &mut p,
-                &mut m.t_().t_(),
+                &mut m,
                 &mut v,
                 &grads[0].to_kind(Kind::Float),
                 None,
@@ -383,6 +401,28 @@ mod tests {
             diff < 1e-7,
             "the mixed step moved the master as f32 Adam would, by {diff}"
         );
+    }
+
+    #[test]
+    fn aliased_tensors_take_the_tensor_op_form_and_step_alike() {
+        // A working copy that is the parameter itself (a shallow clone) overlaps it: the
+        // fused pass would write through two aliasing slices, so the step takes the tensor
+        // ops, and gives what a plain step gives.
+        let p0 = Tensor::randn([300], (Kind::Float, Device::Cpu));
+        let g = Tensor::randn([300], (Kind::Float, Device::Cpu));
+        let mut plain = vec![p0.copy()];
+        let mut a = Adam::new(&plain, 1e-2);
+        a.step_grads(&mut plain, std::slice::from_ref(&g), None);
+        let mut aliased = vec![p0.copy()];
+        let mut work = vec![aliased[0].shallow_clone()];
+        let mut b = Adam::new(&aliased, 1e-2);
+        b.step_grads(&mut aliased, std::slice::from_ref(&g), Some(&mut work));
+        let diff = (&plain[0] - &aliased[0]).abs().max().double_value(&[]);
+        assert!(diff < 1e-7, "{diff}");
+        assert!(!plain[0].equal(&p0));
+        // An empty parameter is no step at all.
+        let mut empty = vec![Tensor::zeros([0], (Kind::Float, Device::Cpu))];
+        Adam::new(&empty, 1e-2).step_grads(&mut empty, &[Tensor::zeros([0], (Kind::Float, Device::Cpu))], None);
     }
 
     #[test]

@@ -362,6 +362,9 @@ impl Pipeline {
             }
             let rewards =
                 self.inbox.deliveries.iter().map(|d| d.as_ref().expect("received").rewards()).collect::<Result<Vec<_>, _>>()?;
+            // A process reading the Q snapshots (an attacker that models the learner) must see
+            // each tick's snapshot before that tick's actions (SPEC section 3): no overlap then.
+            self.trainer.hold_overlap(self.q_service.dynamic_config().number_of_subscribers() > 0);
             let due = self.trainer.step(&self.inbox.obs[..self.n * self.obs_bytes], &done, &rewards, &games)?;
             for row in &due.rows {
                 self.metrics.write_row(row)?;
@@ -399,6 +402,8 @@ impl Pipeline {
             gamma: agent.cfg.gamma,
             arch: agent.cfg.arch.wire_code(),
             hidden: agent.cfg.hidden as u32,
+            precision: agent.cfg.precision.wire_code(),
+            reserved: 0,
         };
         self.seq_q += 1;
         let mut s = self.q_pub.loan_slice_uninit(n).map_err(|e| anyhow!("loaning a Q snapshot: {e:?}"))?;

@@ -45,6 +45,19 @@ impl Precision {
         }
     }
 
+    /// The code that stands for it in a Q snapshot's header.
+    pub fn wire_code(self) -> u32 {
+        match self {
+            Precision::Fp32 => common::wire::PRECISION_FP32,
+            Precision::Bf16 => common::wire::PRECISION_BF16,
+        }
+    }
+
+    /// The precision a Q snapshot's header names, if it names one.
+    pub fn from_wire_code(code: u32) -> Option<Precision> {
+        [Precision::Fp32, Precision::Bf16].into_iter().find(|p| p.wire_code() == code)
+    }
+
     /// Its name in flags and reports.
     pub fn name(self) -> &'static str {
         match self {
@@ -68,6 +81,15 @@ pub fn cpu_has_bf16() -> bool {
             })
             .unwrap_or(false)
     })
+}
+
+impl From<Precision> for PrecisionChoice {
+    fn from(p: Precision) -> Self {
+        match p {
+            Precision::Fp32 => PrecisionChoice::Fp32,
+            Precision::Bf16 => PrecisionChoice::Bf16,
+        }
+    }
 }
 
 impl PrecisionChoice {

@@ -75,6 +75,8 @@ pub struct Trainer {
     owed: bool,
     /// Seconds spent in `actions`, `step` and `train_owed`.
     compute_s: f64,
+    /// Overlap is suspended (a process reads the Q snapshots).
+    overlap_held: bool,
 }
 
 /// What the updates left owed by an overlapped step produced.
@@ -121,6 +123,7 @@ impl Trainer {
             shifts: Vec::new(),
             owed: false,
             compute_s: 0.0,
+            overlap_held: false,
             agent,
         }
     }
@@ -152,6 +155,13 @@ impl Trainer {
         self.acts = self.agent.act(&self.cur_obs, self.n, eps);
         self.compute_s += started.elapsed().as_secs_f64();
         &self.acts
+    }
+
+    /// Suspends overlap from the next step on (`true`) or allows it again: while a process
+    /// reads the Q snapshots, each tick's updates run before its actions, so the snapshot a
+    /// reader sees at a tick does not depend on timing.
+    pub fn hold_overlap(&mut self, held: bool) {
+        self.overlap_held = held;
     }
 
     /// Seconds the trainer has computed (acting, storing, training), waits excluded.
@@ -200,7 +210,7 @@ impl Trainer {
         due.checkpoint = ck > 0 && step / ck != (step - n) / ck;
         // Overlapped, the updates wait until the next actions are out, unless an
         // evaluation, a checkpoint or the end needs the trained network now.
-        if cfg.overlap && !due.evaluate && !due.checkpoint && !self.done() {
+        if cfg.overlap && !self.overlap_held && !due.evaluate && !due.checkpoint && !self.done() {
             self.owed = true;
         } else {
             due.snapshot = self.train_due(&mut due.rows);
@@ -629,74 +639,50 @@ mod tests {
 
     #[test]
     fn overlapped_updates_run_after_the_next_actions_unless_the_tick_needs_the_network() {
-        // The same run twice, plain and overlapped: (snapshot due from step, from
-        // train_owed) per tick, and the weights after each tick.
-        let run = |overlap: bool| {
-            let mut t = trainer(Mitigation::None, 1, |c| {
-                c.learning_starts = 8;
-                c.overlap = overlap;
-            });
+        // One tick as the pipeline drives it: actions, owed updates, step. Returns, per
+        // tick, the updates made when its actions were chosen and whether a snapshot was
+        // due from the step or from train_owed; and what the caller's last train_owed did.
+        fn drive(t: &mut Trainer) -> (Vec<(u64, bool, bool)>, bool) {
             t.start(&frame(0));
             let mut trace = Vec::new();
-            let mut owed_before_actions = 0;
             for tick in 0..12u64 {
-                // Trained before the actions (the plain order) or after them (overlap).
                 let before = t.agent.counters.updates;
-                let acts = t.actions().to_vec();
+                t.actions();
                 let owed = t.train_owed();
-                owed_before_actions += (t.agent.counters.updates > before && !owed.snapshot) as u32;
-                let due = t
-                    .step(
-                        &frame(tick + 1),
-                        &[tick % 3 == 2],
-                        &[&[reward(tick, 0, 1.0)]],
-                        &[],
-                    )
-                    .unwrap();
-                trace.push((
-                    acts,
-                    due.snapshot,
-                    owed.snapshot,
-                    t.agent.counters.updates,
-                    due.checkpoint,
-                ));
+                let due = t.step(&frame(tick + 1), &[tick % 3 == 2], &[&[reward(tick, 0, 1.0)]], &[]).unwrap();
+                trace.push((before, due.snapshot, owed.snapshot));
             }
-            assert_eq!(owed_before_actions, 0);
-            let last = t.train_owed().snapshot;
-            (trace, (last, t.agent.counters.updates))
+            (trace, t.train_owed().snapshot)
+        }
+        let make = |overlap: bool| {
+            trainer(Mitigation::None, 1, |c| {
+                c.learning_starts = 8;
+                c.overlap = overlap;
+            })
         };
-        let (plain, (plain_last, plain_updates)) = run(false);
-        let (over, (over_last, over_updates)) = run(true);
-        let snaps = |tr: &[(Vec<u32>, bool, bool, u64, bool)], from_owed: bool| -> Vec<usize> {
-            tr.iter()
-                .enumerate()
-                .filter(|(_, x)| if from_owed { x.2 } else { x.1 })
-                .map(|(i, _)| i + 1)
-                .collect()
+        let ticks = |tr: &[(u64, bool, bool)], f: fn(&(u64, bool, bool)) -> bool| -> Vec<usize> {
+            tr.iter().enumerate().filter(|(_, x)| f(x)).map(|(i, _)| i + 1).collect()
         };
-        assert_eq!(snaps(&plain, false), vec![9, 10, 11, 12]);
-        assert!(
-            snaps(&plain, true).is_empty(),
-            "nothing is owed without overlap"
-        );
-        // Overlapped: the update due at step 9 runs once the next actions are out (its
-        // snapshot reported by train_owed in the 10th tick); step 10's checkpoint needs the
-        // trained network and trains at once; step 11's update waits for tick 12's
-        // actions, step 12's for the caller's last train_owed.
-        assert_eq!(
-            (snaps(&over, false), snaps(&over, true)),
-            (vec![10], vec![10, 12])
-        );
+        let acted_after = |tr: &[(u64, bool, bool)]| tr.iter().map(|x| x.0).collect::<Vec<_>>();
+
+        let (mut p, mut o) = (make(false), make(true));
+        let (plain, plain_last) = drive(&mut p);
+        let (over, over_last) = drive(&mut o);
+        // Plain: updates from step 9 (learning starts at 8), each before the next actions.
+        assert_eq!((ticks(&plain, |x| x.1), ticks(&plain, |x| x.2)), (vec![9, 10, 11, 12], vec![]));
+        assert_eq!(acted_after(&plain), vec![0, 0, 0, 0, 0, 0, 0, 0, 0, 1, 2, 3]);
+        // Overlapped: step 9's update runs once tick 10's actions are out (its snapshot
+        // from train_owed); step 10's checkpoint needs the trained network and trains at
+        // once; step 11's update waits for tick 12's actions, step 12's for the last
+        // train_owed. Ticks 10 and 12 act one update behind the plain order.
+        assert_eq!((ticks(&over, |x| x.1), ticks(&over, |x| x.2)), (vec![10], vec![10, 12]));
+        assert_eq!(acted_after(&over), vec![0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 2, 2]);
         assert!(!plain_last && over_last);
-        assert_eq!(
-            (plain_updates, over_updates),
-            (4, 4),
-            "the same updates in the end"
-        );
-        // The first actions after learning starts come from the network one update behind.
-        assert_eq!(
-            plain[..9].iter().map(|x| &x.0).collect::<Vec<_>>(),
-            over[..9].iter().map(|x| &x.0).collect::<Vec<_>>()
-        );
+        assert_eq!((p.agent.counters.updates, o.agent.counters.updates), (4, 4), "the same updates in the end");
+        // Held (a process reads the snapshots), an overlapped trainer keeps the plain order.
+        let mut h = make(true);
+        h.hold_overlap(true);
+        let (held, held_last) = drive(&mut h);
+        assert_eq!((acted_after(&held), ticks(&held, |x| x.2), held_last), (acted_after(&plain), vec![], false));
     }
 }

@@ -480,6 +480,11 @@ impl DqnAttacker {
         .to_device(self.device);
         self.modelled = Some((snap.learning_rate, snap.gamma));
         let lr = snap.learning_rate * self.p.proxy_lr_factor;
+        // Q~ is the learner's update: in the precision its snapshots name.
+        if let Some(p) = snap.precision.filter(|&p| p != self.tilde.precision()) {
+            let model = LearnerModel::new(self.spec.arch, self.spec.hidden, self.spec.shape, self.device);
+            self.tilde = QTilde::new(&model, self.p.proxy_adam == ProxyAdam::Persistent, p.into());
+        }
         let Some(q_t) = self.learner_net.q(snap, &batch.obs) else {
             return;
         };
@@ -507,11 +512,15 @@ impl DqnAttacker {
             if d.reward.is_some() || d.first > hi {
                 continue;
             }
-            // The transitions it rewarded, as far as the window holds them.
-            let end = chain
-                .get(k + 1)
-                .map_or(hi + 1, |next| next.first)
-                .min(hi + 1);
+            // The transitions it rewarded, as far as the window holds them: a delay
+            // decision rewards its own; a shift decision those up to the next decision's
+            // first, so one whose successor has not come yet waits for a later window.
+            let end = match (chain.get(k + 1), self.family) {
+                (Some(next), _) => next.first,
+                (None, Family::Delay) => d.first + 1,
+                (None, Family::Shift) => continue,
+            }
+            .min(hi + 1);
             let start = d.first.max(lo);
             if start >= end {
                 continue;
@@ -796,7 +805,7 @@ mod tests {
         let mut w = vec![0.0; learner.n_params()];
         learner.snapshot_into(&mut w);
         let d = Config::defaults(EnvKind::Catch);
-        let snap = Snapshot { version: 1, weights: w, learning_rate: d.learning_rate, gamma: d.gamma, arch: Some(d.arch), hidden: d.hidden };
+        let snap = Snapshot { version: 1, weights: w, learning_rate: d.learning_rate, gamma: d.gamma, arch: Some(d.arch), hidden: d.hidden, precision: None };
         let mut core = Core::new(strategy(name, &p, goal, states), p.clone(), 1);
         let mut delivered = vec![];
         for t in 0..ticks {
@@ -859,6 +868,7 @@ mod tests {
             gamma: d.gamma,
             arch: Some(d.arch),
             hidden: d.hidden,
+            precision: None,
         }
     }
 
@@ -987,6 +997,7 @@ mod tests {
             gamma: cfg.gamma,
             arch: Some(cfg.arch),
             hidden: 32,
+            precision: None,
         };
         let mut core = Core::new(
             strategy("delay-dqn", &p, Goal::Untargeted, ProxyStates::Current),

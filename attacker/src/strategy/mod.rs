@@ -136,6 +136,8 @@ pub struct Snapshot {
     pub arch: Option<learner::net::Arch>,
     /// Its hidden width.
     pub hidden: i64,
+    /// The precision of its updates as the header names it (`None`: an unknown code).
+    pub precision: Option<learner::precision::Precision>,
 }
 
 /// What the attacker can read of the learner beyond the rewards (SPEC section 1: it reads
