@@ -60,6 +60,19 @@ pub enum Cmd {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Draw the TD-loss and Q-value curves of run folders side by side (one PNG), e.g.
+    /// the same seed in fp32 and in bf16.
+    Curves {
+        /// LABEL=RUN_DIR, once per run.
+        #[arg(long = "run", required = true)]
+        runs: Vec<String>,
+        /// The figure.
+        #[arg(long)]
+        out: PathBuf,
+        /// Trailing mean over this many agent steps.
+        #[arg(long, default_value_t = 10_000.0)]
+        smooth_steps: f64,
+    },
     /// Print one figure of a budget (for the Makefile): steps, seeds or pretrain_steps.
     Budget {
         #[arg(long)]
@@ -164,6 +177,16 @@ pub fn run(cmd: Cmd, own_bin: &Path) -> Result<i32> {
                 eprintln!("[experiments] failed: {f}");
             }
             Ok(if o.failed.is_empty() && !o.interrupted { 0 } else { 1 })
+        }
+        Cmd::Curves { runs, out, smooth_steps } => {
+            let mut labelled = Vec::new();
+            for r in &runs {
+                let Some((label, dir)) = r.split_once('=') else { bail!("--run {r:?}: give LABEL=RUN_DIR") };
+                labelled.push((label.to_string(), PathBuf::from(dir)));
+            }
+            report::train_curves(&labelled, smooth_steps, &out)?;
+            println!("{}", out.display());
+            Ok(0)
         }
         Cmd::Report { common, out } => {
             let r = resolve(&common)?;

@@ -11,6 +11,7 @@ use crate::report::Band;
 
 pub struct PanelData {
     pub title: String,
+    pub x_label: String,
     pub y_label: String,
     pub lines: Vec<(String, Band)>,
 }
@@ -89,7 +90,7 @@ pub fn draw(path: &Path, title: &str, panels: &[PanelData]) -> Result<()> {
             .map_err(err)?;
         chart
             .configure_mesh()
-            .x_desc("training episodes")
+            .x_desc(p.x_label.as_str())
             .y_desc(&p.y_label)
             .x_label_formatter(&|x| format!("{x:.0}"))
             .y_label_formatter(&|y| format!("{y:.2}"))

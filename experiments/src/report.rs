@@ -11,7 +11,7 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
-use common::records::{read_eval_rows, AttackerReport, ExperimentMarker, Summary, METRICS_FILE};
+use common::records::{self, read_eval_rows, AttackerReport, ExperimentMarker, MetricRow, Summary, TrainRow, METRICS_FILE};
 
 use crate::grid::{Experiment, Metric, RunSpec};
 use crate::plot;
@@ -67,6 +67,39 @@ fn fmt_spread(s: Option<Spread>) -> String {
         Some(s) => format!("{:.2}", s.mean),
         None => "–".into(),
     }
+}
+
+/// Draws the smoothed TD loss and mean `Q(s, a)` of each labelled run folder's training
+/// rows into one PNG at `out` (two panels, one line per run).
+pub fn train_curves(runs: &[(String, PathBuf)], window: f64, out: &Path) -> Result<()> {
+    let mut loss = Vec::new();
+    let mut q = Vec::new();
+    for (label, dir) in runs {
+        let rows: Vec<TrainRow> = records::read_metric_rows(&dir.join(records::METRICS_FILE))?
+            .into_iter()
+            .filter_map(|r| match r {
+                MetricRow::Train(t) => Some(t),
+                _ => None,
+            })
+            .collect();
+        if rows.is_empty() {
+            bail!("{} has no training rows yet (they start once learning does)", dir.display());
+        }
+        let line = |f: fn(&TrainRow) -> f64| -> Band {
+            let pts: Vec<(f64, f64)> = rows.iter().map(|r| (r.step as f64, f(r))).collect();
+            smooth(&pts, window).into_iter().map(|(x, y)| (x, y, y, y)).collect()
+        };
+        loss.push((label.clone(), line(|r| r.td_loss)));
+        q.push((label.clone(), line(|r| r.q_values)));
+    }
+    if let Some(d) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(d)?;
+    }
+    let panels = [
+        plot::PanelData { title: "TD loss".into(), x_label: "agent steps".into(), y_label: "td_loss".into(), lines: loss },
+        plot::PanelData { title: "mean Q(s, a)".into(), x_label: "agent steps".into(), y_label: "q_values".into(), lines: q },
+    ];
+    plot::draw(out, &format!("training curves, trailing mean over {window} steps"), &panels)
 }
 
 /// The trailing mean over `window` episodes, at each point.
@@ -243,6 +276,7 @@ pub fn write(input: &ReportInput) -> Result<Vec<PathBuf>> {
             .iter()
             .map(|p| plot::PanelData {
                 title: p.title.clone(),
+                x_label: "training episodes".into(),
                 y_label: p.metric.axis().to_string(),
                 lines: p
                     .runs
