@@ -357,6 +357,22 @@ mod tests {
     use super::*;
 
     #[test]
+    fn training_curves_need_training_rows_and_name_the_run_without_them() {
+        let dir = std::env::temp_dir().join(format!("rdattack-curves-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        // An episode row only: the run has not started learning.
+        std::fs::write(
+            dir.join(METRICS_FILE),
+            "{\"charts/episodic_length\":9,\"charts/episodic_return\":1.0,\"charts/epsilon\":1.0,\"env\":0,\"episode\":1,\"step\":9}\n",
+        )
+        .unwrap();
+        let e = train_curves(&[("a".into(), dir.clone())], 100.0, &dir.join("c.png")).unwrap_err();
+        assert!(e.to_string().contains("no training rows"), "{e}");
+        assert!(!dir.join("c.png").exists());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
     fn smoothing_is_a_trailing_mean_over_the_window() {
         let pts: Vec<(f64, f64)> = (1..=6).map(|i| (i as f64, i as f64)).collect();
         let s = smooth(&pts, 3.0);

@@ -54,6 +54,12 @@ pub fn run(args: Args) -> Result<()> {
     };
     let n = info.num_envs as usize;
     let mut agent = Agent::new(cfg.clone(), shape, n);
+    if cfg.precision == crate::precision::Precision::Bf16
+        && agent.device() == tch::Device::Cpu
+        && !crate::precision::cpu_has_bf16()
+    {
+        warn!("--precision bf16 on a CPU without AMX or AVX-512 BF16: libtorch emulates bf16 there, slower than f32 (use --precision auto or fp32)");
+    }
     info!(
         env = env.name(),
         device = ?agent.device(),
