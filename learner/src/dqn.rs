@@ -74,7 +74,7 @@ pub struct Nets {
     /// The online variables, in that order.
     pub params: Vec<Tensor>,
     pub adam: Adam,
-    precision: Precision,
+    /// Present in bf16, absent in f32.
     work: Option<Work>,
 }
 
@@ -129,7 +129,6 @@ impl Nets {
             names,
             params,
             adam,
-            precision,
             work,
         };
         nets.refresh_work();
@@ -138,7 +137,7 @@ impl Nets {
 
     /// The precision its updates run in.
     pub fn precision(&self) -> Precision {
-        self.precision
+        if self.work.is_some() { Precision::Bf16 } else { Precision::Fp32 }
     }
 
     /// Copies the f32 masters into the working copies: to be called after anything but
@@ -187,7 +186,7 @@ impl Nets {
                 gamma,
             ),
             Some(w) => {
-                let kind = self.precision.kind();
+                let kind = Precision::Bf16.kind();
                 let cnn = w.online.arch() == crate::net::Arch::NatureCnn;
                 let input = |x: &Tensor| {
                     let x = x.to_kind(kind);
