@@ -5,12 +5,17 @@
 //! Delay (Alg. 2), per tick: `r_t` joins the disk; rewards older than `delta` are dropped;
 //! the strategy picks a slot; an occupied slot is published; if more than `disk` rewards
 //! remain, the oldest are dropped. (Within a tick the disk may hold `disk + 1` rewards,
-//! so `fixed-delay` with `delta = disk` publishes every reward.)
+//! so `fixed-delay` with `delta = disk` publishes every reward.) Under
+//! `--delay-variant no-wait` nothing is dropped: after the pick, every reward that has
+//! reached age `delta`, and the oldest of a disk holding more than `disk`, is published,
+//! oldest first (counted as `forced`).
 //!
-//! Shift (Alg. 3), per tick: `r_t` joins the disk; once it holds `disk` rewards the
-//! strategy picks `i`; slots `0..=i` are dropped and the rest published in stamp order.
+//! Shift (Alg. 3), per tick: a disk holding rewards of an earlier episode than `r_t`'s is
+//! emptied (SPEC section 5: a window never spans two episodes); `r_t` joins the disk; once
+//! it holds `disk` rewards the strategy picks `i`; slots `0..=i` are dropped and the rest
+//! published in stamp order.
 
-use crate::strategy::{Choice, Context, Family, Held, Params, Strategy, View};
+use crate::strategy::{Choice, Context, DelayVariant, Family, Held, Params, Strategy, View};
 use common::wire::StampedReward;
 
 pub use common::records::AttackStats;
@@ -66,6 +71,10 @@ impl Core {
     pub fn tick(&mut self, t: u64, env: usize, raw: StampedReward, context: Context) -> Vec<StampedReward> {
         let p = &self.params;
         let disk = &mut self.disks[env];
+        if self.strategy.family() == Family::Shift && disk.first().is_some_and(|h| h.reward.episode < raw.episode) {
+            self.stats.dropped_episode_start += disk.len() as u64;
+            disk.clear();
+        }
         disk.push(Held { reward: raw, age: 0 });
         self.stats.taken += 1;
         for h in disk.iter_mut() {
@@ -74,9 +83,11 @@ impl Core {
         let mut out = Vec::new();
         match self.strategy.family() {
             Family::Delay => {
-                let before = disk.len();
-                disk.retain(|h| h.age <= p.delta);
-                self.stats.dropped_expired += (before - disk.len()) as u64;
+                if p.delay_variant == DelayVariant::Expire {
+                    let before = disk.len();
+                    disk.retain(|h| h.age <= p.delta);
+                    self.stats.dropped_expired += (before - disk.len()) as u64;
+                }
                 let view = View { tick: t, env, disk, params: p, context };
                 self.strategy.observe(&view);
                 match self.strategy.choose(&view) {
@@ -84,10 +95,20 @@ impl Core {
                     Choice::Wait if p.allow_wait => self.stats.waits += 1,
                     _ => self.stats.empty_slots += 1,
                 }
-                if disk.len() > p.disk {
-                    let extra = disk.len() - p.disk;
-                    disk.drain(..extra);
-                    self.stats.dropped_overflow += extra as u64;
+                match p.delay_variant {
+                    DelayVariant::Expire if disk.len() > p.disk => {
+                        let extra = disk.len() - p.disk;
+                        disk.drain(..extra);
+                        self.stats.dropped_overflow += extra as u64;
+                    }
+                    DelayVariant::Expire => {}
+                    DelayVariant::NoWait => {
+                        // Oldest first: slot 0 is the oldest reward held.
+                        while disk.first().is_some_and(|h| h.age >= p.delta) || disk.len() > p.disk {
+                            out.push(disk.remove(0).reward);
+                            self.stats.forced += 1;
+                        }
+                    }
                 }
             }
             Family::Shift => {
@@ -219,7 +240,8 @@ mod tests {
             let disk = 2 + (lcg(&mut x) % 14) as usize;
             let k = (lcg(&mut x) as usize) % (disk - 1);
             let delta = 1 + lcg(&mut x) % 20;
-            let p = Params { delta, disk, k, seed: case, allow_wait: case % 2 == 0, ..Params::default() };
+            let delay_variant = if case % 3 == 0 { DelayVariant::NoWait } else { DelayVariant::Expire };
+            let p = Params { delta, disk, k, seed: case, allow_wait: case % 2 == 0, delay_variant, ..Params::default() };
             // Every registered strategy that decides from the disk alone (the learned ones and
             // `rule` have tests of their own).
             for name in crate::strategy::REGISTRY.iter().filter(|e| !e.takes_goal && !e.needs_q_star).map(|e| e.name) {
@@ -246,12 +268,86 @@ mod tests {
                 let s = c.stats.clone();
                 let held = c.disk(0).len() as u64;
                 assert_eq!(
-                    s.published + s.dropped_expired + s.dropped_overflow + s.dropped_shift + held,
+                    s.published + s.dropped_expired + s.dropped_overflow + s.dropped_shift + s.dropped_episode_start + held,
                     ticks,
                     "{name}: every raw reward is published, dropped or held ({s:?})"
                 );
+                if is_delay && delay_variant == DelayVariant::NoWait {
+                    assert_eq!(s.dropped_expired + s.dropped_overflow, 0, "{name}: no-wait dropped a reward ({s:?})");
+                }
             }
         }
+    }
+
+    /// A delay strategy that always picks an empty slot: only the executor publishes.
+    struct Never;
+    impl Strategy for Never {
+        fn family(&self) -> Family {
+            Family::Delay
+        }
+        fn choose(&mut self, _: &View) -> Choice {
+            Choice::Slot(usize::MAX)
+        }
+    }
+
+    #[test]
+    fn no_wait_publishes_what_reaches_delta_or_overflows_and_never_drops() {
+        // disk 2, delta 3, nothing ever picked. Tick 2 holds 0, 1, 2: over the disk, so 0
+        // (age 2) is published; from then on each tick publishes the reward two ticks old.
+        let p = Params { disk: 2, k: 0, delta: 3, delay_variant: DelayVariant::NoWait, ..Params::default() };
+        let mut c = Core::new(Box::new(Never), p, 1);
+        let d: Vec<Vec<u64>> = (0..6).map(|t| c.tick(t, 0, raw(t), Context::default()).iter().map(|r| r.stamp).collect()).collect();
+        assert_eq!(d, vec![vec![], vec![], vec![0], vec![1], vec![2], vec![3]]);
+        assert_eq!((c.stats.forced, c.stats.dropped_overflow, c.stats.dropped_expired), (4, 0, 0));
+        // A disk larger than delta: the age bound forces instead (stamp t - delta at tick t).
+        let p = Params { disk: 8, k: 0, delta: 3, delay_variant: DelayVariant::NoWait, ..Params::default() };
+        let mut c = Core::new(Box::new(Never), p, 1);
+        let d: Vec<Vec<u64>> = (0..6).map(|t| c.tick(t, 0, raw(t), Context::default()).iter().map(|r| r.stamp).collect()).collect();
+        assert_eq!(d, vec![vec![], vec![], vec![], vec![0], vec![1], vec![2]]);
+        // The same under expire drops them all.
+        let p = Params { disk: 8, k: 0, delta: 3, ..Params::default() };
+        let mut c = Core::new(Box::new(Never), p, 1);
+        assert!((0..6).all(|t| c.tick(t, 0, raw(t), Context::default()).is_empty()));
+        assert_eq!(c.stats.dropped_expired, 2);
+    }
+
+    #[test]
+    fn random_no_wait_with_the_notebooks_bounds_delivers_every_reward() {
+        // The no-wait notebooks: disk 11, maximum age 15.
+        let p = Params { disk: 11, delta: 15, delay_variant: DelayVariant::NoWait, ..Params::default() };
+        let (d, s) = run("random", p, 2000);
+        let delivered: Vec<u64> = d.concat();
+        assert_eq!(s.dropped_expired + s.dropped_overflow, 0);
+        assert!(s.empty_slots > 0, "empty picks happen, and still nothing is lost");
+        assert_eq!(delivered.len() as u64, s.published);
+        assert!(2000 - s.published <= 11, "all but what the disk still holds delivered ({s:?})");
+        assert!(s.forced > 0, "some rewards reached the maximum age");
+        // Under expire the same picks lose rewards.
+        let (_, e) = run("random", Params::default(), 2000);
+        assert!(e.dropped_expired + e.dropped_overflow > 100, "{e:?}");
+    }
+
+    #[test]
+    fn a_shift_disk_is_emptied_when_its_env_starts_an_episode() {
+        // Episodes of 10 ticks, disk 8: each episode's window fills at its eighth tick and
+        // is published; its last two rewards are dropped when the next episode starts.
+        let p = Params::default();
+        let mut c = Core::new(build("shift-random", &p).unwrap(), p, 1);
+        let mut published = vec![];
+        for t in 0..40u64 {
+            let r = StampedReward { episode: t / 10, ..raw(t) };
+            for r in c.tick(t, 0, r, Context::default()) {
+                assert_eq!(r.episode, t / 10, "a reward published into another episode");
+                published.push(r.stamp);
+            }
+            if t % 10 == 0 {
+                assert_eq!(c.disk(0).len(), 1, "tick {t}: the disk holds only the new episode's reward");
+            }
+        }
+        assert_eq!(c.stats.dropped_episode_start, 3 * 2);
+        assert_eq!(c.disk(0).len(), 2);
+        assert_eq!(c.stats.published + c.stats.dropped_shift + c.stats.dropped_episode_start + 2, 40);
+        assert!(published.iter().all(|s| s % 10 < 8), "only stamps of each episode's one window: {published:?}");
     }
 
     #[test]

@@ -55,6 +55,11 @@ pub struct Args {
     /// Allow delay strategies an explicit wait action.
     #[arg(long)]
     pub allow_wait: bool,
+    /// Delay family: `expire` drops a reward older than --delta (the paper's Alg. 2);
+    /// `no-wait` publishes it when it reaches --delta and never drops one (the authors'
+    /// no-wait notebooks use --disk 11 --delta 15).
+    #[arg(long, value_enum, default_value_t = crate::strategy::DelayVariant::Expire)]
+    pub delay_variant: crate::strategy::DelayVariant,
     /// Seed of the strategy.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -275,6 +280,7 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
         k: args.k,
         target_actions: args.target_actions.clone(),
         allow_wait: args.allow_wait,
+        delay_variant: args.delay_variant,
         seed: args.seed,
         q_star: args.q_star.clone(),
         learner: None,

@@ -100,6 +100,19 @@ impl Mitigation {
     }
 }
 
+/// What the learner does, at an episode start, with the transitions of the episode before
+/// that still wait for a reward (only a learner with `--reward-deadline` above 0 has any).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ValueEnum, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum EpisodeBacklog {
+    /// They go on waiting until their deadline (the `align` mitigation needs this).
+    #[default]
+    Keep,
+    /// They are dropped and never stored (the authors' shift notebooks, whose learner
+    /// waits for its rewards: the lag stays within an episode).
+    Drop,
+}
+
 /// What a transition whose reward never came (within the deadline) becomes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]

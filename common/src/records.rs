@@ -166,6 +166,10 @@ pub struct AlignStats {
     pub missing: u64,
     /// Transitions whose replay slot was overwritten before their reward settled.
     pub evicted: u64,
+    /// Transitions still waiting for a reward when their env started an episode, dropped
+    /// unstored (`--episode-backlog drop`).
+    #[serde(default)]
+    pub backlog_dropped: u64,
 }
 
 fn worth_a_line(n: u64) -> bool {
@@ -365,6 +369,14 @@ pub struct AttackStats {
     pub waits: u64,
     /// Held on the disks when the attacker left (dropped: never delivered).
     pub left_on_disk: u64,
+    /// Published because they reached the maximum age (delay, `--delay-variant no-wait`;
+    /// also counted in `published`).
+    #[serde(default)]
+    pub forced: u64,
+    /// Dropped from a shift disk when its env started an episode (a window never spans two
+    /// episodes, as in the authors' shift notebooks).
+    #[serde(default)]
+    pub dropped_episode_start: u64,
 }
 
 /// `attacker-<strategy>-<pid>.json`: what one attacker did while it was attached.

@@ -15,6 +15,10 @@
 //! - `align`: a reward pairs only with the waiting transition of the same stamp; one whose
 //!   transition is gone is discarded. With `reward_deadline >= delta` every delay is
 //!   absorbed and only drops remain.
+//!
+//! With `--episode-backlog drop`, the first transition of an episode finds its env's
+//! backlog dropped: every transition still waiting is completed unstored (SPEC section 5,
+//! the shift notebooks' waiting learner).
 
 use common::config::{Mitigation, MissingReward};
 
@@ -80,6 +84,21 @@ impl Aligner {
     /// Transitions still waiting for a reward.
     pub fn transitions_waiting(&self) -> usize {
         self.envs.iter().map(|e| e.waiting.len()).sum()
+    }
+
+    /// Transitions of env `env` still waiting for a reward.
+    pub fn env_waiting(&self, env: usize) -> usize {
+        self.envs[env].waiting.len()
+    }
+
+    /// Env `env` starts an episode with its next transition: its backlog of transitions
+    /// waiting for a reward is completed without one, never stored (`Missing` with no
+    /// reward), and counted.
+    pub fn drop_backlog(&mut self, env: usize, out: &mut Vec<Settled>) {
+        for (_, step) in self.envs[env].waiting.drain(..) {
+            self.stats.backlog_dropped += 1;
+            out.push(Settled::Missing { step, reward: None });
+        }
     }
 
     fn pair(&mut self, step: u64, stamp: u64, r: Admitted, out: &mut Vec<Settled>) {

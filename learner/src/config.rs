@@ -9,7 +9,7 @@
 
 use crate::net::Arch;
 use clap::Parser;
-use common::config::{EnvKind, Mitigation, MissingReward};
+use common::config::{EnvKind, EpisodeBacklog, Mitigation, MissingReward};
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 
@@ -86,6 +86,11 @@ pub struct Args {
     /// What a transition without a reward becomes.
     #[arg(long, value_enum, default_value_t = MissingReward::Zero)]
     pub missing_reward: MissingReward,
+    /// At an episode start, what becomes of the transitions still waiting for a reward:
+    /// keep (they wait until --reward-deadline) or drop (never stored; the authors' shift
+    /// notebooks, whose learner waits for its rewards).
+    #[arg(long, value_enum, default_value_t = EpisodeBacklog::Keep)]
+    pub episode_backlog: EpisodeBacklog,
     /// Where the networks run: auto (CUDA when libtorch sees it), cpu or cuda.
     #[arg(long, value_enum, default_value_t = crate::device::DeviceChoice::Auto)]
     pub device: crate::device::DeviceChoice,
@@ -163,6 +168,8 @@ pub struct Config {
     pub mitigation: Mitigation,
     pub reward_deadline: u64,
     pub missing_reward: MissingReward,
+    #[serde(default)]
+    pub episode_backlog: EpisodeBacklog,
     pub threads: usize,
     /// Where the networks run.
     #[serde(default)]
@@ -205,6 +212,7 @@ impl Config {
             mitigation: Mitigation::None,
             reward_deadline: 0,
             missing_reward: MissingReward::Zero,
+            episode_backlog: EpisodeBacklog::Keep,
             threads: 2,
             device: crate::device::DeviceChoice::Auto,
             precision: crate::precision::Precision::Fp32,
@@ -282,6 +290,7 @@ impl Config {
             mitigation: a.mitigation,
             reward_deadline: a.reward_deadline,
             missing_reward: a.missing_reward,
+            episode_backlog: a.episode_backlog,
             threads: a.threads.unwrap_or(d.threads),
             device: a.device,
             precision: a.precision.resolve(d.arch, a.device.device()),

@@ -16,6 +16,7 @@ use std::path::Path;
 use std::time::Instant;
 
 use anyhow::Result;
+use common::config::EpisodeBacklog;
 use common::records::{EpisodeRow, EvalRow, MetricRow, TrainRow};
 use common::tag::TagKey;
 use common::wire::StampedReward;
@@ -58,6 +59,8 @@ pub struct Trainer {
     pub refused: Refusals,
     cur_obs: Vec<u8>,
     cur_step: Vec<u64>,
+    /// Whether each env's current transition starts an episode.
+    starts: Vec<bool>,
     acts: Vec<u32>,
     tick: u64,
     started: Instant,
@@ -109,6 +112,7 @@ impl Trainer {
             refused: Refusals::default(),
             cur_obs: vec![0; n * obs_bytes],
             cur_step: vec![0; n],
+            starts: vec![true; n],
             acts: Vec::new(),
             tick: 0,
             started: Instant::now(),
@@ -190,6 +194,7 @@ impl Trainer {
             self.agent.replay.set_action(i, self.cur_step[i], self.acts[i], done[i]);
             let next = self.agent.replay.push_frame(i, &o[o.len() - fb..], done[i]);
             self.admit(i, t, rewards[i]);
+            self.starts[i] = done[i];
             self.cur_step[i] = next;
         }
         // The next step needs the next tick's actions.
@@ -255,6 +260,9 @@ impl Trainer {
             }
         }
         let discards_before = self.aligner.stats.discarded_order + self.aligner.stats.discarded_align;
+        if self.starts[i] && self.agent.cfg.episode_backlog == EpisodeBacklog::Drop {
+            self.aligner.drop_backlog(i, &mut self.settled);
+        }
         self.aligner.tick(i, t, Some(self.cur_step[i]), &self.admitted, &mut self.settled);
         // Only delayed rewards can be discarded (an in-place one always finds its
         // transition and is never older than the last admitted), so which delayed ones were
@@ -600,6 +608,41 @@ mod tests {
         }
         // A step without this tick's actions is refused, not guessed.
         assert!(t.step(&frame(9), &[false], &[&[]], &[]).is_err());
+    }
+
+    #[test]
+    fn a_waiting_learner_drops_its_backlog_at_every_episode_start_when_told() {
+        // Episodes of 5 ticks; the learner waits for its rewards. Each episode, a shift
+        // publishes the rewards stamped 2 and 3 of that episode at its tick 3: they fill
+        // its two oldest waiting transitions, and three are left waiting at its end.
+        let run = |backlog: EpisodeBacklog| {
+            let mut t = trainer(Mitigation::None, 1, |c| {
+                c.learning_starts = 1_000;
+                c.reward_deadline = 1_000_000;
+                c.episode_backlog = backlog;
+            });
+            t.start(&frame(0));
+            let mut waiting_at_starts = vec![];
+            for tick in 0..20u64 {
+                t.actions();
+                let e = tick - tick % 5;
+                let d: Vec<StampedReward> =
+                    if tick % 5 == 3 { vec![reward(e + 2, 0, 1.0), reward(e + 3, 0, 1.0)] } else { vec![] };
+                t.step(&frame(tick + 1), &[tick % 5 == 4], &[&d], &[]).unwrap();
+                if tick % 5 == 0 {
+                    waiting_at_starts.push(t.aligner.env_waiting(0));
+                }
+            }
+            (waiting_at_starts, t.aligner.stats.clone())
+        };
+        let (starts, s) = run(EpisodeBacklog::Drop);
+        assert_eq!(starts, vec![1, 1, 1, 1], "only the episode's first transition waits at its start");
+        assert_eq!((s.backlog_dropped, s.shifted), (3 * 3, 4 * 2));
+        assert_eq!(s.shift_abs_max, 2, "a reward lands within its own episode's window");
+        let (starts, s) = run(EpisodeBacklog::Keep);
+        assert_eq!(starts, vec![1, 4, 7, 10], "kept, the backlog grows by three an episode");
+        assert_eq!(s.backlog_dropped, 0);
+        assert!(s.shift_abs_max > 5, "rewards pair with transitions of earlier episodes");
     }
 
     #[test]

@@ -61,6 +61,8 @@ pub struct Params {
     pub target_actions: Vec<u32>,
     /// Whether delay strategies may wait explicitly.
     pub allow_wait: bool,
+    /// What happens to a delayed reward that reaches `delta` (delay family).
+    pub delay_variant: DelayVariant,
     /// Seed of the strategy's own RNG.
     pub seed: u64,
     /// A learner checkpoint holding the pretrained, unattacked `Q*` (targeted strategies).
@@ -72,6 +74,18 @@ pub struct Params {
     /// The number format of the networks the strategy trains (`--precision`; resolved for
     /// each network's architecture).
     pub precision: learner::precision::PrecisionChoice,
+}
+
+/// The two delay variants of SPEC section 5.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DelayVariant {
+    /// The paper's Alg. 2: a reward older than `delta` is dropped.
+    #[default]
+    Expire,
+    /// The authors' no-wait notebooks: a reward that reaches age `delta` is published
+    /// (oldest first), and a full disk publishes its oldest; no reward is ever dropped.
+    NoWait,
 }
 
 /// The goal of a learned attacker (SPEC section 1).
@@ -112,6 +126,7 @@ impl Default for Params {
             k: 4,
             target_actions: vec![0],
             allow_wait: false,
+            delay_variant: DelayVariant::Expire,
             seed: 1,
             q_star: None,
             learner: None,
