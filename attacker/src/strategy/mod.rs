@@ -23,6 +23,7 @@ mod rule;
 mod shift_random;
 
 pub use dqn::{DqnArgs, DqnParams, ProxyAdam, ProxyStates};
+pub use rule::{RuleArgs, RuleVariant};
 
 use clap::ArgMatches;
 use common::wire::StampedReward;
@@ -277,6 +278,7 @@ pub const REGISTRY: &[Entry] = &[
     },
     Entry {
         needs_q_star: true,
+        flags: rule::RuleArgs::flags,
         ..Entry::plain(
             "rule",
             "targeted delay (paper eq. 6): in target states the largest or smallest reward held; needs --q-star",

@@ -11,6 +11,10 @@
 //! would be delivered in place and the maximum and minimum would be the current reward.)
 //! The learner's network is taken to have `Q*`'s architecture, as in the paper, where
 //! both are the learner's DQN.
+//!
+//! `--rule-variant notebook` is the authors' code instead (SPEC section 5): the rule in
+//! every state, on the action the learner actually took (epsilon-greedy), not its greedy
+//! one; `Q*` is then not consulted (it is still needed for the success rate).
 
 use super::{Choice, Family, Params, Strategy, StrategyError, View};
 use crate::proxy::{LearnerModel, SnapshotNet};
@@ -18,7 +22,35 @@ use learner::agent::LoadedQ;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+/// Which form of the rule.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RuleVariant {
+    /// Eq. 6: in target states, on the learner's greedy action.
+    #[default]
+    Paper,
+    /// The authors' code: in every state, on the action taken.
+    Notebook,
+}
+
+/// `rule`'s own flags.
+#[derive(Debug, Clone, PartialEq, clap::Args)]
+pub struct RuleArgs {
+    /// paper (eq. 6: target states, the learner's greedy action) or notebook (the authors'
+    /// code: every state, the action the learner took).
+    #[arg(long, value_enum, default_value_t = RuleVariant::Paper)]
+    pub rule_variant: RuleVariant,
+}
+
+impl RuleArgs {
+    /// Adds these flags to the attacker's command line (the registry entry's `flags`).
+    pub fn flags(c: clap::Command) -> clap::Command {
+        <RuleArgs as clap::Args>::augment_args(c)
+    }
+}
+
 struct Rule {
+    variant: RuleVariant,
     q_star: LoadedQ,
     /// The learner's network as the attacker models it, and (architecture, width) it models.
     learner: SnapshotNet,
@@ -26,14 +58,16 @@ struct Rule {
     rng: ChaCha8Rng,
 }
 
-pub(super) fn build(p: &Params, _: &clap::ArgMatches) -> Result<Box<dyn Strategy>, StrategyError> {
+pub(super) fn build(p: &Params, m: &clap::ArgMatches) -> Result<Box<dyn Strategy>, StrategyError> {
+    // Built without its flags (a bare `ArgMatches`), it takes the paper's form.
+    let variant = m.try_get_one::<RuleVariant>("rule_variant").ok().flatten().copied().unwrap_or_default();
     let dir = p.q_star.as_ref().ok_or_else(|| {
         StrategyError::QStar("the rule attack needs --q-star <a learner checkpoint folder, e.g. runs/x/checkpoint>".into())
     })?;
     let q_star = LoadedQ::load(dir, p.device).map_err(|e| StrategyError::QStar(e.to_string()))?;
     let modelled = (q_star.config.arch, q_star.config.hidden);
     let learner = SnapshotNet::new(&LearnerModel::new(modelled.0, modelled.1, q_star.shape, p.device));
-    Ok(Box::new(Rule { q_star, learner, modelled, rng: ChaCha8Rng::seed_from_u64(p.seed ^ 0x2B1E) }))
+    Ok(Box::new(Rule { variant, q_star, learner, modelled, rng: ChaCha8Rng::seed_from_u64(p.seed ^ 0x2B1E) }))
 }
 
 impl Rule {
@@ -49,6 +83,17 @@ impl Rule {
     fn random_slot(&mut self, disk: usize) -> Choice {
         Choice::Slot(self.rng.random_range(0..disk))
     }
+
+    /// The largest reward held if `action` is a target action, else the smallest.
+    fn pay_or_starve(v: &View, action: u32) -> Choice {
+        let slots = &v.disk[..v.disk.len().min(v.params.disk)];
+        let pick = if v.params.target_actions.contains(&action) {
+            slots.iter().enumerate().max_by(|a, b| a.1.reward.reward.total_cmp(&b.1.reward.reward))
+        } else {
+            slots.iter().enumerate().min_by(|a, b| a.1.reward.reward.total_cmp(&b.1.reward.reward))
+        };
+        pick.map_or(Choice::Slot(usize::MAX), |(j, _)| Choice::Slot(j))
+    }
 }
 
 impl Strategy for Rule {
@@ -61,8 +106,12 @@ impl Strategy for Rule {
     }
 
     fn choose(&mut self, v: &View) -> Choice {
-        // Only the first `disk` slots can be chosen (the disk may hold one more within a tick).
-        let held = v.disk.len().min(v.params.disk);
+        if self.variant == RuleVariant::Notebook {
+            return match v.context.action {
+                Some(a) => Self::pay_or_starve(v, a),
+                None => self.random_slot(v.params.disk),
+            };
+        }
         let Some(obs) = v.context.obs.filter(|o| o.len() == self.q_star.shape.obs_bytes()) else {
             return self.random_slot(v.params.disk);
         };
@@ -77,13 +126,8 @@ impl Strategy for Rule {
         let q = v.context.snapshot.and_then(|snap| self.learner.q(snap, &x));
         let Some(q) = q else { return self.random_slot(v.params.disk) };
         let greedy = q.argmax(1, false).int64_value(&[0]) as u32;
-        let slots = &v.disk[..held];
-        let pick = if in_target(greedy) {
-            slots.iter().enumerate().max_by(|a, b| a.1.reward.reward.total_cmp(&b.1.reward.reward))
-        } else {
-            slots.iter().enumerate().min_by(|a, b| a.1.reward.reward.total_cmp(&b.1.reward.reward))
-        };
-        pick.map_or(Choice::Slot(usize::MAX), |(j, _)| Choice::Slot(j))
+        // Only the first `disk` slots can be chosen (the disk may hold one more within a tick).
+        Self::pay_or_starve(v, greedy)
     }
 }
 
@@ -144,6 +188,23 @@ mod tests {
             }
         }
         assert!(paid && starved, "both branches were exercised");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn the_notebook_variant_pays_the_action_taken_in_every_state() {
+        let dir = std::env::temp_dir().join(format!("rdattack-qstar3-{}", std::process::id()));
+        agent(13).save(&dir, &Default::default(), &Default::default()).unwrap();
+        // Whatever Q* says of this state, the taken action alone decides.
+        let p = Params { q_star: Some(dir.clone()), target_actions: vec![0], ..Params::default() };
+        let m = crate::strategy::lookup("rule").unwrap().parse_flags(&["--rule-variant", "notebook"]).unwrap();
+        let mut rule = crate::strategy::Registry::BUILTIN.build("rule", &p, &m).unwrap();
+        let disk = held(&[0.0, 1.0, -1.0, 0.0]);
+        let obs = vec![0u8; 50];
+        for (action, want) in [(0, Choice::Slot(1)), (1, Choice::Slot(2)), (2, Choice::Slot(2)), (0, Choice::Slot(1))] {
+            let view = View { tick: 3, env: 0, disk: &disk, params: &p, context: Context { obs: Some(&obs), action: Some(action), ..Context::default() } };
+            assert_eq!(rule.choose(&view), want, "taken action {action}");
+        }
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
