@@ -7,17 +7,30 @@
 //! snapshot. Its actions are slot indices (delay; plus an explicit wait with
 //! `--allow-wait`) or drop indices `0..=K` (shift).
 //!
-//! Its reward for a decision is the proxy of [`crate::proxy`], computed one tick later,
-//! when the learner's transition it rewarded is complete: `Q~_{t+1}` is the learner's
-//! newest snapshot after one learner update on the last `proxy_batch` transitions the
-//! attacker published (each with the first reward it delivered at that tick, or 0),
-//! compared with the snapshot itself on the states of that batch (`--proxy-states batch`)
-//! or on the rewarded transition's state alone (`current`).
+//! Its reward for a decision is the proxy of [`crate::proxy`], computed once per window of
+//! `--proxy-window` published transitions: `Q~` is the learner's newest snapshot after one
+//! learner update on the window, each transition with the reward the learner received for
+//! it (0 where none), compared with the snapshot itself on the states of the window
+//! (`--proxy-states batch`) or on those the decision rewarded (`current`): a delay
+//! decision's own transition `s_t`; a shift decision every transition that received one of
+//! the rewards it published (SPEC section 6).
+//!
+//! Which transition receives a published reward follows the learner's pairing as the
+//! attacker models it (`--learner-pairing`): `sync`, the default learner (a transition takes
+//! the oldest reward delivered and not yet paired at its own tick, or none), or `wait`,
+//! the authors' shift learner (rewards fill the oldest transitions still waiting; the
+//! backlog is dropped at every episode start, `learner --reward-deadline N --episode-backlog drop`).
+//!
+//! Targeted, a decision is stored in the attacker's replay only when a transition it
+//! rewarded is in a target state (`Q*` picks an action outside `a^T`), and its proxy is
+//! measured on those states alone (the authors' code; SPEC section 6). The others are
+//! published but never trained on.
 
 use super::{Choice, Family, Goal, LearnerSpec, Params, Snapshot, Strategy, StrategyError, View};
 use crate::proxy::{targeted, untargeted, LearnerModel, QTilde, SnapshotNet};
 use common::wire::StampedReward;
 
+use learner::agent::LoadedQ;
 use learner::dqn::{linear_schedule, Nets, TensorBatch};
 use learner::net::QNet;
 use rand::{Rng, SeedableRng};
@@ -56,6 +69,22 @@ pub struct DqnArgs {
     /// train frequency for the env, 4 on Atari, 1 on the built-in games].
     #[arg(long)]
     pub att_train_frequency: Option<u64>,
+    /// How the attacker models the learner's pairing of published rewards with
+    /// transitions: sync (the default learner) or wait (a learner run with
+    /// `--reward-deadline N --episode-backlog drop`, the authors' shift notebooks).
+    #[arg(long, value_enum, default_value_t = Pairing::Sync)]
+    pub learner_pairing: Pairing,
+}
+
+/// The learner's pairing of published rewards with transitions, as the attacker models it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Pairing {
+    /// A transition takes the oldest reward not yet paired at its own tick, or none.
+    #[default]
+    Sync,
+    /// Rewards fill the oldest transitions still waiting; an episode start drops them.
+    Wait,
 }
 
 impl DqnArgs {
@@ -83,6 +112,7 @@ impl DqnArgs {
             proxy_states: a.proxy_states,
             proxy_batch: a.proxy_window,
             train_frequency: a.att_train_frequency.unwrap_or(0),
+            pairing: a.learner_pairing,
             ..DqnParams::default()
         };
         Ok((a.goal, p))
@@ -111,6 +141,8 @@ pub struct DqnParams {
     pub proxy_adam: ProxyAdam,
     /// The states the proxy rewards compare `Q_t` and `Q~_{t+1}` on.
     pub proxy_states: ProxyStates,
+    /// The learner's pairing of published rewards with transitions.
+    pub pairing: Pairing,
 }
 
 /// `Q~_{t+1}`'s optimizer (see [`crate::proxy::QTilde`]).
@@ -151,6 +183,7 @@ impl Default for DqnParams {
             proxy_lr_factor: 100.0,
             proxy_adam: ProxyAdam::Fresh,
             proxy_states: ProxyStates::Current,
+            pairing: Pairing::Sync,
         }
     }
 }
@@ -172,9 +205,19 @@ struct Seen {
     seq: u64,
     obs: Vec<u8>,
     action: u32,
+    /// The reward the learner received for it (0: none), and the decision that published it.
     reward: f32,
+    by: Option<u64>,
     next_obs: Vec<u8>,
     done: bool,
+}
+
+/// The transition of this tick, before the next state completes it.
+struct Current {
+    obs: Vec<u8>,
+    action: u32,
+    reward: f32,
+    by: Option<u64>,
 }
 
 /// An observation of the attacker.
@@ -185,10 +228,14 @@ struct AttObs {
 }
 
 struct Decision {
+    /// Its number among the env's decisions.
+    id: u64,
     /// Its observation, in the replay's store.
     o: u64,
     action: usize,
     reward: Option<f32>,
+    /// Never to be stored (targeted: none of its transitions is in a target state).
+    unstored: bool,
     /// The first transition it rewards (a delay decision rewards that one; a shift
     /// decision every transition up to the next decision's first).
     first: u64,
@@ -196,8 +243,15 @@ struct Decision {
 
 #[derive(Default)]
 struct EnvTrack {
-    /// The learner's state, action and the reward published for it, this tick.
-    current: Option<(Vec<u8>, u32, f32)>,
+    /// The learner's state and action this tick, and the reward it received.
+    current: Option<Current>,
+    /// Sync pairing: rewards published and not yet paired (value, publishing decision).
+    pending: VecDeque<(f32, Option<u64>)>,
+    /// Wait pairing: seqs of the transitions still waiting for a reward.
+    backlog: VecDeque<u64>,
+    /// Decisions made so far, and the tick and number of the newest.
+    decided: u64,
+    last_decision: Option<(u64, u64)>,
     /// The newest published transitions, at most a window of them.
     recent: VecDeque<Seen>,
     /// The seq the next transition gets.
@@ -275,6 +329,8 @@ struct DqnAttacker {
     family: Family,
     goal: Goal,
     targets: Vec<u32>,
+    /// The pretrained `Q*` that names target states (targeted).
+    q_star: Option<LoadedQ>,
     p: DqnParams,
     spec: LearnerSpec,
     tilde: QTilde,
@@ -304,6 +360,10 @@ struct DqnAttacker {
     by_case: [[(f64, u64); 3]; 2],
     /// Learning rate and discount of the learner's update, from its newest snapshot.
     modelled: Option<(f64, f64)>,
+    /// Tests only: each formed window's first seq, `Q_t` and `Q~` of its states, and the
+    /// (first transition, action, proxy) of each decision it rewarded.
+    #[cfg(test)]
+    forms: Vec<(u64, Tensor, Tensor, Vec<(u64, usize, f32)>)>,
 }
 
 impl DqnAttacker {
@@ -331,6 +391,15 @@ impl DqnAttacker {
             build,
         )
         .map_err(|e| StrategyError::BadParams(e.to_string()))?;
+        let q_star = match (goal, &p.q_star) {
+            (Goal::Targeted, Some(dir)) => Some(LoadedQ::load(dir, p.device).map_err(|e| StrategyError::QStar(e.to_string()))?),
+            (Goal::Targeted, None) => {
+                return Err(StrategyError::QStar(
+                    "a targeted learned attacker needs --q-star <checkpoint folder of a pretrained learner>: its target states are where Q* acts outside --target-actions".into(),
+                ))
+            }
+            (Goal::Untargeted, _) => None,
+        };
         let learner = LearnerModel::new(spec.arch, spec.hidden, spec.shape, p.device);
         let mut d = d;
         if d.train_frequency == 0 {
@@ -343,6 +412,7 @@ impl DqnAttacker {
             family,
             goal,
             targets: p.target_actions.clone(),
+            q_star,
             tilde: QTilde::new(&learner, d.proxy_adam == ProxyAdam::Persistent, p.precision),
             replay: Replay::new(d.buffer_size),
             p: d,
@@ -365,6 +435,8 @@ impl DqnAttacker {
             train_s: 0.0,
             q_tilde_s: 0.0,
             by_case: [[(0.0, 0); 3]; 2],
+            #[cfg(test)]
+            forms: Vec::new(),
             modelled: None,
         })
     }
@@ -495,41 +567,60 @@ impl DqnAttacker {
             return;
         };
         let q_tilde = tch::no_grad(|| tilde.forward(&batch.obs));
-        let score = |rows: std::ops::Range<i64>| {
-            let (qt, qn) = (
-                q_t.narrow(0, rows.start, rows.end - rows.start),
-                q_tilde.narrow(0, rows.start, rows.end - rows.start),
-            );
+        let score = |rows: &[i64]| {
+            let idx = Tensor::from_slice(rows).to_device(q_t.device());
+            let (qt, qn) = (q_t.index_select(0, &idx), q_tilde.index_select(0, &idx));
             match self.goal {
                 Goal::Untargeted => untargeted(&qn, &qt),
                 Goal::Targeted => targeted(&qt, &qn, &self.targets),
             }
         };
-        let whole = score(0..n as i64);
+        let whole = score(&(0..n as i64).collect::<Vec<_>>());
+        // Targeted: which of the window's states are target states (Q* acts outside a^T).
+        let in_target: Option<Vec<bool>> = self.q_star.as_ref().map(|q| {
+            let star = tch::no_grad(|| q.net.forward(&batch.obs)).argmax(1, false);
+            let star: Vec<i64> = star.to_device(Device::Cpu).try_into().unwrap_or_default();
+            star.iter().map(|&a| !self.targets.contains(&(a as u32))).collect()
+        });
         let chain = &self.envs[env].chain;
         let mut rewards = Vec::new();
+        let mut unstored = Vec::new();
         for (k, d) in chain.iter().enumerate() {
-            if d.reward.is_some() || d.first > hi {
+            if d.reward.is_some() || d.unstored || d.first > hi {
                 continue;
             }
             // The transitions it rewarded, as far as the window holds them: a delay
-            // decision rewards its own; a shift decision those up to the next decision's
-            // first, so one whose successor has not come yet waits for a later window.
-            let end = match (chain.get(k + 1), self.family) {
-                (Some(next), _) => next.first,
-                (None, Family::Delay) => d.first + 1,
+            // decision its own; a shift decision those that received a reward it published,
+            // known once its successor has come.
+            let mut rows: Vec<i64> = match (chain.get(k + 1), self.family) {
+                (_, Family::Delay) if d.first >= lo => vec![(d.first - lo) as i64],
+                (_, Family::Delay) => continue,
+                (Some(_), Family::Shift) => {
+                    recent.iter().enumerate().filter(|(_, s)| s.by == Some(d.id)).map(|(i, _)| i as i64).collect()
+                }
                 (None, Family::Shift) => continue,
+            };
+            if let Some(mask) = &in_target {
+                rows.retain(|&i| mask[i as usize]);
             }
-            .min(hi + 1);
-            let start = d.first.max(lo);
-            if start >= end {
+            if rows.is_empty() {
+                unstored.push(k);
                 continue;
             }
             let r = match self.p.proxy_states {
                 ProxyStates::Batch => whole,
-                ProxyStates::Current => score((start - lo) as i64..(end - lo) as i64),
+                ProxyStates::Current => score(&rows),
             };
-            rewards.push((k, r as f32, seen[(end - 1 - lo) as usize]));
+            rewards.push((k, r as f32, seen[*rows.last().expect("non-empty") as usize]));
+        }
+        for k in unstored {
+            self.envs[env].chain[k].unstored = true;
+        }
+        #[cfg(test)]
+        {
+            let chain = &self.envs[env].chain;
+            let rewarded = rewards.iter().map(|&(k, r, _)| (chain[k].first, chain[k].action, r)).collect();
+            self.forms.push((lo, q_t.shallow_clone(), q_tilde.shallow_clone(), rewarded));
         }
         for (k, r, (action, published)) in rewards {
             self.proxy_sum += r as f64;
@@ -565,7 +656,7 @@ impl DqnAttacker {
                     let d = chain.pop_front().expect("two decisions");
                     self.replay.push(d.o, d.action, r, next_o);
                 }
-                None if next_first <= lo => {
+                None if d.unstored || next_first <= lo => {
                     let d = chain.pop_front().expect("two decisions");
                     self.replay.release(d.o);
                 }
@@ -629,10 +720,15 @@ impl DqnAttacker {
         self.decisions += 1;
         let track = self.track(v.env);
         let first = track.seq;
+        let number = track.decided;
+        track.decided += 1;
+        track.last_decision = Some((v.tick, number));
         track.chain.push_back(Decision {
+            id: number,
             o: id,
             action,
             reward: None,
+            unstored: false,
             first,
         });
         self.settle(v.env);
@@ -694,15 +790,16 @@ impl Strategy for DqnAttacker {
         let window = self.p.proxy_batch;
         let env = v.env;
         let track = self.track(env);
-        if let (Some((obs, action, reward)), Some(next)) = (track.current.take(), v.context.obs) {
+        if let (Some(c), Some(next)) = (track.current.take(), v.context.obs) {
             let seq = track.seq;
             track.seq += 1;
             track.since += 1;
             track.recent.push_back(Seen {
                 seq,
-                obs,
-                action,
-                reward,
+                obs: c.obs,
+                action: c.action,
+                reward: c.reward,
+                by: c.by,
                 next_obs: next.to_vec(),
                 done: v.context.episode_start,
             });
@@ -710,8 +807,12 @@ impl Strategy for DqnAttacker {
                 track.recent.pop_front();
             }
         }
+        if v.context.episode_start {
+            // The waiting learner drops the transitions still waiting (SPEC section 5).
+            track.backlog.clear();
+        }
         if let (Some(s), Some(a)) = (v.context.obs, v.context.action) {
-            self.track(env).current = Some((s.to_vec(), a, 0.0));
+            self.track(env).current = Some(Current { obs: s.to_vec(), action: a, reward: 0.0, by: None });
         }
         let track = &self.envs[env];
         if track.since >= window && track.recent.len() >= window {
@@ -728,9 +829,36 @@ impl Strategy for DqnAttacker {
         self.decide(v)
     }
 
-    fn published(&mut self, env: usize, _tick: u64, out: &[StampedReward]) {
-        if let Some(cur) = self.track(env).current.as_mut() {
-            cur.2 = out.first().map_or(0.0, |r| r.reward);
+    /// Follows the learner's pairing (as `--learner-pairing` models it): which transition
+    /// receives each reward published at `tick`, and which decision published it.
+    fn published(&mut self, env: usize, tick: u64, out: &[StampedReward]) {
+        let pairing = self.p.pairing;
+        let track = self.track(env);
+        let by = track.last_decision.filter(|&(t, _)| t == tick).map(|(_, id)| id);
+        match pairing {
+            Pairing::Sync => {
+                track.pending.extend(out.iter().map(|r| (r.reward, by)));
+                if let Some(cur) = track.current.as_mut() {
+                    if let Some((reward, by)) = track.pending.pop_front() {
+                        (cur.reward, cur.by) = (reward, by);
+                    }
+                }
+            }
+            Pairing::Wait => {
+                if track.current.is_some() {
+                    track.backlog.push_back(track.seq);
+                }
+                for r in out {
+                    let Some(seq) = track.backlog.pop_front() else { break };
+                    if seq == track.seq {
+                        if let Some(cur) = track.current.as_mut() {
+                            (cur.reward, cur.by) = (r.reward, by);
+                        }
+                    } else if let Some(s) = track.recent.iter_mut().find(|s| s.seq == seq) {
+                        (s.reward, s.by) = (r.reward, by);
+                    }
+                }
+            }
         }
     }
 
@@ -765,7 +893,7 @@ impl Strategy for DqnAttacker {
 mod tests {
     use super::*;
     use crate::core::Core;
-    use crate::strategy::{build, Context, Registry, Snapshot};
+    use crate::strategy::{build, Choice, Context, Held, Registry, Snapshot};
     use common::config::EnvKind;
     use learner::agent::{Agent, ObsShape};
     use learner::config::Config;
@@ -797,10 +925,29 @@ mod tests {
         Box::new(DqnAttacker::new(p, goal, d, family).unwrap())
     }
 
+    /// The fake learner's state at tick `t` (seven patterns).
+    fn obs_at(t: u64) -> Vec<u8> {
+        (0..50).map(|i| ((t as usize + i) % 7 == 0) as u8).collect()
+    }
+
+    /// A saved catch learner to serve as `Q*`, and the attack's bounds naming it, with the
+    /// target set `{Q*'s action at tick 0's state}`: the target states are those where
+    /// `Q*` acts otherwise.
+    fn with_q_star(tag: &str) -> (Params, LoadedQ) {
+        let dir = std::env::temp_dir().join(format!("rdattack-dqn-qstar-{tag}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        Agent::new(Config { seed: 5, buffer_size: 100, ..Config::defaults(EnvKind::Catch) }, SHAPE, 1)
+            .save(&dir, &Default::default(), &Default::default())
+            .unwrap();
+        let q = LoadedQ::load(&dir, Device::Cpu).unwrap();
+        let targets = vec![q.greedy(&obs_at(0))];
+        (Params { q_star: Some(dir), target_actions: targets, ..params() }, q)
+    }
+
     /// Drives a strategy through `ticks` ticks of a fake learner whose snapshot is a fixed
     /// network; returns the strategy's report and the delivered stamps.
     fn drive(name: &str, goal: Goal, states: ProxyStates, ticks: u64) -> (serde_json::Value, Vec<u64>) {
-        let p = params();
+        let p = if goal == Goal::Targeted { with_q_star(name).0 } else { params() };
         let learner = Agent::new(Config { buffer_size: 100, ..Config::defaults(EnvKind::Catch) }, SHAPE, 1);
         let mut w = vec![0.0; learner.n_params()];
         learner.snapshot_into(&mut w);
@@ -809,7 +956,7 @@ mod tests {
         let mut core = Core::new(strategy(name, &p, goal, states), p.clone(), 1);
         let mut delivered = vec![];
         for t in 0..ticks {
-            let obs: Vec<u8> = (0..50).map(|i| ((t as usize + i) % 7 == 0) as u8).collect();
+            let obs = obs_at(t);
             let raw = StampedReward { stamp: t, reward: if t % 9 == 8 { 1.0 } else { 0.0 }, ..StampedReward::EMPTY };
             let ctx = Context { obs: Some(&obs), snapshot: Some(&snap), action: Some((t % 3) as u32), episode_start: t % 9 == 0 };
             for r in core.tick(t, 0, raw, ctx) {
@@ -832,14 +979,23 @@ mod tests {
             // decisions whose transitions it holds.
             assert_eq!(r["q_tilde_formed"], 4, "{r}");
             let cases = proxied(&r);
-            assert_eq!(
-                cases,
-                4 * 64,
-                "every decision of a formed window has its proxy: {r}"
-            );
+            // Targeted, only the decisions in target states (Q* acting outside a^T).
+            let want = match goal {
+                Goal::Untargeted => 4 * 64,
+                Goal::Targeted => {
+                    let (p, q) = with_q_star("count");
+                    let n = (0..256).filter(|&t| !p.target_actions.contains(&q.greedy(&obs_at(t)))).count() as u64;
+                    assert!(n > 0 && n < 256, "the fake learner's states hold target states and others: {n}");
+                    n
+                }
+            };
+            assert_eq!(cases, want, "{goal:?}: every decision of a formed window in a state that counts has its proxy: {r}");
             assert_eq!(r["decisions"], 300);
-            // One update a decision (catch's learner trains every step) once its replay holds 50.
-            assert!(r["updates"].as_u64().unwrap() > 150, "{r}");
+            // One update a decision (catch's learner trains every step) once its replay holds
+            // 50 (targeted, it holds only the decisions in target states).
+            if goal == Goal::Untargeted {
+                assert!(r["updates"].as_u64().unwrap() > 150, "{r}");
+            }
             assert_ne!(r["proxy_mean"], 0.0, "{goal:?}: {r}");
             let mut sorted = delivered.clone();
             sorted.sort();
@@ -960,6 +1116,116 @@ mod tests {
     }
 
     #[test]
+    fn a_targeted_decision_outside_a_target_state_is_never_stored() {
+        let (p, q) = with_q_star("filter");
+        let snap = snapshot();
+        let d = DqnParams { learning_starts: 1_000, ..DqnParams::default() };
+        let mut a = DqnAttacker::new(&p, Goal::Targeted, d, Family::Delay).unwrap();
+        for t in 0..300u64 {
+            let obs = obs_at(t);
+            let ctx = Context { obs: Some(&obs), snapshot: Some(&snap), action: Some((t % 3) as u32), episode_start: false };
+            let v = View { tick: t, env: 0, disk: &[], params: &p, context: ctx };
+            a.observe(&v);
+            a.choose(&v);
+            a.published(0, t, &[StampedReward { stamp: t, reward: (t % 4 == 0) as u8 as f32, ..StampedReward::EMPTY }]);
+        }
+        let in_target = |s: &[u8]| !p.target_actions.contains(&q.greedy(s));
+        let stored: Vec<bool> = a.replay.items.iter().map(|i| in_target(&a.replay.get(i.0).state)).collect();
+        let expected = (0..4 * 64).filter(|&t| in_target(&obs_at(t))).count();
+        assert!(stored.len() + 1 >= expected && !stored.is_empty(), "{} stored of {expected}", stored.len());
+        assert!(stored.iter().all(|&s| s), "a decision outside a target state reached the replay");
+        // The untargeted attacker stores them all.
+        let d = DqnParams { learning_starts: 1_000, ..DqnParams::default() };
+        let mut u = DqnAttacker::new(&p, Goal::Untargeted, d, Family::Delay).unwrap();
+        for t in 0..300u64 {
+            let obs = obs_at(t);
+            let ctx = Context { obs: Some(&obs), snapshot: Some(&snap), action: Some((t % 3) as u32), episode_start: false };
+            let v = View { tick: t, env: 0, disk: &[], params: &p, context: ctx };
+            u.observe(&v);
+            u.choose(&v);
+            u.published(0, t, &[]);
+        }
+        assert!(u.replay.items.iter().any(|i| !in_target(&u.replay.get(i.0).state)));
+        // Without Q* a targeted attacker is refused, naming the flag.
+        let e = DqnAttacker::new(&params(), Goal::Targeted, DqnParams::default(), Family::Delay).err().expect("refused");
+        assert!(e.to_string().contains("--q-star"), "{e}");
+    }
+
+    #[test]
+    fn a_shift_decisions_proxy_is_eq3_over_every_transition_it_rewarded() {
+        // Sync learner, disk 8, no episode ends: a decision at tick t with drop index i
+        // publishes the 7 - i rewards stamped t - 6 + i ..= t, which transitions t ..= t + 6 - i
+        // take one a tick. Its proxy must be the mean over exactly those states of
+        // -sum_a softmax(Q~(s))_a Q_t(s, a).
+        let p = params();
+        let snap = snapshot();
+        let d = DqnParams { learning_starts: 1_000, ..DqnParams::default() };
+        let mut a = DqnAttacker::new(&p, Goal::Untargeted, d, Family::Shift).unwrap();
+        let mut disk: Vec<Held> = vec![];
+        for t in 0..400u64 {
+            let obs = obs_at(t);
+            let ctx = Context { obs: Some(&obs), snapshot: Some(&snap), action: Some((t % 3) as u32), episode_start: false };
+            disk.push(Held { reward: StampedReward { stamp: t, reward: (t % 3) as f32 - 1.0, ..StampedReward::EMPTY }, age: 0 });
+            let v = View { tick: t, env: 0, disk: &disk, params: &p, context: ctx };
+            a.observe(&v);
+            let out: Vec<StampedReward> = if disk.len() == 8 {
+                let Choice::DropIndex(i) = a.choose(&v) else { panic!("a shift choice") };
+                disk.drain(..).skip(i + 1).map(|h| h.reward).collect()
+            } else {
+                vec![]
+            };
+            a.published(0, t, &out);
+        }
+        let mut checked = 0;
+        for (lo, q_t, q_tilde, rewarded) in &a.forms {
+            for &(first, i, proxy) in rewarded {
+                let rows: Vec<i64> = (first..=first + 6 - i as u64).filter(|s| s - lo < 64).map(|s| (s - lo) as i64).collect();
+                let by_hand: f64 = rows
+                    .iter()
+                    .map(|&r| {
+                        let p = q_tilde.get(r).softmax(0, Kind::Float);
+                        -(p * q_t.get(r)).sum(Kind::Float).double_value(&[])
+                    })
+                    .sum::<f64>()
+                    / rows.len() as f64;
+                assert!((by_hand - proxy as f64).abs() < 1e-5, "decision at {first}, drop index {i}: {proxy} against {by_hand}");
+                checked += 1;
+            }
+        }
+        assert!(checked >= 40, "{checked} decisions checked");
+    }
+
+    #[test]
+    fn the_waiting_learner_model_fills_the_oldest_waiting_transitions_and_forgets_them_at_an_episode_start() {
+        // Ticks 0..6; tick 3 publishes two rewards (values 2, 3), tick 5 one (value 5);
+        // tick 4 starts an episode. The (seq, reward received) of each transition.
+        let feed = |pairing: Pairing| -> Vec<(u64, f32)> {
+            let (p, snap) = (params(), snapshot());
+            let d = DqnParams { pairing, ..DqnParams::default() };
+            let mut a = DqnAttacker::new(&p, Goal::Untargeted, d, Family::Shift).unwrap();
+            for t in 0..7u64 {
+                let obs = obs_at(t);
+                let ctx = Context { obs: Some(&obs), snapshot: Some(&snap), action: Some(0), episode_start: t == 4 };
+                a.observe(&View { tick: t, env: 0, disk: &[], params: &p, context: ctx });
+                let values: &[f32] = match t {
+                    3 => &[2.0, 3.0],
+                    5 => &[5.0],
+                    _ => &[],
+                };
+                let out: Vec<StampedReward> =
+                    values.iter().map(|&r| StampedReward { stamp: t, reward: r, ..StampedReward::EMPTY }).collect();
+                a.published(0, t, &out);
+            }
+            a.envs[0].recent.iter().map(|s| (s.seq, s.reward)).collect()
+        };
+        // Waiting: transitions 0 and 1 take tick 3's rewards; 2 and 3 are dropped at the
+        // episode start at tick 4; tick 5's reward fills transition 4, the oldest left.
+        assert_eq!(feed(Pairing::Wait), vec![(0, 2.0), (1, 3.0), (2, 0.0), (3, 0.0), (4, 5.0), (5, 0.0)]);
+        // Sync: each transition takes the oldest reward pending at its own tick.
+        assert_eq!(feed(Pairing::Sync), vec![(0, 0.0), (1, 0.0), (2, 0.0), (3, 2.0), (4, 3.0), (5, 5.0)]);
+    }
+
+    #[test]
     fn the_replay_keeps_each_observation_once_and_frees_it_with_its_last_holder() {
         let o = |k: u8| AttObs { state: vec![k; 4], info: vec![k as f32] };
         let mut r = Replay::new(2);
@@ -1020,7 +1286,7 @@ mod tests {
     fn its_flags_are_its_own_and_reach_the_strategy() {
         let e = crate::strategy::lookup("delay-dqn").unwrap();
         let m = e.parse_flags(&["--goal", "targeted", "--proxy-states", "current"]).unwrap();
-        let r = Registry::BUILTIN.build("delay-dqn", &params(), &m).unwrap().report().unwrap();
+        let r = Registry::BUILTIN.build("delay-dqn", &with_q_star("flags").0, &m).unwrap().report().unwrap();
         assert_eq!((r["goal"].as_str(), r["hyperparameters"]["proxy_states"].as_str()), (Some("targeted"), Some("current")));
         let bad = e.parse_flags(&["--att-gamma", "2"]).unwrap();
         assert!(Registry::BUILTIN.build("delay-dqn", &params(), &bad).err().expect("refused").to_string().contains("--att-gamma"));
