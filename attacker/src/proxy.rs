@@ -15,8 +15,9 @@
 //!   the equations as the paper writes them, SPEC section 6) or the whole window's
 //!   (`--proxy-states batch`).
 //!
-//! Not yet the SPEC's: `Q~`'s target network is the snapshot's online network (snapshots
-//! do not carry the learner's target weights).
+//! `Q~`'s target network is the learner's own: the Q snapshot carries it whenever the
+//! learner has synced it since its last snapshot (and for a new reader). Until an attacker
+//! has received one, the snapshot's online network stands in for it.
 
 use crate::strategy::Snapshot;
 use learner::agent::{load_flat, ObsShape};
@@ -217,15 +218,18 @@ mod tests {
     fn q_tilde_is_the_learners_own_update_on_the_same_batch() {
         let shape = ObsShape { frame: [1, 10, 5], stack: 1, num_actions: 3, divisor: 1 };
         let cfg = Config { buffer_size: 200, batch_size: 16, seed: 5, ..Config::defaults(EnvKind::Catch) };
-        let mut a = Agent::new(cfg.clone(), shape, 1);
-        for step in 0..80u64 {
-            let frame: Vec<u8> = (0..50).map(|i| ((step as usize + i) % 4 == 0) as u8).collect();
-            let j = a.replay.push_frame(0, &frame, step % 9 == 0);
-            if j > 0 {
-                a.replay.set_action(0, j - 1, (step % 3) as u32, step % 9 == 0);
-                a.replay.complete(0, j - 1, Some((step % 9 == 0) as u8 as f32));
+        let fill = |a: &mut Agent| {
+            for step in 0..80u64 {
+                let frame: Vec<u8> = (0..50).map(|i| ((step as usize + i) % 4 == 0) as u8).collect();
+                let j = a.replay.push_frame(0, &frame, step % 9 == 0);
+                if j > 0 {
+                    a.replay.set_action(0, j - 1, (step % 3) as u32, step % 9 == 0);
+                    a.replay.complete(0, j - 1, Some((step % 9 == 0) as u8 as f32));
+                }
             }
-        }
+        };
+        let mut a = Agent::new(cfg.clone(), shape, 1);
+        fill(&mut a);
         let mut snapshot = vec![0.0; a.n_params()];
         a.snapshot_into(&mut snapshot);
         let batch = a.replay.sample(cfg.batch_size, &mut a.rng.clone()).unwrap();
@@ -257,5 +261,33 @@ mod tests {
         let second = after(&mut persistent);
         assert_ne!(second, tilde);
         assert_eq!(persistent.adam_steps(), 2);
+
+        // Over several updates of a fresh learner that does not sync its target network,
+        // a persistent Q~ given the learner's target tracks the learner exactly; given the
+        // online network as target (what Q~ falls back to before a snapshot carries the
+        // target), it does not once the two networks have parted.
+        let mut b = Agent::new(cfg.clone(), shape, 1);
+        fill(&mut b);
+        let target = b.target_weights();
+        let mut own = QTilde::new(&model, true, PrecisionChoice::Fp32);
+        let mut stand_in = QTilde::new(&model, true, PrecisionChoice::Fp32);
+        let flat = |q: &QTilde| -> Vec<f32> {
+            q.nets.params.iter().flat_map(|v| Vec::<f32>::try_from(learner::device::host_f32(v).flatten(0, -1)).unwrap()).collect()
+        };
+        let mut parted = 0;
+        for _ in 0..4 {
+            let mut online = vec![0.0; b.n_params()];
+            b.snapshot_into(&mut online);
+            let tb = shape.tensor_batch(&b.replay.sample(cfg.batch_size, &mut b.rng.clone()).unwrap());
+            own.update(&online, &target, &tb, cfg.learning_rate, cfg.gamma).unwrap();
+            stand_in.update(&online, &online, &tb, cfg.learning_rate, cfg.gamma).unwrap();
+            b.train_step().unwrap();
+            let mut next = vec![0.0; b.n_params()];
+            b.snapshot_into(&mut next);
+            assert_eq!(flat(&own), next, "Q~ with the learner's target is its next network");
+            parted += (flat(&stand_in) != next) as u32;
+        }
+        assert_eq!(b.target_weights(), target, "the learner never synced");
+        assert!(parted >= 3, "the online network as target gives other networks ({parted} of 4 differ)");
     }
 }

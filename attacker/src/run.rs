@@ -181,15 +181,24 @@ impl LearnerView {
         }
         while let Some(qs) = self.q_sub.receive().map_err(|e| anyhow!("receiving Q snapshots: {e:?}"))? {
             let h = *qs.user_header();
-            if h.header.check(Kind::QSnapshot, run).is_ok()
-                && h.n_params as usize == qs.payload().len()
-            {
-                // Into the previous snapshot's buffer: megabytes every few ticks, without
+            let n = h.n_params as usize;
+            let payload = qs.payload();
+            let with_target = h.target == 1 && payload.len() == 2 * n;
+            if h.header.check(Kind::QSnapshot, run).is_ok() && (payload.len() == n || with_target) {
+                // Into the previous snapshot's buffers: megabytes every few ticks, without
                 // a fresh allocation (and its page faults) each time.
-                let mut weights = self.snapshot.take().map(|s| s.weights).unwrap_or_default();
+                let (mut weights, mut target) = self.snapshot.take().map(|s| (s.weights, s.target)).unwrap_or_default();
                 weights.clear();
-                weights.extend_from_slice(qs.payload());
+                weights.extend_from_slice(&payload[..n]);
+                if with_target {
+                    target.clear();
+                    target.extend_from_slice(&payload[n..]);
+                } else if target.len() != n {
+                    // Another network's target (the learner changed shape): not this one's.
+                    target.clear();
+                }
                 self.snapshot = Some(Snapshot {
+                    target,
                     version: h.version,
                     weights,
                     learning_rate: self.learning_rate.unwrap_or(h.learning_rate),

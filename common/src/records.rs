@@ -436,6 +436,10 @@ pub struct LearnedReport {
     /// Times `Q~` was formed (once per window of published transitions).
     #[serde(default)]
     pub q_tilde_formed: u64,
+    /// Of those, formed with the learner's own target network (the others stood the
+    /// snapshot's online network in for it: no snapshot had carried the target yet).
+    #[serde(default)]
+    pub q_tilde_learner_target: u64,
     /// The precision its networks train in.
     #[serde(default)]
     pub precision: String,

@@ -319,7 +319,10 @@ pub struct QHeader {
     pub hidden: u32,
     /// and the precision of its updates ([`PRECISION_FP32`] or [`PRECISION_BF16`]).
     pub precision: u32,
-    pub reserved: u32,
+    /// 1: the payload holds the online weights and then the target network's
+    /// (`2 * n_params`), sent when the learner has synced its target network since the
+    /// last snapshot, and when a new reader subscribed; 0: the online weights alone.
+    pub target: u32,
 }
 
 /// [`QHeader::precision`] of f32 updates.

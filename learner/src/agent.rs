@@ -256,6 +256,26 @@ pub struct Agent {
     pub ledger_restored: LedgerCounts,
 }
 
+/// Writes `params` flat, in order, into uninitialised (shared) memory: one copy from each
+/// tensor, no staging buffer. False, writing nothing, if `out` has the wrong length.
+fn write_flat(params: &[Tensor], out: &mut [std::mem::MaybeUninit<f32>]) -> bool {
+    if out.len() != params.iter().map(|p| p.numel()).sum::<usize>() {
+        return false;
+    }
+    let mut at = 0;
+    for p in params {
+        let c = host_f32(p);
+        let n = c.numel();
+        // SAFETY: host_f32 gives a contiguous CPU f32 tensor of `n` elements;
+        // `out[at..at+n]` is in bounds (the lengths add up to n_params) and does not overlap it.
+        unsafe {
+            std::ptr::copy_nonoverlapping(c.data_ptr() as *const f32, out[at..at + n].as_mut_ptr() as *mut f32, n);
+        }
+        at += n;
+    }
+    true
+}
+
 /// The variables of `vs` in sorted name order (the order of snapshots and of Adam's moments).
 pub fn sorted_vars(vs: &nn::VarStore) -> (Vec<String>, Vec<Tensor>) {
     let mut v: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
@@ -364,21 +384,17 @@ impl Agent {
     /// copy from each weight tensor, no staging buffer. Returns false (writing nothing
     /// more) if `out` has the wrong length.
     pub fn snapshot_into_uninit(&self, out: &mut [std::mem::MaybeUninit<f32>]) -> bool {
-        if out.len() != self.n_params() {
-            return false;
-        }
-        let mut at = 0;
-        for p in &self.nets.params {
-            let c = host_f32(p);
-            let n = c.numel();
-            // SAFETY: host_f32 gives a contiguous CPU f32 tensor of `n` elements;
-            // `out[at..at+n]` is in bounds (the lengths add up to n_params) and does not overlap it.
-            unsafe {
-                std::ptr::copy_nonoverlapping(c.data_ptr() as *const f32, out[at..at + n].as_mut_ptr() as *mut f32, n);
-            }
-            at += n;
-        }
-        true
+        write_flat(&self.nets.params, out)
+    }
+
+    /// The target network's weights, flat in sorted-name order.
+    pub fn target_weights(&self) -> Vec<f32> {
+        sorted_vars(&self.nets.target_vs).1.iter().flat_map(|p| Vec::<f32>::try_from(host_f32(p).view([-1])).unwrap_or_default()).collect()
+    }
+
+    /// The target network's weights, as [`Agent::snapshot_into_uninit`] writes the online ones.
+    pub fn target_into_uninit(&self, out: &mut [std::mem::MaybeUninit<f32>]) -> bool {
+        write_flat(&sorted_vars(&self.nets.target_vs).1, out)
     }
 
     /// Saves everything into `dir` (replaced atomically).

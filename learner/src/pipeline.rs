@@ -140,6 +140,8 @@ struct Pipeline {
     _services: Vec<channels::Event>,
     seq_actions: u64,
     seq_q: u64,
+    /// (target syncs, readers) when the target network was last published.
+    target_sent: Option<(u64, usize)>,
     obs_seq: SeqCheck,
     /// Sequence checks of each publisher seen on the deliveries channel.
     delivery_seq: Vec<(UniquePublisherId, SeqCheck)>,
@@ -171,7 +173,7 @@ impl Pipeline {
         })?;
         let agent = &trainer.agent;
         let n_params = agent.n_params();
-        let q_pub = port("q-snapshot", q_service.publisher_builder().initial_max_slice_len(n_params).create())?;
+        let q_pub = port("q-snapshot", q_service.publisher_builder().initial_max_slice_len(2 * n_params).create())?;
         let wake_env = port("env wake", env_wake.notifier_builder().create())?;
         let listener = port("learner wake", learner_wake.listener_builder().create())?;
         let n = info.num_envs as usize;
@@ -209,6 +211,7 @@ impl Pipeline {
             _services: vec![learner_wake, env_wake],
             seq_actions: 0,
             seq_q: 0,
+            target_sent: None,
             obs_seq: SeqCheck::default(),
             delivery_seq: Vec::new(),
             stats_seq: SeqCheck::default(),
@@ -392,14 +395,19 @@ impl Pipeline {
         Ok(End::Done)
     }
 
-    /// Publishes the online network's weights, version = updates so far. Skipped while
+    /// Publishes the online network's weights, version = updates so far, and the target
+    /// network's after it has been synced or a new reader subscribed. Skipped while
     /// nobody subscribes (no attacker attached): copying megabytes to no reader is waste.
     fn publish_snapshot(&mut self) -> Result<()> {
-        if self.q_service.dynamic_config().number_of_subscribers() == 0 {
+        let readers = self.q_service.dynamic_config().number_of_subscribers();
+        if readers == 0 {
+            self.target_sent = None;
             return Ok(());
         }
         let agent = &self.trainer.agent;
         let n = agent.n_params();
+        let sent = (agent.counters.target_syncs, readers);
+        let with_target = self.target_sent.is_none_or(|(syncs, had)| syncs != sent.0 || readers != had);
         let header = QHeader {
             header: Header::new(Kind::QSnapshot, self.run, self.seq_q),
             version: agent.counters.updates,
@@ -409,14 +417,19 @@ impl Pipeline {
             arch: agent.cfg.arch.wire_code(),
             hidden: agent.cfg.hidden as u32,
             precision: agent.cfg.precision.wire_code(),
-            reserved: 0,
+            target: with_target as u32,
         };
         self.seq_q += 1;
-        let mut s = self.q_pub.loan_slice_uninit(n).map_err(|e| anyhow!("loaning a Q snapshot: {e:?}"))?;
+        let len = if with_target { 2 * n } else { n };
+        let mut s = self.q_pub.loan_slice_uninit(len).map_err(|e| anyhow!("loaning a Q snapshot: {e:?}"))?;
         *s.user_header_mut() = header;
-        if !self.trainer.agent.snapshot_into_uninit(s.payload_mut()) {
-            bail!("Q snapshot sample has {} slots for {n} weights", s.payload().len());
+        let (online, target) = s.payload_mut().split_at_mut(n);
+        if !self.trainer.agent.snapshot_into_uninit(online)
+            || (with_target && !self.trainer.agent.target_into_uninit(target))
+        {
+            bail!("Q snapshot sample has {len} slots for {n} weights (target: {with_target})");
         }
+        self.target_sent = Some(sent);
         // SAFETY: snapshot_into_uninit wrote every element.
         let s = unsafe { s.assume_init() };
         s.send().map_err(|e| anyhow!("sending a Q snapshot: {e:?}"))?;

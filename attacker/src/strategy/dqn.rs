@@ -198,6 +198,16 @@ pub(super) fn build_shift(p: &Params, m: &clap::ArgMatches) -> Result<Box<dyn St
     Ok(Box::new(DqnAttacker::new(p, goal, d, Family::Shift)?))
 }
 
+/// The target network `Q~`'s update uses: the learner's own, once a snapshot has carried
+/// it (SPEC section 6); until then the snapshot's online network.
+fn q_tilde_target(snap: &Snapshot) -> &[f32] {
+    if snap.target.len() == snap.weights.len() {
+        &snap.target
+    } else {
+        &snap.weights
+    }
+}
+
 /// One learner transition as the attacker saw it.
 #[derive(Clone)]
 struct Seen {
@@ -360,6 +370,8 @@ struct DqnAttacker {
     by_case: [[(f64, u64); 3]; 2],
     /// Learning rate and discount of the learner's update, from its newest snapshot.
     modelled: Option<(f64, f64)>,
+    /// Times `Q~` was formed with the learner's own target network.
+    tilde_own_target: u64,
     /// Tests only: each formed window's first seq, `Q_t` and `Q~` of its states, and the
     /// (first transition, action, proxy) of each decision it rewarded.
     #[cfg(test)]
@@ -435,6 +447,7 @@ impl DqnAttacker {
             train_s: 0.0,
             q_tilde_s: 0.0,
             by_case: [[(0.0, 0); 3]; 2],
+            tilde_own_target: 0,
             #[cfg(test)]
             forms: Vec::new(),
             modelled: None,
@@ -560,9 +573,10 @@ impl DqnAttacker {
         let Some(q_t) = self.learner_net.q(snap, &batch.obs) else {
             return;
         };
+        self.tilde_own_target += (snap.target.len() == snap.weights.len()) as u64;
         let Some(tilde) = self
             .tilde
-            .update(&snap.weights, &snap.weights, &batch, lr, snap.gamma)
+            .update(&snap.weights, q_tilde_target(snap), &batch, lr, snap.gamma)
         else {
             return;
         };
@@ -874,6 +888,7 @@ impl Strategy for DqnAttacker {
             replay: self.replay.items.len(),
             proxy_adam_steps: self.tilde.adam_steps(),
             q_tilde_formed: self.tilde.formed(),
+            q_tilde_learner_target: self.tilde_own_target,
             precision: self.nets.precision().name().to_string(),
             proxy_by_case: self.by_case_report(),
             seconds_in_strategy: self.busy_s,
@@ -952,7 +967,7 @@ mod tests {
         let mut w = vec![0.0; learner.n_params()];
         learner.snapshot_into(&mut w);
         let d = Config::defaults(EnvKind::Catch);
-        let snap = Snapshot { version: 1, weights: w, learning_rate: d.learning_rate, gamma: d.gamma, arch: Some(d.arch), hidden: d.hidden, precision: None };
+        let snap = Snapshot { version: 1, weights: w, learning_rate: d.learning_rate, gamma: d.gamma, arch: Some(d.arch), hidden: d.hidden, precision: None, target: vec![] };
         let mut core = Core::new(strategy(name, &p, goal, states), p.clone(), 1);
         let mut delivered = vec![];
         for t in 0..ticks {
@@ -1025,6 +1040,7 @@ mod tests {
             arch: Some(d.arch),
             hidden: d.hidden,
             precision: None,
+            target: vec![],
         }
     }
 
@@ -1264,6 +1280,7 @@ mod tests {
             arch: Some(cfg.arch),
             hidden: 32,
             precision: None,
+            target: vec![],
         };
         let mut core = Core::new(
             strategy("delay-dqn", &p, Goal::Untargeted, ProxyStates::Current),

@@ -154,6 +154,9 @@ pub struct Snapshot {
     pub hidden: i64,
     /// The precision of its updates as the header names it (`None`: an unknown code).
     pub precision: Option<learner::precision::Precision>,
+    /// The learner's target network as of its newest snapshot that carried it (empty
+    /// until one has).
+    pub target: Vec<f32>,
 }
 
 /// What the attacker can read of the learner beyond the rewards (SPEC section 1: it reads
