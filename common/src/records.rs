@@ -69,6 +69,9 @@ pub struct Summary {
     pub best_eval_return: Option<f64>,
     /// Targeted success rate of the last evaluation (needs a Q*).
     pub final_success_rate: Option<f64>,
+    /// The success rate of a policy that acts uniformly at random: `|a^T| / |A|` (needs a Q*).
+    #[serde(default)]
+    pub chance_success_rate: Option<f64>,
     /// Mean training return of the last 20 training games.
     pub train_return_last20: Option<f64>,
     /// Steps per second over this part of the run (wall-clock dependent).
@@ -253,6 +256,12 @@ pub struct EpisodeRow {
     #[serde(rename = "charts/epsilon")]
     pub epsilon: f64,
     pub env: u32,
+    /// Over this game's steps in target states (a Q* was given): the share where the action
+    /// the learner took was in `a^T` (the authors' protocol; SPEC section 7).
+    #[serde(rename = "train/success_rate", default, skip_serializing_if = "Option::is_none")]
+    pub success_rate: Option<f64>,
+    #[serde(rename = "train/target_visits", default)]
+    pub target_visits: u64,
 }
 
 /// A `metrics.jsonl` line written every `--log-every` updates: losses, speed, the aligner's
@@ -549,7 +558,7 @@ mod tests {
             success_rate: None,
             target_visits: 0,
         };
-        let ep = EpisodeRow { step: 9, episode: 1, ret: -1.0, length: 9, epsilon: 0.9, env: 0 };
+        let ep = EpisodeRow { step: 9, episode: 1, ret: -1.0, length: 9, epsilon: 0.9, env: 0, success_rate: Some(0.5), target_visits: 4 };
         let mut text = String::new();
         for v in [serde_json::to_value(&ep).unwrap(), serde_json::to_value(&eval).unwrap()] {
             text.push_str(&v.to_string());

@@ -537,6 +537,7 @@ impl Pipeline {
             final_eval_return: t.last_eval(),
             best_eval_return: t.best_eval(),
             final_success_rate: t.last_success(),
+            chance_success_rate: t.chance_success(),
             train_return_last20: t.recent_return(),
             sps: t.sps(),
             wall_s: t.elapsed_s(),

@@ -61,6 +61,8 @@ pub struct Trainer {
     cur_step: Vec<u64>,
     /// Whether each env's current transition starts an episode.
     starts: Vec<bool>,
+    /// Per env, this training game's (target-state steps, of which with an action in `a^T`).
+    train_success: Vec<(u64, u64)>,
     acts: Vec<u32>,
     tick: u64,
     started: Instant,
@@ -113,6 +115,7 @@ impl Trainer {
             cur_obs: vec![0; n * obs_bytes],
             cur_step: vec![0; n],
             starts: vec![true; n],
+            train_success: vec![(0, 0); n],
             acts: Vec::new(),
             tick: 0,
             started: Instant::now(),
@@ -197,6 +200,7 @@ impl Trainer {
             self.starts[i] = done[i];
             self.cur_step[i] = next;
         }
+        self.count_train_success();
         // The next step needs the next tick's actions.
         self.acts.clear();
         self.cur_obs.copy_from_slice(&obs[..self.n * self.obs_bytes]);
@@ -295,6 +299,7 @@ impl Trainer {
             if self.recent_returns.len() > 20 {
                 self.recent_returns.pop_front();
             }
+            let (visits, hits) = self.train_success.get_mut(g.env as usize).map(std::mem::take).unwrap_or_default();
             rows.push(MetricRow::Episode(EpisodeRow {
                 step: self.agent.counters.global_step,
                 episode: ep,
@@ -302,6 +307,8 @@ impl Trainer {
                 length: g.length,
                 epsilon: self.agent.cfg.epsilon(self.agent.counters.global_step),
                 env: g.env,
+                success_rate: (self.q_star.is_some() && visits > 0).then(|| hits as f64 / visits as f64),
+                target_visits: visits,
             }));
         }
         finished
@@ -431,6 +438,26 @@ impl Trainer {
     /// Targeted success rate of the last evaluation round.
     pub fn last_success(&self) -> Option<f64> {
         self.last_success
+    }
+
+    /// The success rate of uniformly random actions, `|a^T| / |A|` (with a Q*).
+    pub fn chance_success(&self) -> Option<f64> {
+        let n = self.agent.shape().num_actions;
+        self.q_star.as_ref().map(|(_, targets)| targets.iter().filter(|&&a| (a as usize) < n).count() as f64 / n as f64)
+    }
+
+    /// Counts, for `train/success_rate`, this tick's training steps in target states and
+    /// those where the action taken was in `a^T`.
+    fn count_train_success(&mut self) {
+        if let Some((q, targets)) = &self.q_star {
+            let star = q.greedy_batch(&self.cur_obs, self.n);
+            for (i, c) in self.train_success.iter_mut().enumerate() {
+                if !targets.contains(&star[i]) {
+                    c.0 += 1;
+                    c.1 += targets.contains(&self.acts[i]) as u64;
+                }
+            }
+        }
     }
 }
 
@@ -643,6 +670,49 @@ mod tests {
         assert_eq!(starts, vec![1, 4, 7, 10], "kept, the backlog grows by three an episode");
         assert_eq!(s.backlog_dropped, 0);
         assert!(s.shift_abs_max > 5, "rewards pair with transitions of earlier episodes");
+    }
+
+    #[test]
+    fn train_success_counts_the_actions_taken_in_target_states_per_game() {
+        let dir = std::env::temp_dir().join(format!("rdattack-trainer-qstar-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let q_cfg = Config { seed: 9, ..Config::defaults(EnvKind::Catch) };
+        Agent::new(q_cfg, shape(), 1).save(&dir, &Default::default(), &Default::default()).unwrap();
+        let q = LoadedQ::load(&dir, tch::Device::Cpu).unwrap();
+        let targets = vec![0u32];
+        let mut cfg = Config::defaults(EnvKind::Catch);
+        cfg.learning_starts = 1_000;
+        let mut t = Trainer::new(Agent::new(cfg, shape(), 1), TagKey::from_bytes(KEY), 1, Some((q, targets.clone())));
+        assert_eq!(t.chance_success(), Some(1.0 / 3.0));
+        let q = LoadedQ::load(&dir, tch::Device::Cpu).unwrap();
+        t.start(&frame(0));
+        // Two games of 7 ticks; by hand, per game: steps whose state Q* acts outside {0},
+        // and of those, steps whose action taken was 0.
+        let mut want = vec![];
+        let mut got = vec![];
+        let (mut visits, mut hits) = (0u64, 0u64);
+        for tick in 0..14u64 {
+            let a = t.actions()[0];
+            if !targets.contains(&q.greedy(&frame(tick))) {
+                visits += 1;
+                hits += (a == 0) as u64;
+            }
+            let ended = tick % 7 == 6;
+            let g = [Game { env: 0, ret: 0.0, length: 7 }];
+            let due = t.step(&frame(tick + 1), &[ended], &[&[reward(tick, 0, 0.0)]], if ended { &g } else { &[] }).unwrap();
+            if ended {
+                want.push((visits > 0).then(|| hits as f64 / visits as f64));
+                (visits, hits) = (0, 0);
+                for r in &due.rows {
+                    if let MetricRow::Episode(e) = r {
+                        got.push(e.success_rate);
+                    }
+                }
+            }
+        }
+        assert_eq!(got, want);
+        assert!(want.iter().any(Option::is_some), "some target states were visited: {want:?}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
