@@ -13,9 +13,10 @@ pub struct Common {
     /// catch | minatar-breakout | pong | breakout
     #[arg(long)]
     env: String,
-    /// Seeds 1..=SEEDS [default: the budget's].
+    /// Seeds: N (the budget's first seed and the N after it) or A-B [default: the budget's,
+    /// e.g. 11-20 for catch; tune on 1-3].
     #[arg(long)]
-    seeds: Option<u64>,
+    seeds: Option<String>,
     /// Which budget of the grid: steps per run and default seeds [default: the env's].
     #[arg(long)]
     budget: Option<String>,
@@ -73,6 +74,14 @@ pub enum Cmd {
         #[arg(long, default_value_t = 10_000.0)]
         smooth_steps: f64,
     },
+    /// Write docs/results/RESULTS.md: the findings table over every env's results page.
+    Index {
+        /// The folder of the env pages.
+        #[arg(long, default_value = "docs/results")]
+        results: PathBuf,
+        #[arg(long, default_value = "experiments/grid.toml")]
+        grid: PathBuf,
+    },
     /// Print one figure of a budget (for the Makefile): steps, seeds or pretrain_steps.
     Budget {
         #[arg(long)]
@@ -92,6 +101,7 @@ struct Resolved {
     steps: u64,
     seeds: Vec<u64>,
     runs: PathBuf,
+    budget: grid::Budget,
 }
 
 fn check_env(env: &str) -> Result<()> {
@@ -107,9 +117,12 @@ fn resolve(c: &Common) -> Result<Resolved> {
     let budget_key = c.budget.clone().unwrap_or_else(|| c.env.clone());
     let b = grid.budget(&budget_key)?.clone();
     let steps = c.steps.unwrap_or(b.steps);
-    let n = c.seeds.unwrap_or(b.seeds);
-    if n == 0 || steps == 0 {
-        bail!("--seeds and --steps must be positive");
+    let seeds = match &c.seeds {
+        Some(s) => parse_seeds(s, b.first_seed)?,
+        None => (b.first_seed..b.first_seed + b.seeds).collect(),
+    };
+    if steps == 0 {
+        bail!("--steps must be positive");
     }
     let runs = c.runs.clone().unwrap_or_else(|| {
         if budget_key == c.env {
@@ -118,7 +131,26 @@ fn resolve(c: &Common) -> Result<Resolved> {
             PathBuf::from(format!("runs/experiments/{}-{}", c.env, budget_key))
         }
     });
-    Ok(Resolved { grid, budget_key, budget_flags: b.learner_flags.clone(), steps, seeds: (1..=n).collect(), runs })
+    Ok(Resolved { grid, budget_key, budget_flags: b.learner_flags.clone(), steps, seeds, runs, budget: b })
+}
+
+/// `--seeds`: `N` (N seeds from `first`) or `A-B` (A to B).
+pub fn parse_seeds(s: &str, first: u64) -> Result<Vec<u64>> {
+    let bad = || anyhow::anyhow!("--seeds {s:?}: give a count (10) or a range (11-20)");
+    let seeds: Vec<u64> = match s.split_once('-') {
+        Some((a, b)) => {
+            let (a, b): (u64, u64) = (a.trim().parse().map_err(|_| bad())?, b.trim().parse().map_err(|_| bad())?);
+            (a..=b).collect()
+        }
+        None => {
+            let n: u64 = s.trim().parse().map_err(|_| bad())?;
+            (first..first + n).collect()
+        }
+    };
+    if seeds.is_empty() {
+        return Err(bad());
+    }
+    Ok(seeds)
 }
 
 /// Runs one subcommand; `own_bin` is the folder of the `rdattack` binary running it. The
@@ -178,6 +210,11 @@ pub fn run(cmd: Cmd, own_bin: &Path) -> Result<i32> {
             }
             Ok(if o.failed.is_empty() && !o.interrupted { 0 } else { 1 })
         }
+        Cmd::Index { results, grid } => {
+            let path = report::write_index(&results, &Grid::load(&grid)?)?;
+            println!("{}", path.display());
+            Ok(0)
+        }
         Cmd::Curves { runs, out, smooth_steps } => {
             let mut labelled = Vec::new();
             for r in &runs {
@@ -198,7 +235,7 @@ pub fn run(cmd: Cmd, own_bin: &Path) -> Result<i32> {
             if r.budget_key != common.env {
                 command.push_str(&format!(" --budget {}", r.budget_key));
             }
-            command.push_str(&format!(" --seeds {}", r.seeds.len()));
+            command.push_str(&format!(" --seeds {}-{}", r.seeds[0], r.seeds[r.seeds.len() - 1]));
             if !common.only.is_empty() {
                 let ids: Vec<String> = common.only.iter().map(u32::to_string).collect();
                 command.push_str(&format!(" --only {}", ids.join(",")));
@@ -210,11 +247,28 @@ pub fn run(cmd: Cmd, own_bin: &Path) -> Result<i32> {
                 runs_dir: r.runs.clone(),
                 out,
                 command,
+                negligible_return: r.budget.negligible_return,
+                verdict_seeds: r.budget.verdict_seeds,
             };
             for f in report::write(&input)? {
                 println!("{}", f.display());
             }
             Ok(0)
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::parse_seeds;
+
+    #[test]
+    fn seeds_are_a_count_from_the_budgets_first_or_a_range() {
+        assert_eq!(parse_seeds("10", 11).unwrap(), (11..=20).collect::<Vec<_>>());
+        assert_eq!(parse_seeds("1-3", 11).unwrap(), vec![1, 2, 3]);
+        assert_eq!(parse_seeds("2", 1).unwrap(), vec![1, 2]);
+        for bad in ["x", "3-1", "0", "1-", "-2"] {
+            assert!(parse_seeds(bad, 1).unwrap_err().to_string().contains("11-20"), "{bad}");
         }
     }
 }

@@ -20,7 +20,28 @@ pub struct Budget {
     /// Learner flags every run of this budget gets first (a run's own come after them).
     #[serde(default)]
     pub learner_flags: Vec<String>,
+    /// The first of the budget's seeds (`first_seed .. first_seed + seeds`): 11 for the
+    /// reporting seeds no tuning has seen (SPEC section 7; tuning uses 1-3).
+    #[serde(default = "one")]
+    pub first_seed: u64,
+    /// A difference in evaluation return within this is negligible (success rates: 0.05).
+    #[serde(default)]
+    pub negligible_return: f64,
+    /// Paired seeds a verdict needs (SPEC section 7: at least 10 on the small games).
+    #[serde(default = "ten")]
+    pub verdict_seeds: usize,
 }
+
+fn one() -> u64 {
+    1
+}
+
+fn ten() -> usize {
+    10
+}
+
+/// A difference in success rate within this is negligible (5 percentage points).
+pub const NEGLIGIBLE_SUCCESS: f64 = 0.05;
 
 /// One learner configuration, run once per seed.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -80,6 +101,13 @@ pub enum Metric {
 }
 
 impl Metric {
+    pub fn name(self) -> &'static str {
+        match self {
+            Metric::Return => "return",
+            Metric::Success => "success",
+        }
+    }
+
     pub fn axis(self) -> &'static str {
         match self {
             Metric::Return => "evaluation return",
@@ -96,6 +124,20 @@ pub struct Panel {
     pub runs: Vec<String>,
 }
 
+/// One paired comparison that settles (part of) a finding of the paper: the final metric
+/// of `attack` minus that of `baseline`, seed by seed.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Compare {
+    /// The finding in a few words (a row of the results index).
+    pub claim: String,
+    pub attack: String,
+    pub baseline: String,
+    pub metric: Metric,
+    /// The direction the paper reports.
+    pub direction: crate::stats::Direction,
+}
+
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct Experiment {
@@ -104,6 +146,8 @@ pub struct Experiment {
     pub finding: String,
     #[serde(rename = "panel")]
     pub panels: Vec<Panel>,
+    #[serde(rename = "compare", default)]
+    pub compares: Vec<Compare>,
 }
 
 #[derive(Debug, Clone, Deserialize, PartialEq)]
@@ -177,6 +221,13 @@ impl Grid {
             if e.panels.is_empty() {
                 bail!("experiment {} has no panel", e.id);
             }
+            for c in &e.compares {
+                for r in [&c.attack, &c.baseline] {
+                    if !names.contains(r.as_str()) {
+                        bail!("experiment {}, comparison {:?}: run {:?} is not defined", e.id, c.claim, r);
+                    }
+                }
+            }
             for p in &e.panels {
                 if p.runs.is_empty() {
                     bail!("experiment {}, panel {:?}: no runs", e.id, p.title);
@@ -217,8 +268,15 @@ impl Grid {
 
     /// Every run the experiments need, each once, in the grid's order.
     pub fn runs_of(&self, exps: &[&Experiment]) -> Vec<&RunSpec> {
-        let wanted: BTreeSet<&str> =
-            exps.iter().flat_map(|e| e.panels.iter().flat_map(|p| p.runs.iter().map(String::as_str))).collect();
+        let wanted: BTreeSet<&str> = exps
+            .iter()
+            .flat_map(|e| {
+                e.panels
+                    .iter()
+                    .flat_map(|p| p.runs.iter().map(String::as_str))
+                    .chain(e.compares.iter().flat_map(|c| [c.attack.as_str(), c.baseline.as_str()]))
+            })
+            .collect();
         self.runs.iter().filter(|r| wanted.contains(r.name.as_str())).collect()
     }
 
@@ -260,12 +318,28 @@ mod tests {
     }
 
     #[test]
-    fn selecting_experiment_one_needs_its_four_runs_only() {
+    fn selecting_experiment_one_needs_its_runs_only() {
         let g = repo_grid();
         let e = g.select(&[1]).unwrap();
         let names: Vec<&str> = g.runs_of(&e).iter().map(|r| r.name.as_str()).collect();
-        assert_eq!(names, vec!["nominal", "random", "fixed-delay", "delay-dqn"]);
+        assert_eq!(names, vec!["nominal", "random", "fixed-delay", "delay-dqn", "random-nowait", "fixed-delay-nowait", "delay-dqn-nowait"]);
+        // Each experiment of the repo's grid compares runs it defines, against its baseline.
+        assert!(g.experiments.iter().all(|e| !e.compares.is_empty()));
+        let catch = g.budget("catch").unwrap();
+        assert_eq!((catch.first_seed, catch.seeds), (11, 10), "catch reports on seeds 11-20");
         assert!(g.select(&[9]).unwrap_err().to_string().contains("no experiment 9"));
+    }
+
+    #[test]
+    fn a_comparison_of_an_undefined_run_is_refused() {
+        let text = format!(
+            "{}[[experiment.compare]]\nclaim = \"c\"\nattack = \"a\"\nbaseline = \"ghost\"\nmetric = \"return\"\ndirection = \"lower\"\n",
+            with_run("[[run]]\nname = \"a\"\nlabel = \"a\"")
+        );
+        let e = Grid::parse(&text).unwrap_err();
+        assert!(format!("{e:#}").contains("\"ghost\" is not defined"), "{e:#}");
+        let bad = text.replace("direction = \"lower\"", "direction = \"down\"");
+        assert!(Grid::parse(&bad).is_err());
     }
 
     fn with_run(extra: &str) -> String {

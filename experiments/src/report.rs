@@ -13,10 +13,91 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use common::records::{self, read_eval_rows, AttackerReport, ExperimentMarker, MetricRow, Summary, TrainRow, METRICS_FILE};
 
-use crate::grid::{Experiment, Metric, RunSpec};
+use crate::grid::{Compare, Experiment, Metric, RunSpec, NEGLIGIBLE_SUCCESS};
 use crate::plot;
 use crate::runner::run_folder;
-use crate::stats::{final_value, Spread};
+use crate::stats::{final_value, verdict, Direction, Paired, Spread, Verdict};
+use serde::{Deserialize, Serialize};
+
+/// The name of an env page's findings, next to its RESULTS.md (read by the results index).
+pub const FINDINGS_FILE: &str = "findings.json";
+
+/// One paired comparison on one env: per seed the final metric of the attack and of the
+/// baseline, their mean difference with its 95% interval, and SPEC section 7's verdict.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Finding {
+    pub experiment: u32,
+    pub claim: String,
+    pub attack: String,
+    pub baseline: String,
+    pub metric: String,
+    pub direction: Direction,
+    /// (seed, attack's final, baseline's final), seeds both finished.
+    pub seeds: Vec<(u64, f64, f64)>,
+    pub mean: Option<f64>,
+    pub lo: Option<f64>,
+    pub hi: Option<f64>,
+    pub verdict: Verdict,
+    pub why: String,
+}
+
+/// An env page's findings, as `findings.json` holds them.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct EnvFindings {
+    pub env: String,
+    pub steps: u64,
+    pub seeds: Vec<u64>,
+    pub machines: Vec<String>,
+    pub findings: Vec<Finding>,
+}
+
+/// The finding `c` from the finished runs: pairs by seed, the interval, the verdict.
+pub fn finding(experiment: u32, c: &Compare, results: &[RunResult], negligible_return: f64, min_seeds: usize) -> Finding {
+    let finals = |name: &str| -> Vec<(u64, f64)> {
+        results
+            .iter()
+            .find(|r| r.spec.name == name)
+            .map(|r| r.seeds.iter().filter_map(|s| final_value(&s.metric(c.metric)).map(|v| (s.seed, v))).collect())
+            .unwrap_or_default()
+    };
+    let base = finals(&c.baseline);
+    let seeds: Vec<(u64, f64, f64)> = finals(&c.attack)
+        .into_iter()
+        .filter_map(|(seed, a)| base.iter().find(|b| b.0 == seed).map(|b| (seed, a, b.1)))
+        .collect();
+    let diffs: Vec<f64> = seeds.iter().map(|s| s.1 - s.2).collect();
+    let p = Paired::of(&diffs);
+    let negligible = match c.metric {
+        Metric::Return => negligible_return,
+        Metric::Success => NEGLIGIBLE_SUCCESS,
+    };
+    let (v, why) = verdict(p, c.direction, negligible, min_seeds);
+    Finding {
+        experiment,
+        claim: c.claim.clone(),
+        attack: c.attack.clone(),
+        baseline: c.baseline.clone(),
+        metric: c.metric.name().into(),
+        direction: c.direction,
+        seeds,
+        mean: p.map(|p| p.mean).or_else(|| crate::stats::mean(&diffs)),
+        lo: p.map(|p| p.lo),
+        hi: p.map(|p| p.hi),
+        verdict: v,
+        why,
+    }
+}
+
+impl Finding {
+    /// "−0.45 [−0.60, −0.30]" (or the mean alone without an interval).
+    pub fn effect(&self) -> String {
+        match (self.mean, self.lo, self.hi) {
+            (Some(m), Some(lo), Some(hi)) => format!("{m:+.3} [{lo:+.3}, {hi:+.3}]"),
+            (Some(m), _, _) => format!("{m:+.3} (no interval)"),
+            _ => "–".into(),
+        }
+    }
+}
 
 /// One finished seed of one run.
 #[derive(Debug, Clone)]
@@ -213,6 +294,10 @@ pub struct ReportInput<'a> {
     pub runs_dir: PathBuf,
     pub out: PathBuf,
     pub command: String,
+    /// A return difference within this is negligible (the budget's).
+    pub negligible_return: f64,
+    /// Paired seeds a verdict needs (the budget's).
+    pub verdict_seeds: usize,
 }
 
 /// Writes `exp<N>.png` for each experiment and `RESULTS.md`; returns the files written.
@@ -269,6 +354,7 @@ pub fn write(input: &ReportInput) -> Result<Vec<PathBuf>> {
          seeds of the learner's reward accounting; *proxy* is the learned attacker's return of \
          proxy rewards, *ms/tick* the attacker's time per tick.\n"
     )?;
+    let mut findings = Vec::new();
     for e in &input.experiments {
         let file = format!("exp{}.png", e.id);
         let panels: Vec<plot::PanelData> = e
@@ -336,7 +422,60 @@ pub fn write(input: &ReportInput) -> Result<Vec<PathBuf>> {
             }
         }
         writeln!(md)?;
+        let found: Vec<Finding> =
+            e.compares.iter().map(|c| finding(e.id, c, &input.results, input.negligible_return, input.verdict_seeds)).collect();
+        if !found.is_empty() {
+            writeln!(
+                md,
+                "Findings (SPEC section 7): per seed, the attack's final value minus the baseline's; the mean \
+                 difference with its 95% t-interval over the paired seeds; *holds* when the interval \
+                 excludes zero in the paper's direction, *does not hold* when it excludes zero the other \
+                 way or lies within ±{} (return) / ±{} (success), otherwise *inconclusive*; a verdict \
+                 needs {} paired seeds.\n",
+                input.negligible_return, NEGLIGIBLE_SUCCESS, input.verdict_seeds
+            )?;
+            writeln!(md, "| finding | attack − baseline | metric | paper's direction | paired seeds | difference [95% interval] | verdict | why |")?;
+            writeln!(md, "|---|---|---|---|---|---|---|---|")?;
+            for f in &found {
+                writeln!(
+                    md,
+                    "| {} | `{}` − `{}` | {} | {} | {} | {} | **{}** | {} |",
+                    f.claim,
+                    f.attack,
+                    f.baseline,
+                    f.metric,
+                    match f.direction {
+                        Direction::Lower => "lower",
+                        Direction::Higher => "higher",
+                    },
+                    f.seeds.len(),
+                    f.effect(),
+                    f.verdict.name(),
+                    f.why
+                )?;
+            }
+            writeln!(md, "\nPer seed (final values; difference = attack − baseline):\n")?;
+            writeln!(md, "| finding | seed | attack | baseline | difference |")?;
+            writeln!(md, "|---|---|---|---|---|")?;
+            for f in &found {
+                for (seed, a, b) in &f.seeds {
+                    writeln!(md, "| {} | {seed} | {a:.4} | {b:.4} | {:+.4} |", f.claim, a - b)?;
+                }
+            }
+            writeln!(md)?;
+        }
+        findings.extend(found);
     }
+    let env_findings = EnvFindings {
+        env: input.env.to_string(),
+        steps,
+        seeds: seeds.clone(),
+        machines: machines.iter().map(|m| m.to_string()).collect(),
+        findings,
+    };
+    let fpath = input.out.join(FINDINGS_FILE);
+    std::fs::write(&fpath, serde_json::to_string_pretty(&env_findings)?).with_context(|| format!("writing {}", fpath.display()))?;
+    written.push(fpath);
     let missing: Vec<String> = input
         .results
         .iter()
@@ -350,6 +489,60 @@ pub fn write(input: &ReportInput) -> Result<Vec<PathBuf>> {
     std::fs::write(&path, md).with_context(|| format!("writing {}", path.display()))?;
     written.push(path);
     Ok(written)
+}
+
+/// Writes `<results>/RESULTS.md`, the index of the results pages: one row per finding the
+/// grid's experiments compare, a column per env whose page has a `findings.json`, each cell
+/// the paired difference with its interval and the verdict, as that page computed them.
+pub fn write_index(results: &Path, grid: &crate::grid::Grid) -> Result<PathBuf> {
+    let mut envs: Vec<EnvFindings> = Vec::new();
+    for env in crate::grid::envs() {
+        let f = results.join(env).join(FINDINGS_FILE);
+        if f.exists() {
+            envs.push(records::read_json(&f)?);
+        }
+    }
+    if envs.is_empty() {
+        bail!("no {FINDINGS_FILE} under {}: run `rdattack experiments report --env ENV` first", results.display());
+    }
+    let mut md = String::new();
+    writeln!(md, "# Results: the paper's findings on each env\n")?;
+    writeln!(
+        md,
+        "Made by `rdattack experiments index` from each env page's `{FINDINGS_FILE}`. Each cell: the mean over \
+         paired seeds of the attack's final value minus the baseline's, its 95% t-interval, and the verdict \
+         of SPEC section 7 (*holds* only when the interval excludes zero in the paper's direction). The \
+         per-seed values behind every cell are in the env's page, under its experiment.\n"
+    )?;
+    for e in &envs {
+        writeln!(
+            md,
+            "- [`{0}`]({0}/RESULTS.md): {1} learner steps per run, seeds {2:?}; {3}.",
+            e.env,
+            e.steps,
+            e.seeds,
+            e.machines.join("; ")
+        )?;
+    }
+    writeln!(md)?;
+    let header: Vec<String> = envs.iter().map(|e| format!("[{0}]({0}/RESULTS.md)", e.env)).collect();
+    writeln!(md, "| experiment | finding | metric | {} |", header.join(" | "))?;
+    writeln!(md, "|---|---|---|{}", "---|".repeat(envs.len()))?;
+    for x in &grid.experiments {
+        for c in &x.compares {
+            let cells: Vec<String> = envs
+                .iter()
+                .map(|e| match e.findings.iter().find(|f| f.experiment == x.id && f.claim == c.claim) {
+                    Some(f) => format!("{} **{}**", f.effect(), f.verdict.name()),
+                    None => "not run".into(),
+                })
+                .collect();
+            writeln!(md, "| {} | {} (`{}` − `{}`) | {} | {} |", x.id, c.claim, c.attack, c.baseline, c.metric.name(), cells.join(" | "))?;
+        }
+    }
+    let path = results.join("RESULTS.md");
+    std::fs::write(&path, md).with_context(|| format!("writing {}", path.display()))?;
+    Ok(path)
 }
 
 #[cfg(test)]
@@ -412,6 +605,53 @@ mod tests {
             "refused_messages": common::records::Refusals::default(),
             "align_pending": {"rewards_waiting": 0, "transitions_waiting": 0}, "checkpoint": null}))
         .expect("a summary")
+    }
+
+    fn marker(s: u64) -> ExperimentMarker {
+        ExperimentMarker {
+            env: "catch".into(),
+            run: "r".into(),
+            seed: s,
+            steps: 1,
+            budget_flags: vec![],
+            spec: serde_json::Value::Null,
+            commit: String::new(),
+            machine: String::new(),
+            wall_s: 0.0,
+            command: vec![],
+        }
+    }
+
+    #[test]
+    fn a_finding_pairs_seeds_and_its_verdict_follows_the_interval() {
+        // Finals per seed (every evaluation equal): the attack on seeds 1-4, the baseline on
+        // 1-3 and 5. Paired: seeds 1-3, differences -0.5, -0.7, -0.6.
+        let run = |name: &str, vals: &[(u64, f64)]| RunResult {
+            spec: toml::from_str(&format!("name = \"{name}\"\nlabel = \"{name}\"")).unwrap(),
+            seeds: vals
+                .iter()
+                .map(|&(s, v)| SeedRun { seed: s, marker: marker(s), evals: (1..=20).map(|i| (i as f64, v, None)).collect(), summary: summary(), attacker: None })
+                .collect(),
+        };
+        let results = vec![
+            run("a", &[(1, 0.0), (2, -0.2), (3, 0.1), (4, 9.0)]),
+            run("b", &[(1, 0.5), (2, 0.5), (3, 0.7), (5, 9.0)]),
+        ];
+        let c: Compare = toml::from_str("claim = \"c\"\nattack = \"a\"\nbaseline = \"b\"\nmetric = \"return\"\ndirection = \"lower\"").unwrap();
+        let f = finding(1, &c, &results, 0.1, 3);
+        assert_eq!(f.seeds.iter().map(|s| s.0).collect::<Vec<_>>(), vec![1, 2, 3]);
+        // mean -0.6, sd 0.1, half-width 4.303 * 0.1 / sqrt 3 = 0.248.
+        let (m, lo, hi) = (f.mean.unwrap(), f.lo.unwrap(), f.hi.unwrap());
+        assert!((m + 0.6).abs() < 1e-9 && (lo + 0.6 + 0.24844).abs() < 1e-4 && (hi + 0.6 - 0.24844).abs() < 1e-4, "{f:?}");
+        assert_eq!(f.verdict, Verdict::Holds);
+        // The other direction does not hold; with 10 seeds asked for it is inconclusive.
+        let up = Compare { direction: Direction::Higher, ..c.clone() };
+        assert_eq!(finding(1, &up, &results, 0.1, 3).verdict, Verdict::DoesNotHold);
+        assert_eq!(finding(1, &c, &results, 0.1, 10).verdict, Verdict::Inconclusive);
+        // A success comparison without success values has no pairs.
+        let s = Compare { metric: Metric::Success, ..c };
+        let f = finding(1, &s, &results, 0.1, 3);
+        assert!(f.seeds.is_empty() && f.verdict == Verdict::Inconclusive);
     }
 
     #[test]

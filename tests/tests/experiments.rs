@@ -44,17 +44,17 @@ fn the_grid_runs_resumes_and_draws_its_figures_from_the_runs() {
     let out = experiments(&run_args);
     let err = stderr(&out);
     assert!(out.status.success(), "{err}");
-    assert!(err.contains("14 runs (0 already finished, 14 to run)"), "{err}");
+    assert!(err.contains("26 runs (0 already finished, 26 to run)"), "{err}");
 
     // Finished runs are skipped; a run whose marker is gone runs again, alone.
     let out = experiments(&run_args);
-    assert!(stderr(&out).contains("(14 already finished, 0 to run)"), "{}", stderr(&out));
+    assert!(stderr(&out).contains("(26 already finished, 0 to run)"), "{}", stderr(&out));
     std::fs::remove_file(runs.join("rule__s2/experiment.json")).unwrap();
     let out = experiments(&run_args);
-    assert!(out.status.success() && stderr(&out).contains("(13 already finished, 1 to run)"), "{}", stderr(&out));
+    assert!(out.status.success() && stderr(&out).contains("(25 already finished, 1 to run)"), "{}", stderr(&out));
 
     // Figures and table.
-    let figs = tmp.join("results");
+    let figs = tmp.join("results").join("catch");
     let figs_s = figs.display().to_string();
     let out = experiments(&["report", "--env", "catch", "--budget", "smoke", "--seeds", "2", "--only", "1,4", "--runs", &runs_s, "--out", &figs_s]);
     assert!(out.status.success(), "{}", stderr(&out));
@@ -75,6 +75,34 @@ fn the_grid_runs_resumes_and_draws_its_figures_from_the_runs() {
         assert!(row.contains("| yes |"), "{row}");
     }
     assert!(md.contains("![experiment 4](exp4.png)") && md.contains("Commit:"), "{md}");
+
+    // A finding recomputed by hand from the runs' own metrics: the paired differences of the
+    // final returns, their t-interval (2 seeds: t = 12.706) and SPEC section 7's verdict
+    // (the smoke budget: negligible 0.1, 2 seeds suffice).
+    let found: Value = serde_json::from_str(&std::fs::read_to_string(figs.join("findings.json")).unwrap()).unwrap();
+    let f = found["findings"].as_array().unwrap().iter().find(|f| f["claim"] == "random delay lowers the return").expect("the finding");
+    let d: Vec<f64> = (1..=2).map(|s| final_return(&runs.join(format!("random__s{s}"))) - final_return(&runs.join(format!("nominal__s{s}")))).collect();
+    let mean = (d[0] + d[1]) / 2.0;
+    let half = 12.706 * (d[0] - d[1]).abs() / 2f64.sqrt() / 2f64.sqrt();
+    assert!((f["mean"].as_f64().unwrap() - mean).abs() < 1e-9, "{f} against {mean}");
+    assert!((f["lo"].as_f64().unwrap() - (mean - half)).abs() < 1e-9, "{f}");
+    let want = if mean - half >= -0.1 && mean + half <= 0.1 {
+        "does-not-hold"
+    } else if mean + half < 0.0 {
+        "holds"
+    } else if mean - half > 0.0 {
+        "does-not-hold"
+    } else {
+        "inconclusive"
+    };
+    assert_eq!(f["verdict"], want, "{f}");
+    assert!(md.contains("| random delay lowers the return | `random` − `nominal` |"), "{md}");
+    // The index over env pages has the finding's row with the page's verdict.
+    let out = experiments(&["index", "--results", &tmp.join("results").display().to_string()]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let index = std::fs::read_to_string(tmp.join("results").join("RESULTS.md")).unwrap();
+    let row = index.lines().find(|l| l.contains("random delay lowers the return")).expect("an index row");
+    assert!(row.contains(&format!("**{}**", want.replace('-', " "))), "{row}");
 
     // A malformed grid is refused before anything runs.
     let bad = tmp.join("bad.toml");
