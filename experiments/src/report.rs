@@ -658,18 +658,7 @@ mod tests {
     fn a_band_covers_the_episodes_every_seed_reached() {
         let seed = |s: u64, n: usize, v: f64| SeedRun {
             seed: s,
-            marker: ExperimentMarker {
-                env: "catch".into(),
-                run: "r".into(),
-                seed: s,
-                steps: 1,
-                budget_flags: vec![],
-                spec: serde_json::Value::Null,
-                commit: String::new(),
-                machine: String::new(),
-                wall_s: 0.0,
-                command: vec![],
-            },
+            marker: marker(s),
             evals: (1..=n).map(|i| (i as f64, v, Some(v / 2.0))).collect(),
             summary: summary(),
             attacker: None,
