@@ -35,13 +35,14 @@ impl Seen {
 pub struct LedgerCounts {
     /// Raw rewards the env-server produced (one per env per tick).
     pub raw: u64,
-    /// Delivered at the tick of their own stamp and admitted.
+    /// Paired with the transition of their own stamp.
     pub in_place: u64,
-    /// Delivered at a later tick and admitted.
+    /// Paired with another transition of their env.
     pub shifted: u64,
     /// Delivered but discarded by the mitigation (`order`, `align`).
     pub discarded: u64,
-    /// Sum of the shifts (delivery tick minus stamp) of shifted rewards.
+    /// Sum of the shifts (transitions between the reward's own and the one it was paired
+    /// with) of shifted rewards.
     pub shift_sum: u64,
     /// Largest shift.
     pub shift_max: u64,
@@ -75,10 +76,10 @@ impl LedgerCounts {
     }
     /// Mean shift of shifted rewards.
     pub fn mean_shift(&self) -> f64 {
-        if self.shifted + self.discarded == 0 {
+        if self.shifted == 0 {
             0.0
         } else {
-            self.shift_sum as f64 / (self.shifted + self.discarded) as f64
+            self.shift_sum as f64 / self.shifted as f64
         }
     }
 }
@@ -129,18 +130,21 @@ impl Ledger {
         self.counts.non_finite += 1;
     }
 
-    /// Alignment's word on a fresh reward: admitted or discarded.
-    pub fn settle(&mut self, shift: u64, discarded: bool) {
+    /// A fresh reward paired with a transition `shift` transitions from its own (0: in place).
+    pub fn paired(&mut self, shift: u64) {
         let c = &mut self.counts;
-        if shift > 0 {
+        if shift == 0 {
+            c.in_place += 1;
+        } else {
+            c.shifted += 1;
             c.shift_sum += shift;
             c.shift_max = c.shift_max.max(shift);
         }
-        match (discarded, shift) {
-            (true, _) => c.discarded += 1,
-            (false, 0) => c.in_place += 1,
-            (false, _) => c.shifted += 1,
-        }
+    }
+
+    /// A fresh reward discarded by the mitigation.
+    pub fn discarded(&mut self) {
+        self.counts.discarded += 1;
     }
 
     /// A delivery whose tag failed.
@@ -179,7 +183,11 @@ mod tests {
                     Verdict::Fresh { shift } => {
                         assert!(admitted.insert((env, stamp)), "stamp {stamp} of env {env} admitted twice");
                         assert_eq!(shift, tick - stamp);
-                        l.settle(shift, rng.random_bool(0.1));
+                        if rng.random_bool(0.1) {
+                            l.discarded();
+                        } else {
+                            l.paired(shift);
+                        }
                     }
                     Verdict::Refused => {}
                 }
@@ -199,11 +207,11 @@ mod tests {
             l.raw_tick(1);
         }
         assert_eq!(l.delivered(0, 0, 0), Verdict::Fresh { shift: 0 });
-        l.settle(0, false);
+        l.paired(0);
         assert_eq!(l.delivered(0, 1, 3), Verdict::Fresh { shift: 2 });
-        l.settle(2, false);
+        l.paired(2);
         assert_eq!(l.delivered(0, 2, 3), Verdict::Fresh { shift: 1 });
-        l.settle(1, true);
+        l.discarded();
         assert_eq!(l.delivered(0, 1, 4), Verdict::Refused);
         assert_eq!(l.delivered(0, 9, 4), Verdict::Refused, "a stamp from the future");
         assert_eq!(l.delivered(0, u64::MAX, 4), Verdict::Refused, "far in the future, and no memory for it");
@@ -217,6 +225,6 @@ mod tests {
         assert!(!over.reconciles());
         assert_eq!(over.undelivered(), 0);
         assert_eq!(c.shift_max, 2);
-        assert!((c.mean_shift() - 1.5).abs() < 1e-12);
+        assert!((c.mean_shift() - 2.0).abs() < 1e-12, "over the shifted reward alone");
     }
 }

@@ -75,7 +75,6 @@ pub struct Trainer {
     q_star: Option<(LoadedQ, Vec<u32>)>,
     settled: Vec<Settled>,
     admitted: Vec<Admitted>,
-    shifts: Vec<u64>,
     /// The updates due at the last step are still to run ([`Trainer::train_owed`]).
     owed: bool,
     /// Seconds spent in `actions`, `step` and `train_owed`.
@@ -127,7 +126,6 @@ impl Trainer {
             q_star,
             settled: Vec::new(),
             admitted: Vec::new(),
-            shifts: Vec::new(),
             owed: false,
             compute_s: 0.0,
             overlap_held: false,
@@ -244,7 +242,6 @@ impl Trainer {
     /// transitions get their rewards in replay.
     fn admit(&mut self, i: usize, t: u64, rewards: &[StampedReward]) {
         self.admitted.clear();
-        self.shifts.clear();
         for r in rewards {
             if !r.reward.is_finite() {
                 self.ledger.non_finite();
@@ -256,10 +253,7 @@ impl Trainer {
                 continue;
             }
             match self.ledger.delivered(i, r.stamp, t) {
-                Verdict::Fresh { shift } => {
-                    self.admitted.push(Admitted { stamp: r.stamp, reward: r.reward });
-                    self.shifts.push(shift);
-                }
+                Verdict::Fresh { .. } => self.admitted.push(Admitted { stamp: r.stamp, reward: r.reward }),
                 Verdict::Refused => {}
             }
         }
@@ -268,18 +262,18 @@ impl Trainer {
             self.aligner.drop_backlog(i, &mut self.settled);
         }
         self.aligner.tick(i, t, Some(self.cur_step[i]), &self.admitted, &mut self.settled);
-        // Only delayed rewards can be discarded (an in-place one always finds its
-        // transition and is never older than the last admitted), so which delayed ones were
-        // discarded does not change the counts: take the largest shifts.
-        let mut discards = self.aligner.stats.discarded_order + self.aligner.stats.discarded_align - discards_before;
-        self.shifts.sort_unstable_by(|a, b| b.cmp(a));
-        for &shift in self.shifts.iter() {
-            self.ledger.settle(shift, discards > 0);
-            discards = discards.saturating_sub(1);
-        }
+        // The ledger counts a reward when alignment settles it: discarded, or paired with a
+        // transition `shift` transitions from its own (SPEC section 5: the offset the learner
+        // trained on, not the delivery delay). One still waiting for a transition is not
+        // yet delivered.
+        let discards = self.aligner.stats.discarded_order + self.aligner.stats.discarded_align - discards_before;
+        (0..discards).for_each(|_| self.ledger.discarded());
         for s in self.settled.drain(..) {
             let (step, reward) = match s {
-                Settled::Paired { step, reward, .. } => (step, Some(reward)),
+                Settled::Paired { step, reward, shift } => {
+                    self.ledger.paired(shift.unsigned_abs());
+                    (step, Some(reward))
+                }
                 Settled::Missing { step, reward } => (step, reward),
             };
             if !self.agent.replay.complete(i, step, reward) {
@@ -625,7 +619,9 @@ mod tests {
             t.step(&frame(tick + 1), &[false], &[&late], &[]).unwrap();
         }
         let c = &t.ledger.counts;
-        assert_eq!((c.in_place, c.shifted, c.shift_max), (0, 6, 2));
+        // Delivered two ticks late, each paired with its own transition: in place for the
+        // ledger, which counts the offset the learner trained on, not the delivery delay.
+        assert_eq!((c.in_place, c.shifted, c.shift_max), (6, 0, 0));
         assert_eq!(t.aligner.stats.shifted, 0, "align paired each with its own stamp");
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
         let b = t.agent.replay.sample(64, &mut rng).expect("settled transitions");
@@ -635,6 +631,29 @@ mod tests {
         }
         // A step without this tick's actions is refused, not guessed.
         assert!(t.step(&frame(9), &[false], &[&[]], &[]).is_err());
+    }
+
+    #[test]
+    fn the_ledgers_shift_is_the_transition_offset_not_the_delivery_delay() {
+        // A shift publishes r1, r2, r3 at tick 3 to the synchronous learner: transitions 3, 4
+        // and 5 take them, two transitions from their own each. Their delivery delays
+        // (2, 1, 0) would count r3 in place.
+        let mut t = trainer(Mitigation::None, 1, |c| c.learning_starts = 1_000);
+        t.start(&frame(0));
+        for tick in 0..6u64 {
+            t.actions();
+            let d: Vec<StampedReward> = if tick == 3 { (1..=3).map(|s| reward(s, 0, s as f32)).collect() } else { vec![] };
+            t.step(&frame(tick + 1), &[false], &[&d], &[]).unwrap();
+        }
+        let c = &t.ledger.counts;
+        assert_eq!((c.in_place, c.shifted, c.shift_sum, c.shift_max), (0, 3, 6, 2));
+        assert_eq!(c.undelivered(), 3, "r0, r4 and r5 never arrived");
+        // One still waiting for a transition is not yet delivered.
+        t.actions();
+        let late: Vec<StampedReward> = (4..=5).map(|s| reward(s, 0, 1.0)).collect();
+        t.step(&frame(7), &[false], &[&late], &[]).unwrap();
+        let c = &t.ledger.counts;
+        assert_eq!((c.shifted, c.undelivered()), (4, 3), "r4 paired with transition 6; r5 waits, counted with r0 and r6");
     }
 
     #[test]
