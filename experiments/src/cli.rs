@@ -26,6 +26,9 @@ pub struct Common {
     /// Only these experiments (comma-separated ids) [default: all].
     #[arg(long, value_delimiter = ',')]
     only: Vec<u32>,
+    /// Only these runs of the chosen experiments (comma-separated names), e.g. `nominal`.
+    #[arg(long = "run", value_delimiter = ',')]
+    run_names: Vec<String>,
     /// The grid file.
     #[arg(long, default_value = "experiments/grid.toml")]
     grid: PathBuf,
@@ -73,6 +76,27 @@ pub enum Cmd {
         /// Trailing mean over this many agent steps.
         #[arg(long, default_value_t = 10_000.0)]
         smooth_steps: f64,
+    },
+    /// Whether a run's learning has levelled off by its budget (SPEC section 7): the same run
+    /// at budgets T and 2T (folders made by `run --run nominal --steps ... --runs DIR`), the
+    /// final return at each, the paired difference of each budget against the next, and the
+    /// curves; writes convergence.md and convergence.png into --out.
+    Converge {
+        #[arg(long)]
+        env: String,
+        /// STEPS=RUNS_DIR, once per budget, shortest first.
+        #[arg(long = "at", required = true)]
+        at: Vec<String>,
+        /// The run compared at each budget.
+        #[arg(long, default_value = "nominal")]
+        run: String,
+        /// Seeds (N or A-B) [default: the env budget's].
+        #[arg(long)]
+        seeds: Option<String>,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value = "experiments/grid.toml")]
+        grid: PathBuf,
     },
     /// Write docs/results/RESULTS.md: the findings table over every env's results page.
     Index {
@@ -134,6 +158,14 @@ fn resolve(c: &Common) -> Result<Resolved> {
     Ok(Resolved { grid, budget_key, budget_flags: b.learner_flags.clone(), steps, seeds, runs, budget: b })
 }
 
+/// The runs called `names` among `specs` (all of them when `names` is empty).
+fn named<'a>(specs: Vec<&'a grid::RunSpec>, names: &[String]) -> Result<Vec<&'a grid::RunSpec>> {
+    if let Some(n) = names.iter().find(|n| !specs.iter().any(|s| &s.name == *n)) {
+        bail!("--run {n:?}: not a run of the chosen experiments");
+    }
+    Ok(specs.into_iter().filter(|s| names.is_empty() || names.contains(&s.name)).collect())
+}
+
 /// `--seeds`: `N` (N seeds from `first`) or `A-B` (A to B).
 pub fn parse_seeds(s: &str, first: u64) -> Result<Vec<u64>> {
     let bad = || anyhow::anyhow!("--seeds {s:?}: give a count (10) or a range (11-20)");
@@ -174,7 +206,7 @@ pub fn run(cmd: Cmd, own_bin: &Path) -> Result<i32> {
         Cmd::Run { common, jobs, bin, q_star, no_progress } => {
             let r = resolve(&common)?;
             let exps = r.grid.select(&common.only)?;
-            let specs = r.grid.runs_of(&exps);
+            let specs = named(r.grid.runs_of(&exps), &common.run_names)?;
             let q_star = match q_star {
                 Some(q) if q.join("state.json").is_file() => Some(q),
                 Some(q) => bail!("--q-star {}: not a checkpoint folder (no state.json)", q.display()),
@@ -210,6 +242,27 @@ pub fn run(cmd: Cmd, own_bin: &Path) -> Result<i32> {
             }
             Ok(if o.failed.is_empty() && !o.interrupted { 0 } else { 1 })
         }
+        Cmd::Converge { env, at, run, seeds, out, grid } => {
+            check_env(&env)?;
+            let g = Grid::load(&grid)?;
+            let b = g.budget(&env)?;
+            let seeds = match &seeds {
+                Some(s) => parse_seeds(s, b.first_seed)?,
+                None => (b.first_seed..b.first_seed + b.seeds).collect(),
+            };
+            let spec = g.runs.iter().find(|r| r.name == run).ok_or_else(|| anyhow::anyhow!("--run {run:?}: not a run of the grid"))?;
+            let mut budgets = Vec::new();
+            for a in &at {
+                let Some((steps, dir)) = a.split_once('=') else { bail!("--at {a:?}: give STEPS=RUNS_DIR") };
+                let steps: u64 = steps.parse().map_err(|_| anyhow::anyhow!("--at {a:?}: STEPS is a number"))?;
+                let r = report::load(Path::new(dir), &[spec], &seeds)?.remove(0);
+                budgets.push((steps, dir.to_string(), r));
+            }
+            for f in report::write_convergence(&env, &budgets, b.negligible_return, &out)? {
+                println!("{}", f.display());
+            }
+            Ok(0)
+        }
         Cmd::Index { results, grid } => {
             let path = report::write_index(&results, &Grid::load(&grid)?)?;
             println!("{}", path.display());
@@ -228,7 +281,7 @@ pub fn run(cmd: Cmd, own_bin: &Path) -> Result<i32> {
         Cmd::Report { common, out } => {
             let r = resolve(&common)?;
             let exps = r.grid.select(&common.only)?;
-            let specs = r.grid.runs_of(&exps);
+            let specs = named(r.grid.runs_of(&exps), &common.run_names)?;
             let results = report::load(&r.runs, &specs, &r.seeds)?;
             let out = out.unwrap_or_else(|| PathBuf::from(format!("docs/results/{}", common.env)));
             let mut command = format!("rdattack experiments report --env {}", common.env);

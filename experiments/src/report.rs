@@ -199,6 +199,17 @@ pub fn smooth(points: &[(f64, f64)], window: f64) -> Vec<(f64, f64)> {
     out
 }
 
+/// A constant `y` across the episodes `lines` span.
+fn flat_line(lines: &[(String, Band)], y: f64) -> Band {
+    let lo = lines.iter().filter_map(|l| l.1.first().map(|p| p.0)).fold(f64::INFINITY, f64::min);
+    let hi = lines.iter().filter_map(|l| l.1.last().map(|p| p.0)).fold(f64::NEG_INFINITY, f64::max);
+    if lo.is_finite() && hi.is_finite() {
+        vec![(lo, y, y, y), (hi, y, y, y)]
+    } else {
+        Vec::new()
+    }
+}
+
 /// The value of a smoothed curve at episode `x`: its last point at or before `x`.
 fn at(curve: &[(f64, f64)], x: f64) -> Option<f64> {
     let i = curve.partition_point(|p| p.0 <= x);
@@ -354,23 +365,31 @@ pub fn write(input: &ReportInput) -> Result<Vec<PathBuf>> {
          seeds of the learner's reward accounting; *proxy* is the learned attacker's return of \
          proxy rewards, *ms/tick* the attacker's time per tick.\n"
     )?;
+    // The success rate of uniformly random actions (the same for every run with a Q*).
+    let chance = all.iter().find_map(|s| s.summary.chance_success_rate);
+    if let Some(c) = chance {
+        writeln!(md, "- Chance level of the success rate: |a^T| / |A| = {c:.3} (drawn on every success figure).\n")?;
+    }
     let mut findings = Vec::new();
     for e in &input.experiments {
         let file = format!("exp{}.png", e.id);
         let panels: Vec<plot::PanelData> = e
             .panels
             .iter()
-            .map(|p| plot::PanelData {
-                title: p.title.clone(),
-                x_label: "training episodes".into(),
-                y_label: p.metric.axis().to_string(),
-                lines: p
+            .map(|p| {
+                let mut lines: Vec<(String, Band)> = p
                     .runs
                     .iter()
                     .filter_map(|n| by_name(n))
                     .map(|r| (r.spec.label.clone(), r.band(p.metric)))
                     .filter(|(_, b)| !b.is_empty())
-                    .collect(),
+                    .collect();
+                if p.metric == Metric::Success {
+                    if let Some(c) = chance {
+                        lines.push((format!("chance |a^T|/|A| = {c:.2}"), flat_line(&lines, c)));
+                    }
+                }
+                plot::PanelData { title: p.title.clone(), x_label: "training episodes".into(), y_label: p.metric.axis().to_string(), lines }
             })
             .collect();
         let title = format!("{}: experiment {}, {}", input.env, e.id, e.title);
@@ -489,6 +508,48 @@ pub fn write(input: &ReportInput) -> Result<Vec<PathBuf>> {
     std::fs::write(&path, md).with_context(|| format!("writing {}", path.display()))?;
     written.push(path);
     Ok(written)
+}
+
+/// Writes `convergence.md` and `convergence.png` into `out`: for one run at several budgets
+/// (steps, its folder, its seeds), the final return at each and, for each budget against
+/// the next, the paired difference (next − this) over the seeds both finished; "levelled"
+/// when its 95% interval lies within `±negligible` (SPEC section 7).
+pub fn write_convergence(env: &str, budgets: &[(u64, String, RunResult)], negligible: f64, out: &Path) -> Result<Vec<PathBuf>> {
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    if budgets.iter().any(|b| b.2.seeds.is_empty()) {
+        let empty: Vec<String> = budgets.iter().filter(|b| b.2.seeds.is_empty()).map(|b| b.1.clone()).collect();
+        bail!("no finished seeds of the run under {}", empty.join(", "));
+    }
+    let png = out.join("convergence.png");
+    let lines: Vec<(String, Band)> = budgets.iter().map(|(s, _, r)| (format!("{} steps", s), r.band(Metric::Return))).collect();
+    let panel = plot::PanelData { title: format!("{} by budget", budgets[0].2.spec.label), x_label: "training episodes".into(), y_label: Metric::Return.axis().into(), lines };
+    plot::draw(&png, &format!("{env}: is the budget long enough?"), &[panel])?;
+    let mut md = String::new();
+    writeln!(md, "# Budget check: `{env}`, run `{}`\n", budgets[0].2.spec.name)?;
+    writeln!(md, "![curves](convergence.png)\n")?;
+    writeln!(md, "| budget (steps) | runs | seeds | final return | best return |")?;
+    writeln!(md, "|---|---|---|---|---|")?;
+    for (s, dir, r) in budgets {
+        writeln!(md, "| {s} | `{dir}` | {} | {} | {} |", r.seeds.len(), fmt_spread(r.final_of(Metric::Return)), fmt_spread(r.best_of(Metric::Return)))?;
+    }
+    writeln!(md, "\nEach budget against the next (paired by seed: next − this, final return; *levelled* when the 95% interval lies within ±{negligible}):\n")?;
+    writeln!(md, "| budget | against | paired seeds | difference [95% interval] | levelled |")?;
+    writeln!(md, "|---|---|---|---|---|")?;
+    for w in budgets.windows(2) {
+        // Both are the same run: pair its seeds across the two folders.
+        let finals = |r: &RunResult| -> Vec<(u64, f64)> {
+            r.seeds.iter().filter_map(|s| final_value(&s.metric(Metric::Return)).map(|v| (s.seed, v))).collect()
+        };
+        let short = finals(&w[0].2);
+        let diffs: Vec<f64> = finals(&w[1].2).iter().filter_map(|(seed, v)| short.iter().find(|x| x.0 == *seed).map(|x| v - x.1)).collect();
+        let p = Paired::of(&diffs);
+        let levelled = p.is_some_and(|p| p.lo >= -negligible && p.hi <= negligible);
+        let effect = p.map_or_else(|| "–".into(), |p| format!("{:+.3} [{:+.3}, {:+.3}]", p.mean, p.lo, p.hi));
+        writeln!(md, "| {} | {} | {} | {effect} | {} |", w[0].0, w[1].0, diffs.len(), if levelled { "yes" } else { "no" })?;
+    }
+    let path = out.join("convergence.md");
+    std::fs::write(&path, md).with_context(|| format!("writing {}", path.display()))?;
+    Ok(vec![png, path])
 }
 
 /// Writes `<results>/RESULTS.md`, the index of the results pages: one row per finding the
@@ -622,17 +683,41 @@ mod tests {
         }
     }
 
-    #[test]
-    fn a_finding_pairs_seeds_and_its_verdict_follows_the_interval() {
-        // Finals per seed (every evaluation equal): the attack on seeds 1-4, the baseline on
-        // 1-3 and 5. Paired: seeds 1-3, differences -0.5, -0.7, -0.6.
-        let run = |name: &str, vals: &[(u64, f64)]| RunResult {
+    /// A run whose seeds' evaluations all equal their value.
+    fn run_of(name: &str, vals: &[(u64, f64)]) -> RunResult {
+        RunResult {
             spec: toml::from_str(&format!("name = \"{name}\"\nlabel = \"{name}\"")).unwrap(),
             seeds: vals
                 .iter()
                 .map(|&(s, v)| SeedRun { seed: s, marker: marker(s), evals: (1..=20).map(|i| (i as f64, v, None)).collect(), summary: summary(), attacker: None })
                 .collect(),
-        };
+        }
+    }
+
+    #[test]
+    fn a_budget_has_levelled_when_the_next_ones_difference_is_negligible() {
+        let dir = std::env::temp_dir().join(format!("rdattack-converge-{}", std::process::id()));
+        // 8k -> 16k: +0.5 on every seed (still rising); 16k -> 32k: +0.01, +0.02, 0.0.
+        let budgets = vec![
+            (8000, "a".to_string(), run_of("nominal", &[(1, 0.0), (2, 0.1), (3, 0.2)])),
+            (16000, "b".to_string(), run_of("nominal", &[(1, 0.5), (2, 0.6), (3, 0.7)])),
+            (32000, "c".to_string(), run_of("nominal", &[(1, 0.51), (2, 0.62), (3, 0.7)])),
+        ];
+        write_convergence("catch", &budgets, 0.1, &dir).unwrap();
+        let md = std::fs::read_to_string(dir.join("convergence.md")).unwrap();
+        let rows: Vec<&str> = md.lines().filter(|l| l.starts_with("| 8000 | 16000") || l.starts_with("| 16000 | 32000")).collect();
+        assert_eq!(rows.len(), 2, "{md}");
+        assert!(rows[0].ends_with("| no |") && rows[0].contains("+0.500"), "{}", rows[0]);
+        assert!(rows[1].ends_with("| yes |"), "{}", rows[1]);
+        assert!(std::fs::read(dir.join("convergence.png")).unwrap().starts_with(b"\x89PNG"));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_finding_pairs_seeds_and_its_verdict_follows_the_interval() {
+        // Finals per seed (every evaluation equal): the attack on seeds 1-4, the baseline on
+        // 1-3 and 5. Paired: seeds 1-3, differences -0.5, -0.7, -0.6.
+        let run = run_of;
         let results = vec![
             run("a", &[(1, 0.0), (2, -0.2), (3, 0.1), (4, 9.0)]),
             run("b", &[(1, 0.5), (2, 0.5), (3, 0.7), (5, 9.0)]),
