@@ -13,13 +13,31 @@ pub fn init() {
         .init();
 }
 
-/// The exit of a binary named `who`: 0, or 1 with its error chain on stderr.
+/// An error in what the user asked for (a flag, a resume that does not fit): the process
+/// exits with 2, as clap does for a malformed command line.
+#[derive(Debug)]
+pub struct Usage(pub String);
+
+impl std::fmt::Display for Usage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for Usage {}
+
+/// The exit of a binary named `who`: 0; 2 with the message for a [`Usage`] error anywhere
+/// in the chain; otherwise 1 with its error chain on stderr.
 pub fn exit(who: &str, r: anyhow::Result<()>) -> ExitCode {
     match r {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("{who}: error: {e:#}");
-            ExitCode::FAILURE
+            if e.chain().any(|c| c.downcast_ref::<Usage>().is_some()) {
+                ExitCode::from(2)
+            } else {
+                ExitCode::FAILURE
+            }
         }
     }
 }

@@ -283,6 +283,12 @@ pub fn sorted_vars(vs: &nn::VarStore) -> (Vec<String>, Vec<Tensor>) {
     v.into_iter().unzip()
 }
 
+/// `fsync` of a file or a folder.
+fn sync_path(path: &Path) -> anyhow::Result<()> {
+    use anyhow::Context;
+    std::fs::File::open(path).and_then(|f| f.sync_all()).with_context(|| format!("syncing {} to disk", path.display()))
+}
+
 fn sha256_file(path: &Path) -> Result<String, CheckpointError> {
     let bytes = std::fs::read(path).map_err(|e| CheckpointError::Io { path: path.into(), cause: e.to_string() })?;
     Ok(hex::encode(Sha256::digest(&bytes)))
@@ -435,12 +441,21 @@ impl Agent {
             files,
         };
         std::fs::write(tmp.join("state.json"), serde_json::to_string_pretty(&state)?)?;
+        // Durable before it replaces anything: every file and the folder on disk, then the
+        // renames and their parent; only then is the previous checkpoint let go.
+        for f in std::fs::read_dir(&tmp)? {
+            sync_path(&f?.path())?;
+        }
+        sync_path(&tmp)?;
         let old = dir.with_extension("old");
         let _ = std::fs::remove_dir_all(&old);
         if dir.exists() {
             std::fs::rename(dir, &old).with_context(|| format!("moving aside {}", dir.display()))?;
         }
         std::fs::rename(&tmp, dir).with_context(|| format!("moving the new checkpoint to {}", dir.display()))?;
+        if let Some(parent) = dir.parent().filter(|p| !p.as_os_str().is_empty()) {
+            sync_path(parent)?;
+        }
         let _ = std::fs::remove_dir_all(&old);
         Ok(())
     }
@@ -482,6 +497,18 @@ impl Agent {
         }
         if (state.config.arch, state.config.hidden) != (self.cfg.arch, self.cfg.hidden) {
             return Err(mismatch("its network architecture differs (--hidden?)".into()));
+        }
+        if state.num_envs != self.num_envs {
+            return Err(mismatch(format!(
+                "it was saved by a run of {} training envs, this one has {} (resume with NUM_ENVS={})",
+                state.num_envs, self.num_envs, state.num_envs
+            )));
+        }
+        if state.config.buffer_size != self.cfg.buffer_size {
+            return Err(mismatch(format!(
+                "its replay holds {} transitions, this run's --buffer-size is {} (resume with --buffer-size {})",
+                state.config.buffer_size, self.cfg.buffer_size, state.config.buffer_size
+            )));
         }
         let (tensors_path, map) = read_tensors(dir)?;
         let get = |k: String| {

@@ -304,15 +304,18 @@ impl Config {
     /// Refuses values that cannot work.
     pub fn validate(&self) -> Result<(), String> {
         self.device.check()?;
-        let checks: [(bool, &str); 9] = [
+        let checks: [(bool, &str); 12] = [
+            (self.log_every_updates > 0, "--log-every-updates must be positive"),
+            (self.arch != Arch::Mlp || self.hidden > 0, "--hidden must be positive (the MLP's width)"),
             (self.total_timesteps > 0, "--total-timesteps must be positive"),
-            (self.learning_rate > 0.0, "--learning-rate must be positive"),
+            (self.learning_rate > 0.0 && self.learning_rate.is_finite(), "--learning-rate must be positive and finite"),
+            ((0.0..=1.0).contains(&self.exploration_fraction), "--exploration-fraction must be in [0, 1]"),
             (self.buffer_size >= self.batch_size, "--buffer-size must be at least --batch-size"),
             ((0.0..=1.0).contains(&self.gamma), "--gamma must be in [0, 1]"),
             (self.tau > 0.0 && self.tau <= 1.0, "--tau must be in (0, 1]"),
             (self.batch_size > 0, "--batch-size must be positive"),
             (self.train_frequency > 0 && self.target_network_frequency > 0, "--train-frequency and --target-network-frequency must be positive"),
-            ((0.0..=1.0).contains(&self.start_e) && (0.0..=1.0).contains(&self.end_e) && (0.0..=1.0).contains(&self.eval_epsilon), "epsilons must be in [0, 1]"),
+            ((0.0..=1.0).contains(&self.start_e) && (0.0..=1.0).contains(&self.end_e) && (0.0..=1.0).contains(&self.eval_epsilon), "--start-e, --end-e and --eval-epsilon must be in [0, 1]"),
             (self.threads > 0, "--threads must be positive"),
         ];
         match checks.iter().find(|(ok, _)| !ok) {
@@ -368,7 +371,7 @@ mod tests {
         assert!(flags.len() > 20);
         let values = ["0", "-1", "1e309", "NaN", "inf", "2", "0.5", "catch", "pong", "tetris", "", "18446744073709551616", "abc", "--", "1", "none", "align"];
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
-        let (mut refused, mut invalid, mut valid) = (0, 0, 0);
+        let (mut refused, mut invalid, mut valid, mut trained) = (0, 0, 0, 0);
         for _ in 0..3000 {
             let mut argv = vec!["learner".to_string()];
             if rng.random_bool(0.9) {
@@ -385,16 +388,37 @@ mod tests {
                     assert!(!e.to_string().is_empty());
                     refused += 1;
                 }
-                Ok(a) => match Config::resolve(&a).validate() {
-                    Err(m) => {
-                        assert!(m.starts_with("--") || m.contains("must"), "{m}");
-                        invalid += 1;
+                Ok(a) => {
+                    let cfg = Config::resolve(&a);
+                    match cfg.validate() {
+                        Err(m) => {
+                            assert!(m.starts_with("--"), "the message names the flag: {m}");
+                            invalid += 1;
+                        }
+                        // Every accepted catch configuration builds an agent that takes a
+                        // finite training step (the other envs' replays are too large here).
+                        Ok(()) if cfg.env == EnvKind::Catch => {
+                            let shape = crate::agent::ObsShape { frame: [1, 10, 5], stack: 1, num_actions: 3, divisor: 1 };
+                            let mut agent = crate::agent::Agent::new(cfg.clone(), shape, 1);
+                            for step in 0..cfg.batch_size as u64 + 3 {
+                                let frame: Vec<u8> = (0..50).map(|i| ((step as usize + i) % 5 == 0) as u8).collect();
+                                let j = agent.replay.push_frame(0, &frame, false);
+                                if j > 0 {
+                                    agent.replay.set_action(0, j - 1, (step % 3) as u32, false);
+                                    agent.replay.complete(0, j - 1, Some(1.0));
+                                }
+                            }
+                            let (loss, q) = agent.train_step().unwrap_or_else(|| panic!("{argv:?}: no training step"));
+                            assert!(loss.is_finite() && q.is_finite(), "{argv:?}: loss {loss}, q {q}");
+                            valid += 1;
+                            trained += 1;
+                        }
+                        Ok(()) => valid += 1,
                     }
-                    Ok(()) => valid += 1,
-                },
+                }
             }
         }
-        assert!(refused > 0 && invalid > 0 && valid > 0, "every outcome is reached: {refused} {invalid} {valid}");
+        assert!(refused > 0 && invalid > 0 && trained > 100, "every outcome is reached: {refused} {invalid} {valid} ({trained} trained)");
     }
 
     #[test]

@@ -27,8 +27,36 @@ impl Metrics {
         self.out.write_all(b"\n")
     }
 
-    /// Flushes to disk.
+    /// Opens `path` for a run resumed from a checkpoint at `step`: rows of a later step (the
+    /// interrupted run went on past its checkpoint) are dropped, so every step's rows
+    /// appear once; the file is rewritten through a temporary file and a rename.
+    pub fn resume(path: &Path, step: u64) -> std::io::Result<Self> {
+        if path.exists() {
+            let text = std::fs::read_to_string(path)?;
+            let kept: String = text
+                .lines()
+                .filter(|l| {
+                    serde_json::from_str::<serde_json::Value>(l).ok().and_then(|v| v["step"].as_u64()).is_some_and(|s| s <= step)
+                })
+                .flat_map(|l| [l, "\n"])
+                .collect();
+            let tmp = path.with_extension("jsonl.tmp");
+            let f = File::create(&tmp)?;
+            (&f).write_all(kept.as_bytes())?;
+            f.sync_all()?;
+            std::fs::rename(&tmp, path)?;
+        }
+        Self::open(path)
+    }
+
+    /// Flushes to the file.
     pub fn flush(&mut self) -> std::io::Result<()> {
         self.out.flush()
+    }
+
+    /// Flushes and waits until the rows are on disk.
+    pub fn sync(&mut self) -> std::io::Result<()> {
+        self.out.flush()?;
+        self.out.get_ref().sync_data()
     }
 }

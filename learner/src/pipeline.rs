@@ -35,7 +35,7 @@ use tracing::{info, warn};
 /// are written in every case.
 pub fn run(args: Args) -> Result<()> {
     let cfg = Config::resolve(&args);
-    cfg.validate().map_err(|m| anyhow!(m))?;
+    cfg.validate().map_err(common::logging::Usage)?;
     let names = RunNames::new(&args.run_id)?;
     let key = TagKey::load(args.key_stdin)?;
     std::fs::create_dir_all(&args.run_dir).with_context(|| format!("creating run folder {}", args.run_dir.display()))?;
@@ -69,7 +69,11 @@ pub fn run(args: Args) -> Result<()> {
         "learner starts"
     );
     if let Some(dir) = &args.resume {
-        agent.load(dir)?;
+        agent.load(dir).map_err(|e| match e {
+            // A checkpoint of another run shape: what was asked does not fit (exit 2).
+            crate::agent::CheckpointError::Mismatch { .. } => anyhow::Error::new(common::logging::Usage(e.to_string())),
+            e => e.into(),
+        })?;
         info!(checkpoint = %dir.display(), step = agent.counters.global_step, "resumed");
     }
     if let Some(dir) = &args.init {
@@ -180,7 +184,13 @@ impl Pipeline {
         let e = info.eval_envs as usize;
         let obs_bytes = info.obs_bytes as usize;
         let cfg = &agent.cfg;
-        let metrics = Metrics::open(&args.run_dir.join("metrics.jsonl")).context("opening metrics.jsonl")?;
+        let path = args.run_dir.join("metrics.jsonl");
+        let metrics = match args.resume {
+            // Rows written after the checkpoint was taken are written again by the resumed run.
+            Some(_) => Metrics::resume(&path, trainer.agent.counters.global_step),
+            None => Metrics::open(&path),
+        }
+        .context("opening metrics.jsonl")?;
         let progress = if args.no_progress {
             ProgressBar::hidden()
         } else {
@@ -504,7 +514,10 @@ impl Pipeline {
         self.run_dir.join("checkpoint")
     }
 
+    /// Saves the checkpoint durably, with every metrics row up to it on disk first (a
+    /// resume keeps the rows up to its checkpoint's step and drops the rest).
     fn save_checkpoint(&mut self) -> Result<()> {
+        self.metrics.sync().context("writing metrics.jsonl to disk")?;
         let dir = self.checkpoint_dir();
         self.trainer.save(&dir).with_context(|| format!("saving the checkpoint to {}", dir.display()))
     }

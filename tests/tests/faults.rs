@@ -221,6 +221,15 @@ fn a_learner_killed_at_a_random_point_resumes_from_its_checkpoint_with_its_count
     // The counters went on from the checkpoint: every step since it made one raw reward.
     assert_eq!(s.ledger.raw, steps, "{:?}", s.ledger);
     assert_reconciles(&s.ledger);
+    // metrics.jsonl holds each step's rows once: the rows the killed learner wrote after its
+    // checkpoint were dropped on resume (a duplicate would step back).
+    let text = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
+    for kind in ["losses/td_loss", "charts/episodic_return", "eval/return"] {
+        let steps: Vec<u64> =
+            text.lines().filter(|l| l.contains(kind)).map(|l| serde_json::from_str::<Value>(l).unwrap()["step"].as_u64().unwrap()).collect();
+        assert!(steps.len() > 10, "{kind}: {} rows", steps.len());
+        assert!(steps.windows(2).all(|w| w[0] < w[1] || (kind != "losses/td_loss" && w[0] == w[1])), "{kind} rows step back: {steps:?}");
+    }
     // An uninterrupted run of the same seed has done the same number of updates.
     let whole = scratch("lkill-whole");
     let mut c = pipeline("catch", 6, steps, &whole, "lkill-whole");

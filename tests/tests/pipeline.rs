@@ -114,6 +114,20 @@ mod resume {
     }
 
     #[test]
+    fn a_resume_with_another_number_of_envs_is_refused_with_exit_2() {
+        let first = scratch("resume-envs-1");
+        let out = run_pipeline(pipeline("catch", 5, 600, &first, "resume-envs-1"), LIMIT, "first run");
+        assert!(out.status.success(), "{}", stderr(&out));
+        let second = scratch("resume-envs-2");
+        let mut cmd = pipeline("catch", 5, 1_200, &second, "resume-envs-2");
+        cmd.args(["--num-envs", "2", "--learner-flags"]).arg(format!("--resume {}", first.join("checkpoint").display()));
+        let out = run_pipeline(cmd, LIMIT, "resume with 2 envs");
+        let err = stderr(&out);
+        assert_eq!(out.status.code(), Some(2), "{err}");
+        assert!(err.contains("NUM_ENVS=1"), "the message says what to do: {err}");
+    }
+
+    #[test]
     fn a_corrupt_checkpoint_is_refused_and_the_saved_one_is_kept() {
         let first = scratch("corrupt-1");
         let out = run_pipeline(pipeline("catch", 6, 800, &first, "corrupt-1"), LIMIT, "run to checkpoint");
@@ -151,6 +165,19 @@ mod bad_input {
         let out = Command::new(bin("rdattack")).args(["run", "--env", "tetris"]).output().unwrap();
         assert!(!out.status.success(), "rdattack run with an unknown env succeeded");
         assert!(stderr(&out).contains("tetris"), "{}", stderr(&out));
+    }
+
+    #[test]
+    fn flags_that_cannot_work_exit_2_naming_the_flag() {
+        for (flag, value) in [("--log-every-updates", "0"), ("--hidden", "0"), ("--learning-rate", "inf")] {
+            let out = Command::new(bin("learner"))
+                .args(["--env", "catch", "--run-id", "x", "--run-dir", "/tmp/rdattack-badflag", flag, value])
+                .env("RDATTACK_KEY", TEST_KEY)
+                .output()
+                .unwrap();
+            assert_eq!(out.status.code(), Some(2), "{flag} {value}: {}", stderr(&out));
+            assert!(stderr(&out).contains(flag), "{}", stderr(&out));
+        }
     }
 
     #[test]
