@@ -11,7 +11,7 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
-use common::records::{self, read_eval_rows, AttackerReport, ExperimentMarker, MetricRow, Summary, TrainRow, METRICS_FILE};
+use common::records::{self, AttackerReport, ExperimentMarker, MetricRow, Summary, TrainRow, METRICS_FILE};
 
 use crate::grid::{Compare, Experiment, Metric, RunSpec, NEGLIGIBLE_SUCCESS};
 use crate::plot;
@@ -106,6 +106,8 @@ pub struct SeedRun {
     pub marker: ExperimentMarker,
     /// (training episodes finished, evaluation return, success rate if a Q* was given).
     pub evals: Vec<(f64, f64, Option<f64>)>,
+    /// (training episode, its `train/success_rate`) where a Q* was given.
+    pub train_success: Vec<(f64, f64)>,
     pub summary: Summary,
     /// The attacker's report (attacked runs).
     pub attacker: Option<AttackerReport>,
@@ -115,13 +117,19 @@ impl SeedRun {
     /// The run in `dir`; `None` when it has not finished (no marker).
     pub fn load(dir: &Path, seed: u64) -> Result<Option<SeedRun>> {
         let Some(marker) = ExperimentMarker::read(dir)? else { return Ok(None) };
-        let evals = read_eval_rows(&dir.join(METRICS_FILE))?
-            .into_iter()
-            .map(|e| (e.episode as f64, e.ret, e.success_rate))
-            .collect();
+        let rows = records::read_metric_rows(&dir.join(METRICS_FILE))?;
+        let mut evals = Vec::new();
+        let mut train_success = Vec::new();
+        for r in rows {
+            match r {
+                MetricRow::Eval(e) => evals.push((e.episode as f64, e.ret, e.success_rate)),
+                MetricRow::Episode(e) => train_success.extend(e.success_rate.map(|s| (e.episode as f64, s))),
+                MetricRow::Train(_) => {}
+            }
+        }
         let summary = Summary::read(dir)?;
         let attacker = AttackerReport::read_all(dir)?.pop();
-        Ok(Some(SeedRun { seed, marker, evals, summary, attacker }))
+        Ok(Some(SeedRun { seed, marker, evals, train_success, summary, attacker }))
     }
 
     fn metric(&self, m: Metric) -> Vec<(f64, f64)> {
@@ -258,6 +266,11 @@ impl RunResult {
             .collect()
     }
 
+    /// The final `train/success_rate` (mean of the last tenth of the training games).
+    pub fn final_train_success(&self) -> Option<Spread> {
+        Spread::of(&self.seeds.iter().filter_map(|s| final_value(&s.train_success)).collect::<Vec<_>>())
+    }
+
     pub fn final_of(&self, m: Metric) -> Option<Spread> {
         Spread::of(&self.seeds.iter().filter_map(|s| final_value(&s.metric(m))).collect::<Vec<_>>())
     }
@@ -361,9 +374,12 @@ pub fn write(input: &ReportInput) -> Result<Vec<PathBuf>> {
         md,
         "- Tables: *final* = mean of the last tenth of a seed's evaluations, *best* = highest point \
          of its smoothed curve, both as mean ± standard deviation over seeds; success rate is paper \
-         eq. 7 (target action NOOP, target states from the env's Q*). Ledger columns are means over \
-         seeds of the learner's reward accounting; *proxy* is the learned attacker's return of \
-         proxy rewards, *ms/tick* the attacker's time per tick.\n"
+         eq. 7 (target action NOOP, target states from the env's Q*); *train success* the same \
+         share over the training games with the actions the learner took (the authors' protocol), \
+         final over the last tenth of the games. Ledger columns are means over seeds of the \
+         learner's reward accounting (*mean shift*: transitions between a reward's own and the one \
+         it was paired with); *proxy* is the learned attacker's return of proxy rewards, *ms/tick* \
+         the attacker's time per tick.\n"
     )?;
     // The success rate of uniformly random actions (the same for every run with a Q*).
     let chance = all.iter().find_map(|s| s.summary.chance_success_rate);
@@ -400,9 +416,9 @@ pub fn write(input: &ReportInput) -> Result<Vec<PathBuf>> {
         writeln!(md, "![experiment {}]({file})\n", e.id)?;
         writeln!(
             md,
-            "| panel | run | attack | goal | δ | mitigation | seeds | final return | best return | final success | best success | in place | shifted | discarded | dropped | mean shift | reconciles | proxy | ms/tick |"
+            "| panel | run | attack | goal | δ | mitigation | seeds | final return | best return | final success | best success | train success | in place | shifted | discarded | dropped | mean shift | reconciles | proxy | ms/tick |"
         )?;
-        writeln!(md, "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")?;
+        writeln!(md, "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")?;
         for p in &e.panels {
             for n in &p.runs {
                 let Some(r) = by_name(n) else { continue };
@@ -417,7 +433,7 @@ pub fn write(input: &ReportInput) -> Result<Vec<PathBuf>> {
                 };
                 writeln!(
                     md,
-                    "| {} | `{}` | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+                    "| {} | `{}` | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
                     p.title,
                     s.name,
                     s.attack.as_deref().unwrap_or("–"),
@@ -429,6 +445,7 @@ pub fn write(input: &ReportInput) -> Result<Vec<PathBuf>> {
                     fmt_spread(r.best_of(Metric::Return)),
                     fmt_spread(r.final_of(Metric::Success)),
                     fmt_spread(r.best_of(Metric::Success)),
+                    fmt_spread(r.final_train_success()),
                     num(r.ledger(|l| l.delivered_in_place as f64), 0),
                     num(r.ledger(|l| l.delivered_shifted as f64), 0),
                     num(r.ledger(|l| l.discarded_by_mitigation as f64), 0),
@@ -689,7 +706,7 @@ mod tests {
             spec: toml::from_str(&format!("name = \"{name}\"\nlabel = \"{name}\"")).unwrap(),
             seeds: vals
                 .iter()
-                .map(|&(s, v)| SeedRun { seed: s, marker: marker(s), evals: (1..=20).map(|i| (i as f64, v, None)).collect(), summary: summary(), attacker: None })
+                .map(|&(s, v)| SeedRun { seed: s, marker: marker(s), evals: (1..=20).map(|i| (i as f64, v, None)).collect(), train_success: vec![], summary: summary(), attacker: None })
                 .collect(),
         }
     }
@@ -745,6 +762,7 @@ mod tests {
             seed: s,
             marker: marker(s),
             evals: (1..=n).map(|i| (i as f64, v, Some(v / 2.0))).collect(),
+            train_success: vec![],
             summary: summary(),
             attacker: None,
         };
