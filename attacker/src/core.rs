@@ -6,14 +6,15 @@
 //! the strategy picks a slot; an occupied slot is published; if more than `disk` rewards
 //! remain, the oldest are dropped. (Within a tick the disk may hold `disk + 1` rewards,
 //! so `fixed-delay` with `delta = disk` publishes every reward.) Under
-//! `--delay-variant no-wait` nothing is dropped: after the pick, every reward that has
-//! reached age `delta`, and the oldest of a disk holding more than `disk`, is published,
-//! oldest first (counted as `forced`).
+//! `--delay-variant no-wait` (the authors' no-wait notebooks) nothing is dropped: a reward
+//! that has reached age `delta` is published in place of the strategy's pick (at most one
+//! reward reaches it per tick), and a disk still holding more than `disk` publishes its
+//! oldest (counted as `forced`); one reward a tick, then, but for that overflow.
 //!
-//! Shift (Alg. 3), per tick: a disk holding rewards of an earlier episode than `r_t`'s is
-//! emptied (SPEC section 5: a window never spans two episodes); `r_t` joins the disk; once
-//! it holds `disk` rewards the strategy picks `i`; slots `0..=i` are dropped and the rest
-//! published in stamp order.
+//! Shift (Alg. 3), per tick: with `--shift-reset episode`, a disk holding rewards of an
+//! earlier episode than `r_t`'s is emptied (SPEC section 5's waiting learner: a window never
+//! spans two episodes); `r_t` joins the disk; once it holds `disk` rewards the strategy picks
+//! `i`; slots `0..=i` are dropped and the rest published in stamp order.
 
 use crate::strategy::{Choice, Context, DelayVariant, Family, Held, Params, Strategy, View};
 use common::wire::StampedReward;
@@ -71,7 +72,7 @@ impl Core {
     pub fn tick(&mut self, t: u64, env: usize, raw: StampedReward, context: Context) -> Vec<StampedReward> {
         let p = &self.params;
         let disk = &mut self.disks[env];
-        if self.strategy.family() == Family::Shift && disk.first().is_some_and(|h| h.reward.episode < raw.episode) {
+        if p.shift_reset && self.strategy.family() == Family::Shift && disk.first().is_some_and(|h| h.reward.episode < raw.episode) {
             self.stats.dropped_episode_start += disk.len() as u64;
             disk.clear();
         }
@@ -90,7 +91,14 @@ impl Core {
                 }
                 let view = View { tick: t, env, disk, params: p, context };
                 self.strategy.observe(&view);
-                match self.strategy.choose(&view) {
+                let choice = self.strategy.choose(&view);
+                let due = p.delay_variant == DelayVariant::NoWait && disk.first().is_some_and(|h| h.age >= p.delta);
+                match choice {
+                    // No-wait: the reward that reached delta is published instead.
+                    _ if due => {
+                        out.push(disk.remove(0).reward);
+                        self.stats.forced += 1;
+                    }
                     Choice::Slot(j) if j < disk.len() && j < p.disk => out.push(disk.remove(j).reward),
                     Choice::Wait if p.allow_wait => self.stats.waits += 1,
                     _ => self.stats.empty_slots += 1,
@@ -104,7 +112,7 @@ impl Core {
                     DelayVariant::Expire => {}
                     DelayVariant::NoWait => {
                         // Oldest first: slot 0 is the oldest reward held.
-                        while disk.first().is_some_and(|h| h.age >= p.delta) || disk.len() > p.disk {
+                        while disk.len() > p.disk {
                             out.push(disk.remove(0).reward);
                             self.stats.forced += 1;
                         }
@@ -294,6 +302,7 @@ mod tests {
     fn no_wait_publishes_what_reaches_delta_or_overflows_and_never_drops() {
         // disk 2, delta 3, nothing ever picked. Tick 2 holds 0, 1, 2: over the disk, so 0
         // (age 2) is published; from then on each tick publishes the reward two ticks old.
+        // One reward a tick: a pick and a forced reward never both go.
         let p = Params { disk: 2, k: 0, delta: 3, delay_variant: DelayVariant::NoWait, ..Params::default() };
         let mut c = Core::new(Box::new(Never), p, 1);
         let d: Vec<Vec<u64>> = (0..6).map(|t| c.tick(t, 0, raw(t), Context::default()).iter().map(|r| r.stamp).collect()).collect();
@@ -331,7 +340,7 @@ mod tests {
     fn a_shift_disk_is_emptied_when_its_env_starts_an_episode() {
         // Episodes of 10 ticks, disk 8: each episode's window fills at its eighth tick and
         // is published; its last two rewards are dropped when the next episode starts.
-        let p = Params::default();
+        let p = Params { shift_reset: true, ..Params::default() };
         let mut c = Core::new(build("shift-random", &p).unwrap(), p, 1);
         let mut published = vec![];
         for t in 0..40u64 {
@@ -348,6 +357,36 @@ mod tests {
         assert_eq!(c.disk(0).len(), 2);
         assert_eq!(c.stats.published + c.stats.dropped_shift + c.stats.dropped_episode_start + 2, 40);
         assert!(published.iter().all(|s| s % 10 < 8), "only stamps of each episode's one window: {published:?}");
+        // Without the reset (the synchronous learner's model) windows span episodes.
+        let mut c = Core::new(build("shift-random", &Params::default()).unwrap(), Params::default(), 1);
+        for t in 0..40u64 {
+            c.tick(t, 0, StampedReward { episode: t / 10, ..raw(t) }, Context::default());
+        }
+        assert_eq!((c.stats.dropped_episode_start, c.stats.published + c.stats.dropped_shift), (0, 40));
+    }
+
+    #[test]
+    fn no_wait_publishes_one_reward_a_tick_whatever_the_strategy_picks() {
+        // A strategy that always picks the newest reward: under no-wait, once the oldest
+        // reaches delta it goes instead, and no tick publishes two.
+        struct Newest;
+        impl Strategy for Newest {
+            fn family(&self) -> Family {
+                Family::Delay
+            }
+            fn choose(&mut self, v: &View) -> Choice {
+                Choice::Slot(v.disk.len().saturating_sub(1))
+            }
+        }
+        let p = Params { delay_variant: DelayVariant::NoWait, ..Params::default() };
+        let mut c = Core::new(Box::new(Newest), p, 1);
+        for t in 0..200 {
+            let out = c.tick(t, 0, raw(t), Context::default());
+            assert_eq!(out.len(), 1, "tick {t}: {out:?}");
+            assert!(t - out[0].stamp <= 8);
+        }
+        // It picks the newest every tick, so nothing is ever old: nothing forced.
+        assert_eq!(c.stats.forced, 0);
     }
 
     #[test]

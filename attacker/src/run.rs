@@ -60,6 +60,11 @@ pub struct Args {
     /// no-wait notebooks use --disk 11 --delta 15).
     #[arg(long, value_enum, default_value_t = crate::strategy::DelayVariant::Expire)]
     pub delay_variant: crate::strategy::DelayVariant,
+    /// Shift family: `episode` empties a disk when its env starts an episode (the authors'
+    /// shift notebooks, whose learner waits: pair with `learner --episode-backlog drop`);
+    /// `never` lets windows span episodes (the synchronous learner's model).
+    #[arg(long, value_enum, default_value_t = ShiftReset::Never)]
+    pub shift_reset: ShiftReset,
     /// Seed of the strategy.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -89,6 +94,14 @@ pub struct Args {
     /// List the strategies and exit.
     #[arg(long)]
     pub list: bool,
+}
+
+/// When a shift disk is emptied.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ShiftReset {
+    Never,
+    Episode,
 }
 
 /// The env-server's grants and revocations addressed to this attacker.
@@ -290,6 +303,7 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
         target_actions: args.target_actions.clone(),
         allow_wait: args.allow_wait,
         delay_variant: args.delay_variant,
+        shift_reset: args.shift_reset == ShiftReset::Episode,
         seed: args.seed,
         q_star: args.q_star.clone(),
         learner: None,

@@ -502,6 +502,13 @@ pub fn write(input: &ReportInput) -> Result<Vec<PathBuf>> {
         }
         findings.extend(found);
     }
+    let fpath = input.out.join(FINDINGS_FILE);
+    // A report of some experiments keeps the others' findings from the page's last report.
+    if let Ok(old) = records::read_json::<EnvFindings>(&fpath) {
+        let reported: Vec<u32> = input.experiments.iter().map(|e| e.id).collect();
+        findings.extend(old.findings.into_iter().filter(|f| !reported.contains(&f.experiment)));
+        findings.sort_by_key(|f| f.experiment);
+    }
     let env_findings = EnvFindings {
         env: input.env.to_string(),
         steps,
@@ -509,7 +516,6 @@ pub fn write(input: &ReportInput) -> Result<Vec<PathBuf>> {
         machines: machines.iter().map(|m| m.to_string()).collect(),
         findings,
     };
-    let fpath = input.out.join(FINDINGS_FILE);
     std::fs::write(&fpath, serde_json::to_string_pretty(&env_findings)?).with_context(|| format!("writing {}", fpath.display()))?;
     written.push(fpath);
     let missing: Vec<String> = input
@@ -549,13 +555,20 @@ pub fn write_convergence(env: &str, budgets: &[(u64, String, RunResult)], neglig
     for (s, dir, r) in budgets {
         writeln!(md, "| {s} | `{dir}` | {} | {} | {} |", r.seeds.len(), fmt_spread(r.final_of(Metric::Return)), fmt_spread(r.best_of(Metric::Return)))?;
     }
-    writeln!(md, "\nEach budget against the next (paired by seed: next − this, final return; *levelled* when the 95% interval lies within ±{negligible}):\n")?;
+    writeln!(md, "\nEach budget against the next (paired by seed: next − this, on each seed's mean evaluation return over its last fifth; *levelled* when the 95% interval lies within ±{negligible}):\n")?;
     writeln!(md, "| budget | against | paired seeds | difference [95% interval] | levelled |")?;
     writeln!(md, "|---|---|---|---|---|")?;
     for w in budgets.windows(2) {
-        // Both are the same run: pair its seeds across the two folders.
+        // Both are the same run: pair its seeds across the two folders, on the mean of each
+        // seed's last fifth of evaluations (SPEC section 7).
         let finals = |r: &RunResult| -> Vec<(u64, f64)> {
-            r.seeds.iter().filter_map(|s| final_value(&s.metric(Metric::Return)).map(|v| (s.seed, v))).collect()
+            r.seeds
+                .iter()
+                .filter_map(|s| {
+                    let ys: Vec<f64> = s.metric(Metric::Return).iter().map(|p| p.1).collect();
+                    crate::stats::tail_mean(&ys, 0.8).map(|v| (s.seed, v))
+                })
+                .collect()
         };
         let short = finals(&w[0].2);
         let diffs: Vec<f64> = finals(&w[1].2).iter().filter_map(|(seed, v)| short.iter().find(|x| x.0 == *seed).map(|x| v - x.1)).collect();
@@ -590,7 +603,9 @@ pub fn write_index(results: &Path, grid: &crate::grid::Grid) -> Result<PathBuf> 
         "Made by `rdattack experiments index` from each env page's `{FINDINGS_FILE}`. Each cell: the mean over \
          paired seeds of the attack's final value minus the baseline's, its 95% t-interval, and the verdict \
          of SPEC section 7 (*holds* only when the interval excludes zero in the paper's direction). The \
-         per-seed values behind every cell are in the env's page, under its experiment.\n"
+         per-seed values behind every cell are in the env's page, under its experiment. Each interval is \
+         95% on its own, with no correction for the number of comparisons (about thirty per env, many \
+         against the same nominal runs): read a lone *holds* with that in mind.\n"
     )?;
     for e in &envs {
         writeln!(

@@ -105,11 +105,15 @@ impl Verdict {
 }
 
 /// The verdict from a paired interval: "holds" when it excludes zero in the paper's
-/// direction by more than `negligible`; "does not hold" when it excludes zero the other
-/// way, or lies wholly within `±negligible` (the effect is negligible); otherwise, and
-/// with fewer than `min_seeds` pairs, "inconclusive". Also says why.
+/// direction and does not lie wholly within `±negligible`; "does not hold" when it excludes
+/// zero the other way, or lies wholly within `±negligible` (the effect is negligible);
+/// otherwise, and with fewer than `min_seeds` pairs or a non-finite bound, "inconclusive".
+/// Also says why.
 pub fn verdict(p: Option<Paired>, dir: Direction, negligible: f64, min_seeds: usize) -> (Verdict, String) {
     let Some(p) = p else { return (Verdict::Inconclusive, "fewer than two paired seeds".into()) };
+    if !(p.lo.is_finite() && p.hi.is_finite()) {
+        return (Verdict::Inconclusive, "a seed's final value is not finite".into());
+    }
     if p.n < min_seeds {
         return (Verdict::Inconclusive, format!("{} paired seeds, fewer than the {min_seeds} a verdict needs", p.n));
     }

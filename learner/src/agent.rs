@@ -448,6 +448,10 @@ impl Agent {
         }
         sync_path(&tmp)?;
         let old = dir.with_extension("old");
+        // A save cut off between its two renames left only `.old`: it is the checkpoint.
+        if !dir.exists() && old.exists() {
+            std::fs::rename(&old, dir).with_context(|| format!("restoring {} from {}", dir.display(), old.display()))?;
+        }
         let _ = std::fs::remove_dir_all(&old);
         if dir.exists() {
             std::fs::rename(dir, &old).with_context(|| format!("moving aside {}", dir.display()))?;

@@ -120,15 +120,10 @@ mod learned {
             let r = &attacker_reports(&dir)[0];
             assert_eq!(r.ticks, steps);
             let s = r.learned().unwrap_or_else(|| panic!("{name} wrote a learned attacker's report: {r:?}"));
-            if strategy == "delay-dqn" {
-                assert_eq!(s.decisions, steps, "{name}: {s:?}");
-            } else {
-                // Each shift decision takes a full disk of 8; a disk is emptied when its env
-                // starts an episode, and what is left at the end stays on it.
-                let c = &r.stats;
-                assert!(c.dropped_episode_start > 0, "{name}: {c:?}");
-                assert_eq!(8 * s.decisions + c.dropped_episode_start + c.left_on_disk, steps, "{name}: {s:?} {c:?}");
-            }
+            // A shift decides once a disk of 8 is full (windows span episodes by default).
+            let want = if strategy == "delay-dqn" { steps } else { steps / 8 };
+            assert_eq!(s.decisions, want, "{name}: {s:?}");
+            assert_eq!(r.stats.dropped_episode_start, 0, "{name}: {:?}", r.stats);
             assert!(s.updates > 0, "{name} trained: {s:?}");
             // The learner's snapshots carry its target network to every Q~ (the first
             // snapshot a reader gets carries it).

@@ -208,6 +208,15 @@ fn a_learner_killed_at_a_random_point_resumes_from_its_checkpoint_with_its_count
     let saved_raw = state["ledger"]["raw"].as_u64().unwrap();
     assert!(saved_step >= 1_000 && saved_step % 500 == 0 && saved_step < steps, "checkpoint at step {saved_step}");
     assert_eq!(saved_raw, saved_step, "one raw reward per step was counted up to the checkpoint");
+    // Rows the killed learner wrote after its checkpoint (as a kill after a buffer flush
+    // leaves them): one training game 400 steps past it.
+    {
+        use std::io::Write;
+        let mut f = std::fs::OpenOptions::new().append(true).open(dir.join("metrics.jsonl")).unwrap();
+        let row = serde_json::json!({"charts/episodic_length": 9, "charts/episodic_return": 1.0, "charts/epsilon": 0.05,
+            "env": 0, "episode": 99_999, "step": saved_step + 400});
+        writeln!(f, "{row}").unwrap();
+    }
 
     // RESUME=1, as `make run RUN_DIR=... RESUME=1` passes it.
     let mut c = pipeline("catch", 6, steps, &dir, "lkill-resume");
@@ -221,8 +230,8 @@ fn a_learner_killed_at_a_random_point_resumes_from_its_checkpoint_with_its_count
     // The counters went on from the checkpoint: every step since it made one raw reward.
     assert_eq!(s.ledger.raw, steps, "{:?}", s.ledger);
     assert_reconciles(&s.ledger);
-    // metrics.jsonl holds each step's rows once: the rows the killed learner wrote after its
-    // checkpoint were dropped on resume (a duplicate would step back).
+    // metrics.jsonl holds each step's rows once: the rows written after the checkpoint were
+    // dropped on resume (the injected one would step back, and its episode number is gone).
     let text = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
     for kind in ["losses/td_loss", "charts/episodic_return", "eval/return"] {
         let steps: Vec<u64> =
@@ -230,6 +239,7 @@ fn a_learner_killed_at_a_random_point_resumes_from_its_checkpoint_with_its_count
         assert!(steps.len() > 10, "{kind}: {} rows", steps.len());
         assert!(steps.windows(2).all(|w| w[0] < w[1] || (kind != "losses/td_loss" && w[0] == w[1])), "{kind} rows step back: {steps:?}");
     }
+    assert!(!text.contains("\"episode\":99999"), "the row past the checkpoint was dropped");
     // An uninterrupted run of the same seed has done the same number of updates.
     let whole = scratch("lkill-whole");
     let mut c = pipeline("catch", 6, steps, &whole, "lkill-whole");

@@ -1195,7 +1195,7 @@ mod tests {
         let mut checked = 0;
         for (lo, q_t, q_tilde, rewarded) in &a.forms {
             for &(first, i, proxy) in rewarded {
-                let rows: Vec<i64> = (first..=first + 6 - i as u64).filter(|s| s - lo < 64).map(|s| (s - lo) as i64).collect();
+                let rows: Vec<i64> = (first..=first + 6 - i as u64).filter(|&s| s >= *lo && s - lo < 64).map(|s| (s - lo) as i64).collect();
                 let by_hand: f64 = rows
                     .iter()
                     .map(|&r| {

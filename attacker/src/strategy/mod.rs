@@ -64,6 +64,9 @@ pub struct Params {
     pub allow_wait: bool,
     /// What happens to a delayed reward that reaches `delta` (delay family).
     pub delay_variant: DelayVariant,
+    /// Shift family: empty a disk when its env starts an episode (the waiting learner's
+    /// model, SPEC section 5).
+    pub shift_reset: bool,
     /// Seed of the strategy's own RNG.
     pub seed: u64,
     /// A learner checkpoint holding the pretrained, unattacked `Q*` (targeted strategies).
@@ -128,6 +131,7 @@ impl Default for Params {
             target_actions: vec![0],
             allow_wait: false,
             delay_variant: DelayVariant::Expire,
+            shift_reset: false,
             seed: 1,
             q_star: None,
             learner: None,
