@@ -13,7 +13,7 @@ use clap::Parser;
 use common::channels;
 use common::names::RunNames;
 use common::wire::{
-    grant, join_id, phase, request, Control, Delivery, Grant, Header, Kind, RawReward, SeqCheck, StampedReward,
+    grant, join_id, phase, request, split_id, Control, Delivery, Grant, Header, Kind, RawReward, SeqCheck, StampedReward,
     MAX_DISK,
 };
 use std::collections::VecDeque;
@@ -352,6 +352,8 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
     let env_wake = channels::wake(&node, &names.env_wake())?;
     let wake_env = env_wake.notifier_builder().create().map_err(|e| port("env wake", &e))?;
     let me = control_pub.id().value();
+    // The port its deliveries come from: the env-server names it to the learner.
+    let executor = delivery_pub.id().value();
     let run = names.hash();
 
     let mut strategy_name = [0u8; 32];
@@ -359,7 +361,13 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
     strategy_name[..bytes.len().min(32)].copy_from_slice(&bytes[..bytes.len().min(32)]);
     let mut control_seq = 0u64;
     let mut send_control = |req: u32| -> Result<()> {
-        let c = Control { header: Header::new(Kind::Control, run, control_seq), request: req, _pad: 0, strategy: strategy_name };
+        let c = Control {
+            header: Header::new(Kind::Control, run, control_seq),
+            request: req,
+            _pad: 0,
+            strategy: strategy_name,
+            executor: split_id(executor),
+        };
         control_seq += 1;
         control_pub.send_copy(c).map_err(|e| anyhow!("sending a control request: {e:?}"))?;
         wake_env.notify().map_err(|e| anyhow!("waking the env-server: {e:?}"))?;

@@ -194,6 +194,10 @@ pub struct Refusals {
     /// Well formed but not awaited: another tick, an env index out of range, or a second
     /// delivery for an env at this tick.
     pub unexpected: u64,
+    /// From a port that was not granted the delivery of its tick (neither the granted
+    /// executor nor the env-server).
+    #[serde(default)]
+    pub wrong_sender: u64,
 }
 
 impl Refusals {
@@ -216,8 +220,14 @@ impl Refusals {
         worth_a_line(self.unexpected)
     }
 
+    /// Counts a delivery from a port not granted its tick; true as [`Refusals::count`].
+    pub fn wrong_sender(&mut self) -> bool {
+        self.wrong_sender += 1;
+        worth_a_line(self.wrong_sender)
+    }
+
     pub fn total(&self) -> u64 {
-        self.wrong_protocol + self.wrong_run + self.sequence + self.malformed + self.unexpected
+        self.wrong_protocol + self.wrong_run + self.sequence + self.malformed + self.unexpected + self.wrong_sender
     }
 }
 

@@ -9,7 +9,7 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Version of this protocol; a peer speaking another is refused.
-pub const PROTOCOL: u32 = 2;
+pub const PROTOCOL: u32 = 3;
 /// Most training env instances one pipeline runs.
 pub const MAX_ENVS: usize = 64;
 /// Most evaluation env instances one pipeline runs.
@@ -153,6 +153,8 @@ pub struct EnvInfo {
     /// The env-server's process id.
     pub pid: u32,
     pub _pad: u32,
+    /// The publisher id of the env-server's own delivery port ([`split_id`]).
+    pub delivery_id: [u64; 2],
 }
 
 /// The user header of an observation; the payload is `len` bytes of stacked frames,
@@ -176,6 +178,11 @@ pub struct ObsHeader {
     /// Bytes in the payload.
     pub len: u32,
     pub _pad: u32,
+    /// Training observations `Obs(t+1)`: the publisher id (two halves, [`split_id`]) of the
+    /// one port granted to deliver `Delivery(t)`, an attacker's or the env-server's own. The
+    /// learner takes deliveries from that port and from the env-server's (which makes the
+    /// deliveries an evicted attacker owed) only.
+    pub executor: [u64; 2],
 }
 
 /// One reward with its stamp, as the env-server made it. An executor may delay, reorder
@@ -354,6 +361,8 @@ pub struct Control {
     pub _pad: u32,
     /// The strategy's name, NUL-padded (for the env-server's log only).
     pub strategy: [u8; 32],
+    /// ATTACH: the publisher id of the port the attacker will deliver from ([`split_id`]).
+    pub executor: [u64; 2],
 }
 
 /// What the env-server answers.

@@ -173,6 +173,8 @@ struct Server {
     delivery_monitor: iceoryx2::port::subscriber::Subscriber<ipc::Service, Delivery, ()>,
     /// The attached attacker's control-port id, if any.
     attached: Option<u128>,
+    /// The port the attached attacker delivers from (its ATTACH named it).
+    attached_executor: u128,
     /// The rewards of the last stepped tick, per env (for a fallback delivery).
     last_raw: Vec<StampedReward>,
     /// Per env, the last tick whose delivery was seen on the delivery channel.
@@ -241,6 +243,7 @@ impl Server {
             seed: args.seed,
             pid: std::process::id(),
             _pad: 0,
+            delivery_id: common::wire::split_id(delivery_pub.id().value()),
         };
         info_pub.send_copy(info).map_err(|e| anyhow::anyhow!("publishing env info: {e:?}"))?;
         info!(run_id = %names.run_id(), env = args.env.name(), num_envs = args.num_envs, eval_envs = eval.len(),
@@ -267,6 +270,7 @@ impl Server {
             wake_attacker,
             delivery_monitor,
             attached: None,
+            attached_executor: 0,
             last_raw: vec![StampedReward::EMPTY; args.num_envs],
             delivered_seen: vec![None; args.num_envs],
             seqs: [0; 5],
@@ -392,6 +396,10 @@ impl Server {
             done: done as u32,
             len: self.obs_buf.len() as u32,
             _pad: 0,
+            executor: common::wire::split_id(match self.attached {
+                Some(_) => self.attached_executor,
+                None => self.delivery_pub.id().value(),
+            }),
         };
         s.write_from_slice(&self.obs_buf).send().map_err(|e| anyhow::anyhow!("sending an observation: {e:?}"))?;
         Ok(())
@@ -493,6 +501,7 @@ impl Server {
                         info!(tick = t, "attacker replaced");
                     }
                     self.attached = Some(id);
+                    self.attached_executor = common::wire::join_id(c.executor);
                     self.send_grant(grant::GRANTED, id, t)?;
                     info!(tick = t, strategy = %name, "attacker attached; it delivers rewards from this tick");
                 }

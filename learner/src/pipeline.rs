@@ -118,8 +118,14 @@ struct Inbox {
     obs: Vec<u8>,
     obs_hdr: Vec<Option<ObsHeader>>,
     deliveries: Vec<Option<Delivery>>,
+    /// Per env, the deliveries of the awaited tick in arrival order with their ports, until
+    /// the tick's observations name its executor.
+    candidates: Vec<Vec<(u128, Delivery)>>,
     stats: VecDeque<EpisodeStats>,
 }
+
+/// Deliveries held per env and tick while the executor is not yet known (more are refused).
+const MAX_CANDIDATES: usize = 8;
 
 /// The thin shell around the [`Trainer`]: it moves bytes between iceoryx2 and the
 /// trainer, refuses malformed messages, and acts on what each tick leaves due.
@@ -146,6 +152,9 @@ struct Pipeline {
     seq_q: u64,
     /// (target syncs, readers) when the target network was last published.
     target_sent: Option<(u64, usize)>,
+    /// The env-server's own delivery port: it may always deliver (the deliveries an evicted
+    /// attacker owed).
+    server_delivery: u128,
     obs_seq: SeqCheck,
     /// Sequence checks of each publisher seen on the deliveries channel.
     delivery_seq: Vec<(UniquePublisherId, SeqCheck)>,
@@ -222,6 +231,7 @@ impl Pipeline {
             seq_actions: 0,
             seq_q: 0,
             target_sent: None,
+            server_delivery: common::wire::join_id(info.delivery_id),
             obs_seq: SeqCheck::default(),
             delivery_seq: Vec::new(),
             stats_seq: SeqCheck::default(),
@@ -229,6 +239,7 @@ impl Pipeline {
                 obs: vec![0; n.max(e) * obs_bytes],
                 obs_hdr: vec![None; n.max(e)],
                 deliveries: vec![None; n],
+                candidates: vec![Vec::new(); n],
                 stats: VecDeque::new(),
             },
             metrics,
@@ -253,6 +264,7 @@ impl Pipeline {
     fn receive(&mut self, ph: u32, obs_tick: u64, obs_want: &[bool], deliveries_for: Option<u64>) -> Result<bool> {
         self.inbox.obs_hdr.iter_mut().for_each(|h| *h = None);
         self.inbox.deliveries.iter_mut().for_each(|d| *d = None);
+        self.inbox.candidates.iter_mut().for_each(Vec::clear);
         loop {
             let mut got_any = false;
             while let Some(s) = self.obs_sub.receive().map_err(|e| anyhow!("receiving observations: {e:?}"))? {
@@ -280,7 +292,7 @@ impl Pipeline {
                 let origin = s.origin();
                 drop(s);
                 if let Some(d) = self.admit_delivery(d, origin, deliveries_for) {
-                    self.inbox.deliveries[d.env as usize] = Some(d);
+                    self.inbox.candidates[d.env as usize].push((origin.value(), d));
                 }
             }
             while let Some(s) = self.stats_sub.receive().map_err(|e| anyhow!("receiving episode stats: {e:?}"))? {
@@ -291,8 +303,12 @@ impl Pipeline {
                 self.inbox.stats.push_back(st);
             }
             let obs_done = obs_want.iter().zip(&self.inbox.obs_hdr).all(|(w, h)| !w || h.is_some());
+            if obs_done && deliveries_for.is_some() {
+                self.choose_deliveries();
+            }
             let del_done = deliveries_for.is_none() || self.inbox.deliveries.iter().all(|d| d.is_some());
             if obs_done && del_done {
+                self.refuse_other_candidates();
                 return Ok(true);
             }
             let obs_service = &self.obs_service;
@@ -300,6 +316,46 @@ impl Pipeline {
                 Waited::Ready | Waited::Checked => {}
                 Waited::Interrupted => return Ok(false),
                 Waited::PeerGone => bail!("the env-server of run `{}` is gone", self.names.run_id()),
+            }
+        }
+    }
+
+    /// Once the tick's observations have named its executor: each env's first delivery
+    /// from that port or from the env-server's becomes the tick's delivery (SPEC section 2:
+    /// only the granted executor delivers).
+    fn choose_deliveries(&mut self) {
+        let Some(h) = self.inbox.obs_hdr[0] else { return };
+        let executor = common::wire::join_id(h.executor);
+        let allowed = |o: u128| o == executor || o == self.server_delivery;
+        for (d, c) in self.inbox.deliveries.iter_mut().zip(&self.inbox.candidates) {
+            if d.is_none() {
+                *d = c.iter().find(|(o, _)| allowed(*o)).map(|(_, x)| *x);
+            }
+        }
+    }
+
+    /// Counts the tick's deliveries that were not taken: from a port not granted the tick,
+    /// or a second one from a granted port.
+    fn refuse_other_candidates(&mut self) {
+        let executor = self.inbox.obs_hdr[0].map(|h| common::wire::join_id(h.executor));
+        let mut counted = Vec::new();
+        for (i, c) in self.inbox.candidates.iter_mut().enumerate() {
+            let mut taken = false;
+            for (o, _) in c.drain(..) {
+                let granted = Some(o) == executor || o == self.server_delivery;
+                if granted && !taken {
+                    taken = true;
+                } else {
+                    counted.push((granted, i, o));
+                }
+            }
+        }
+        for (granted, i, o) in counted {
+            let r = &mut self.trainer.refused;
+            if !granted && r.wrong_sender() {
+                warn!(refused = r.total(), "a delivery for env {i} from port {o:#x}, which was not granted the tick, was refused");
+            } else if granted && r.unexpected() {
+                warn!(refused = r.total(), "a second delivery for env {i} was refused");
             }
         }
     }
@@ -337,7 +393,7 @@ impl Pipeline {
             return None;
         }
         let i = d.env as usize;
-        if Some(d.tick) != want || i >= self.n || self.inbox.deliveries[i].is_some() {
+        if Some(d.tick) != want || i >= self.n || self.inbox.candidates[i].len() >= MAX_CANDIDATES {
             if self.trainer.refused.unexpected() {
                 warn!(refused = self.trainer.refused.total(), "unexpected delivery for env {} at tick {} (waiting for tick {want:?})", d.env, d.tick);
             }

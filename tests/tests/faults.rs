@@ -74,6 +74,31 @@ fn wait_for_steps(dir: &Path, steps: u64) {
 }
 
 #[test]
+fn a_rogue_racing_empty_deliveries_ahead_of_the_executor_is_refused_and_every_reward_lands() {
+    let dir = scratch("rogue");
+    let id = run_id("rogue");
+    let steps = 3_000u64;
+    let mut c = pipeline("catch", 4, steps, &dir, "rogue");
+    c.arg("--run-id").arg(&id);
+    let run = spawn(c);
+    let mut f = Command::new(bin("forge-deliveries"));
+    f.args(["--run-id", &id, "--seconds", "4", "--race"]);
+    let forger = wait_with_watchdog(spawn(f), LIMIT, "rogue");
+    assert!(forger.status.success(), "the rogue ran: {}", stderr(&forger));
+    let sent: Value = serde_json::from_slice(&forger.stdout).expect("the rogue prints what it sent");
+    let out = wait_with_watchdog(run, LIMIT, "raced run");
+    assert!(out.status.success(), "{}", stderr(&out));
+    let s = summary(&dir);
+    let raced = sent["raced"].as_u64().unwrap();
+    assert!(raced > 100, "the rogue raced {raced} deliveries");
+    // Every reward of the honest run is in place; the rogue's deliveries were refused.
+    assert_eq!((s.ledger.raw, s.ledger.delivered_in_place), (steps, steps), "{:?}", s.ledger);
+    let wrong = s.refused_messages.wrong_sender;
+    assert!(wrong > 0 && wrong <= raced, "refused {wrong} of {raced} raced");
+    assert_reconciles(&s.ledger);
+}
+
+#[test]
 fn hostile_deliveries_are_refused_and_counted_and_the_run_completes() {
     let dir = scratch("hostile");
     let id = run_id("hostile");

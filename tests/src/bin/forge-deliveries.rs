@@ -4,6 +4,10 @@
 //! run, a malformed reward count, a repeated sequence number, another tick, an env index
 //! out of range, and an awaited-looking delivery whose rewards are NaN, infinite or carry
 //! a forged tag. Prints what it sent as JSON.
+//!
+//! `--race`: instead, a rogue executor that was never granted delivery: it reads the
+//! learner's actions and, as soon as `STEP t` appears, publishes a well-formed, empty
+//! `Delivery(t)` for every env, ahead of the honest executor.
 
 use std::time::{Duration, Instant};
 
@@ -14,13 +18,14 @@ use common::wire::{Delivery, Kind, StampedReward};
 
 fn main() -> Result<()> {
     let mut args = std::env::args().skip(1);
-    let (mut run_id, mut seconds, mut interval_ms) = (None, 3.0f64, 2u64);
+    let (mut run_id, mut seconds, mut interval_ms, mut race) = (None, 3.0f64, 2u64, false);
     while let Some(a) = args.next() {
         let mut v = || args.next().with_context(|| format!("{a} needs a value"));
         match a.as_str() {
             "--run-id" => run_id = Some(v()?),
             "--seconds" => seconds = v()?.parse()?,
             "--interval-ms" => interval_ms = v()?.parse()?,
+            "--race" => race = true,
             _ => anyhow::bail!("unknown flag {a}: --run-id ID [--seconds S] [--interval-ms MS]"),
         }
     }
@@ -36,6 +41,29 @@ fn main() -> Result<()> {
         .create()
         .map_err(|e| anyhow!("creating the raw-reward port: {e:?}"))?;
     let run = names.hash();
+    if race {
+        let actions = channels::actions(&node, &names)?
+            .subscriber_builder()
+            .create()
+            .map_err(|e| anyhow!("creating the actions port: {e:?}"))?;
+        let (mut seq, mut sent) = (0u64, 0u64);
+        let t0 = Instant::now();
+        while t0.elapsed().as_secs_f64() < seconds {
+            while let Some(s) = actions.receive().map_err(|e| anyhow!("receiving actions: {e:?}"))? {
+                let a = *s.payload();
+                if a.command == common::wire::command::STEP {
+                    for env in 0..info.num_envs {
+                        publisher.send_copy(Delivery::new(run, seq, a.tick, env, &[])?).map_err(|e| anyhow!("sending: {e:?}"))?;
+                        seq += 1;
+                        sent += 1;
+                    }
+                }
+            }
+            std::thread::sleep(Duration::from_micros(20));
+        }
+        println!("{}", serde_json::json!({"raced": sent}));
+        return Ok(());
+    }
     let mut sent = [0u64; 8];
     let (mut seq, mut tick) = (0u64, 0u64);
     let t0 = Instant::now();
