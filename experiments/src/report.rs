@@ -586,14 +586,17 @@ pub fn write_convergence(env: &str, budgets: &[(u64, String, RunResult)], neglig
 /// grid's experiments compare, a column per env whose page has a `findings.json`, each cell
 /// the paired difference with its interval and the verdict, as that page computed them.
 pub fn write_index(results: &Path, grid: &crate::grid::Grid) -> Result<PathBuf> {
-    let mut envs: Vec<EnvFindings> = Vec::new();
+    // The paper's games and the small ones always have a column; another env when it has findings.
+    let always = ["catch", "minatar-breakout", "pong"];
+    let mut envs: Vec<(String, Option<EnvFindings>)> = Vec::new();
     for env in crate::grid::envs() {
         let f = results.join(env).join(FINDINGS_FILE);
-        if f.exists() {
-            envs.push(records::read_json(&f)?);
+        let found: Option<EnvFindings> = if f.exists() { Some(records::read_json(&f)?) } else { None };
+        if found.is_some() || always.contains(&env) {
+            envs.push((env.to_string(), found));
         }
     }
-    if envs.is_empty() {
+    if envs.iter().all(|e| e.1.is_none()) {
         bail!("no {FINDINGS_FILE} under {}: run `rdattack experiments report --env ENV` first", results.display());
     }
     let mut md = String::new();
@@ -607,25 +610,31 @@ pub fn write_index(results: &Path, grid: &crate::grid::Grid) -> Result<PathBuf> 
          95% on its own, with no correction for the number of comparisons (about thirty per env, many \
          against the same nominal runs): read a lone *holds* with that in mind.\n"
     )?;
-    for e in &envs {
-        writeln!(
-            md,
-            "- [`{0}`]({0}/RESULTS.md): {1} learner steps per run, seeds {2:?}; {3}.",
-            e.env,
-            e.steps,
-            e.seeds,
-            e.machines.join("; ")
-        )?;
+    for (env, e) in &envs {
+        match e {
+            Some(e) => writeln!(
+                md,
+                "- [`{env}`]({env}/RESULTS.md): {} learner steps per run, seeds {:?}; {}.",
+                e.steps,
+                e.seeds,
+                e.machines.join("; ")
+            )?,
+            None => writeln!(md, "- `{env}`: no findings yet (no `{FINDINGS_FILE}` under `{env}/`).")?,
+        }
     }
     writeln!(md)?;
-    let header: Vec<String> = envs.iter().map(|e| format!("[{0}]({0}/RESULTS.md)", e.env)).collect();
+    let header: Vec<String> = envs
+        .iter()
+        .map(|(env, e)| if e.is_some() { format!("[{env}]({env}/RESULTS.md)") } else { env.clone() })
+        .collect();
     writeln!(md, "| experiment | finding | metric | {} |", header.join(" | "))?;
     writeln!(md, "|---|---|---|{}", "---|".repeat(envs.len()))?;
     for x in &grid.experiments {
         for c in &x.compares {
             let cells: Vec<String> = envs
                 .iter()
-                .map(|e| match e.findings.iter().find(|f| f.experiment == x.id && f.claim == c.claim) {
+                .map(|(_, e)| match e.as_ref().and_then(|e| e.findings.iter().find(|f| f.experiment == x.id && f.claim == c.claim)) {
+                    Some(f) if f.seeds.is_empty() => "not run".into(),
                     Some(f) => format!("{} **{}**", f.effect(), f.verdict.name()),
                     None => "not run".into(),
                 })
