@@ -49,6 +49,17 @@ pub fn signal_group(pgid: u32, sig: Signal) -> bool {
     unsafe { libc::kill(-(pgid as libc::pid_t), sig.number()) == 0 }
 }
 
+/// Marks this process non-dumpable (prctl `PR_SET_DUMPABLE` 0): no core dumps, and another
+/// process of the same user can no longer ptrace it or read its memory through /proc, so
+/// the run key it holds stays in it (root can still read it).
+pub fn no_dump() -> std::io::Result<()> {
+    // SAFETY: prctl(2) with PR_SET_DUMPABLE touches no memory of ours.
+    if unsafe { libc::prctl(libc::PR_SET_DUMPABLE, 0 as libc::c_ulong, 0, 0, 0) } != 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    Ok(())
+}
+
 /// For `Command::pre_exec` in a supervisor: the child gets SIGTERM when the supervisor
 /// dies (even by SIGKILL), so no pipeline process outlives it. Fails if the supervisor
 /// is already gone.

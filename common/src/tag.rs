@@ -1,5 +1,8 @@
 //! The reward integrity tag (SPEC section 4): HMAC-SHA256 over (stamp, env, episode,
-//! reward), keyed by a per-run secret that only the env-server and the learner hold.
+//! reward), keyed by a per-run secret that only the env-server and the learner hold, bound
+//! to the run and to one start of its env-server ([`TagKey::bind`]: the run id's hash and a
+//! nonce the env-server draws at start and announces), so a tag from another run, or from
+//! an earlier start of the same run id, fails.
 //!
 //! It makes "the adversary cannot modify a reward or its stamp" a checked property: a
 //! delivered reward whose tag fails is discarded and counted. An adversary who could read
@@ -69,6 +72,24 @@ impl TagKey {
         Self::from_hex(&line)
     }
 
+    /// The key of one start of one run: HMAC of the run's hash and the env-server's start
+    /// nonce under the per-run secret.
+    pub fn bind(&self, run: u64, nonce: u64) -> TagKey {
+        let mut mac = <Hmac<Sha256> as Mac>::new_from_slice(&self.0).expect("HMAC takes any key length");
+        mac.update(b"rdattack reward tag key");
+        mac.update(&run.to_le_bytes());
+        mac.update(&nonce.to_le_bytes());
+        TagKey(mac.finalize().into_bytes().into())
+    }
+
+    /// A start nonce from the operating system's random source.
+    pub fn nonce() -> std::io::Result<u64> {
+        use std::io::Read;
+        let mut b = [0u8; 8];
+        std::fs::File::open("/dev/urandom")?.read_exact(&mut b)?;
+        Ok(u64::from_le_bytes(b))
+    }
+
     /// The tag of one raw reward.
     pub fn tag(&self, stamp: u64, env: u32, episode: u64, reward: f32) -> [u8; TAG_LEN] {
         let mut mac = <Hmac<Sha256> as Mac>::new_from_slice(&self.0).expect("HMAC takes any key length");
@@ -105,6 +126,18 @@ mod tests {
         assert!(!k.verify(5, 1, 2, -1.0, &t), "reward");
         let other = TagKey::from_bytes([8; KEY_LEN]);
         assert!(!other.verify(5, 1, 2, 1.0, &t), "key");
+    }
+
+    #[test]
+    fn a_tag_from_another_run_or_another_start_of_the_run_is_refused() {
+        let secret = TagKey::from_bytes([7; KEY_LEN]);
+        let k = secret.bind(11, 1);
+        let t = k.tag(5, 1, 2, 1.0);
+        assert!(secret.bind(11, 1).verify(5, 1, 2, 1.0, &t), "the same run and start");
+        assert!(!secret.bind(12, 1).verify(5, 1, 2, 1.0, &t), "another run");
+        assert!(!secret.bind(11, 2).verify(5, 1, 2, 1.0, &t), "the run id restarted");
+        assert!(!secret.verify(5, 1, 2, 1.0, &t), "the unbound secret");
+        assert_ne!(TagKey::nonce().unwrap(), TagKey::nonce().unwrap());
     }
 
     #[test]

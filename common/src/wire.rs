@@ -155,6 +155,9 @@ pub struct EnvInfo {
     pub _pad: u32,
     /// The publisher id of the env-server's own delivery port ([`split_id`]).
     pub delivery_id: [u64; 2],
+    /// Drawn at this start of the env-server; reward tags are bound to it
+    /// ([`crate::tag::TagKey::bind`]).
+    pub nonce: u64,
 }
 
 /// The user header of an observation; the payload is `len` bytes of stacked frames,

@@ -102,6 +102,7 @@ pub fn run(args: Args) -> Result<()> {
     }
     let eval = make_envs(&args, args.eval_envs, args.seed + EVAL_SEED_OFFSET, Role::Eval)?;
     let key = TagKey::load(args.key_stdin)?;
+    common::proc::no_dump().context("marking the env-server non-dumpable")?;
     if let Some(dir) = &args.run_dir {
         std::fs::create_dir_all(dir).with_context(|| format!("creating run folder {}", dir.display()))?;
         let path = dir.join("env-server.json");
@@ -230,6 +231,9 @@ impl Server {
         let delivery_monitor =
             delivery_service.subscriber_builder().create().map_err(|e| port_err("delivery monitor", e))?;
         let run = names.hash();
+        // This start's tags: another run's, or an earlier start's, fail.
+        let nonce = TagKey::nonce().context("drawing the start nonce")?;
+        let key = key.bind(run, nonce);
         let info = EnvInfo {
             header: Header::new(Kind::EnvInfo, run, 0),
             env_code: args.env.code(),
@@ -244,6 +248,7 @@ impl Server {
             pid: std::process::id(),
             _pad: 0,
             delivery_id: common::wire::split_id(delivery_pub.id().value()),
+            nonce,
         };
         info_pub.send_copy(info).map_err(|e| anyhow::anyhow!("publishing env info: {e:?}"))?;
         info!(run_id = %names.run_id(), env = args.env.name(), num_envs = args.num_envs, eval_envs = eval.len(),

@@ -38,9 +38,12 @@ pub fn run(args: Args) -> Result<()> {
     cfg.validate().map_err(common::logging::Usage)?;
     let names = RunNames::new(&args.run_id)?;
     let key = TagKey::load(args.key_stdin)?;
+    common::proc::no_dump().context("marking the learner non-dumpable")?;
     std::fs::create_dir_all(&args.run_dir).with_context(|| format!("creating run folder {}", args.run_dir.display()))?;
     let node = channels::node(&names, "learner")?;
     let info = channels::wait_env_info(&node, &names, args.connect_timeout_s)?;
+    // The tags of this start of the env-server.
+    let key = key.bind(names.hash(), info.nonce);
     let env = common::config::EnvKind::from_code(info.env_code)
         .ok_or_else(|| anyhow!("the env-server announces an unknown env code {}", info.env_code))?;
     if env != cfg.env {
