@@ -215,6 +215,9 @@ pub fn own_bin_dir() -> Result<PathBuf> {
 
 /// The per-run secret, 64 hex characters.
 fn make_key() -> Result<String> {
+    // The supervisor holds the key too: as the env-server and the learner, it keeps other
+    // processes of its user out of its memory.
+    common::proc::no_dump().context("marking rdattack non-dumpable")?;
     let mut b = [0u8; common::tag::KEY_LEN];
     File::open("/dev/urandom").and_then(|mut f| f.read_exact(&mut b)).context("reading /dev/urandom for the run key")?;
     Ok(b.iter().map(|x| format!("{x:02x}")).collect())
