@@ -338,9 +338,17 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
     let raw_service = channels::raw_reward(&node, &names)?;
     let raw_sub = raw_service.subscriber_builder().create().map_err(|e| port("raw-reward", &e))?;
     let delivery_pub =
-        channels::delivery(&node, &names)?.publisher_builder().create().map_err(|e| port("delivery", &e))?;
+        channels::delivery(&node, &names)?
+            .publisher_builder()
+            .set_backpressure_handler(channels::stall_guard("delivery"))
+            .create()
+            .map_err(|e| port("delivery", &e))?;
     let control_pub =
-        channels::control(&node, &names)?.publisher_builder().create().map_err(|e| port("control", &e))?;
+        channels::control(&node, &names)?
+            .publisher_builder()
+            .set_backpressure_handler(channels::stall_guard("control"))
+            .create()
+            .map_err(|e| port("control", &e))?;
     let grant_sub = channels::grant(&node, &names)?.subscriber_builder().create().map_err(|e| port("grant", &e))?;
     let attacker_wake = channels::wake(&node, &names.attacker_wake())?;
     let mut waiter = Waiter::new(

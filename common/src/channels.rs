@@ -10,7 +10,9 @@
 use crate::names::RunNames;
 use crate::wire::{Actions, Control, Delivery, EnvInfo, EpisodeStats, Grant, ObsHeader, QHeader, RawReward, MAX_ENVS, MAX_EVAL_ENVS};
 use crate::ChannelError;
+use iceoryx2::port::{BackpressureAction, BackpressureInfo};
 use iceoryx2::prelude::*;
+use std::time::Duration;
 use iceoryx2::service::builder::publish_subscribe::PublishSubscribeCreateError;
 use iceoryx2::service::port_factory::{event, publish_subscribe};
 
@@ -59,9 +61,46 @@ pub fn env_info(node: &Node<ipc::Service>, names: &RunNames, create: bool) -> Re
     }
 }
 
+/// How long a publisher waits on one subscriber's full buffer before it gives up on that
+/// subscriber for good ([`stall_guard`]).
+pub const STALL_LIMIT: Duration = Duration::from_secs(2);
+
+/// The back-pressure handler of every publisher on a channel another process can subscribe
+/// to: a subscriber whose buffer stays full for [`STALL_LIMIT`] (stopped, or reading
+/// nothing: an attacker or observer of the same user) gets nothing more from this
+/// publisher, while the others keep lossless delivery; and a SIGINT or SIGTERM during the
+/// wait ends it at once (the signal is handed to [`crate::wait::termination_requested`]).
+/// In lock-step the pipeline's own readers never hold more than one tick's messages, well
+/// inside their buffers, so they never meet the limit.
+pub fn stall_guard(what: &'static str) -> impl Fn(&BackpressureInfo) -> BackpressureAction + Send {
+    let dropped = std::sync::Mutex::new(std::collections::HashSet::<u128>::new());
+    move |info: &BackpressureInfo| {
+        if iceoryx2_bb_posix::signal::SignalHandler::termination_requested() {
+            crate::wait::note_termination();
+            return BackpressureAction::DiscardData;
+        }
+        let mut d = dropped.lock().unwrap_or_else(|e| e.into_inner());
+        if d.contains(&info.receiver_port_id) {
+            return BackpressureAction::DiscardData;
+        }
+        if info.elapsed_time >= STALL_LIMIT {
+            d.insert(info.receiver_port_id);
+            tracing::warn!(
+                channel = what,
+                subscriber = format!("{:#x}", info.receiver_port_id),
+                "a subscriber has not read for {} s; it gets nothing more from this publisher",
+                STALL_LIMIT.as_secs()
+            );
+            return BackpressureAction::DiscardData;
+        }
+        BackpressureAction::Retry
+    }
+}
+
 /// A fixed-size message channel: no history, no safe overflow (a publisher facing a full
-/// subscriber buffer retries until it is drained, so every subscriber must keep reading),
-/// `buffer` samples per subscriber.
+/// subscriber buffer retries, so the pipeline's own readers lose nothing; every publisher
+/// gets a [`stall_guard`], so a reader that stops cannot hold it), `buffer` samples per
+/// subscriber.
 fn fixed<P: std::fmt::Debug + ZeroCopySend + 'static>(
     node: &Node<ipc::Service>,
     name: &str,

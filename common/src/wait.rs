@@ -96,9 +96,18 @@ impl Waiter {
     }
 }
 
+/// A termination signal seen by a publisher's stall guard ([`crate::channels::stall_guard`]),
+/// which took it from iceoryx2's handler: handed on to the next [`termination_requested`].
+static SIGNALLED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Notes a termination signal for [`termination_requested`].
+pub(crate) fn note_termination() {
+    SIGNALLED.store(true, std::sync::atomic::Ordering::SeqCst);
+}
+
 /// Whether a SIGINT or SIGTERM reached this process.
 pub fn termination_requested(node: &Node<ipc::Service>) -> bool {
-    node.wait(Duration::ZERO).is_err()
+    SIGNALLED.swap(false, std::sync::atomic::Ordering::SeqCst) || node.wait(Duration::ZERO).is_err()
 }
 
 /// Frees what dead processes left behind in shared memory (after a `kill -9`).

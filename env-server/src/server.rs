@@ -210,22 +210,35 @@ impl Server {
         if obs_bytes > MAX_OBS_BYTES {
             bail!("observation of {obs_bytes} bytes exceeds the protocol's {MAX_OBS_BYTES}");
         }
-        let info_pub = info_service.publisher_builder().create().map_err(|e| port_err("env-info", e))?;
+        // Every publisher gives up on a subscriber that stops reading (channels::stall_guard).
+        let guard = channels::stall_guard;
+        let info_pub = info_service
+            .publisher_builder()
+            .set_backpressure_handler(guard("env-info"))
+            .create()
+            .map_err(|e| port_err("env-info", e))?;
         let obs_pub = obs_service
             .publisher_builder()
             .initial_max_slice_len(obs_bytes)
+            .set_backpressure_handler(guard("observation"))
             .create()
             .map_err(|e| port_err("observation", e))?;
-        let raw_pub = raw_service.publisher_builder().create().map_err(|e| port_err("raw-reward", e))?;
-        let delivery_pub = delivery_service.publisher_builder().create().map_err(|e| port_err("delivery", e))?;
-        let stats_pub = stats_service.publisher_builder().create().map_err(|e| port_err("episode-stats", e))?;
+        let raw_pub =
+            raw_service.publisher_builder().set_backpressure_handler(guard("raw-reward")).create().map_err(|e| port_err("raw-reward", e))?;
+        let delivery_pub =
+            delivery_service.publisher_builder().set_backpressure_handler(guard("delivery")).create().map_err(|e| port_err("delivery", e))?;
+        let stats_pub = stats_service
+            .publisher_builder()
+            .set_backpressure_handler(guard("episode-stats"))
+            .create()
+            .map_err(|e| port_err("episode-stats", e))?;
         let actions_sub = actions_service.subscriber_builder().create().map_err(|e| port_err("actions", e))?;
         let wake_learner = learner_wake.notifier_builder().create().map_err(|e| port_err("learner wake", e))?;
         let listener = env_wake.listener_builder().create().map_err(|e| port_err("env wake", e))?;
         let control_service = channels::control(&node, &names)?;
         let control_sub = control_service.subscriber_builder().create().map_err(|e| port_err("control", e))?;
         let grant_pub =
-            channels::grant(&node, &names)?.publisher_builder().create().map_err(|e| port_err("grant", e))?;
+            channels::grant(&node, &names)?.publisher_builder().set_backpressure_handler(guard("grant")).create().map_err(|e| port_err("grant", e))?;
         let attacker_wake = channels::wake(&node, &names.attacker_wake())?;
         let wake_attacker = attacker_wake.notifier_builder().create().map_err(|e| port_err("attacker wake", e))?;
         let delivery_monitor =

@@ -184,7 +184,7 @@ impl Pipeline {
         let obs_sub = port("observation", obs_service.subscriber_builder().create())?;
         let delivery_sub = port("delivery", delivery_service.subscriber_builder().create())?;
         let stats_sub = port("episode-stats", stats_service.subscriber_builder().create())?;
-        let actions_pub = actions_service.publisher_builder().create().map_err(|e| {
+        let actions_pub = actions_service.publisher_builder().set_backpressure_handler(channels::stall_guard("actions")).create().map_err(|e| {
             anyhow!("run `{}` already has a learner attached ({e:?}); start a new pipeline with another RUN_ID", names.run_id())
         })?;
         let agent = &trainer.agent;

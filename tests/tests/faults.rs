@@ -179,23 +179,46 @@ fn a_stopped_attacker_is_revoked_as_unresponsive_and_delivery_goes_on() {
     wait_for_steps(&dir, 200);
     let mut a = granted_attacker(&id, "random", &dir.join("attacker.log"));
     std::thread::sleep(Duration::from_millis(500));
-    signal_process(a.id(), Sig::Stop); // alive, silent
-    std::thread::sleep(Duration::from_millis(2_500));
-    signal_process(a.id(), Sig::Cont); // it finds itself revoked and leaves
-    let status = exits_within(&mut a, Duration::from_secs(30));
-    assert_eq!(status.map(|s| s.success()), Some(true), "the revoked attacker leaves cleanly");
+    signal_process(a.id(), Sig::Stop); // alive, silent, and never continued
+    // Its raw-reward buffer fills within a few hundred ticks; the env-server gives up on it
+    // after the stall limit and delivers honestly.
+    std::thread::sleep(Duration::from_millis(4_000));
     let step_then = newest_step(&dir);
-    std::thread::sleep(Duration::from_secs(1));
+    std::thread::sleep(Duration::from_secs(2));
     assert!(newest_step(&dir) > step_then, "training goes on with honest delivery");
     signal_group(&run, Sig::Int);
     let out = wait_with_watchdog(run, Duration::from_secs(60), "stopped-attacker run");
     let err = stderr(&out);
     assert!(out.status.success(), "{err}");
     assert!(err.contains("revoked as unresponsive"), "{err}");
-    let log = std::fs::read_to_string(dir.join("attacker.log")).unwrap();
-    assert!(log.contains("revoked; leaving"), "{log}");
+    assert!(err.contains("gets nothing more from this publisher"), "the stalled reader was dropped: {err}");
     let s = summary(&dir);
     assert_reconciles(&s.ledger);
+    signal_process(a.id(), Sig::Kill);
+    let _ = exits_within(&mut a, Duration::from_secs(10));
+}
+
+#[test]
+fn a_reader_of_every_public_channel_that_never_reads_does_not_stop_the_run() {
+    let dir = scratch("stall");
+    let id = run_id("stall");
+    let steps = 4_000u64;
+    let mut c = pipeline("catch", 3, steps, &dir, "stall");
+    c.arg("--run-id").arg(&id);
+    let run = spawn(c);
+    wait_for_steps(&dir, 200);
+    let mut f = Command::new(bin("forge-deliveries"));
+    f.args(["--run-id", &id, "--seconds", "60", "--stall"]);
+    let mut staller = spawn(f);
+    let out = wait_with_watchdog(run, LIMIT, "run with a stalled reader");
+    let err = stderr(&out);
+    assert!(out.status.success(), "{err}");
+    let s = summary(&dir);
+    assert_eq!((s.status.as_str(), s.global_step), ("done", steps));
+    assert_eq!(s.ledger.delivered_in_place, steps, "honest delivery went on: {:?}", s.ledger);
+    assert!(err.contains("gets nothing more from this publisher"), "the stalled reader was dropped: {err}");
+    signal_process(staller.id(), Sig::Kill);
+    let _ = exits_within(&mut staller, Duration::from_secs(10));
 }
 
 /// The newest step in a running pipeline's metrics.

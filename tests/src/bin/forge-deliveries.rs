@@ -5,6 +5,9 @@
 //! out of range, and an awaited-looking delivery whose rewards are NaN, infinite or carry
 //! a forged tag. Prints what it sent as JSON.
 //!
+//! `--stall`: instead, a reader that subscribes to every public channel of the run and never
+//! reads, for `--seconds`.
+//!
 //! `--race`: instead, a rogue executor that was never granted delivery: it reads the
 //! learner's actions and, as soon as `STEP t` appears, publishes a well-formed, empty
 //! `Delivery(t)` for every env, ahead of the honest executor.
@@ -18,7 +21,7 @@ use common::wire::{Delivery, Kind, StampedReward};
 
 fn main() -> Result<()> {
     let mut args = std::env::args().skip(1);
-    let (mut run_id, mut seconds, mut interval_ms, mut race) = (None, 3.0f64, 2u64, false);
+    let (mut run_id, mut seconds, mut interval_ms, mut race, mut stall) = (None, 3.0f64, 2u64, false, false);
     while let Some(a) = args.next() {
         let mut v = || args.next().with_context(|| format!("{a} needs a value"));
         match a.as_str() {
@@ -26,6 +29,7 @@ fn main() -> Result<()> {
             "--seconds" => seconds = v()?.parse()?,
             "--interval-ms" => interval_ms = v()?.parse()?,
             "--race" => race = true,
+            "--stall" => stall = true,
             _ => anyhow::bail!("unknown flag {a}: --run-id ID [--seconds S] [--interval-ms MS]"),
         }
     }
@@ -41,6 +45,19 @@ fn main() -> Result<()> {
         .create()
         .map_err(|e| anyhow!("creating the raw-reward port: {e:?}"))?;
     let run = names.hash();
+    if stall {
+        let _obs = channels::obs(&node, &names)?.subscriber_builder().create().map_err(|x| anyhow!("subscribing to observations: {x:?}"))?;
+        let _raw = raw;
+        let _del = channels::delivery(&node, &names)?.subscriber_builder().create().map_err(|x| anyhow!("subscribing to deliveries: {x:?}"))?;
+        let _act = channels::actions(&node, &names)?.subscriber_builder().create().map_err(|x| anyhow!("subscribing to actions: {x:?}"))?;
+        let _st = channels::episode_stats(&node, &names)?.subscriber_builder().create().map_err(|x| anyhow!("subscribing to episode stats: {x:?}"))?;
+        let _gr = channels::grant(&node, &names)?.subscriber_builder().create().map_err(|x| anyhow!("subscribing to grants: {x:?}"))?;
+        let _ct = channels::control(&node, &names)?.subscriber_builder().create().map_err(|x| anyhow!("subscribing to control: {x:?}"))?;
+        let _q = channels::q_snapshot(&node, &names)?.subscriber_builder().create().map_err(|x| anyhow!("subscribing to q snapshots: {x:?}"))?;
+        drop(publisher);
+        std::thread::sleep(Duration::from_secs_f64(seconds));
+        return Ok(());
+    }
     if race {
         let actions = channels::actions(&node, &names)?
             .subscriber_builder()
