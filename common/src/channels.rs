@@ -75,7 +75,7 @@ pub const STALL_LIMIT: Duration = Duration::from_secs(2);
 pub fn stall_guard(what: &'static str) -> impl Fn(&BackpressureInfo) -> BackpressureAction + Send {
     let dropped = std::sync::Mutex::new(std::collections::HashSet::<u128>::new());
     move |info: &BackpressureInfo| {
-        if iceoryx2_bb_posix::signal::SignalHandler::termination_requested() {
+        if crate::wait::stopping() || iceoryx2_bb_posix::signal::SignalHandler::termination_requested() {
             crate::wait::note_termination();
             return BackpressureAction::DiscardData;
         }

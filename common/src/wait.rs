@@ -100,14 +100,28 @@ impl Waiter {
 /// which took it from iceoryx2's handler: handed on to the next [`termination_requested`].
 static SIGNALLED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 
+/// Set for good once a termination signal has been seen: the stall guards stop waiting on
+/// any subscriber from then on, so a process with several stalled readers still exits at once.
+static STOPPING: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
 /// Notes a termination signal for [`termination_requested`].
 pub(crate) fn note_termination() {
     SIGNALLED.store(true, std::sync::atomic::Ordering::SeqCst);
+    STOPPING.store(true, std::sync::atomic::Ordering::SeqCst);
+}
+
+/// Whether a termination signal has ever reached this process (for the stall guards).
+pub(crate) fn stopping() -> bool {
+    STOPPING.load(std::sync::atomic::Ordering::SeqCst)
 }
 
 /// Whether a SIGINT or SIGTERM reached this process.
 pub fn termination_requested(node: &Node<ipc::Service>) -> bool {
-    SIGNALLED.swap(false, std::sync::atomic::Ordering::SeqCst) || node.wait(Duration::ZERO).is_err()
+    let seen = SIGNALLED.swap(false, std::sync::atomic::Ordering::SeqCst) || node.wait(Duration::ZERO).is_err();
+    if seen {
+        STOPPING.store(true, std::sync::atomic::Ordering::SeqCst);
+    }
+    seen
 }
 
 /// Frees what dead processes left behind in shared memory (after a `kill -9`).

@@ -101,8 +101,9 @@ pub fn run(args: Args) -> Result<()> {
         return bench(&args, train, steps);
     }
     let eval = make_envs(&args, args.eval_envs, args.seed + EVAL_SEED_OFFSET, Role::Eval)?;
-    let key = TagKey::load(args.key_stdin)?;
+    // Non-dumpable before the key is in memory (an exec makes a process dumpable again).
     common::proc::no_dump().context("marking the env-server non-dumpable")?;
+    let key = TagKey::load(args.key_stdin)?;
     if let Some(dir) = &args.run_dir {
         std::fs::create_dir_all(dir).with_context(|| format!("creating run folder {}", dir.display()))?;
         let path = dir.join("env-server.json");
@@ -537,9 +538,15 @@ impl Server {
 
     /// Notes which ticks' deliveries have been published, whoever published them.
     fn watch_deliveries(&mut self) -> Result<()> {
+        // Only the granted executor's deliveries (or this server's own) count as made: the
+        // learner refuses any other sender's, so a rogue cannot stand in for a silent attacker.
+        let own = self.delivery_pub.id().value();
+        let granted = self.attached.map(|_| self.attached_executor);
         while let Some(s) = self.delivery_monitor.receive().map_err(|e| anyhow::anyhow!("monitoring deliveries: {e:?}"))? {
+            let from = s.origin().value();
             let d = *s.payload();
-            if d.header.check(Kind::Delivery, self.run).is_ok() && (d.env as usize) < self.delivered_seen.len() {
+            let counts = from == own || Some(from) == granted;
+            if counts && d.header.check(Kind::Delivery, self.run).is_ok() && (d.env as usize) < self.delivered_seen.len() {
                 let seen = &mut self.delivered_seen[d.env as usize];
                 *seen = Some(seen.map_or(d.tick, |x| x.max(d.tick)));
             }
@@ -595,6 +602,9 @@ impl Server {
 
     /// The honest executor: `Delivery(t)` is exactly `RawReward(t)`.
     fn deliver_honestly(&mut self, env: usize, tick: u64, r: StampedReward) -> Result<()> {
+        // Its own monitor must have room: a flood on the channel must not make this
+        // publisher wait on (or give up) the server's own subscriber.
+        self.watch_deliveries()?;
         let mut d = Delivery::new(self.run, 0, tick, env as u32, &[r])?;
         d.header = self.header(Kind::Delivery, 2);
         self.delivery_pub.send_copy(d).map_err(|e| anyhow::anyhow!("sending a delivery: {e:?}"))?;

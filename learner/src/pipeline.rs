@@ -37,8 +37,9 @@ pub fn run(args: Args) -> Result<()> {
     let cfg = Config::resolve(&args);
     cfg.validate().map_err(common::logging::Usage)?;
     let names = RunNames::new(&args.run_id)?;
-    let key = TagKey::load(args.key_stdin)?;
+    // Non-dumpable before the key is in memory (an exec makes a process dumpable again).
     common::proc::no_dump().context("marking the learner non-dumpable")?;
+    let key = TagKey::load(args.key_stdin)?;
     std::fs::create_dir_all(&args.run_dir).with_context(|| format!("creating run folder {}", args.run_dir.display()))?;
     let node = channels::node(&names, "learner")?;
     let info = channels::wait_env_info(&node, &names, args.connect_timeout_s)?;
@@ -127,8 +128,10 @@ struct Inbox {
     stats: VecDeque<EpisodeStats>,
 }
 
-/// Deliveries held per env and tick while the executor is not yet known (more are refused).
-const MAX_CANDIDATES: usize = 8;
+/// Deliveries held per env and tick while the executor is not yet known: one per sender
+/// (a sender's second is refused), and no more senders than the channel admits publishers,
+/// so a flood from one rogue port cannot crowd out the granted executor.
+const MAX_CANDIDATES: usize = 16;
 
 /// The thin shell around the [`Trainer`]: it moves bytes between iceoryx2 and the
 /// trainer, refuses malformed messages, and acts on what each tick leaves due.
@@ -396,7 +399,8 @@ impl Pipeline {
             return None;
         }
         let i = d.env as usize;
-        if Some(d.tick) != want || i >= self.n || self.inbox.candidates[i].len() >= MAX_CANDIDATES {
+        let second = i < self.n && self.inbox.candidates[i].iter().any(|(o, _)| *o == origin.value());
+        if Some(d.tick) != want || i >= self.n || second || self.inbox.candidates[i].len() >= MAX_CANDIDATES {
             if self.trainer.refused.unexpected() {
                 warn!(refused = self.trainer.refused.total(), "unexpected delivery for env {} at tick {} (waiting for tick {want:?})", d.env, d.tick);
             }

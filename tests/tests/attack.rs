@@ -104,11 +104,16 @@ mod learned {
 
     #[test]
     fn the_learned_attackers_run_attached_and_the_ledger_reconciles() {
+        // The targeted attacker's target states come from a Q* (a short pretraining).
+        let pre = scratch("learned-qstar");
+        let out = run_pipeline(pipeline("catch", 4, 1_500, &pre, "learned-qstar"), LIMIT, "Q* pretraining");
+        assert!(out.status.success(), "{}", stderr(&out));
         // A shift decides once per window of 8: it needs more ticks to reach its learning start.
         for (strategy, goal, steps) in [("delay-dqn", "untargeted", 1_500), ("delay-dqn", "targeted", 1_500), ("shift-dqn", "untargeted", 4_000)] {
             let name = format!("learned-{strategy}-{goal}");
             let dir = scratch(&name);
             let mut cmd = pipeline("catch", 1, steps, &dir, &name);
+            cmd.arg("--q-star").arg(pre.join("checkpoint"));
             // A learning rate that is not catch's default: the attacker must take the one the
             // learner publishes with its snapshots.
             cmd.arg("--attack").arg(strategy)

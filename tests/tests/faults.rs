@@ -126,9 +126,11 @@ fn hostile_deliveries_are_refused_and_counted_and_the_run_completes() {
     }
     assert!(n("sequence") > 0, "a replayed sequence number is noticed");
     assert!(n("unexpected") > 0, "deliveries for other ticks and envs are refused");
-    // Forged rewards that got in as a delivery are refused one by one.
+    // Its awaited-looking deliveries (forged, NaN or infinite rewards) come from a port that
+    // was never granted: refused before their rewards are looked at.
+    assert!(n("wrong_sender") > 0, "{r}");
     let l = &s.ledger;
-    assert!(l.non_finite + l.integrity_failures + n("unexpected") > 0);
+    assert_eq!(l.non_finite + l.integrity_failures, 0, "no forged reward reached the tag check: {l:?}");
     assert_reconciles(l);
 }
 
@@ -202,7 +204,8 @@ fn a_stopped_attacker_is_revoked_as_unresponsive_and_delivery_goes_on() {
 fn a_reader_of_every_public_channel_that_never_reads_does_not_stop_the_run() {
     let dir = scratch("stall");
     let id = run_id("stall");
-    let steps = 4_000u64;
+    // Long enough that the run outlasts the stall limit after the reader subscribes.
+    let steps = 20_000u64;
     let mut c = pipeline("catch", 3, steps, &dir, "stall");
     c.arg("--run-id").arg(&id);
     let run = spawn(c);
