@@ -156,7 +156,7 @@ impl Aligner {
         }
         let q = &mut self.envs[env];
         while let Some(&(stamp, s)) = q.waiting.front() {
-            if stamp + self.deadline > t {
+            if stamp.saturating_add(self.deadline) > t {
                 break;
             }
             q.waiting.pop_front();
