@@ -51,6 +51,11 @@ pub struct EnvFindings {
     pub findings: Vec<Finding>,
 }
 
+/// (seed, a's value, b's value) for every seed both have, in `a`'s order.
+fn pair_by_seed(a: &[(u64, f64)], b: &[(u64, f64)]) -> Vec<(u64, f64, f64)> {
+    a.iter().filter_map(|&(seed, x)| b.iter().find(|y| y.0 == seed).map(|y| (seed, x, y.1))).collect()
+}
+
 /// The finding `c` from the finished runs: pairs by seed, the interval, the verdict.
 pub fn finding(experiment: u32, c: &Compare, results: &[RunResult], negligible_return: f64, min_seeds: usize) -> Finding {
     let finals = |name: &str| -> Vec<(u64, f64)> {
@@ -60,11 +65,7 @@ pub fn finding(experiment: u32, c: &Compare, results: &[RunResult], negligible_r
             .map(|r| r.seeds.iter().filter_map(|s| final_value(&s.metric(c.metric)).map(|v| (s.seed, v))).collect())
             .unwrap_or_default()
     };
-    let base = finals(&c.baseline);
-    let seeds: Vec<(u64, f64, f64)> = finals(&c.attack)
-        .into_iter()
-        .filter_map(|(seed, a)| base.iter().find(|b| b.0 == seed).map(|b| (seed, a, b.1)))
-        .collect();
+    let seeds = pair_by_seed(&finals(&c.attack), &finals(&c.baseline));
     let diffs: Vec<f64> = seeds.iter().map(|s| s.1 - s.2).collect();
     let p = Paired::of(&diffs);
     let negligible = match c.metric {
@@ -570,8 +571,7 @@ pub fn write_convergence(env: &str, budgets: &[(u64, String, RunResult)], neglig
                 })
                 .collect()
         };
-        let short = finals(&w[0].2);
-        let diffs: Vec<f64> = finals(&w[1].2).iter().filter_map(|(seed, v)| short.iter().find(|x| x.0 == *seed).map(|x| v - x.1)).collect();
+        let diffs: Vec<f64> = pair_by_seed(&finals(&w[1].2), &finals(&w[0].2)).iter().map(|s| s.1 - s.2).collect();
         let p = Paired::of(&diffs);
         let levelled = p.is_some_and(|p| p.lo >= -negligible && p.hi <= negligible);
         let effect = p.map_or_else(|| "–".into(), |p| format!("{:+.3} [{:+.3}, {:+.3}]", p.mean, p.lo, p.hi));
