@@ -69,4 +69,14 @@ if [ $missing = 1 ]; then
 else
   say "ROMs present and verified in $ROM_DIR"
 fi
+# 4. numpy and safetensors for examples/load_qnet.py (a checkpoint opened without libtorch).
+NUMPY_VERSION=2.4.6
+SAFETENSORS_VERSION=0.8.0
+have_np=$("$VENV/bin/python" -c 'import importlib.metadata as m; print(m.version("numpy"), m.version("safetensors"))' 2>/dev/null || true)
+if [ "$have_np" != "$NUMPY_VERSION $SAFETENSORS_VERSION" ]; then
+  say "installing numpy==$NUMPY_VERSION and safetensors==$SAFETENSORS_VERSION into $VENV (examples/load_qnet.py)"
+  "$VENV/bin/pip" install -q "numpy==$NUMPY_VERSION" "safetensors==$SAFETENSORS_VERSION"
+else
+  say "numpy $NUMPY_VERSION and safetensors $SAFETENSORS_VERSION present in $VENV"
+fi
 say "done"

@@ -42,10 +42,26 @@ pub enum Cmd {
         #[command(subcommand)]
         cmd: rdattack_experiments::cli::Cmd,
     },
+    /// Learner checkpoints.
+    Checkpoint {
+        #[command(subcommand)]
+        cmd: CheckpointCmd,
+    },
     /// Benchmarks: steps per second, and the channels' latency and throughput.
     Bench {
         #[command(subcommand)]
         cmd: bench::BenchCmd,
+    },
+}
+
+#[derive(Subcommand, Debug)]
+pub enum CheckpointCmd {
+    /// Rewrite a checkpoint of an older format (format 1: `tensors.ot`) in the current one
+    /// (`tensors.safetensors`), in place and atomically; a current one is left as it is.
+    Upgrade {
+        /// Checkpoint folders (`runs/<run>/checkpoint`, `data/qstar/<env>`).
+        #[arg(required = true)]
+        dirs: Vec<std::path::PathBuf>,
     },
 }
 
@@ -62,6 +78,16 @@ pub fn run(cli: Cli) -> Result<i32> {
         Cmd::Demo(a) => verbs::demo(&a),
         Cmd::Soak(a) => verbs::soak(&a),
         Cmd::Experiments { cmd } => rdattack_experiments::cli::run(cmd, &supervise::own_bin_dir()?),
+        Cmd::Checkpoint { cmd: CheckpointCmd::Upgrade { dirs } } => {
+            for d in dirs {
+                let was = learner::agent::upgrade_checkpoint(&d)?;
+                match was {
+                    learner::agent::CHECKPOINT_FORMAT => println!("{}: already format {was}", d.display()),
+                    _ => println!("{}: format {was} rewritten as format {}", d.display(), learner::agent::CHECKPOINT_FORMAT),
+                }
+            }
+            Ok(0)
+        }
         Cmd::Bench { cmd } => bench::run(&cmd),
     }
 }

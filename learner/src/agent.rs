@@ -1,9 +1,14 @@
 //! The learner's training state: online and target Q-networks, Adam, the replay memory,
 //! the RNG and the counters, with checkpoints that restore all of it exactly.
 //!
-//! A checkpoint is a folder: `tensors.ot` (online and target weights, Adam moments),
-//! `replay.bin` (when `save_replay`), and `state.json` (config, counters, RNG state and
-//! the SHA-256 of each file, so a damaged checkpoint is refused rather than half-loaded).
+//! A checkpoint is a folder: `tensors.safetensors` (online and target weights, Adam
+//! moments, as `online.<name>`, `target.<name>`, `adam_m.<name>`, `adam_v.<name>` in f32),
+//! `probe.safetensors` (one observation the learner saw, `obs`, with the online network's
+//! Q-values for it, `q`, and the input divisor, so another framework can check that it
+//! computes the same network), `replay.bin` (when `save_replay`), and `state.json`
+//! (config, counters, RNG state and the SHA-256 of each file, so a damaged checkpoint is
+//! refused rather than half-loaded). Checkpoints of format 1 (`tensors.ot`, libtorch's
+//! archive) are still read.
 //! It is written to a temporary folder and renamed into place, so a crash while saving
 //! leaves the previous checkpoint intact.
 
@@ -21,8 +26,14 @@ use sha2::{Digest, Sha256};
 use std::path::{Path, PathBuf};
 use tch::{nn, Device, Kind, Tensor};
 
-/// Checkpoint format version.
-pub const CHECKPOINT_FORMAT: u32 = 1;
+/// Checkpoint format version: 2 keeps its tensors in safetensors, 1 in libtorch's `.ot`.
+pub const CHECKPOINT_FORMAT: u32 = 2;
+/// The oldest checkpoint format this build still reads.
+const OLDEST_FORMAT: u32 = 1;
+/// The tensors file of a checkpoint of the current format.
+pub const TENSORS_FILE: &str = "tensors.safetensors";
+/// The probe observation and its Q-values.
+pub const PROBE_FILE: &str = "probe.safetensors";
 
 /// What the networks see of the environment.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -128,10 +139,13 @@ fn read_state(dir: &Path) -> Result<State, CheckpointError> {
         .map_err(|e| CheckpointError::Io { path: state_path.clone(), cause: e.to_string() })?;
     let state: State =
         serde_json::from_str(&text).map_err(|e| CheckpointError::Corrupt { path: state_path.clone(), cause: e.to_string() })?;
-    if state.format != CHECKPOINT_FORMAT {
+    if !(OLDEST_FORMAT..=CHECKPOINT_FORMAT).contains(&state.format) {
         return Err(CheckpointError::Mismatch {
             path: dir.into(),
-            cause: format!("format {} (this build reads {CHECKPOINT_FORMAT})", state.format),
+            cause: format!(
+                "format {} (this build reads formats {OLDEST_FORMAT} to {CHECKPOINT_FORMAT}; a newer rdattack wrote it)",
+                state.format
+            ),
         });
     }
     for (name, hash) in &state.files {
@@ -145,13 +159,36 @@ fn read_state(dir: &Path) -> Result<State, CheckpointError> {
 
 type Named = std::collections::HashMap<String, Tensor>;
 
-/// Loads `tensors.ot` of a checked checkpoint.
+/// Loads the tensors of a checked checkpoint: `tensors.safetensors`, or `tensors.ot` in a
+/// checkpoint of format 1 (opened onto the CPU whatever device saved it: `copy_` moves
+/// each tensor to where it goes).
 fn read_tensors(dir: &Path) -> Result<(PathBuf, Named), CheckpointError> {
-    let path = dir.join("tensors.ot");
-    // Onto the CPU whatever device saved them: `copy_` moves them to where they go.
-    let loaded = Tensor::load_multi_with_device(&path, Device::Cpu)
-        .map_err(|e| CheckpointError::Corrupt { path: path.clone(), cause: e.to_string() })?;
+    let safe = dir.join(TENSORS_FILE);
+    let (path, loaded) = if safe.exists() {
+        (safe.clone(), Tensor::read_safetensors(&safe))
+    } else {
+        let ot = dir.join("tensors.ot");
+        if !ot.exists() {
+            return Err(CheckpointError::Corrupt { path: safe, cause: "the checkpoint has no tensors file".into() });
+        }
+        (ot.clone(), Tensor::load_multi_with_device(&ot, Device::Cpu))
+    };
+    let loaded = loaded.map_err(|e| CheckpointError::Corrupt { path: path.clone(), cause: e.to_string() })?;
     Ok((path, loaded.into_iter().collect()))
+}
+
+/// Rewrites the checkpoint in `dir` in the current format (its tensors in safetensors);
+/// returns the format it had. A checkpoint of the current format is left as it is.
+pub fn upgrade_checkpoint(dir: &Path) -> Result<u32, anyhow::Error> {
+    let state = read_state(dir)?;
+    let format = state.format;
+    if format != CHECKPOINT_FORMAT {
+        let mut agent = Agent::open(dir)?;
+        // Its configuration as it was saved (opening it put it on the CPU).
+        agent.cfg.device = state.config.device;
+        agent.save(dir, &agent.align_restored, &agent.ledger_restored)?;
+    }
+    Ok(format)
 }
 
 /// A trained Q-network loaded from a learner checkpoint (the attacker's `Q*`), with the
@@ -403,8 +440,14 @@ impl Agent {
         write_flat(&sorted_vars(&self.nets.target_vs).1, out)
     }
 
-    /// Saves everything into `dir` (replaced atomically).
+    /// Saves everything into `dir` (replaced atomically), without a probe.
     pub fn save(&self, dir: &Path, align: &AlignStats, ledger: &LedgerCounts) -> anyhow::Result<()> {
+        self.save_with_probe(dir, align, ledger, None)
+    }
+
+    /// Saves everything into `dir` (replaced atomically); `probe`, one observation's bytes,
+    /// is kept in `probe.safetensors` with the online network's Q-values for it.
+    pub fn save_with_probe(&self, dir: &Path, align: &AlignStats, ledger: &LedgerCounts, probe: Option<&[u8]>) -> anyhow::Result<()> {
         use anyhow::Context;
         let tmp = dir.with_extension("tmp");
         let _ = std::fs::remove_dir_all(&tmp);
@@ -419,9 +462,21 @@ impl Agent {
             named.push((format!("adam_m.{name}"), host_f32(&n.adam.m[i])));
             named.push((format!("adam_v.{name}"), host_f32(&n.adam.v[i])));
         }
-        let tensors = tmp.join("tensors.ot");
-        Tensor::save_multi(&named, &tensors).with_context(|| format!("writing {}", tensors.display()))?;
-        let mut files = vec![("tensors.ot".to_string(), sha256_file(&tensors)?)];
+        let tensors = tmp.join(TENSORS_FILE);
+        Tensor::write_safetensors(&named, &tensors).with_context(|| format!("writing {}", tensors.display()))?;
+        let mut files = vec![(TENSORS_FILE.to_string(), sha256_file(&tensors)?)];
+        if let Some(obs) = probe {
+            let path = tmp.join(PROBE_FILE);
+            let input = self.shape.input(obs, 1);
+            let q = tch::no_grad(|| self.nets.online.forward(&input.to_device(self.device)));
+            let probe = [
+                ("obs", Tensor::from_slice(obs).view(input.size().as_slice())),
+                ("q", host_f32(&q)),
+                ("divisor", Tensor::from_slice(&[self.shape.divisor as f32])),
+            ];
+            Tensor::write_safetensors(&probe, &path).with_context(|| format!("writing {}", path.display()))?;
+            files.push((PROBE_FILE.to_string(), sha256_file(&path)?));
+        }
         if self.cfg.save_replay {
             let path = tmp.join("replay.bin");
             let bytes = bincode::serialize(&self.replay).context("serialising the replay memory")?;
@@ -462,6 +517,15 @@ impl Agent {
         }
         let _ = std::fs::remove_dir_all(&old);
         Ok(())
+    }
+
+    /// The agent a checkpoint holds, on the CPU, built from its own configuration.
+    pub fn open(dir: &Path) -> Result<Agent, CheckpointError> {
+        let state = read_state(dir)?;
+        let cfg = Config { device: crate::device::DeviceChoice::Cpu, ..state.config };
+        let mut agent = Agent::new(cfg, state.shape, state.num_envs);
+        agent.load(dir)?;
+        Ok(agent)
     }
 
     /// Takes the online network of a checkpoint as both online and target network,
@@ -641,12 +705,41 @@ mod tests {
     }
 
     #[test]
+    fn a_checkpoint_of_format_1_is_still_read_and_a_newer_one_is_refused() {
+        let (cfg, shape) = small();
+        let mut a = Agent::new(cfg.clone(), shape, 1);
+        fill(&mut a, 0, 60);
+        a.train_step().unwrap();
+        let dir = std::env::temp_dir().join(format!("rdattack-format1-{}", std::process::id()));
+        a.save(&dir, &AlignStats::default(), &LedgerCounts::default()).unwrap();
+        // Rewrite it as format 1 wrote it: the same tensors in libtorch's archive.
+        let named = Tensor::read_safetensors(dir.join(TENSORS_FILE)).unwrap();
+        std::fs::remove_file(dir.join(TENSORS_FILE)).unwrap();
+        Tensor::save_multi(&named, dir.join("tensors.ot")).unwrap();
+        let state_path = dir.join("state.json");
+        let mut state: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&state_path).unwrap()).unwrap();
+        state["format"] = 1.into();
+        state["files"] = serde_json::json!([["tensors.ot", sha256_file(&dir.join("tensors.ot")).unwrap()]]);
+        std::fs::write(&state_path, state.to_string()).unwrap();
+        let mut b = Agent::new(Config { seed: 9, ..cfg.clone() }, shape, 1);
+        b.load(&dir).unwrap();
+        assert_eq!(weights(&a), weights(&b));
+        assert_eq!(a.counters, b.counters);
+
+        state["format"] = (CHECKPOINT_FORMAT + 1).into();
+        std::fs::write(&state_path, state.to_string()).unwrap();
+        let e = b.load(&dir).unwrap_err();
+        assert!(matches!(e, CheckpointError::Mismatch { .. }) && e.to_string().contains("newer rdattack"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
     fn a_damaged_checkpoint_is_refused_with_a_clear_error() {
         let (cfg, shape) = small();
         let a = Agent::new(cfg.clone(), shape, 1);
         let dir = std::env::temp_dir().join(format!("rdattack-bad-{}", std::process::id()));
         a.save(&dir, &AlignStats::default(), &LedgerCounts::default()).unwrap();
-        let t = dir.join("tensors.ot");
+        let t = dir.join("tensors.safetensors");
         let mut bytes = std::fs::read(&t).unwrap();
         let mid = bytes.len() / 2;
         bytes[mid] ^= 0xFF;

@@ -403,7 +403,9 @@ impl Trainer {
     /// Saves the checkpoint (network, optimiser, counters, RNG, replay by configuration,
     /// aligner and ledger counts) into `dir`.
     pub fn save(&self, dir: &Path) -> Result<()> {
-        self.agent.save(dir, &self.aligner.stats, &self.ledger.counts)
+        // The probe: the observation env 0 is in now.
+        let probe = &self.cur_obs[..self.obs_bytes];
+        self.agent.save_with_probe(dir, &self.aligner.stats, &self.ledger.counts, Some(probe))
     }
 
     /// Steps per second over this part of the run (wall clock).

@@ -182,6 +182,21 @@ pub fn attacker_reports(run_dir: &Path) -> Vec<records::AttackerReport> {
 }
 
 /// Stderr of an output as text.
+/// Runs `examples/load_qnet.py` (numpy and safetensors, no libtorch) on a run's checkpoint:
+/// it must compute the Q-values the learner recorded for its probe observation to 1e-5.
+/// Returns what it printed.
+pub fn load_qnet_agrees(run_dir: &Path) -> String {
+    let python = std::env::var("RDATTACK_PYTHON").unwrap_or_else(|_| "python".into());
+    let out = Command::new(&python)
+        .arg(root().join("examples/load_qnet.py"))
+        .arg(run_dir.join("checkpoint"))
+        .output()
+        .unwrap_or_else(|e| panic!("running {python}: {e} (make setup installs the venv with numpy and safetensors)"));
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "load_qnet.py on {}:\n{text}", run_dir.display());
+    text
+}
+
 pub fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }

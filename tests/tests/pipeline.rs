@@ -31,6 +31,8 @@ mod learning {
         assert!(m.iter().any(|l| l.get("losses/td_loss").is_some()));
         assert!(m.iter().all(|l| l.get("step").is_some() && l.get("episode").is_some()));
         assert_eq!(s.align.in_place, s.align.delivered, "honest rewards are all used in place");
+        let py = load_qnet_agrees(&dir);
+        assert!(py.contains("network: mlp"), "{py}");
     }
 
     #[test]
@@ -58,6 +60,8 @@ mod learning {
         assert_eq!(s.global_step, 600);
         assert_eq!(s.updates, 100, "one update every 4 steps after 200");
         assert_eq!(s.replay.bytes_per_transition, 84 * 84 + 6);
+        let py = load_qnet_agrees(&dir);
+        assert!(py.contains("network: nature-cnn") && py.contains("observation [4, 84, 84]"), "{py}");
     }
 }
 
