@@ -136,7 +136,7 @@ mod resume {
         let first = scratch("corrupt-1");
         let out = run_pipeline(pipeline("catch", 6, 800, &first, "corrupt-1"), LIMIT, "run to checkpoint");
         assert!(out.status.success(), "{}", stderr(&out));
-        let t = first.join("checkpoint/tensors.ot");
+        let t = first.join("checkpoint/tensors.safetensors");
         let mut bytes = std::fs::read(&t).unwrap();
         let n = bytes.len();
         bytes[n / 2] ^= 0x5A;
