@@ -91,6 +91,9 @@ pub struct Args {
     /// share the cores, and several libtorch pools on few cores slow every process down).
     #[arg(long, default_value_t = 1)]
     pub threads: i32,
+    /// Record no channel latencies (raw rewards, Q snapshots) and write no channel file.
+    #[arg(long)]
+    pub no_telemetry: bool,
     /// List the strategies and exit.
     #[arg(long)]
     pub list: bool,
@@ -171,7 +174,7 @@ impl LearnerView {
     }
 
     /// Takes in what arrived; messages of another run or a malformed shape are ignored.
-    fn read(&mut self, run: u64) -> Result<()> {
+    fn read(&mut self, run: u64, telemetry: &mut common::telemetry::Recorder) -> Result<()> {
         while let Some(a) = self.act_sub.receive().map_err(|e| anyhow!("receiving actions: {e:?}"))? {
             let a = *a.payload();
             if a.header.check(Kind::Actions, run).is_ok() && a.command == common::wire::command::STEP && (a.n as usize) <= a.actions.len() {
@@ -194,6 +197,7 @@ impl LearnerView {
         }
         while let Some(qs) = self.q_sub.receive().map_err(|e| anyhow!("receiving Q snapshots: {e:?}"))? {
             let h = *qs.user_header();
+            telemetry.record(common::telemetry::hop::SNAPSHOTS, h.header.sent_ns);
             let n = h.n_params as usize;
             let payload = qs.payload();
             let with_target = h.target == 1 && payload.len() == 2 * n;
@@ -394,6 +398,8 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
     let mut delivery_seq = 0u64;
     let started = Instant::now();
     let mut ticks_done = 0u64;
+    let process = format!("attacker-{}-{}", args.strategy, std::process::id());
+    let mut telemetry = common::telemetry::Recorder::new(args.run_dir.as_deref(), &process, !args.no_telemetry);
     let mut tick_seconds = 0f64;
 
     let outcome: Result<()> = loop {
@@ -402,6 +408,7 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
             progressed = true;
             let r: RawReward = *s.payload();
             r.header.check(Kind::RawReward, run).context("a raw reward was refused")?;
+            telemetry.record(common::telemetry::hop::RAW_REWARDS, r.header.sent_ns);
             raw_seq.accept("raw rewards", r.header.seq)?;
             grants.read(run)?;
             let t = r.reward.stamp;
@@ -413,7 +420,7 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
             if slot.iter().all(|x| x.is_some()) {
                 let raws = pending.remove(&t).expect("just filled");
                 if let Some(v) = view.as_mut() {
-                    v.read(run)?;
+                    v.read(run, &mut telemetry)?;
                 }
                 let tick_started = Instant::now();
                 for (env, raw) in raws.into_iter().enumerate() {
@@ -430,8 +437,9 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
         }
         grants.read(run)?;
         if let Some(v) = view.as_mut() {
-            v.read(run)?;
+            v.read(run, &mut telemetry)?;
         }
+        telemetry.tick();
         if let Some(x) = grants.revoked {
             if grants.granted.is_none() || pending.keys().all(|&t| t >= x) {
                 info!(from_tick = x, "revoked; leaving");
@@ -454,6 +462,9 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
         }
     };
     core.leave();
+    if let Err(e) = telemetry.write() {
+        warn!("channel telemetry: {e:#}");
+    }
     info!(ticks = ticks_done, stats = ?core.stats, "attacker done");
     if let Some(dir) = &args.run_dir {
         std::fs::create_dir_all(dir)?;

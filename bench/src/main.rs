@@ -102,6 +102,11 @@ enum Cmd {
         #[arg(long, default_value = "channel-bench.json")]
         out: PathBuf,
     },
+    /// Run one case and print its results as one JSON line.
+    Case {
+        #[command(flatten)]
+        case: Case,
+    },
     /// One process of a case.
     Role {
         #[arg(long, value_enum)]
@@ -133,6 +138,12 @@ fn real_main() -> Result<()> {
             Ok(())
         }
         Cmd::Run { ticks, throughput_ticks, out } => report::run_all(ticks, throughput_ticks, &out),
+        Cmd::Case { case } => {
+            let mut r = run_case(&case)?;
+            r.name = case.run_id.clone();
+            println!("{}", serde_json::to_string(&r)?);
+            Ok(())
+        }
     }
 }
 

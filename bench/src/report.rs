@@ -2,54 +2,11 @@
 
 use crate::{run_case, Case, Transport, Wait};
 use anyhow::{Context, Result};
-use hdrhistogram::Histogram;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::Path;
 
-/// Latency percentiles of one hop, in microseconds.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct HopStats {
-    pub count: u64,
-    pub p50_us: f64,
-    pub p99_us: f64,
-    pub p999_us: f64,
-    pub max_us: f64,
-    pub mean_us: f64,
-}
-
-/// Histograms of a process's hops.
-pub struct Hops(BTreeMap<&'static str, Histogram<u64>>);
-
-impl Hops {
-    pub fn new() -> Self {
-        Hops(BTreeMap::new())
-    }
-    /// Records one latency in ns (a clock step backwards is recorded as 0).
-    pub fn record(&mut self, hop: &'static str, sent_ns: u64, recv_ns: u64) {
-        let h = self.0.entry(hop).or_insert_with(|| Histogram::new_with_bounds(1, 60_000_000_000, 3).expect("bounds"));
-        let _ = h.record(recv_ns.saturating_sub(sent_ns).max(1));
-    }
-    pub fn stats(&self) -> BTreeMap<String, HopStats> {
-        let us = |v: u64| v as f64 / 1000.0;
-        self.0
-            .iter()
-            .map(|(k, h)| {
-                (
-                    k.to_string(),
-                    HopStats {
-                        count: h.len(),
-                        p50_us: us(h.value_at_quantile(0.5)),
-                        p99_us: us(h.value_at_quantile(0.99)),
-                        p999_us: us(h.value_at_quantile(0.999)),
-                        max_us: us(h.max()),
-                        mean_us: h.mean() / 1000.0,
-                    },
-                )
-            })
-            .collect()
-    }
-}
+pub use common::telemetry::{HopStats, Hops};
 
 /// What one process reports.
 #[derive(Debug, Clone, Serialize, Deserialize)]

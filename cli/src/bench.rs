@@ -26,6 +26,8 @@ use crate::supervise::{self, own_bin_dir, Output, RunArgs, StopSignals};
 pub enum BenchCmd {
     /// Steps per second: env-only, pipeline, in-process; the learned attacker's cost per tick.
     Sps(SpsArgs),
+    /// A catch run's channel telemetry under `random` beside channel-bench's same case.
+    Telemetry(TelemetryArgs),
     /// Latency per hop and deliveries/s over iceoryx2 against Unix sockets (channel-bench).
     Channel {
         /// Where the JSON results go.
@@ -55,9 +57,27 @@ pub struct SpsArgs {
     pub step_reps: usize,
 }
 
+/// `rdattack bench telemetry`.
+#[derive(Debug, Clone, Args)]
+pub struct TelemetryArgs {
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Catch training steps of each run.
+    #[arg(long, default_value_t = 6000)]
+    pub steps: u64,
+    /// Ticks of the channel-bench case.
+    #[arg(long, default_value_t = 20_000)]
+    pub ticks: u64,
+    /// How every reader waits, in the runs and in the case: `event` blocks at once (the
+    /// pipeline's default), `spin` polls for 20 us first (RDATTACK_SPIN_US=20 in the runs).
+    #[arg(long, value_parser = ["event", "spin"], default_value = "event")]
+    pub wait: String,
+}
+
 pub fn run(cmd: &BenchCmd) -> Result<i32> {
     match cmd {
         BenchCmd::Sps(a) => sps(a),
+        BenchCmd::Telemetry(a) => telemetry(a),
         BenchCmd::Channel { out, rest } => {
             if let Some(d) = out.parent() {
                 std::fs::create_dir_all(d)?;
@@ -107,7 +127,34 @@ impl Bench {
 
     /// A training run without evaluation; its summary and, attacked, its attacker's report.
     fn train(&self, env: EnvKind, steps: u64, flags: &str, attacked: bool) -> Result<(Summary, Option<AttackerReport>)> {
-        let name = format!("{}{}", env.name(), if attacked { "-delay-dqn" } else { "" });
+        self.train_with(env, steps, flags, if attacked { Some("delay-dqn") } else { None }, true)
+    }
+
+    /// [`Bench::train`] under any attack (`delay-dqn` untargeted), with channel telemetry on or off.
+    fn train_with(
+        &self,
+        env: EnvKind,
+        steps: u64,
+        flags: &str,
+        attack: Option<&str>,
+        telemetry: bool,
+    ) -> Result<(Summary, Option<AttackerReport>)> {
+        let label = if telemetry { "" } else { "-no-telemetry" };
+        self.train_labelled(env, steps, flags, attack, telemetry, label)
+    }
+
+    /// [`Bench::train_with`] in the run folder `<env>[-<attack>]<label>`.
+    fn train_labelled(
+        &self,
+        env: EnvKind,
+        steps: u64,
+        flags: &str,
+        attack: Option<&str>,
+        telemetry: bool,
+        label: &str,
+    ) -> Result<(Summary, Option<AttackerReport>)> {
+        let attacked = attack.is_some();
+        let name = format!("{}{}{label}", env.name(), attack.map_or(String::new(), |a| format!("-{a}")));
         let dir = self.tmp.join(&name);
         let mut r = RunArgs::new(env);
         r.seed = self.seed;
@@ -117,9 +164,10 @@ impl Bench {
         r.eval_envs = Some(0);
         r.q_star = Some("none".into());
         r.learner_flags = vec![format!("--no-progress {flags}")];
-        if attacked {
-            r.attack = Some("delay-dqn".into());
-            r.goal = Some(Goal::Untargeted);
+        r.no_telemetry = !telemetry;
+        if let Some(a) = attack {
+            r.attack = Some(a.into());
+            r.goal = (a == "delay-dqn").then_some(Goal::Untargeted);
         }
         let log = self.tmp.join(format!("{name}.log"));
         let ended = supervise::run(&r, &self.stop, &Output::File(log.clone()))?;
@@ -190,10 +238,12 @@ fn measure(b: &Bench, a: &SpsArgs) -> Result<i32> {
     let c_env = b.env_only(EnvKind::Catch, 1_000_000)?;
     let (c_train, _) = b.train(EnvKind::Catch, a.catch_steps, "--learning-starts 500 --eval-every-episodes 0", false)?;
     let c_in = b.in_process(EnvKind::Catch, a.catch_steps, &["--learning-starts", "500"])?;
+    let (c_quiet, _) = b.train_with(EnvKind::Catch, a.catch_steps, "--learning-starts 500 --eval-every-episodes 0", None, false)?;
     println!("[bench-sps] pong: env-only 5,000 steps; training {} steps (learning starts at 500, one update per 4 steps)", a.pong_steps);
     let p_env = b.env_only(EnvKind::Pong, 5000)?;
     let pong_flags = "--learning-starts 500 --buffer-size 20000 --eval-every-episodes 0";
     let (p_train, _) = b.train(EnvKind::Pong, a.pong_steps, pong_flags, false)?;
+    let (p_quiet, _) = b.train_with(EnvKind::Pong, a.pong_steps, pong_flags, None, false)?;
     let p_in = b.in_process(EnvKind::Pong, a.pong_steps, &["--learning-starts", "500", "--buffer-size", "20000"])?;
     println!(
         "[bench-sps] attacked: catch {} steps and pong {} steps (learning starts at 200) under delay-dqn --goal untargeted",
@@ -223,6 +273,12 @@ fn measure(b: &Bench, a: &SpsArgs) -> Result<i32> {
         );
     }
     println!("in-process fp32: the same learner, env, schedule and seed in one process, f32 updates (the CleanRL-shaped baseline)");
+    println!();
+    println!("{:6} {:>22} {:>23} {:>12}", "env", "telemetry on (steps/s)", "telemetry off (steps/s)", "cost");
+    for (name, on, off) in [("catch", &c_train, &c_quiet), ("pong", &p_train, &p_quiet)] {
+        println!("{name:6} {:>22.1} {:>23.1} {:>11.1}%", on.sps, off.sps, 100.0 * (1.0 - on.sps / off.sps));
+    }
+    println!("telemetry: every message's latency into a histogram, a channel row every 1,000 ticks; off: --no-telemetry (one run each: the cost is within run-to-run noise when it is small)");
     println!();
     println!(
         "{:32} {:>6} {:>12} {:>13} {:>9} {:>17} {:>16} {:>14} {:>9}",
@@ -265,5 +321,72 @@ fn measure(b: &Bench, a: &SpsArgs) -> Result<i32> {
     for g in &goals {
         println!("{}", g.line());
     }
+    Ok(0)
+}
+
+/// A catch run under `random` (the learner's default overlap, then `--overlap false`) with
+/// channel telemetry, against channel-bench's case of the same shape: one env, catch's
+/// 50-byte frames, the `random` strategy, event waits (the pipeline's default). Its
+/// delivery hop (executor to learner) and raw-reward hop (env-server to executor), p50 and
+/// p99 side by side.
+fn telemetry(a: &TelemetryArgs) -> Result<i32> {
+    let tmp = std::env::temp_dir().join(format!("rdattack-bench-telemetry-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp)?;
+    // Inherited by the runs' processes (before any thread of this one starts).
+    std::env::set_var("RDATTACK_SPIN_US", if a.wait == "spin" { "20" } else { "0" });
+    let b = Bench { bin: own_bin_dir()?, tmp: tmp.clone(), seed: a.seed, stop: StopSignals::install()? };
+    let r = telemetry_in(&b, a);
+    let _ = std::fs::remove_dir_all(&tmp);
+    r
+}
+
+fn telemetry_in(b: &Bench, a: &TelemetryArgs) -> Result<i32> {
+    use common::telemetry::{hop, HopStats};
+    println!("[bench-telemetry] machine: {}", rdattack_experiments::runner::machine());
+    let flags = "--learning-starts 500 --eval-every-episodes 0";
+    let mut runs = Vec::new();
+    for (label, extra) in [("overlap (default)", ""), ("--overlap false", " --overlap false")] {
+        println!("[bench-telemetry] catch, seed {}, {} steps under random, {label}, {} waits", a.seed, a.steps, a.wait);
+        let tag = if extra.is_empty() { "-overlap" } else { "-no-overlap" };
+        let (s, _) = b.train_labelled(EnvKind::Catch, a.steps, &format!("{flags}{extra}"), Some("random"), true, tag)?;
+        let dir = b.tmp.join(format!("catch-random{tag}"));
+        let rows = common::records::read_metric_rows(&dir.join(common::records::METRICS_FILE))?
+            .into_iter()
+            .filter(|r| matches!(r, common::records::MetricRow::Channel(_)))
+            .count();
+        runs.push((label, s, rows));
+    }
+    println!("[bench-telemetry] channel-bench: {} ticks, 1 env, 50-byte frames, strategy random, {} waits", a.ticks, a.wait);
+    let case_dir = b.tmp.join("case");
+    let mut c = Command::new(b.bin.join("channel-bench"));
+    c.args(["case", "--ticks", &a.ticks.to_string(), "--envs", "1", "--frame-bytes", "50", "--strategy", "random"])
+        .args(["--wait", &a.wait, "--run-id", &format!("bench-telemetry-{}", std::process::id())])
+        .arg("--dir")
+        .arg(&case_dir);
+    let case: serde_json::Value = json_of(c, "channel-bench case")?;
+    let bench_hop = |role: &str, name: &str| -> Result<HopStats> {
+        serde_json::from_value(case[role]["hops"][name].clone()).with_context(|| format!("channel-bench reported no {name:?} hop"))
+    };
+    let pairs = [(hop::DELIVERIES, bench_hop("sink", "delivery -> sink")?), (hop::RAW_REWARDS, bench_hop("executor", "raw -> executor")?)];
+    println!();
+    println!("{:28} {:12} {:>8} {:>10} {:>10} {:>17} {:>9}", "source", "hop", "messages", "p50 us", "p99 us", "p50 / bench p50", "within 2x");
+    for (h, bench) in &pairs {
+        println!("{:28} {:12} {:>8} {:>10.1} {:>10.1} {:>17} {:>9}", "channel-bench case", h, bench.count, bench.p50_us, bench.p99_us, "1.00", "-");
+        for (label, s, _) in &runs {
+            let Some(got) = s.channel.hops.get(*h) else { bail!("the {label} run recorded no {h} hop") };
+            let ratio = got.p50_us / bench.p50_us;
+            let within = (0.5..=2.0).contains(&ratio);
+            let src = format!("catch run, {label}");
+            println!("{src:28} {h:12} {:>8} {:>10.1} {:>10.1} {ratio:>17.2} {:>9}", got.count, got.p50_us, got.p99_us, if within { "yes" } else { "NO" });
+        }
+    }
+    println!();
+    for (label, s, rows) in &runs {
+        println!(
+            "catch run, {label}: {rows} channel rows in metrics.jsonl, {:.0} deliveries/s, {:.0} steps/s",
+            s.channel.deliveries_per_s, s.sps
+        );
+    }
+    println!("a run's latency is the message's stamp to the moment its reader took it: with overlap the learner trains while the tick's delivery waits, so the delivery hop holds the learner's update time; without overlap it waits for the delivery, as channel-bench's sink does");
     Ok(0)
 }

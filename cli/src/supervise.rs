@@ -107,6 +107,10 @@ pub struct RunArgs {
     /// Seconds between forwarding a stop and SIGKILL to what is still alive.
     #[arg(long, default_value_t = 60.0)]
     pub grace_s: f64,
+    /// Measure no channel latencies: `--no-telemetry` to the env-server and the attacker,
+    /// `--telemetry-every 0` to the learner (what telemetry costs: `make bench-sps`).
+    #[arg(long)]
+    pub no_telemetry: bool,
 }
 
 impl RunArgs {
@@ -287,6 +291,9 @@ fn plan(a: &RunArgs) -> Result<Plan> {
     if attack.is_some() {
         env_server.extend([s(&"--attach-wait-s"), s(&60)]);
     }
+    if a.no_telemetry {
+        env_server.push(s(&"--no-telemetry"));
+    }
     env_server.extend(split_all(&a.env_flags, "--env-flags")?);
 
     let mut learner = vec![
@@ -316,6 +323,9 @@ fn plan(a: &RunArgs) -> Result<Plan> {
     if a.resume {
         learner.extend([s(&"--resume"), run_dir.join("checkpoint").display().to_string()]);
     }
+    if a.no_telemetry {
+        learner.extend([s(&"--telemetry-every"), s(&0)]);
+    }
     learner.extend(split_all(&a.learner_flags, "--learner-flags")?);
 
     let attack_flags = split_all(&a.attack_flags, "--attack-flags")?;
@@ -337,6 +347,9 @@ fn plan(a: &RunArgs) -> Result<Plan> {
             v.extend([s(&"--goal"), s(&g.name())]);
         }
         v.extend(device.iter().flatten().cloned());
+        if a.no_telemetry {
+            v.push(s(&"--no-telemetry"));
+        }
         v.extend(attack_flags.iter().cloned());
         v
     });
@@ -468,6 +481,7 @@ pub fn run(a: &RunArgs, stop: &StopSignals, out: &Output) -> Result<Ended> {
     let mut esc = Escalation { stop, handled: 0, since: None, killed: false, grace: Duration::from_secs_f64(a.grace_s) };
     let ended = |kids: &mut Vec<Kid>, esc: &mut Escalation, code: i32| -> Result<Ended> {
         finish(kids, esc, &p.run_id, &say);
+        complete_channel_summary(&p.run_dir, launched);
         say(format!("[run] exit {code}; run folder {}", p.run_dir.display()));
         Ok(Ended { code, run_dir: p.run_dir.clone() })
     };
@@ -538,6 +552,20 @@ pub fn run(a: &RunArgs, stop: &StopSignals, out: &Output) -> Result<Ended> {
 }
 
 /// Whether the run folder holds a summary written since `t`.
+/// Once every process has stopped and written its channel file for the last time, the
+/// summary's channel totals take them all (the learner wrote it before the others stopped).
+fn complete_channel_summary(run_dir: &Path, launched: std::time::SystemTime) {
+    if !summary_since(run_dir, launched) {
+        return;
+    }
+    let Ok(mut s) = common::records::Summary::read(run_dir) else { return };
+    if s.channel.hops.is_empty() {
+        return;
+    }
+    s.channel.hops = common::telemetry::totals(run_dir);
+    let _ = common::records::write_json(&run_dir.join(common::records::SUMMARY_FILE), &s);
+}
+
 fn summary_since(run_dir: &Path, t: std::time::SystemTime) -> bool {
     std::fs::metadata(run_dir.join(common::records::SUMMARY_FILE)).and_then(|m| m.modified()).is_ok_and(|m| m >= t)
 }

@@ -12,6 +12,8 @@
 //! - [`clock`]: the monotonic host clock every message is stamped with.
 //! - [`records`]: the typed files of a run folder (summary, metric rows, attacker report,
 //!   experiment marker) that writers and readers share.
+//! - [`telemetry`]: the one-way latency of every hop, in HDR histograms, and the files
+//!   the processes keep of them in a run folder.
 //! - [`wait`]: the one wait loop of every pipeline process, with its timings.
 //! - [`proc`]: signals between the project's processes (the one kill(2) binding).
 
@@ -23,6 +25,7 @@ pub mod names;
 pub mod proc;
 pub mod records;
 pub mod tag;
+pub mod telemetry;
 pub mod wait;
 pub mod wire;
 

@@ -98,6 +98,9 @@ pub struct Summary {
     pub align_pending: AlignPending,
     /// The checkpoint folder, when it was saved.
     pub checkpoint: Option<PathBuf>,
+    /// Channel latencies over the run (wall-clock dependent; empty with `--telemetry-every 0`).
+    #[serde(default)]
+    pub channel: ChannelSummary,
 }
 
 impl Summary {
@@ -330,8 +333,56 @@ pub struct TrainRow {
     pub attack_refused_messages: u64,
 }
 
-/// Fields of metric lines whose values depend on wall-clock time rather than on the seed.
+/// A `metrics.jsonl` line written every `--telemetry-every` ticks: per hop
+/// ([`crate::telemetry::hop`]) `channel/<hop>/count`, `p50_us`, `p99_us`, `p999_us`,
+/// `max_us` over the messages received since the last such line, and
+/// `channel/deliveries_per_s`. Every `channel/` field is wall-clock dependent.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct ChannelRow {
+    pub step: u64,
+    pub episode: u64,
+    /// Seconds since the last channel line.
+    #[serde(rename = "channel/window_s")]
+    pub window_s: f64,
+    #[serde(rename = "channel/deliveries_per_s")]
+    pub deliveries_per_s: f64,
+    /// `channel/<hop>/<figure>`.
+    #[serde(flatten)]
+    pub hops: std::collections::BTreeMap<String, f64>,
+}
+
+impl ChannelRow {
+    /// The row's fields of one hop, if it had messages in the window.
+    pub fn hop(&self, hop: &str) -> Option<crate::telemetry::HopStats> {
+        let f = |k: &str| self.hops.get(&format!("channel/{hop}/{k}")).copied();
+        Some(crate::telemetry::HopStats {
+            count: f("count")? as u64,
+            p50_us: f("p50_us")?,
+            p99_us: f("p99_us")?,
+            p999_us: f("p999_us")?,
+            max_us: f("max_us")?,
+            mean_us: f("mean_us").unwrap_or(f64::NAN),
+        })
+    }
+}
+
+/// What a run's channels carried, as `summary.json` says it: every hop's latency over the
+/// whole run (the learner's own hops and the other processes' files as they last wrote them).
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+pub struct ChannelSummary {
+    /// Deliveries taken by the learner per second of its run.
+    pub deliveries_per_s: f64,
+    pub hops: std::collections::BTreeMap<String, crate::telemetry::HopStats>,
+}
+
+/// Fields of metric lines whose values depend on wall-clock time rather than on the seed
+/// (and every field under `channel/`: see [`is_wall_clock`]).
 pub const WALL_CLOCK_FIELDS: &[&str] = &["charts/SPS", "time/elapsed_s"];
+
+/// Whether a metrics field depends on wall-clock time rather than on the seed.
+pub fn is_wall_clock(field: &str) -> bool {
+    WALL_CLOCK_FIELDS.contains(&field) || field.starts_with("channel/")
+}
 
 /// One line of `metrics.jsonl`, whichever kind it is.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -340,6 +391,7 @@ pub enum MetricRow {
     Eval(EvalRow),
     Train(TrainRow),
     Episode(EpisodeRow),
+    Channel(ChannelRow),
 }
 
 /// Every line of a metrics file; a line that is none of the three kinds is an error naming it.

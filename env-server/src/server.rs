@@ -68,6 +68,9 @@ pub struct Args {
     /// run` hands it over) instead of RDATTACK_KEY.
     #[arg(long)]
     pub key_stdin: bool,
+    /// Record no channel latencies (the actions hop) and write no channel-env-server.json.
+    #[arg(long)]
+    pub no_telemetry: bool,
     /// Benchmark only: step the training instances this many times with random actions,
     /// without any IPC, print env-only steps/s as JSON and exit.
     #[arg(long)]
@@ -167,6 +170,7 @@ struct Server {
     actions_sub: iceoryx2::port::subscriber::Subscriber<ipc::Service, Actions, ()>,
     wake_learner: iceoryx2::port::notifier::Notifier<ipc::Service>,
     waiter: Waiter,
+    telemetry: common::telemetry::Recorder,
     _wake_services: (channels::Event, channels::Event, channels::Event),
     control_service: channels::PubSub<Control>,
     control_sub: iceoryx2::port::subscriber::Subscriber<ipc::Service, Control, ()>,
@@ -282,6 +286,7 @@ impl Server {
             actions_sub,
             wake_learner,
             waiter: Waiter::new(listener, common::wait::spin_for("env-server")),
+            telemetry: common::telemetry::Recorder::new(args.run_dir.as_deref(), "env-server", !args.no_telemetry),
             _wake_services: (learner_wake, env_wake, attacker_wake),
             control_service,
             control_sub,
@@ -316,6 +321,8 @@ impl Server {
             if let Some(sample) = self.actions_sub.receive().map_err(|e| anyhow::anyhow!("receiving actions: {e:?}"))? {
                 let a = *sample.payload();
                 a.header.check(Kind::Actions, self.run).context("an actions message was refused")?;
+                self.telemetry.record(common::telemetry::hop::ACTIONS, a.header.sent_ns);
+                self.telemetry.tick();
                 self.actions_seq.accept("actions", a.header.seq)?;
                 if a.n as usize > MAX_ENVS {
                     bail!("malformed actions message: n = {} > {MAX_ENVS}", a.n);
@@ -352,6 +359,15 @@ impl Server {
     }
 
     fn serve(mut self) -> Result<()> {
+        let served = self.serve_inner();
+        // The latencies up to the end, whatever ended it.
+        if let Err(e) = self.telemetry.write() {
+            tracing::warn!("channel telemetry: {e:#}");
+        }
+        served
+    }
+
+    fn serve_inner(&mut self) -> Result<()> {
         // The learner subscribes before it sends START, so nothing published after it is missed.
         match self.next_command(false)? {
             Some(a) if a.command == command::START => {}

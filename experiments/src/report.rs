@@ -125,7 +125,7 @@ impl SeedRun {
             match r {
                 MetricRow::Eval(e) => evals.push((e.episode as f64, e.ret, e.success_rate)),
                 MetricRow::Episode(e) => train_success.extend(e.success_rate.map(|s| (e.episode as f64, s))),
-                MetricRow::Train(_) => {}
+                MetricRow::Train(_) | MetricRow::Channel(_) => {}
             }
         }
         let summary = Summary::read(dir)?;

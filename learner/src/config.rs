@@ -136,6 +136,10 @@ pub struct Args {
     /// No progress bar (it is also hidden when stderr is not a terminal).
     #[arg(long)]
     pub no_progress: bool,
+    /// Write a `channel/...` row (every hop's latency percentiles since the last row, and
+    /// deliveries/s) to metrics.jsonl every this many ticks; 0: record no latencies at all.
+    #[arg(long, default_value_t = 1000)]
+    pub telemetry_every: u64,
     /// Read the run's integrity key from the first line of standard input (as `rdattack
     /// run` hands it over) instead of RDATTACK_KEY.
     #[arg(long)]

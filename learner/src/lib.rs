@@ -13,6 +13,7 @@
 pub mod adam;
 pub mod agent;
 pub mod align;
+pub mod channel;
 pub mod config;
 pub mod device;
 pub mod dqn;

@@ -15,6 +15,7 @@ use common::channels;
 use common::records::{self, AlignPending, LedgerSummary, ReplaySummary, Summary};
 use common::names::RunNames;
 use common::tag::TagKey;
+use common::telemetry::hop;
 use common::wire::{
     command, phase, Actions, Delivery, EnvInfo, EpisodeStats, Header, Kind, ObsHeader, QHeader, SeqCheck, WireError,
     MAX_ENVS,
@@ -167,6 +168,7 @@ struct Pipeline {
     stats_seq: SeqCheck,
     inbox: Inbox,
     metrics: Metrics,
+    channel: crate::channel::Channel,
     progress: ProgressBar,
     last_log: Instant,
 }
@@ -249,6 +251,7 @@ impl Pipeline {
                 stats: VecDeque::new(),
             },
             metrics,
+            channel: crate::channel::Channel::new(args.run_dir.clone(), args.telemetry_every),
             progress,
             last_log: Instant::now(),
             trainer,
@@ -277,6 +280,7 @@ impl Pipeline {
                 got_any = true;
                 let h = *s.user_header();
                 h.header.check(Kind::Obs, self.run).context("an observation was refused")?;
+                self.channel.record(hop::OBSERVATIONS, h.header.sent_ns, common::clock::monotonic_ns());
                 self.obs_seq.accept("observations", h.header.seq)?;
                 let i = h.env as usize;
                 let limit = if ph == phase::TRAIN { self.n } else { self.e };
@@ -294,10 +298,12 @@ impl Pipeline {
             }
             while let Some(s) = self.delivery_sub.receive().map_err(|e| anyhow!("receiving deliveries: {e:?}"))? {
                 got_any = true;
+                let recv_ns = common::clock::monotonic_ns();
                 let d = *s.payload();
                 let origin = s.origin();
                 drop(s);
                 if let Some(d) = self.admit_delivery(d, origin, deliveries_for) {
+                    self.channel.record(hop::DELIVERIES, d.header.sent_ns, recv_ns);
                     self.inbox.candidates[d.env as usize].push((origin.value(), d));
                 }
             }
@@ -351,6 +357,7 @@ impl Pipeline {
                 let granted = Some(o) == executor || o == self.server_delivery;
                 if granted && !taken {
                     taken = true;
+                    self.channel.delivery_taken();
                 } else {
                     counted.push((granted, i, o));
                 }
@@ -456,6 +463,11 @@ impl Pipeline {
             }
             if due.evaluate && self.e > 0 && !self.evaluate()? {
                 return Ok(End::Interrupted);
+            }
+            if self.channel.due(t + 1) {
+                let c = &self.trainer.agent.counters;
+                let row = self.channel.row(c.global_step, c.episodes);
+                self.metrics.write_row(&row)?;
             }
             if due.checkpoint {
                 self.save_checkpoint()?;
@@ -649,6 +661,7 @@ impl Pipeline {
                 transitions_waiting: t.aligner.transitions_waiting(),
             },
             checkpoint: saved.is_ok().then(|| self.checkpoint_dir()),
+            channel: self.channel.summary(),
         };
         let path = self.run_dir.join(records::SUMMARY_FILE);
         records::write_json(&path, &summary)?;

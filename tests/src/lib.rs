@@ -155,9 +155,7 @@ pub fn metrics_without_wall_clock(run_dir: &Path) -> Vec<Value> {
     text.lines()
         .map(|l| {
             let mut v: Value = serde_json::from_str(l).expect("each metrics line is JSON");
-            for f in records::WALL_CLOCK_FIELDS {
-                v.as_object_mut().expect("a JSON object").remove(*f);
-            }
+            v.as_object_mut().expect("a JSON object").retain(|k, _| !records::is_wall_clock(k));
             v
         })
         .collect()

@@ -367,3 +367,62 @@ mod supervisor {
         assert_eq!(seen.len(), 2, "exit codes seen: {seen:?}");
     }
 }
+
+mod telemetry {
+    use super::*;
+    use common::records::{read_metric_rows, MetricRow, METRICS_FILE};
+    use common::telemetry::hop;
+
+    fn channel_rows(dir: &std::path::Path) -> Vec<common::records::ChannelRow> {
+        read_metric_rows(&dir.join(METRICS_FILE))
+            .unwrap()
+            .into_iter()
+            .filter_map(|r| match r {
+                MetricRow::Channel(c) => Some(c),
+                _ => None,
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_run_under_random_records_every_hop_and_no_telemetry_records_none() {
+        let dir = scratch("telemetry-on");
+        let mut cmd = pipeline("catch", 4, 3_000, &dir, "telemetry-on");
+        cmd.args(["--attack", "random", "--eval-envs", "0"]);
+        let out = run_pipeline(cmd, LIMIT, "catch under random");
+        assert!(out.status.success(), "{}", stderr(&out));
+        let rows = channel_rows(&dir);
+        assert_eq!(rows.iter().map(|r| r.step).collect::<Vec<_>>(), [1000, 2000, 3000], "a row every 1,000 ticks");
+        for r in &rows {
+            let d = r.hop(hop::DELIVERIES).expect("the delivery hop in every row");
+            assert_eq!(d.count, 1000, "one delivery a tick: {r:?}");
+            assert!(d.p50_us > 0.0 && d.p50_us <= d.p99_us && d.p99_us <= d.max_us, "{d:?}");
+            // The first window also holds Obs(0), which START asked for.
+            let obs = if r.step == 1000 { 1001 } else { 1000 };
+            assert_eq!(r.hop(hop::OBSERVATIONS).expect("observations").count, obs);
+            assert!(r.deliveries_per_s > 0.0);
+        }
+        // The attacker's and the env-server's hops come from their files; a window may miss
+        // the last half second of them, the summary has them all.
+        assert!(rows.iter().any(|r| r.hop(hop::RAW_REWARDS).is_some() && r.hop(hop::ACTIONS).is_some()), "{rows:?}");
+        let s = summary(&dir);
+        assert_eq!(s.channel.hops[hop::DELIVERIES].count, 3000);
+        assert!(s.channel.hops[hop::RAW_REWARDS].count >= 2990, "{:?}", s.channel.hops);
+        assert!(s.channel.hops[hop::ACTIONS].count >= 3000, "{:?}", s.channel.hops);
+
+        let quiet = scratch("telemetry-off");
+        let mut cmd = pipeline("catch", 4, 3_000, &quiet, "telemetry-off");
+        cmd.args(["--attack", "random", "--eval-envs", "0", "--no-telemetry"]);
+        let out = run_pipeline(cmd, LIMIT, "catch under random without telemetry");
+        assert!(out.status.success(), "{}", stderr(&out));
+        assert!(channel_rows(&quiet).is_empty());
+        assert!(summary(&quiet).channel.hops.is_empty());
+        let files: Vec<_> = std::fs::read_dir(&quiet).unwrap().flatten().map(|e| e.file_name()).collect();
+        assert!(!files.iter().any(|f| f.to_string_lossy().starts_with("channel-")), "{files:?}");
+        // Telemetry changes no learning: the same rows but for the channel ones.
+        let strip = |d: &std::path::Path| -> Vec<_> {
+            metrics_without_wall_clock(d).into_iter().filter(|v| v.as_object().unwrap().len() > 2).collect()
+        };
+        assert_eq!(strip(&dir), strip(&quiet));
+    }
+}
