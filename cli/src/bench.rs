@@ -127,23 +127,11 @@ impl Bench {
 
     /// A training run without evaluation; its summary and, attacked, its attacker's report.
     fn train(&self, env: EnvKind, steps: u64, flags: &str, attacked: bool) -> Result<(Summary, Option<AttackerReport>)> {
-        self.train_with(env, steps, flags, if attacked { Some("delay-dqn") } else { None }, true)
+        self.train_labelled(env, steps, flags, attacked.then_some("delay-dqn"), true, "")
     }
 
-    /// [`Bench::train`] under any attack (`delay-dqn` untargeted), with channel telemetry on or off.
-    fn train_with(
-        &self,
-        env: EnvKind,
-        steps: u64,
-        flags: &str,
-        attack: Option<&str>,
-        telemetry: bool,
-    ) -> Result<(Summary, Option<AttackerReport>)> {
-        let label = if telemetry { "" } else { "-no-telemetry" };
-        self.train_labelled(env, steps, flags, attack, telemetry, label)
-    }
-
-    /// [`Bench::train_with`] in the run folder `<env>[-<attack>]<label>`.
+    /// [`Bench::train`] under any attack (`delay-dqn` goes untargeted), with channel
+    /// telemetry on or off, in the run folder `<env>[-<attack>]<label>`.
     fn train_labelled(
         &self,
         env: EnvKind,
@@ -238,12 +226,12 @@ fn measure(b: &Bench, a: &SpsArgs) -> Result<i32> {
     let c_env = b.env_only(EnvKind::Catch, 1_000_000)?;
     let (c_train, _) = b.train(EnvKind::Catch, a.catch_steps, "--learning-starts 500 --eval-every-episodes 0", false)?;
     let c_in = b.in_process(EnvKind::Catch, a.catch_steps, &["--learning-starts", "500"])?;
-    let (c_quiet, _) = b.train_with(EnvKind::Catch, a.catch_steps, "--learning-starts 500 --eval-every-episodes 0", None, false)?;
+    let (c_quiet, _) = b.train_labelled(EnvKind::Catch, a.catch_steps, "--learning-starts 500 --eval-every-episodes 0", None, false, "-quiet")?;
     println!("[bench-sps] pong: env-only 5,000 steps; training {} steps (learning starts at 500, one update per 4 steps)", a.pong_steps);
     let p_env = b.env_only(EnvKind::Pong, 5000)?;
     let pong_flags = "--learning-starts 500 --buffer-size 20000 --eval-every-episodes 0";
     let (p_train, _) = b.train(EnvKind::Pong, a.pong_steps, pong_flags, false)?;
-    let (p_quiet, _) = b.train_with(EnvKind::Pong, a.pong_steps, pong_flags, None, false)?;
+    let (p_quiet, _) = b.train_labelled(EnvKind::Pong, a.pong_steps, pong_flags, None, false, "-quiet")?;
     let p_in = b.in_process(EnvKind::Pong, a.pong_steps, &["--learning-starts", "500", "--buffer-size", "20000"])?;
     println!(
         "[bench-sps] attacked: catch {} steps and pong {} steps (learning starts at 200) under delay-dqn --goal untargeted",
