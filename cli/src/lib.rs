@@ -42,6 +42,16 @@ pub enum Cmd {
         #[command(subcommand)]
         cmd: rdattack_experiments::cli::Cmd,
     },
+    /// Figures of run folders: returns.png (training and evaluation return, success rate)
+    /// and channel.png (the ledger over time, per-hop latency).
+    Plot {
+        /// Run folders (runs/<run>); several are drawn one line each.
+        #[arg(required = true)]
+        run_dirs: Vec<std::path::PathBuf>,
+        /// Where the figures go [default: the run folder, or runs/plots for several].
+        #[arg(long)]
+        out: Option<std::path::PathBuf>,
+    },
     /// Learner checkpoints.
     Checkpoint {
         #[command(subcommand)]
@@ -78,6 +88,13 @@ pub fn run(cli: Cli) -> Result<i32> {
         Cmd::Demo(a) => verbs::demo(&a),
         Cmd::Soak(a) => verbs::soak(&a),
         Cmd::Experiments { cmd } => rdattack_experiments::cli::run(cmd, &supervise::own_bin_dir()?),
+        Cmd::Plot { run_dirs, out } => {
+            let out = out.unwrap_or_else(|| if run_dirs.len() == 1 { run_dirs[0].clone() } else { "runs/plots".into() });
+            for f in rdattack_experiments::runplot::plot_runs(&run_dirs, &out)? {
+                println!("{}", f.display());
+            }
+            Ok(0)
+        }
         Cmd::Checkpoint { cmd: CheckpointCmd::Upgrade { dirs } } => {
             for d in dirs {
                 let was = learner::agent::upgrade_checkpoint(&d)?;

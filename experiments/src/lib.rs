@@ -13,4 +13,5 @@ pub mod grid;
 mod plot;
 pub mod report;
 pub mod runner;
+pub mod runplot;
 pub mod stats;
