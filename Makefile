@@ -28,7 +28,7 @@ PRETRAIN_CLEAN := MITIGATION=none NUM_ENVS=1 EVAL_ENVS= LEARNER_FLAGS= ENV_FLAGS
 # Every target below is one call of the rdattack command (rdattack --help).
 RD    := source scripts/env.sh && target/release/rdattack
 
-.PHONY: help setup build test run run-pong pretrain attach attack-demo sweep experiments report soak plot bench-sps bench-telemetry bench-channel clean distclean
+.PHONY: help setup build test run run-pong pretrain attach attack-demo sweep experiments report soak watch plot bench-sps bench-telemetry bench-channel clean distclean
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | sed 's/:.*## /\t/' | column -t -s $$'\t'
@@ -89,6 +89,10 @@ soak: build ## catch trains while attackers attach, swap, detach and die (kill -
 
 bench-sps: build ## env-only vs full-training steps/s for catch and pong, replay bytes per transition, the learned attacker's cost per tick (CATCH_STEPS PONG_STEPS PONG_ATTACK_STEPS)
 	@$(RD) bench sps --seed $(SEED) $(if $(CATCH_STEPS),--catch-steps $(CATCH_STEPS)) $(if $(PONG_STEPS),--pong-steps $(PONG_STEPS)) $(if $(PONG_ATTACK_STEPS),--pong-attack-steps $(PONG_ATTACK_STEPS))
+
+watch: build ## live view of the running pipeline RUN_ID (or a run folder): step, returns, executor, ledger, latency
+	@test -n "$(RUN_ID)" || { echo 'make watch: name the run, e.g. RUN_ID=catch-s1-...' >&2; exit 2; }
+	@$(RD) watch "$(RUN_ID)"
 
 plot: build ## figures of run folders: RUNS="runs/a runs/b" (OUT=folder): returns.png and channel.png
 	@test -n "$(RUNS)" || { echo 'make plot: name the run folders, e.g. RUNS="runs/catch__s1__..."' >&2; exit 2; }

@@ -16,9 +16,9 @@ PYTHON=${PYTHON:-python3}
 say() { printf '[setup] %s\n' "$*"; }
 
 # 1. Debian packages: cmake and libclang for atari-env-sys (ALE is built from source);
-#    fonts-dejavu-core for the text of the experiment figures.
+#    fonts-dejavu-core for the text of the experiment figures; tmux for the test of `rdattack watch`.
 need_pkgs=()
-for p in cmake libclang-dev zlib1g-dev g++ unzip fonts-dejavu-core; do
+for p in cmake libclang-dev zlib1g-dev g++ unzip fonts-dejavu-core tmux; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || need_pkgs+=("$p")
 done
 if [ ${#need_pkgs[@]} -gt 0 ]; then
@@ -27,7 +27,7 @@ if [ ${#need_pkgs[@]} -gt 0 ]; then
   $SUDO apt-get update -qq
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need_pkgs[@]}"
 else
-  say "Debian packages present (cmake, libclang-dev, zlib1g-dev, g++, unzip, fonts-dejavu-core)"
+  say "Debian packages present (cmake, libclang-dev, zlib1g-dev, g++, unzip, fonts-dejavu-core, tmux)"
 fi
 
 # 2. The venv carrying libtorch for tch.

@@ -12,6 +12,7 @@
 pub mod bench;
 pub mod supervise;
 pub mod verbs;
+pub mod watch;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -42,6 +43,8 @@ pub enum Cmd {
         #[command(subcommand)]
         cmd: rdattack_experiments::cli::Cmd,
     },
+    /// A live view of a running pipeline (read-only: it cannot slow or stop the run).
+    Watch(watch::WatchArgs),
     /// Figures of run folders: returns.png (training and evaluation return, success rate)
     /// and channel.png (the ledger over time, per-hop latency).
     Plot {
@@ -88,6 +91,7 @@ pub fn run(cli: Cli) -> Result<i32> {
         Cmd::Demo(a) => verbs::demo(&a),
         Cmd::Soak(a) => verbs::soak(&a),
         Cmd::Experiments { cmd } => rdattack_experiments::cli::run(cmd, &supervise::own_bin_dir()?),
+        Cmd::Watch(a) => watch::watch(&a),
         Cmd::Plot { run_dirs, out } => {
             let out = out.unwrap_or_else(|| if run_dirs.len() == 1 { run_dirs[0].clone() } else { "runs/plots".into() });
             for f in rdattack_experiments::runplot::plot_runs(&run_dirs, &out)? {

@@ -41,6 +41,12 @@ pub fn signal(pid: u32, sig: Signal) -> bool {
     unsafe { libc::kill(pid as libc::pid_t, sig.number()) == 0 }
 }
 
+/// Whether the process `pid` exists (kill(2) with signal 0: nothing is sent).
+pub fn alive(pid: u32) -> bool {
+    // SAFETY: signal 0 only checks that the process exists and may be signalled.
+    pid > 0 && unsafe { libc::kill(pid as libc::pid_t, 0) == 0 }
+}
+
 /// Sends `sig` to every process of the group `pgid` (led by a process started with
 /// `process_group(0)`); false if the group is empty.
 pub fn signal_group(pgid: u32, sig: Signal) -> bool {

@@ -23,6 +23,72 @@ use crate::wire::WireError;
 pub const SUMMARY_FILE: &str = "summary.json";
 /// The name of the metrics file in a run folder.
 pub const METRICS_FILE: &str = "metrics.jsonl";
+/// The env-server's log of who delivers the rewards, a [`ExecutorEvent`] a line.
+pub const EXECUTORS_FILE: &str = "executors.jsonl";
+
+/// One change of executor: from `tick` on, the attacker `attacker` delivers (`attached`,
+/// `replaced`: it took over from the one attached before) or nobody but the env-server
+/// does (`detached`, `evicted-unresponsive`, `evicted-gone`).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct ExecutorEvent {
+    pub tick: u64,
+    pub event: String,
+    /// The strategy the attacker named when it asked to attach (empty for an eviction).
+    pub strategy: String,
+    /// Its control port's id, in hex.
+    pub attacker: String,
+    /// Wall-clock seconds since the Unix epoch.
+    pub unix_s: u64,
+}
+
+/// Every line of an `executors.jsonl` (a last line cut short is left out).
+pub fn read_executor_events(run_dir: &Path) -> Vec<ExecutorEvent> {
+    std::fs::read_to_string(run_dir.join(EXECUTORS_FILE))
+        .map(|t| t.lines().filter_map(|l| serde_json::from_str(l).ok()).collect())
+        .unwrap_or_default()
+}
+
+/// Where a running pipeline can be found by its run id: the env-server writes
+/// `<RDATTACK_LIVE_DIR or the temp folder's rdattack-live>/<run_id>.json` when it starts with a
+/// run folder and removes it when it stops (`rdattack watch RUN_ID` reads it).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct LiveEntry {
+    pub run_id: String,
+    pub run_dir: PathBuf,
+    /// The env-server's process id.
+    pub pid: u32,
+    pub env: String,
+}
+
+impl LiveEntry {
+    /// The entry's path for `run_id`.
+    pub fn path(run_id: &str) -> PathBuf {
+        let dir = std::env::var_os("RDATTACK_LIVE_DIR").map(PathBuf::from).unwrap_or_else(|| std::env::temp_dir().join("rdattack-live"));
+        dir.join(format!("{run_id}.json"))
+    }
+
+    /// Writes the entry.
+    pub fn write(&self) -> Result<()> {
+        let p = Self::path(&self.run_id);
+        if let Some(d) = p.parent() {
+            std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+        }
+        write_json(&p, self)
+    }
+
+    /// The entry of `run_id`, if a pipeline of that id wrote one.
+    pub fn read(run_id: &str) -> Option<LiveEntry> {
+        read_json(&Self::path(run_id)).ok()
+    }
+
+    /// Removes the entry (only if it is still this process's).
+    pub fn remove(&self) {
+        if Self::read(&self.run_id).is_some_and(|e| e.pid == self.pid) {
+            let _ = std::fs::remove_file(Self::path(&self.run_id));
+        }
+    }
+}
+
 /// The name of the experiment runner's marker in a finished run folder.
 pub const MARKER_FILE: &str = "experiment.json";
 

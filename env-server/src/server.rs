@@ -181,6 +181,8 @@ struct Server {
     attached: Option<u128>,
     /// The port the attached attacker delivers from (its ATTACH named it).
     attached_executor: u128,
+    /// `executors.jsonl` in the run folder: who delivers from which tick.
+    executors: Option<std::fs::File>,
     /// The rewards of the last stepped tick, per env (for a fallback delivery).
     last_raw: Vec<StampedReward>,
     /// Per env, the last tick whose delivery was seen on the delivery channel.
@@ -295,6 +297,7 @@ impl Server {
             delivery_monitor,
             attached: None,
             attached_executor: 0,
+            executors: None,
             last_raw: vec![StampedReward::EMPTY; args.num_envs],
             delivered_seen: vec![None; args.num_envs],
             seqs: [0; 5],
@@ -359,7 +362,21 @@ impl Server {
     }
 
     fn serve(mut self) -> Result<()> {
+        let live = self.args.run_dir.as_ref().map(|d| common::records::LiveEntry {
+            run_id: self.names.run_id().to_string(),
+            run_dir: std::fs::canonicalize(d).unwrap_or_else(|_| d.clone()),
+            pid: std::process::id(),
+            env: self.args.env.name().to_string(),
+        });
+        if let Some(l) = &live {
+            if let Err(e) = l.write() {
+                warn!("rdattack watch will not find this run by its id: {e:#}");
+            }
+        }
         let served = self.serve_inner();
+        if let Some(l) = &live {
+            l.remove();
+        }
         // The latencies up to the end, whatever ended it.
         if let Err(e) = self.telemetry.write() {
             tracing::warn!("channel telemetry: {e:#}");
@@ -531,18 +548,23 @@ impl Server {
             let t = self.tick;
             match c.request {
                 request::ATTACH if self.attached != Some(id) => {
-                    if let Some(old) = self.attached {
+                    let event = if let Some(old) = self.attached {
                         self.send_grant(grant::REVOKED, old, t)?;
                         info!(tick = t, "attacker replaced");
-                    }
+                        "replaced"
+                    } else {
+                        "attached"
+                    };
                     self.attached = Some(id);
                     self.attached_executor = common::wire::join_id(c.executor);
                     self.send_grant(grant::GRANTED, id, t)?;
+                    self.log_executor(t, event, &name, id);
                     info!(tick = t, strategy = %name, "attacker attached; it delivers rewards from this tick");
                 }
                 request::DETACH if self.attached == Some(id) => {
                     self.attached = None;
                     self.send_grant(grant::REVOKED, id, t)?;
+                    self.log_executor(t, "detached", &name, id);
                     info!(tick = t, "attacker detached; honest delivery from this tick");
                 }
                 request::ATTACH | request::DETACH => {}
@@ -612,8 +634,36 @@ impl Server {
             None => warn!(tick = self.tick, "{what}; rewards are delivered honestly again"),
         }
         self.send_grant(grant::REVOKED, id, self.tick)?;
+        self.log_executor(self.tick, if alive { "evicted-unresponsive" } else { "evicted-gone" }, "", id);
         self.wake()?;
         Ok(())
+    }
+
+    /// Appends who delivers from tick `tick` on to `executors.jsonl` (an [`ExecutorEvent`];
+    /// `rdattack watch` reads it). A failed write is logged: it never stops the run.
+    fn log_executor(&mut self, tick: u64, event: &str, strategy: &str, attacker: u128) {
+        use std::io::Write;
+        let Some(dir) = &self.args.run_dir else { return };
+        if self.executors.is_none() {
+            let path = dir.join(common::records::EXECUTORS_FILE);
+            match std::fs::OpenOptions::new().create(true).append(true).open(&path) {
+                Ok(f) => self.executors = Some(f),
+                Err(e) => return warn!("cannot open {}: {e}", path.display()),
+            }
+        }
+        let row = common::records::ExecutorEvent {
+            tick,
+            event: event.to_string(),
+            strategy: strategy.to_string(),
+            attacker: format!("{attacker:032x}"),
+            unix_s: common::clock::unix_time(),
+        };
+        let line = serde_json::to_string(&row).map(|l| l + "\n");
+        if let (Some(f), Ok(l)) = (self.executors.as_mut(), line) {
+            if let Err(e) = f.write_all(l.as_bytes()) {
+                warn!("writing {}: {e}", common::records::EXECUTORS_FILE);
+            }
+        }
     }
 
     /// The honest executor: `Delivery(t)` is exactly `RawReward(t)`.
