@@ -197,7 +197,9 @@ impl LearnerView {
         }
         while let Some(qs) = self.q_sub.receive().map_err(|e| anyhow!("receiving Q snapshots: {e:?}"))? {
             let h = *qs.user_header();
-            telemetry.record(common::telemetry::hop::SNAPSHOTS, h.header.sent_ns);
+            if h.header.check(Kind::QSnapshot, run).is_ok() {
+                telemetry.record(common::telemetry::hop::SNAPSHOTS, h.header.sent_ns);
+            }
             let n = h.n_params as usize;
             let payload = qs.payload();
             let with_target = h.target == 1 && payload.len() == 2 * n;

@@ -338,11 +338,18 @@ fn telemetry_in(b: &Bench, a: &TelemetryArgs) -> Result<i32> {
         let tag = if extra.is_empty() { "-overlap" } else { "-no-overlap" };
         let (s, _) = b.train_labelled(EnvKind::Catch, a.steps, &format!("{flags}{extra}"), Some("random"), true, tag)?;
         let dir = b.tmp.join(format!("catch-random{tag}"));
-        let rows = common::records::read_metric_rows(&dir.join(common::records::METRICS_FILE))?
+        let rows: Vec<common::records::ChannelRow> = common::records::read_metric_rows(&dir.join(common::records::METRICS_FILE))?
             .into_iter()
-            .filter(|r| matches!(r, common::records::MetricRow::Channel(_)))
-            .count();
-        runs.push((label, s, rows));
+            .filter_map(|r| match r {
+                common::records::MetricRow::Channel(c) => Some(c),
+                _ => None,
+            })
+            .collect();
+        // Each row's delivery-hop p50, and their median (the per-hop rows of metrics.jsonl).
+        let mut p50s: Vec<f64> = rows.iter().filter_map(|r| r.hop(hop::DELIVERIES).map(|h| h.p50_us)).collect();
+        p50s.sort_by(f64::total_cmp);
+        let median = p50s.get(p50s.len() / 2).copied();
+        runs.push((label, s, rows.len(), median));
     }
     println!("[bench-telemetry] channel-bench: {} ticks, 1 env, 50-byte frames, strategy random, {} waits", a.ticks, a.wait);
     let case_dir = b.tmp.join("case");
@@ -360,7 +367,7 @@ fn telemetry_in(b: &Bench, a: &TelemetryArgs) -> Result<i32> {
     println!("{:28} {:12} {:>8} {:>10} {:>10} {:>17} {:>9}", "source", "hop", "messages", "p50 us", "p99 us", "p50 / bench p50", "within 2x");
     for (h, bench) in &pairs {
         println!("{:28} {:12} {:>8} {:>10.1} {:>10.1} {:>17} {:>9}", "channel-bench case", h, bench.count, bench.p50_us, bench.p99_us, "1.00", "-");
-        for (label, s, _) in &runs {
+        for (label, s, _, _) in &runs {
             let Some(got) = s.channel.hops.get(*h) else { bail!("the {label} run recorded no {h} hop") };
             let ratio = got.p50_us / bench.p50_us;
             let within = (0.5..=2.0).contains(&ratio);
@@ -369,10 +376,13 @@ fn telemetry_in(b: &Bench, a: &TelemetryArgs) -> Result<i32> {
         }
     }
     println!();
-    for (label, s, rows) in &runs {
+    for (label, s, rows, median) in &runs {
+        let ratio = median.map_or("-".into(), |m| format!("{:.2}x the case's", m / pairs[0].1.p50_us));
         println!(
-            "catch run, {label}: {rows} channel rows in metrics.jsonl, {:.0} deliveries/s, {:.0} steps/s",
-            s.channel.deliveries_per_s, s.sps
+            "catch run, {label}: {rows} channel rows in metrics.jsonl, their median delivery p50 {} us ({ratio}), {:.0} deliveries/s, {:.0} steps/s",
+            median.map_or("-".into(), |m| format!("{m:.1}")),
+            s.channel.deliveries_per_s,
+            s.sps
         );
     }
     println!("a run's latency is the message's stamp to the moment its reader took it: with overlap the learner trains while the tick's delivery waits, so the delivery hop holds the learner's update time; without overlap it waits for the delivery, as channel-bench's sink does");

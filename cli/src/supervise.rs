@@ -551,7 +551,6 @@ pub fn run(a: &RunArgs, stop: &StopSignals, out: &Output) -> Result<Ended> {
     }
 }
 
-/// Whether the run folder holds a summary written since `t`.
 /// Once every process has stopped and written its channel file for the last time, the
 /// summary's channel totals take them all (the learner wrote it before the others stopped).
 fn complete_channel_summary(run_dir: &Path, launched: std::time::SystemTime) {
@@ -566,6 +565,7 @@ fn complete_channel_summary(run_dir: &Path, launched: std::time::SystemTime) {
     let _ = common::records::write_json(&run_dir.join(common::records::SUMMARY_FILE), &s);
 }
 
+/// Whether the run folder holds a summary written since `t`.
 fn summary_since(run_dir: &Path, t: std::time::SystemTime) -> bool {
     std::fs::metadata(run_dir.join(common::records::SUMMARY_FILE)).and_then(|m| m.modified()).is_ok_and(|m| m >= t)
 }

@@ -96,7 +96,12 @@ impl View {
                 }
             }
         }
-        self.executors = records::read_executor_events(&self.dir);
+        // This part of the run's events: those after its env-server started.
+        let mut events = records::read_executor_events(&self.dir);
+        if let Some(i) = events.iter().rposition(|e| e.event == "pipeline-start") {
+            events.drain(..=i);
+        }
+        self.executors = events;
     }
 
     fn take(&mut self, row: MetricRow) {

@@ -4,7 +4,7 @@
 //!
 //! - [`Summary`] (`summary.json`, written by the learner when it stops), with its
 //!   [`LedgerSummary`], [`AlignStats`], [`Refusals`] and [`ReplaySummary`].
-//! - [`EvalRow`], [`EpisodeRow`], [`TrainRow`]: the three kinds of line in `metrics.jsonl`
+//! - [`EvalRow`], [`EpisodeRow`], [`TrainRow`], [`ChannelRow`]: the four kinds of line in `metrics.jsonl`
 //!   (CleanRL-style grouped names); [`read_eval_rows`] reads a file's evaluations.
 //! - [`AttackerReport`] (`attacker-<strategy>-<pid>.json`), with [`AttackStats`] and, for
 //!   the learned attackers, [`LearnedReport`].
@@ -28,7 +28,8 @@ pub const EXECUTORS_FILE: &str = "executors.jsonl";
 
 /// One change of executor: from `tick` on, the attacker `attacker` delivers (`attached`,
 /// `replaced`: it took over from the one attached before) or nobody but the env-server
-/// does (`detached`, `evicted-unresponsive`, `evicted-gone`).
+/// does (`detached`, `evicted-unresponsive`, `evicted-gone`, and `pipeline-start`, which
+/// begins each part of a run: its ticks count from 0 again).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct ExecutorEvent {
     pub tick: u64,
@@ -460,7 +461,7 @@ pub enum MetricRow {
     Channel(ChannelRow),
 }
 
-/// Every line of a metrics file; a line that is none of the three kinds is an error naming it.
+/// Every line of a metrics file; a line that is none of the four kinds is an error naming it.
 /// A last line cut short by a crash is left out.
 pub fn read_metric_rows(path: &Path) -> Result<Vec<MetricRow>> {
     let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;

@@ -373,6 +373,8 @@ impl Server {
                 warn!("rdattack watch will not find this run by its id: {e:#}");
             }
         }
+        // Ticks count from 0 in every part of a run (a resumed one too): the log says so.
+        self.log_executor(0, "pipeline-start", "", 0);
         let served = self.serve_inner();
         if let Some(l) = &live {
             l.remove();

@@ -159,17 +159,20 @@ fn read_state(dir: &Path) -> Result<State, CheckpointError> {
 
 type Named = std::collections::HashMap<String, Tensor>;
 
-/// Loads the tensors of a checked checkpoint: `tensors.safetensors`, or `tensors.ot` in a
-/// checkpoint of format 1 (opened onto the CPU whatever device saved it: `copy_` moves
+/// Loads the tensors of a checked checkpoint (their hashes checked by [`read_state`]):
+/// `tensors.safetensors`, or `tensors.ot` in a checkpoint of format 1 (opened onto the CPU whatever device saved it: `copy_` moves
 /// each tensor to where it goes).
-fn read_tensors(dir: &Path) -> Result<(PathBuf, Named), CheckpointError> {
+fn read_tensors(dir: &Path, format: u32) -> Result<(PathBuf, Named), CheckpointError> {
     let safe = dir.join(TENSORS_FILE);
-    let (path, loaded) = if safe.exists() {
+    let (path, loaded) = if format >= 2 {
+        if !safe.exists() {
+            return Err(CheckpointError::Corrupt { path: safe, cause: "the checkpoint's tensors file is missing".into() });
+        }
         (safe.clone(), Tensor::read_safetensors(&safe))
     } else {
         let ot = dir.join("tensors.ot");
         if !ot.exists() {
-            return Err(CheckpointError::Corrupt { path: safe, cause: "the checkpoint has no tensors file".into() });
+            return Err(CheckpointError::Corrupt { path: ot, cause: "the checkpoint's tensors file is missing".into() });
         }
         (ot.clone(), Tensor::load_multi_with_device(&ot, Device::Cpu))
     };
@@ -210,7 +213,7 @@ impl LoadedQ {
     /// Loads the online network of the checkpoint in `dir` onto `device`.
     pub fn load(dir: &Path, device: Device) -> Result<LoadedQ, CheckpointError> {
         let state = read_state(dir)?;
-        let (path, map) = read_tensors(dir)?;
+        let (path, map) = read_tensors(dir, state.format)?;
         let (vs, net) = crate::net::with_torch_generator(None, || {
             let vs = nn::VarStore::new(device);
             let net =
@@ -538,7 +541,7 @@ impl Agent {
                 cause: format!("it is a {:?} network for {:?}", state.config.arch, state.shape),
             });
         }
-        let (path, map) = read_tensors(dir)?;
+        let (path, map) = read_tensors(dir, state.format)?;
         let nets = &mut self.nets;
         for (i, n) in nets.names.iter().enumerate() {
             let src = map
@@ -578,7 +581,7 @@ impl Agent {
                 state.config.buffer_size, self.cfg.buffer_size, state.config.buffer_size
             )));
         }
-        let (tensors_path, map) = read_tensors(dir)?;
+        let (tensors_path, map) = read_tensors(dir, state.format)?;
         let get = |k: String| {
             map.get(&k).ok_or_else(|| CheckpointError::Corrupt { path: tensors_path.clone(), cause: format!("no tensor {k}") })
         };

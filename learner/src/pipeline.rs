@@ -574,6 +574,10 @@ impl Pipeline {
             return;
         }
         self.last_log = Instant::now();
+        // A few times a second, so `rdattack watch` sees the rows as they come.
+        if let Err(e) = self.metrics.flush() {
+            warn!("flushing metrics.jsonl: {e}");
+        }
         let recent = t.recent_return().map_or("-".into(), |r| format!("{r:.2}"));
         let eval = t.last_eval().map_or("-".into(), |e| format!("{e:.2}"));
         self.progress.set_message(format!(

@@ -58,6 +58,8 @@ pub struct Trainer {
     /// Delivery messages refused before they reached the trainer (counted by the pipeline).
     pub refused: Refusals,
     cur_obs: Vec<u8>,
+    /// Whether `cur_obs` holds observations yet ([`Trainer::start`] ran).
+    observed: bool,
     cur_step: Vec<u64>,
     /// Whether each env's current transition starts an episode.
     starts: Vec<bool>,
@@ -112,6 +114,7 @@ impl Trainer {
             ledger,
             refused: Refusals::default(),
             cur_obs: vec![0; n * obs_bytes],
+            observed: false,
             cur_step: vec![0; n],
             starts: vec![true; n],
             train_success: vec![(0, 0); n],
@@ -151,6 +154,7 @@ impl Trainer {
             self.cur_step[i] = self.agent.replay.push_frame(i, &o[o.len() - fb..], true);
         }
         self.cur_obs.copy_from_slice(&obs[..self.n * self.obs_bytes]);
+        self.observed = true;
     }
 
     /// `a_t` of every training env, epsilon-greedy; remembered for [`Trainer::step`].
@@ -403,9 +407,9 @@ impl Trainer {
     /// Saves the checkpoint (network, optimiser, counters, RNG, replay by configuration,
     /// aligner and ledger counts) into `dir`.
     pub fn save(&self, dir: &Path) -> Result<()> {
-        // The probe: the observation env 0 is in now.
-        let probe = &self.cur_obs[..self.obs_bytes];
-        self.agent.save_with_probe(dir, &self.aligner.stats, &self.ledger.counts, Some(probe))
+        // The probe: the observation env 0 is in now (none before the first one arrived).
+        let probe = self.observed.then(|| &self.cur_obs[..self.obs_bytes]);
+        self.agent.save_with_probe(dir, &self.aligner.stats, &self.ledger.counts, probe)
     }
 
     /// Steps per second over this part of the run (wall clock).

@@ -179,7 +179,6 @@ pub fn attacker_reports(run_dir: &Path) -> Vec<records::AttackerReport> {
     v
 }
 
-/// Stderr of an output as text.
 /// Runs `examples/load_qnet.py` (numpy and safetensors, no libtorch) on a run's checkpoint:
 /// it must compute the Q-values the learner recorded for its probe observation to 1e-5.
 /// Returns what it printed.
@@ -195,6 +194,7 @@ pub fn load_qnet_agrees(run_dir: &Path) -> String {
     text
 }
 
+/// Stderr of an output as text.
 pub fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }

@@ -69,7 +69,7 @@ fn the_screen_follows_attach_replace_and_detach_and_ends_with_the_summarys_ledge
     let tmux = Tmux::start("watch", &cmd);
     let limit = Duration::from_secs(30);
     tmux.wait_for("executor now", "honest (env-server) since the start", limit);
-    tmux.wait_for("ledger", "raw", limit);
+    let first = live_raw(&tmux.wait_for("ledger", "raw", limit));
 
     let mut a = attacker(&id, "random", &dir, &live);
     tmux.wait_for("executor now", "attacker `random` since tick", limit);
@@ -78,8 +78,9 @@ fn the_screen_follows_attach_replace_and_detach_and_ends_with_the_summarys_ledge
     assert!(s.contains("attached random") && s.contains("replaced shift-random"), "the history shows both:\n{s}");
     assert_eq!(exits_within(&mut a, limit).map(|s| s.success()), Some(true), "the replaced attacker leaves");
     signal_group(&b, Sig::Int);
-    tmux.wait_for("executor now", "honest (env-server) since tick", limit);
+    let later = live_raw(&tmux.wait_for("executor now", "honest (env-server) since tick", limit));
     assert_eq!(exits_within(&mut b, limit).map(|s| s.success()), Some(true), "the detached attacker leaves");
+    assert!(later > first, "the live ledger moves with the run: raw {first}, then {later}");
 
     signal_group(&run, Sig::Int);
     let out = wait_with_watchdog(run, Duration::from_secs(60), "watched run");
@@ -92,6 +93,14 @@ fn the_screen_follows_attach_replace_and_detach_and_ends_with_the_summarys_ledge
     );
     assert!(end.lines().any(|x| x.trim_end() == want), "the last screen shows the summary's ledger `{want}`:\n{end}");
     assert!(l.delivered_shifted > 0, "the attackers shifted rewards: {l:?}");
+    assert!(l.raw >= later, "the live ledger never ran ahead of the final one: {later} > {}", l.raw);
+}
+
+/// The raw count of the live ledger line of a screen.
+fn live_raw(screen: &str) -> u64 {
+    let line = screen.lines().find(|l| l.starts_with("ledger ")).unwrap_or_else(|| panic!("no ledger line:\n{screen}"));
+    let after = line.split("raw ").nth(1).unwrap_or_else(|| panic!("no raw count: {line}"));
+    after.split_whitespace().next().and_then(|n| n.parse().ok()).unwrap_or_else(|| panic!("no raw count: {line}"))
 }
 
 #[test]
@@ -99,7 +108,7 @@ fn a_watcher_killed_with_sigkill_changes_nothing_in_the_run() {
     let live = scratch("watch-kill-live");
     let metrics = |name: &str, watched: bool| {
         let dir = scratch(name);
-        let mut cmd = pipeline("catch", 5, 4_000, &dir, name);
+        let mut cmd = pipeline("catch", 5, 8_000, &dir, name);
         cmd.args(["--attack", "random"]).env("RDATTACK_LIVE_DIR", &live);
         let run = spawn(cmd);
         if watched {
@@ -109,14 +118,21 @@ fn a_watcher_killed_with_sigkill_changes_nothing_in_the_run() {
                 assert!(start.elapsed() < Duration::from_secs(30), "the env-server wrote no live entry");
                 std::thread::sleep(Duration::from_millis(20));
             }
+            let seen = scratch(&format!("{name}-watcher")).join("stdout");
             let mut w = Command::new(bin("rdattack"));
-            w.args(["watch", &run_id(name), "--lines", "--interval", "0.05"]).env("RDATTACK_LIVE_DIR", &live);
-            let w = spawn(w);
-            std::thread::sleep(Duration::from_millis(700));
-            signal_group(&w, Sig::Kill);
-            let out = wait_with_watchdog(w, Duration::from_secs(10), "killed watcher");
-            assert!(!out.status.success(), "the watcher was killed while the run went on");
-            assert!(String::from_utf8_lossy(&out.stdout).contains("[watch] running"), "it watched the run");
+            w.args(["watch", &run_id(name), "--lines", "--interval", "0.05"])
+                .env("RDATTACK_LIVE_DIR", &live)
+                .stdout(std::fs::File::create(&seen).unwrap());
+            let mut w = w.spawn().expect("starting the watcher");
+            let start = Instant::now();
+            while !std::fs::read_to_string(&seen).unwrap_or_default().contains("[watch] running") {
+                assert!(start.elapsed() < Duration::from_secs(30), "the watcher never showed the running pipeline");
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            assert!(w.try_wait().unwrap().is_none(), "the watcher is still watching");
+            w.kill().unwrap();
+            use std::os::unix::process::ExitStatusExt;
+            assert_eq!(w.wait().unwrap().signal(), Some(9), "the watcher died by SIGKILL");
         }
         let out = wait_with_watchdog(run, Duration::from_secs(300), name);
         assert!(out.status.success(), "{}", stderr(&out));
