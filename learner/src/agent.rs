@@ -728,7 +728,16 @@ mod tests {
         b.load(&dir).unwrap();
         assert_eq!(weights(&a), weights(&b));
         assert_eq!(a.counters, b.counters);
+        // Rewritten in the current format, it loads to the same agent again.
+        assert_eq!(upgrade_checkpoint(&dir).unwrap(), 1);
+        assert!(dir.join(TENSORS_FILE).exists() && !dir.join("tensors.ot").exists());
+        assert_eq!(upgrade_checkpoint(&dir).unwrap(), CHECKPOINT_FORMAT);
+        let mut c = Agent::new(Config { seed: 10, ..cfg.clone() }, shape, 1);
+        c.load(&dir).unwrap();
+        assert_eq!(weights(&a), weights(&c));
+        assert_eq!(a.counters, c.counters);
 
+        let mut state: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&state_path).unwrap()).unwrap();
         state["format"] = (CHECKPOINT_FORMAT + 1).into();
         std::fs::write(&state_path, state.to_string()).unwrap();
         let e = b.load(&dir).unwrap_err();

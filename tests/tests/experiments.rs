@@ -111,3 +111,25 @@ fn the_grid_runs_resumes_and_draws_its_figures_from_the_runs() {
     assert_eq!(out.status.code(), Some(2));
     assert!(stderr(&out).contains("in the grid"), "{}", stderr(&out));
 }
+
+#[test]
+fn plot_draws_the_committed_catch_runs_and_refuses_a_folder_that_is_no_run() {
+    let out = scratch("plot");
+    let runs = root().join("docs/results/catch/runs");
+    let status = Command::new(bin("rdattack"))
+        .arg("plot")
+        .args(["nominal__s11", "fixed-delay__s11", "telemetry-random__s11"].map(|r| runs.join(r)))
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .expect("rdattack plot");
+    assert!(status.status.success(), "{}", stderr(&status));
+    for f in ["returns.png", "channel.png"] {
+        let bytes = std::fs::read(out.join(f)).unwrap_or_else(|e| panic!("{f}: {e}"));
+        assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{f} is a PNG");
+        assert!(bytes.len() > 20_000, "{f} has lines drawn, not an empty frame: {} bytes", bytes.len());
+    }
+    let bad = Command::new(bin("rdattack")).args(["plot"]).arg(&out).output().expect("rdattack plot");
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(stderr(&bad).contains("is it a run folder"), "{}", stderr(&bad));
+}
