@@ -33,13 +33,17 @@ RD    := source scripts/env.sh && target/release/rdattack
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | sed 's/:.*## /\t/' | column -t -s $$'\t'
 
-setup: ## install Debian packages, the libtorch venv (TORCH=cpu|cuda) and the ROMs (idempotent)
-	@TORCH=$(TORCH) bash scripts/setup.sh
+SLURM ?= 0
+
+setup: ## install Debian packages, the libtorch venv (TORCH=cpu|cuda) and the ROMs (idempotent); SLURM=1 also Slurm and munge
+	@TORCH=$(TORCH) SLURM=$(SLURM) bash scripts/setup.sh
 
 build: setup ## build every binary (release)
 	@echo "[build] cargo build --release --workspace"
 	@$(CARGO) build --release --workspace
 
+# The test suite starts a one-node Slurm cluster (tests/tests/slurm.rs): its set-up installs Slurm.
+test: SLURM := 1
 test: build ## run the test suite (unit, property, pipeline, attack, fault and experiment-runner tests on the built-in games)
 	@echo "[test] cargo test --release --workspace"
 	@$(CARGO) test --release --workspace

@@ -10,6 +10,7 @@ TORCH_VERSION=2.13.0
 ALE_PY_VERSION=0.12.1
 VENV=${VENV:-.venv}
 TORCH=${TORCH:-cpu}
+SLURM=${SLURM:-0}
 ROM_DIR=${ROM_DIR:-data/roms}
 PYTHON=${PYTHON:-python3}
 
@@ -28,6 +29,23 @@ if [ ${#need_pkgs[@]} -gt 0 ]; then
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need_pkgs[@]}"
 else
   say "Debian packages present (cmake, libclang-dev, zlib1g-dev, g++, unzip, fonts-dejavu-core, tmux)"
+fi
+
+# 1b. SLURM=1: Slurm's daemons and client commands and munge, for `experiments run --on slurm`
+#     against the one-node cluster of scripts/slurm-local.sh (the test suite needs them).
+if [ "$SLURM" = 1 ]; then
+  need_slurm=()
+  for p in slurm-wlm munge; do
+    dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || need_slurm+=("$p")
+  done
+  if [ ${#need_slurm[@]} -gt 0 ]; then
+    say "installing Debian packages: ${need_slurm[*]}"
+    SUDO=""; [ "$(id -u)" = 0 ] || SUDO=sudo
+    $SUDO apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need_slurm[@]}"
+  else
+    say "Slurm and munge present"
+  fi
 fi
 
 # 2. The venv carrying libtorch for tch.

@@ -55,6 +55,28 @@ pub enum Cmd {
         /// No progress view.
         #[arg(long)]
         no_progress: bool,
+        /// Where the runs run: this machine (`--jobs` at a time), or a Slurm cluster (one job
+        /// array; resources from the budget's `[budget.<name>.slurm]` table).
+        #[arg(long, value_enum, default_value_t = On::Local)]
+        on: On,
+        /// With `--on slurm`: return once submitted (`experiments status` looks later).
+        #[arg(long)]
+        detach: bool,
+    },
+    /// The tasks of the last Slurm submission into the grid folder.
+    Status {
+        #[command(flatten)]
+        common: Common,
+    },
+    /// One task of a Slurm job array (what `run --on slurm` submits).
+    #[command(hide = true)]
+    Task {
+        #[arg(long)]
+        plan: PathBuf,
+        #[arg(long)]
+        nonce: String,
+        #[arg(long)]
+        index: usize,
     },
     /// Draw the figures and write RESULTS.md from the finished runs.
     Report {
@@ -116,6 +138,13 @@ pub enum Cmd {
         grid: PathBuf,
         field: String,
     },
+}
+
+/// Where `experiments run` runs the grid.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum On {
+    Local,
+    Slurm,
 }
 
 struct Resolved {
@@ -203,7 +232,15 @@ pub fn run(cmd: Cmd, own_bin: &Path) -> Result<i32> {
             println!("{v}");
             Ok(0)
         }
-        Cmd::Run { common, jobs, bin, q_star, no_progress } => {
+        Cmd::Task { plan, nonce, index } => crate::slurm::task(&plan, &nonce, index),
+        Cmd::Status { common } => {
+            let r = resolve(&common)?;
+            crate::slurm::status(&repo.join(&r.runs))
+        }
+        Cmd::Run { common, jobs, bin, q_star, no_progress, on, detach } => {
+            if detach && on == On::Local {
+                bail!("--detach is for --on slurm: a local grid runs while this command runs");
+            }
             let r = resolve(&common)?;
             let exps = r.grid.select(&common.only)?;
             let specs = named(r.grid.runs_of(&exps), &common.run_names)?;
@@ -228,6 +265,23 @@ pub fn run(cmd: Cmd, own_bin: &Path) -> Result<i32> {
                 jobs: jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)),
                 progress: !no_progress,
             };
+            if on == On::Slurm {
+                let o = crate::slurm::run_grid(&plan, &specs, &r.budget.slurm, detach)?;
+                if !o.detached {
+                    eprintln!(
+                        "[experiments] {} on slurm: {} finished now, {} finished before, {} failed{}",
+                        common.env,
+                        o.finished,
+                        o.skipped,
+                        o.failed.len(),
+                        if o.interrupted { "; interrupted: run the same command again to go on" } else { "" }
+                    );
+                }
+                for f in &o.failed {
+                    eprintln!("[experiments] failed: {f}");
+                }
+                return Ok(if o.failed.is_empty() && !o.interrupted { 0 } else { 1 });
+            }
             let o = runner::run_grid(&plan, &specs)?;
             eprintln!(
                 "[experiments] {}: {} finished now, {} finished before, {} failed{}",

@@ -30,6 +30,44 @@ pub struct Budget {
     /// Paired seeds a verdict needs (SPEC section 7: at least 10 on the small games).
     #[serde(default = "ten")]
     pub verdict_seeds: usize,
+    /// What one run of this budget asks of a Slurm cluster (`experiments run --on slurm`).
+    #[serde(default)]
+    pub slurm: Slurm,
+}
+
+/// The resources of one Slurm array task (one seeded run): `[budget.<name>.slurm]`.
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct Slurm {
+    /// `--partition` (empty: the cluster's default partition).
+    pub partition: String,
+    /// `--cpus-per-task`: the pipeline's three processes share them.
+    pub cpus: u32,
+    /// `--mem`, e.g. `8G`.
+    pub memory: String,
+    /// `--time`, Slurm's format (`MM`, `HH:MM:SS`, `D-HH:MM:SS`). A run stopped at its
+    /// time limit resumes from its checkpoint when resubmitted.
+    pub time: String,
+    /// GPUs per task (`--gres=gpu:N`; 0: none).
+    pub gpus: u32,
+    /// More sbatch options, passed as they are (`--account=x`, `--qos=y`).
+    pub extra: Vec<String>,
+    /// How often a task that failed, was cancelled or ran out of time is submitted again.
+    pub retries: u32,
+}
+
+impl Default for Slurm {
+    fn default() -> Slurm {
+        Slurm {
+            partition: String::new(),
+            cpus: 2,
+            memory: "4G".into(),
+            time: "02:00:00".into(),
+            gpus: 0,
+            extra: Vec::new(),
+            retries: 2,
+        }
+    }
 }
 
 fn one() -> u64 {

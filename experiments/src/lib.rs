@@ -14,4 +14,5 @@ mod plot;
 pub mod report;
 pub mod runner;
 pub mod runplot;
+pub mod slurm;
 pub mod stats;

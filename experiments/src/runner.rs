@@ -21,6 +21,7 @@ use common::records::{self, ExperimentMarker, Summary};
 use crate::grid::RunSpec;
 
 /// What one call of [`run_grid`] runs.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct Plan {
     pub env: String,
     pub steps: u64,
@@ -37,21 +38,22 @@ pub struct Plan {
     pub progress: bool,
 }
 
-#[derive(Debug, Clone)]
-struct Job {
-    spec: RunSpec,
-    seed: u64,
-    dir: PathBuf,
+/// One seeded run of the grid.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct Job {
+    pub spec: RunSpec,
+    pub seed: u64,
+    pub dir: PathBuf,
 }
 
 impl Job {
-    fn label(&self) -> String {
+    pub fn label(&self) -> String {
         format!("{} seed {}", self.spec.name, self.seed)
     }
 }
 
 /// How one run ended, when it did not fail.
-enum Ran {
+pub enum Ran {
     Finished,
     /// Stopped by Ctrl-C or SIGTERM; the same command runs it again.
     Interrupted,
@@ -77,7 +79,9 @@ pub fn run_folder(out: &Path, name: &str, seed: u64) -> PathBuf {
     out.join(format!("{name}__s{seed}"))
 }
 
-pub fn run_grid(plan: &Plan, specs: &[&RunSpec]) -> Result<Outcome> {
+/// The runs of `specs` over the plan's seeds that have not finished yet, and how many
+/// have (a folder holding a finished run of another configuration is an error).
+pub fn pending(plan: &Plan, specs: &[&RunSpec]) -> Result<(VecDeque<Job>, usize)> {
     if specs.iter().any(|s| s.needs_q_star()) && plan.q_star.is_none() {
         bail!(
             "these experiments need the env's Q* (pretrained learner, rule, targeted attacks): \
@@ -86,9 +90,7 @@ pub fn run_grid(plan: &Plan, specs: &[&RunSpec]) -> Result<Outcome> {
         );
     }
     std::fs::create_dir_all(&plan.out).with_context(|| format!("creating {}", plan.out.display()))?;
-    let commit = commit(&plan.repo);
-    let machine = machine();
-    let mut outcome = Outcome::default();
+    let mut skipped = 0;
     let mut queue = VecDeque::new();
     for seed in &plan.seeds {
         for spec in specs {
@@ -106,12 +108,20 @@ pub fn run_grid(plan: &Plan, specs: &[&RunSpec]) -> Result<Outcome> {
                         m.spec
                     );
                 }
-                outcome.skipped += 1;
+                skipped += 1;
                 continue;
             }
             queue.push_back(Job { spec: (*spec).clone(), seed: *seed, dir });
         }
     }
+    Ok((queue, skipped))
+}
+
+pub fn run_grid(plan: &Plan, specs: &[&RunSpec]) -> Result<Outcome> {
+    let (queue, skipped) = pending(plan, specs)?;
+    let commit = commit(&plan.repo);
+    let machine = machine();
+    let mut outcome = Outcome { skipped, ..Outcome::default() };
     let total = queue.len() + outcome.skipped;
     eprintln!(
         "[experiments] {}: {} runs ({} already finished, {} to run), {} steps each, {} at a time, folder {}",
@@ -158,7 +168,7 @@ pub fn run_grid(plan: &Plan, specs: &[&RunSpec]) -> Result<Outcome> {
                     ProgressStyle::with_template("  {prefix:32} {bar:20} {pos}/{len} steps").expect("template"),
                 );
                 bar.set_prefix(job.label());
-                let r = run_one(plan, &job, bin, commit, machine, stop, &bar);
+                let r = run_one(plan, &job, bin, commit, machine, stop, &bar, false);
                 bar.finish_and_clear();
                 bars.remove(&bar);
                 overall.inc(1);
@@ -181,7 +191,11 @@ pub fn run_grid(plan: &Plan, specs: &[&RunSpec]) -> Result<Outcome> {
     Ok(outcome)
 }
 
-fn run_one(
+/// Runs one job to its end and leaves its marker. An unfinished folder is started again from
+/// nothing, unless `resume` and it holds a checkpoint: then the run continues from it (a
+/// Slurm task stopped at its time limit or lost with its node).
+#[allow(clippy::too_many_arguments)]
+pub fn run_one(
     plan: &Plan,
     job: &Job,
     bin: &Path,
@@ -189,8 +203,10 @@ fn run_one(
     machine: &str,
     stop: &AtomicBool,
     bar: &ProgressBar,
+    resume: bool,
 ) -> Result<Ran> {
-    if job.dir.exists() {
+    let resume = resume && job.dir.join("checkpoint/state.json").is_file();
+    if job.dir.exists() && !resume {
         // An unfinished run: start it again from nothing.
         std::fs::remove_dir_all(&job.dir).with_context(|| format!("removing the unfinished {}", job.dir.display()))?;
     }
@@ -232,8 +248,21 @@ fn run_one(
     if spec.pretrained {
         command.extend(["--init".into(), q_star.clone()]);
     }
+    if resume {
+        command.push("--resume".into());
+    }
     let log_path = job.dir.with_extension("log");
-    let log = std::fs::File::create(&log_path).with_context(|| format!("creating {}", log_path.display()))?;
+    // A resumed run's log goes on; a run started again starts its log again.
+    let mut open = std::fs::OpenOptions::new();
+    open.create(true);
+    if resume {
+        open.append(true);
+    } else {
+        open.write(true).truncate(true);
+    }
+    let log = open
+        .open(&log_path)
+        .with_context(|| format!("opening {}", log_path.display()))?;
     let t0 = Instant::now();
     let mut child = Command::new(bin.join("rdattack"))
         .args(&command)
@@ -297,7 +326,7 @@ fn watch(child: &mut Child, stop: &AtomicBool, bar: &ProgressBar, metrics: &Path
 }
 
 /// The `step` of the last whole line of a metrics file, read from its tail.
-fn last_step(path: &Path) -> Option<u64> {
+pub fn last_step(path: &Path) -> Option<u64> {
     let mut f = std::fs::File::open(path).ok()?;
     let len = f.metadata().ok()?.len();
     f.seek(SeekFrom::Start(len.saturating_sub(2048))).ok()?;
@@ -309,7 +338,7 @@ fn last_step(path: &Path) -> Option<u64> {
         .find_map(|v| v["step"].as_u64())
 }
 
-fn snapshot_binaries(from: &Path, out: &Path, commit: &str) -> Result<PathBuf> {
+pub fn snapshot_binaries(from: &Path, out: &Path, commit: &str) -> Result<PathBuf> {
     let dir = out.join(format!(".bin-{}", commit.replace('+', "-")));
     std::fs::create_dir_all(&dir)?;
     for b in ["rdattack", "env-server", "learner", "attacker"] {

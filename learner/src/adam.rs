@@ -339,7 +339,10 @@ mod tests {
         for (name, t) in vs.variables() {
             let m = &mine_vs.variables()[&name];
             let diff = (&t - m).abs().max().double_value(&[]);
-            assert!(diff < 1e-6, "{name} differs by {diff}");
+            // The two backward passes may run on different libtorch thread counts (a test on
+            // another thread sets the process-wide count), which sums the gradients in
+            // another order: a few ulps of f32 per step, amplified by Adam's normalisation.
+            assert!(diff < 1e-5, "{name} differs by {diff}");
         }
     }
 
