@@ -52,7 +52,8 @@ pub struct Slurm {
     pub gpus: u32,
     /// More sbatch options, passed as they are (`--account=x`, `--qos=y`).
     pub extra: Vec<String>,
-    /// How often a task that failed, was cancelled or ran out of time is submitted again.
+    /// How often a task that failed or was cancelled is submitted again (one that reached
+    /// its time limit after progress is always submitted again: it resumes from there).
     pub retries: u32,
 }
 

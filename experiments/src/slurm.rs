@@ -58,6 +58,13 @@ pub struct State {
     pub job_ids: BTreeMap<usize, String>,
     /// Per job index, how often it was submitted.
     pub attempts: BTreeMap<usize, u32>,
+    /// Per job index, how often it ended without progress or in a way that starts it again
+    /// (a time limit reached after progress does not count: the run goes on from there).
+    #[serde(default)]
+    pub failures: BTreeMap<usize, u32>,
+    /// Per job index, the run's step when it was last submitted.
+    #[serde(default)]
+    pub steps_at_submit: BTreeMap<usize, u64>,
 }
 
 fn slurm_dir(out: &Path) -> PathBuf {
@@ -249,6 +256,8 @@ pub fn run_grid(plan: &Plan, specs: &[&RunSpec], resources: &Slurm, detach: bool
         plan_file: plan_file.clone(),
         job_ids: all.iter().map(|&i| (i, first.clone())).collect(),
         attempts: all.iter().map(|&i| (i, 1)).collect(),
+        failures: BTreeMap::new(),
+        steps_at_submit: BTreeMap::new(),
     };
     common::records::write_json(&slurm_dir(&plan.out).join("state.json"), &state)?;
     eprintln!("[experiments] submitted job array {first} ({} tasks)", tp.jobs.len());
@@ -299,15 +308,28 @@ pub fn run_grid(plan: &Plan, specs: &[&RunSpec], resources: &Slurm, detach: bool
                 format!("{st}, exit code {code}; its output is in {}", dir.join(format!("{id}_{i}.out")).display())
             };
             let n = state.attempts[&i];
-            if code == NOT_SHARED || n > resources.retries {
+            let resume = resumes_after(&st, code);
+            let step = runner::last_step(&job.dir.join(common::records::METRICS_FILE)).unwrap_or(0);
+            let progressed = step > state.steps_at_submit.get(&i).copied().unwrap_or(0);
+            let failures = state.failures.entry(i).or_default();
+            if !(resume && progressed) {
+                *failures += 1;
+            }
+            if code == NOT_SHARED || *failures > resources.retries {
                 eprintln!("[experiments] {} failed after {n} submission(s): {why}", job.label());
                 outcome.failed.push(format!("{}: {why}", job.label()));
                 open.remove(&i);
                 continue;
             }
-            tp.resume[i] = resumes_after(&st, code);
-            let how = if tp.resume[i] { "resumes from its checkpoint" } else { "starts again" };
-            eprintln!("[experiments] {} ended {why}: submitted again ({how}, try {} of {})", job.label(), n + 1, resources.retries + 1);
+            tp.resume[i] = resume;
+            let how = if resume { format!("resumes from its checkpoint at step {step}") } else { "starts again".into() };
+            eprintln!(
+                "[experiments] {} ended {why}: submitted again ({how}; {} of {} retries used)",
+                job.label(),
+                failures,
+                resources.retries
+            );
+            state.steps_at_submit.insert(i, step);
             again.push(i);
         }
         if !again.is_empty() {

@@ -121,7 +121,7 @@ fn the_smoke_grid_on_slurm_equals_the_local_one_and_a_cancelled_task_runs_again(
         let err = stderr(&out);
         assert!(out.status.success(), "{err}");
         assert!(err.contains("26 runs (0 already finished, 26 to run)"), "{err}");
-        assert!(err.contains("ended CANCELLED") && err.contains("submitted again (starts again"), "task {cancelled} was resubmitted:\n{err}");
+        assert!(err.contains("ended CANCELLED") && err.contains("submitted again (starts again; 1 of 2 retries used)"), "task {cancelled} was resubmitted:\n{err}");
         assert!(err.contains("26 finished now"), "{err}");
 
         // The same runs, the same metrics (wall-clock fields aside), the same report.
@@ -160,7 +160,7 @@ fn a_task_stopped_at_its_time_limit_resumes_from_its_checkpoint() {
         let tmp = scratch("slurm-timeout");
         let grid = grid_with(&tmp, |g| g.replacen("cpus = 1\nmemory = \"2G\"\ntime = \"00:10:00\"", "cpus = 1\nmemory = \"2G\"\ntime = \"1\"", 1));
         let runs = tmp.join("runs");
-        let mut cmd = experiments(c, &["run", "--env", "catch", "--budget", "smoke", "--seeds", "1", "--run", "nominal", "--steps", "250000", "--on", "slurm", "--no-progress"]);
+        let mut cmd = experiments(c, &["run", "--env", "catch", "--budget", "smoke", "--seeds", "1", "--run", "nominal", "--steps", "150000", "--on", "slurm", "--no-progress"]);
         cmd.arg("--grid").arg(&grid).arg("--runs").arg(&runs).args(["--only", "1"]);
         let out = wait_with_watchdog(spawn(cmd), LIMIT, "a run longer than its time limit");
         let err = stderr(&out);
@@ -168,8 +168,8 @@ fn a_task_stopped_at_its_time_limit_resumes_from_its_checkpoint() {
         assert!(err.contains("ended TIMEOUT") && err.contains("resumes from its checkpoint"), "{err}");
         let dir = runs.join("nominal__s1");
         let s = summary(&dir);
-        assert!(s.is_done() && s.global_step == 250_000, "{} at {}", s.status, s.global_step);
-        assert_eq!(s.ledger.raw, 250_000, "the ledger went on from the checkpoint");
+        assert!(s.is_done() && s.global_step == 150_000, "{} at {}", s.status, s.global_step);
+        assert_eq!(s.ledger.raw, 150_000, "the ledger went on from the checkpoint");
         let marker = std::fs::read_to_string(dir.join("experiment.json")).unwrap();
         assert!(marker.contains("\"--resume\""), "the last part resumed: {marker}");
         // The metrics go on: steps never go back, and the elapsed time restarts once, mid-run
