@@ -78,11 +78,11 @@ sweep: build ## one attack on catch over SEEDS ("1 2 3") at STEPS (8000), JOBS a
 	@$(RD) sweep $(if $(ATTACK),--attack $(ATTACK)) $(if $(GOAL),--goal $(GOAL)) --attack-flags "$(ATTACK_FLAGS)" $(if $(SEEDS),--seeds "$(SEEDS)") \
 	  $(if $(STEPS),--steps $(STEPS)) $(if $(JOBS),--jobs $(JOBS)) --mitigation $(MITIGATION) $(if $(NAME),--name $(NAME))
 
-experiments: build ## the paper's grid (experiments/grid.toml) on ENV: SEEDS ONLY=1,4 JOBS BUDGET; resumes; then `make report`
+experiments: build ## the paper's grid (experiments/grid.toml) on ENV: SEEDS ONLY=1,4 JOBS BUDGET ON=local|slurm; resumes; then `make report`
 	@test -f data/qstar/$(ENV)/state.json || { steps=$$($(RD) experiments budget --env $(ENV) $(if $(BUDGET),--budget $(BUDGET)) pretrain_steps) && \
 	  echo "[experiments] no Q* for $(ENV) yet: make pretrain ENV=$(ENV) SEED=1 STEPS=$$steps" && \
 	  $(MAKE) --no-print-directory pretrain ENV=$(ENV) SEED=1 STEPS=$$steps $(PRETRAIN_CLEAN); }
-	@$(RD) experiments run $(EXP_FLAGS) $(if $(JOBS),--jobs $(JOBS))
+	@$(RD) experiments run $(EXP_FLAGS) $(if $(JOBS),--jobs $(JOBS)) $(if $(ON),--on $(ON))
 	@$(MAKE) --no-print-directory report
 
 report: build ## draw the figures and RESULTS.md of ENV's grid into docs/results/ENV (OUT=...)
