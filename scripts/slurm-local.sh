@@ -16,6 +16,14 @@ say() { printf '[slurm-local] %s\n' "$*" >&2; }
 pidof_file() { [ -f "$1" ] && kill -0 "$(cat "$1")" 2>/dev/null && cat "$1"; }
 
 stop() {
+  # The jobs first (their runs save and stop), then the daemons.
+  if SLURM_CONF=$CONF scontrol ping 2>/dev/null | grep -q "is UP"; then
+    SLURM_CONF=$CONF scancel --me 2>/dev/null || true
+    for _ in $(seq 100); do
+      [ -z "$(SLURM_CONF=$CONF squeue -h --me 2>/dev/null)" ] && break
+      sleep 0.2
+    done
+  fi
   for f in slurmd slurmctld munged; do
     if p=$(pidof_file "$DIR/$f.pid"); then kill "$p" 2>/dev/null || true; fi
   done
@@ -46,7 +54,7 @@ start() {
   mem=$(( $(awk '/MemTotal/ {print $2}' /proc/meminfo) / 1024 - 1024 ))
   cat > "$CONF" <<CONF
 ClusterName=rdattack-local
-SlurmctldHost=$host
+SlurmctldHost=$host(127.0.0.1)
 AuthType=auth/munge
 AuthInfo=socket=$DIR/munge/socket
 CredType=cred/munge
@@ -74,7 +82,7 @@ JobCompType=jobcomp/none
 KillWait=30
 MinJobAge=600
 InactiveLimit=0
-NodeName=$host CPUs=$cpus RealMemory=$mem State=UNKNOWN
+NodeName=$host NodeAddr=127.0.0.1 NodeHostname=$host CPUs=$cpus RealMemory=$mem State=UNKNOWN
 PartitionName=debug Nodes=ALL Default=YES MaxTime=INFINITE State=UP
 CONF
   munged --key-file="$DIR/munge/munge.key" --socket="$DIR/munge/socket" --pid-file="$DIR/munged.pid" \

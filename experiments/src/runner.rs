@@ -205,7 +205,10 @@ pub fn run_one(
     bar: &ProgressBar,
     resume: bool,
 ) -> Result<Ran> {
-    let resume = resume && job.dir.join("checkpoint/state.json").is_file();
+    // `checkpoint.old` alone: a save cut off between its renames (`rdattack run --resume`
+    // takes it back).
+    let saved = ["checkpoint/state.json", "checkpoint.old/state.json"].iter().any(|c| job.dir.join(c).is_file());
+    let resume = resume && saved;
     if job.dir.exists() && !resume {
         // An unfinished run: start it again from nothing.
         std::fs::remove_dir_all(&job.dir).with_context(|| format!("removing the unfinished {}", job.dir.display()))?;

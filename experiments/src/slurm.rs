@@ -77,7 +77,10 @@ fn marker_path(out: &Path) -> PathBuf {
 
 /// Runs a Slurm client command; its stdout, or an error with its stderr.
 fn client(program: &str, args: &[String]) -> Result<String> {
-    let o = Command::new(program).args(args).output().map_err(|e| {
+    use std::os::unix::process::CommandExt;
+    // In a process group of its own: a Ctrl-C meant for the runner does not kill the
+    // client call it is making (the runner then cancels the array itself).
+    let o = Command::new(program).args(args).process_group(0).output().map_err(|e| {
         if e.kind() == std::io::ErrorKind::NotFound {
             anyhow::anyhow!(
                 "no `{program}` on the PATH: install Slurm's client commands (`make setup SLURM=1` installs slurm-wlm) or run the grid with --on local"
@@ -127,6 +130,9 @@ fn sbatch_args(r: &Slurm, env: &str, dir: &Path, indices: &[usize], script: &Pat
         // At the time limit Slurm sends SIGTERM, then SIGKILL after the cluster's KillWait
         // (30 s by default): the learner saves its checkpoint on the SIGTERM.
         format!("--time={}", r.time),
+        // Not requeued by Slurm itself: the runner submits a lost task again, with the
+        // checkpoint it left (a requeue under the same id would start it from nothing).
+        "--no-requeue".to_string(),
     ];
     if !r.partition.is_empty() {
         a.push(format!("--partition={}", r.partition));
@@ -154,13 +160,14 @@ fn queued(job_ids: &BTreeSet<String>) -> Result<BTreeMap<(String, usize), String
     if job_ids.is_empty() {
         return Ok(BTreeMap::new());
     }
-    let ids: Vec<&str> = job_ids.iter().map(String::as_str).collect();
-    let text = client("squeue", &["-h".into(), "-r".into(), "-j".into(), ids.join(","), "-o".into(), "%F|%K|%T".into()])?;
+    // This user's jobs, filtered here: `squeue -j` fails outright once one of the ids has
+    // left the controller's memory.
+    let text = client("squeue", &["-h".into(), "-r".into(), "--me".into(), "-o".into(), "%F|%K|%T".into()])?;
     let mut m = BTreeMap::new();
     for l in text.lines() {
         let f: Vec<&str> = l.trim().split('|').collect();
         if let [job, idx, state] = f[..] {
-            if let Ok(i) = idx.parse() {
+            if let (true, Ok(i)) = (job_ids.contains(job), idx.parse()) {
                 m.insert((job.to_string(), i), state.to_string());
             }
         }
@@ -168,21 +175,23 @@ fn queued(job_ids: &BTreeSet<String>) -> Result<BTreeMap<(String, usize), String
     Ok(m)
 }
 
-/// How a task that left the queue ended: (state, exit code), from `sacct`, or from
-/// `scontrol` where the cluster keeps no accounting.
+/// How a task that left the queue ended: (state, exit code), from `scontrol`, or from
+/// `sacct` once the controller has forgotten the job.
 fn ended(job: &str, idx: usize) -> (String, i32) {
     let id = format!("{job}_{idx}");
+    // The controller first (it knows at once; accounting may lag behind it), then sacct
+    // (it remembers after the controller has forgotten).
+    if let Ok(t) = client("scontrol", &["-o".into(), "show".into(), "job".into(), id.clone()]) {
+        let field = |k: &str| t.split_whitespace().find_map(|w| w.strip_prefix(k)).map(String::from);
+        if let Some(state) = field("JobState=") {
+            return (state, field("ExitCode=").map_or(0, |c| exit_code(&c)));
+        }
+    }
     let args = ["-n", "-P", "-X", "-j", &id, "-o", "State,ExitCode"].map(String::from);
     if let Ok(t) = client("sacct", &args) {
         if let Some(l) = t.lines().find(|l| !l.trim().is_empty()) {
             let (state, code) = l.split_once('|').unwrap_or((l, "0:0"));
             return (state.split_whitespace().next().unwrap_or(state).to_string(), exit_code(code));
-        }
-    }
-    if let Ok(t) = client("scontrol", &["-o".into(), "show".into(), "job".into(), id.clone()]) {
-        let field = |k: &str| t.split_whitespace().find_map(|w| w.strip_prefix(k)).map(String::from);
-        if let Some(state) = field("JobState=") {
-            return (state, field("ExitCode=").map_or(0, |c| exit_code(&c)));
         }
     }
     ("UNKNOWN (left the queue without finishing)".into(), -1)
@@ -230,14 +239,31 @@ pub fn run_grid(plan: &Plan, specs: &[&RunSpec], resources: &Slurm, detach: bool
         return Ok(outcome);
     }
     check_cluster(resources)?;
+    // A submission into this folder that is still queued or running owns its runs.
+    let previous: Option<State> = common::records::read_json(&slurm_dir(&plan.out).join("state.json")).ok();
+    if let Some(prev) = &previous {
+        let ids: BTreeSet<String> = prev.job_ids.values().cloned().collect();
+        if let Some(((job, i), st)) = queued(&ids)?.into_iter().next() {
+            bail!(
+                "an earlier submission into {} is still {} (job {job}_{i}): wait for it (`rdattack experiments status`) or cancel it (`scancel {job}`) first",
+                plan.out.display(),
+                st.to_lowercase()
+            );
+        }
+    }
     let commit = runner::commit(&plan.repo);
     let bin = runner::snapshot_binaries(&plan.bin, &plan.out, &commit)?;
     let nonce = format!("{:016x}", common::names::run_hash(&format!("{}-{}-{:?}", std::process::id(), plan.out.display(), Instant::now())));
     let dir = slurm_dir(&plan.out).join(&nonce);
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    std::fs::write(marker_path(&plan.out), &nonce).context("writing the shared-folder marker")?;
+    let marker = marker_path(&plan.out);
+    std::fs::write(marker.with_extension("tmp"), &nonce).context("writing the shared-folder marker")?;
+    std::fs::rename(marker.with_extension("tmp"), &marker).context("writing the shared-folder marker")?;
     let jobs: Vec<Job> = queue.into_iter().collect();
-    let mut tp = TaskPlan { nonce: nonce.clone(), plan: plan.clone(), bin: bin.clone(), commit, resume: vec![false; jobs.len()], jobs };
+    // A run an earlier submission left stopped at its time limit (or with its node) goes on
+    // from its checkpoint; any other unfinished run starts again, as it would locally.
+    let resume: Vec<bool> = jobs.iter().map(|j| previous.as_ref().is_some_and(|p| earlier_resumes(p, j))).collect();
+    let mut tp = TaskPlan { nonce: nonce.clone(), plan: plan.clone(), bin: bin.clone(), commit, resume, jobs };
     let plan_file = dir.join("plan.json");
     common::records::write_json(&plan_file, &tp)?;
     let script = dir.join("task.sh");
@@ -250,6 +276,12 @@ pub fn run_grid(plan: &Plan, specs: &[&RunSpec], resources: &Slurm, detach: bool
             plan = shell(&plan_file),
         ),
     )?;
+    let stop = Arc::new(AtomicBool::new(false));
+    if !detach {
+        for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+            signal_hook::flag::register(sig, Arc::clone(&stop)).context("installing the signal handler")?;
+        }
+    }
     let all: Vec<usize> = (0..tp.jobs.len()).collect();
     let first = submit(resources, plan, &dir, &all, &script)?;
     let mut state = State {
@@ -266,23 +298,70 @@ pub fn run_grid(plan: &Plan, specs: &[&RunSpec], resources: &Slurm, detach: bool
         return Ok(outcome);
     }
 
-    let stop = Arc::new(AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        signal_hook::flag::register(sig, Arc::clone(&stop)).context("installing the signal handler")?;
-    }
     let mut open: BTreeSet<usize> = all.iter().copied().collect();
+    let waited = wait(plan, resources, &dir, &script, &plan_file, &mut tp, &mut state, &mut open, &mut outcome, &stop, total);
+    if waited.is_err() || outcome.interrupted {
+        // Whatever stopped the wait, nothing of this submission is left running.
+        let ids: BTreeSet<String> = open.iter().map(|i| state.job_ids[i].clone()).collect();
+        if !ids.is_empty() {
+            let _ = client("scancel", &ids.into_iter().collect::<Vec<_>>());
+            eprintln!("[experiments] the tasks still queued or running were cancelled (scancel); the same command submits what is still to do");
+        }
+    }
+    waited.map(|_| outcome)
+}
+
+/// Whether the job's run, left unfinished by the earlier submission `p`, ended in a way
+/// that resumes.
+fn earlier_resumes(p: &State, job: &Job) -> bool {
+    let Ok(tp) = common::records::read_json::<TaskPlan>(&p.plan_file) else { return false };
+    let Some(i) = tp.jobs.iter().position(|j| j.dir == job.dir) else { return false };
+    let Some(id) = p.job_ids.get(&i) else { return false };
+    let (st, code) = ended(id, i);
+    resumes_after(&st, code)
+}
+
+/// Waits for the open tasks, submitting again those that ended without finishing.
+#[allow(clippy::too_many_arguments)]
+fn wait(
+    plan: &Plan,
+    resources: &Slurm,
+    dir: &Path,
+    script: &Path,
+    plan_file: &Path,
+    tp: &mut TaskPlan,
+    state: &mut State,
+    open: &mut BTreeSet<usize>,
+    outcome: &mut Submitted,
+    stop: &AtomicBool,
+    total: usize,
+) -> Result<()> {
+    let skipped = outcome.skipped;
     let mut last_line = Instant::now() - Duration::from_secs(60);
     let started = Instant::now();
+    let mut squeue_failures = 0u32;
     while !open.is_empty() {
         if stop.load(Ordering::SeqCst) {
-            let ids: BTreeSet<String> = open.iter().map(|i| state.job_ids[i].clone()).collect();
-            let _ = client("scancel", &ids.into_iter().collect::<Vec<_>>());
-            eprintln!("[experiments] interrupted: the tasks were cancelled (scancel); the same command submits what is still to do");
+            eprintln!("[experiments] interrupted");
             outcome.interrupted = true;
-            return Ok(outcome);
+            return Ok(());
         }
         let ids: BTreeSet<String> = open.iter().map(|i| state.job_ids[i].clone()).collect();
-        let q = queued(&ids)?;
+        // A busy controller may not answer one poll: try again, for up to two minutes.
+        let q = match queued(&ids) {
+            Ok(q) => {
+                squeue_failures = 0;
+                q
+            }
+            Err(e) => {
+                squeue_failures += 1;
+                if squeue_failures > 120 {
+                    return Err(e.context("squeue has not answered for two minutes"));
+                }
+                std::thread::sleep(Duration::from_secs(1));
+                continue;
+            }
+        };
         let mut again = Vec::new();
         for &i in open.clone().iter() {
             let job = &tp.jobs[i];
@@ -302,10 +381,13 @@ pub fn run_grid(plan: &Plan, specs: &[&RunSpec], resources: &Slurm, detach: bool
                 outcome.finished += 1;
                 continue;
             }
+            let log = dir.join(format!("{id}_{i}.out"));
             let why = if code == NOT_SHARED {
                 format!("the grid folder {} is not visible on the task's node: put --runs on a filesystem every node mounts", plan.out.display())
+            } else if !log.exists() {
+                format!("{st}, exit code {code}, and its output {} is not here: is the grid folder shared with the nodes?", log.display())
             } else {
-                format!("{st}, exit code {code}; its output is in {}", dir.join(format!("{id}_{i}.out")).display())
+                format!("{st}, exit code {code}; its output is in {}", log.display())
             };
             let n = state.attempts[&i];
             let resume = resumes_after(&st, code);
@@ -333,13 +415,13 @@ pub fn run_grid(plan: &Plan, specs: &[&RunSpec], resources: &Slurm, detach: bool
             again.push(i);
         }
         if !again.is_empty() {
-            common::records::write_json(&plan_file, &tp)?;
-            let id = submit(resources, plan, &dir, &again, &script)?;
+            common::records::write_json(plan_file, &*tp)?;
+            let id = submit(resources, plan, dir, &again, script)?;
             for i in again {
                 state.job_ids.insert(i, id.clone());
                 *state.attempts.entry(i).or_default() += 1;
             }
-            common::records::write_json(&slurm_dir(&plan.out).join("state.json"), &state)?;
+            common::records::write_json(&slurm_dir(&plan.out).join("state.json"), &*state)?;
         }
         if last_line.elapsed() >= Duration::from_secs(10) && !open.is_empty() {
             last_line = Instant::now();
@@ -362,7 +444,7 @@ pub fn run_grid(plan: &Plan, specs: &[&RunSpec], resources: &Slurm, detach: bool
         }
         std::thread::sleep(Duration::from_secs(1));
     }
-    Ok(outcome)
+    Ok(())
 }
 
 fn shell(p: &Path) -> String {
@@ -373,10 +455,11 @@ fn shell(p: &Path) -> String {
 /// finished, [`INTERRUPTED`] when a signal stopped it, [`NOT_SHARED`] when this node does
 /// not see the grid folder, 1 on a failure.
 pub fn task(plan_file: &Path, nonce: &str, index: usize) -> Result<i32> {
-    let Ok(tp) = common::records::read_json::<TaskPlan>(plan_file) else {
-        eprintln!("rdattack experiments task: {} is not readable on this node: the grid folder is not shared", plan_file.display());
+    if !plan_file.exists() {
+        eprintln!("rdattack experiments task: {} does not exist on this node: the grid folder is not shared with it", plan_file.display());
         return Ok(NOT_SHARED);
-    };
+    }
+    let tp: TaskPlan = common::records::read_json(plan_file)?;
     let seen = std::fs::read_to_string(marker_path(&tp.plan.out)).unwrap_or_default();
     if seen.trim() != nonce {
         eprintln!(
@@ -395,9 +478,12 @@ pub fn task(plan_file: &Path, nonce: &str, index: usize) -> Result<i32> {
         signal_hook::flag::register(sig, Arc::clone(&stop)).context("installing the signal handler")?;
     }
     let bar = indicatif::ProgressBar::hidden();
+    // Requeued by Slurm itself (a cluster that overrides --no-requeue): what it left goes on.
+    let requeued = std::env::var("SLURM_RESTART_COUNT").ok().and_then(|c| c.parse::<u32>().ok()).is_some_and(|c| c > 0);
+    let resume = tp.resume[index] || requeued;
     let machine = format!("{} (slurm node {})", runner::machine(), hostname());
-    eprintln!("{}: {}", job.label(), if tp.resume[index] { "resuming from its checkpoint if it has one" } else { "starting" });
-    match runner::run_one(&tp.plan, job, &tp.bin, &tp.commit, &machine, &stop, &bar, tp.resume[index]) {
+    eprintln!("{}: {}", job.label(), if resume { "resuming from its checkpoint if it has one" } else { "starting" });
+    match runner::run_one(&tp.plan, job, &tp.bin, &tp.commit, &machine, &stop, &bar, resume) {
         Ok(Ran::Finished) => Ok(0),
         Ok(Ran::Interrupted) => Ok(INTERRUPTED),
         Err(e) => {

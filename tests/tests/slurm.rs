@@ -25,7 +25,8 @@ impl Cluster {
     fn start(n: u16) -> Cluster {
         let dir = std::env::temp_dir().join(format!("rdattack-test-slurm-{}-{n}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
-        let port = 20_000 + (std::process::id() % 4_000) * 8 + u32::from(n) * 2;
+        // Below Linux's ephemeral ports (32768 on).
+        let port = 10_000 + (std::process::id() % 5_000) * 4 + u32::from(n) * 2;
         let out = Command::new("bash")
             .arg(root().join("scripts/slurm-local.sh"))
             .arg("start")
@@ -110,9 +111,12 @@ fn the_smoke_grid_on_slurm_equals_the_local_one_and_a_cancelled_task_runs_again(
         let cancelled = loop {
             let q = slurm(c, "squeue", &["-h", "-r", "-t", "RUNNING", "-o", "%i"]);
             if let Some(id) = q.lines().map(str::trim).find(|l| !l.is_empty()) {
-                let out = Command::new("scancel").arg(id).env("SLURM_CONF", &c.conf).status().unwrap();
-                assert!(out.success());
-                break id.to_string();
+                let _ = Command::new("scancel").arg(id).env("SLURM_CONF", &c.conf).status();
+                std::thread::sleep(Duration::from_millis(300));
+                // The task may have finished just before: then another one is cancelled.
+                if slurm(c, "scontrol", &["-o", "show", "job", id]).contains("JobState=CANCELLED") {
+                    break id.to_string();
+                }
             }
             assert!(start.elapsed() < Duration::from_secs(120), "no task ran within two minutes");
             std::thread::sleep(Duration::from_millis(200));
@@ -146,6 +150,9 @@ fn the_smoke_grid_on_slurm_equals_the_local_one_and_a_cancelled_task_runs_again(
         let (r, rm) = report(&onslurm, &tmp.join("report-slurm"));
         assert!(l == r, "the findings differ between the local and the slurm grid");
         assert!(!lm.contains("slurm node") && rm.contains("slurm node"), "{lm} / {rm}");
+        // RESULTS.md differs only in the folder's name, the machine line and its
+        // wall-clock column (the attacker's time per tick); every number behind a finding
+        // is in findings.json, compared above.
 
         // A second call: nothing to do.
         let out = wait_with_watchdog(spawn(experiments(c, &s)), LIMIT, "second slurm call");
@@ -160,7 +167,7 @@ fn a_task_stopped_at_its_time_limit_resumes_from_its_checkpoint() {
         let tmp = scratch("slurm-timeout");
         let grid = grid_with(&tmp, |g| g.replacen("cpus = 1\nmemory = \"2G\"\ntime = \"00:10:00\"", "cpus = 1\nmemory = \"2G\"\ntime = \"1\"", 1));
         let runs = tmp.join("runs");
-        let mut cmd = experiments(c, &["run", "--env", "catch", "--budget", "smoke", "--seeds", "1", "--run", "nominal", "--steps", "150000", "--on", "slurm", "--no-progress"]);
+        let mut cmd = experiments(c, &["run", "--env", "catch", "--budget", "smoke", "--seeds", "1", "--run", "nominal", "--steps", "240000", "--on", "slurm", "--no-progress"]);
         cmd.arg("--grid").arg(&grid).arg("--runs").arg(&runs).args(["--only", "1"]);
         let out = wait_with_watchdog(spawn(cmd), LIMIT, "a run longer than its time limit");
         let err = stderr(&out);
@@ -168,21 +175,26 @@ fn a_task_stopped_at_its_time_limit_resumes_from_its_checkpoint() {
         assert!(err.contains("ended TIMEOUT") && err.contains("resumes from its checkpoint"), "{err}");
         let dir = runs.join("nominal__s1");
         let s = summary(&dir);
-        assert!(s.is_done() && s.global_step == 150_000, "{} at {}", s.status, s.global_step);
-        assert_eq!(s.ledger.raw, 150_000, "the ledger went on from the checkpoint");
+        assert!(s.is_done() && s.global_step == 240_000, "{} at {}", s.status, s.global_step);
+        assert_eq!(s.ledger.raw, 240_000, "every step's reward is in the ledger");
         let marker = std::fs::read_to_string(dir.join("experiment.json")).unwrap();
         assert!(marker.contains("\"--resume\""), "the last part resumed: {marker}");
         // The metrics go on: steps never go back, and the elapsed time restarts once, mid-run
         // (the resumed part), not at step 0 again.
-        let rows: Vec<(u64, f64)> = std::fs::read_to_string(dir.join("metrics.jsonl"))
+        let rows: Vec<(u64, f64, u64)> = std::fs::read_to_string(dir.join("metrics.jsonl"))
             .unwrap()
             .lines()
             .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-            .filter_map(|v| Some((v["step"].as_u64()?, v["time/elapsed_s"].as_f64()?)))
+            .filter_map(|v| Some((v["step"].as_u64()?, v["time/elapsed_s"].as_f64()?, v["ledger/raw"].as_u64()?)))
             .collect();
         assert!(rows.windows(2).all(|w| w[0].0 <= w[1].0), "steps never go back");
-        let restarts: Vec<u64> = rows.windows(2).filter(|w| w[1].1 < w[0].1).map(|w| w[1].0).collect();
-        assert!(!restarts.is_empty() && restarts.iter().all(|&s| s > 1000), "resumed mid-run at {restarts:?}");
+        let restarts: Vec<&(u64, f64, u64)> = rows.windows(2).filter(|w| w[1].1 < w[0].1).map(|w| &w[1]).collect();
+        assert!(!restarts.is_empty() && restarts.iter().all(|r| r.0 > 1000), "resumed mid-run at {restarts:?}");
+        // The ledger went on from the checkpoint: right after each resume it holds the
+        // rewards of the earlier parts (one reward a step with one env), not a fresh count.
+        for r in &restarts {
+            assert!(r.2 + 2_000 >= r.0, "the ledger after the resume at step {} counts {} rewards", r.0, r.2);
+        }
     })
 }
 
