@@ -326,23 +326,31 @@ mod tests {
         mine_vs.copy(&vs).unwrap();
         let mut params = sorted(&mine_vs);
         let mut mine = Adam::new(&params, 0.01);
+        let theirs_sorted = sorted(&vs);
         for i in 0..6 {
             let x = Tensor::rand([4, 700], (tch::Kind::Float, tch::Device::Cpu)) + i as f64;
-            theirs.backward_step(&lin.forward(&x).square().sum(tch::Kind::Float));
+            theirs.zero_grad();
+            lin.forward(&x).square().sum(tch::Kind::Float).backward();
             mine_lin
                 .forward(&x)
                 .square()
                 .sum(tch::Kind::Float)
                 .backward();
+            // Both take libtorch's gradient: another test may change the process-wide thread
+            // count between two backward passes, which sums a gradient in another order, and
+            // Adam turns a near-zero gradient's last bits into a whole step of either sign.
+            tch::no_grad(|| {
+                for (m, t) in params.iter().zip(&theirs_sorted) {
+                    m.grad().copy_(&t.grad());
+                }
+            });
+            theirs.step();
             mine.step(&mut params);
         }
         for (name, t) in vs.variables() {
             let m = &mine_vs.variables()[&name];
             let diff = (&t - m).abs().max().double_value(&[]);
-            // The two backward passes may run on different libtorch thread counts (a test on
-            // another thread sets the process-wide count), which sums the gradients in
-            // another order: a few ulps of f32 per step, amplified by Adam's normalisation.
-            assert!(diff < 1e-5, "{name} differs by {diff}");
+            assert!(diff < 1e-6, "{name} differs by {diff}");
         }
     }
 
