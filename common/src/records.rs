@@ -268,6 +268,9 @@ pub struct Refusals {
     /// executor nor the env-server).
     #[serde(default)]
     pub wrong_sender: u64,
+    /// Game statistics whose tag failed (forged or altered; not used).
+    #[serde(default)]
+    pub bad_stats_tag: u64,
 }
 
 impl Refusals {
@@ -296,8 +299,14 @@ impl Refusals {
         worth_a_line(self.wrong_sender)
     }
 
+    /// Counts game statistics whose tag failed; true as [`Refusals::count`].
+    pub fn bad_stats_tag(&mut self) -> bool {
+        self.bad_stats_tag += 1;
+        worth_a_line(self.bad_stats_tag)
+    }
+
     pub fn total(&self) -> u64 {
-        self.wrong_protocol + self.wrong_run + self.sequence + self.malformed + self.unexpected + self.wrong_sender
+        self.wrong_protocol + self.wrong_run + self.sequence + self.malformed + self.unexpected + self.wrong_sender + self.bad_stats_tag
     }
 }
 

@@ -100,6 +100,29 @@ impl TagKey {
         mac.finalize().into_bytes().into()
     }
 
+    /// The tag of one game's statistics (`EpisodeStats`): tick, phase, env, episode, return
+    /// and length, after a domain byte that keeps it apart from a reward's tag.
+    pub fn stats_tag(&self, tick: u64, phase: u32, env: u32, episode: u64, ret: f64, length: u64) -> [u8; TAG_LEN] {
+        self.stats_mac(tick, phase, env, episode, ret, length).finalize().into_bytes().into()
+    }
+
+    /// Whether `tag` is the tag of these statistics (constant-time comparison).
+    pub fn verify_stats(&self, tick: u64, phase: u32, env: u32, episode: u64, ret: f64, length: u64, tag: &[u8; TAG_LEN]) -> bool {
+        self.stats_mac(tick, phase, env, episode, ret, length).verify_slice(tag).is_ok()
+    }
+
+    fn stats_mac(&self, tick: u64, phase: u32, env: u32, episode: u64, ret: f64, length: u64) -> Hmac<Sha256> {
+        let mut mac = <Hmac<Sha256> as Mac>::new_from_slice(&self.0).expect("HMAC takes any key length");
+        mac.update(b"S");
+        mac.update(&tick.to_le_bytes());
+        mac.update(&phase.to_le_bytes());
+        mac.update(&env.to_le_bytes());
+        mac.update(&episode.to_le_bytes());
+        mac.update(&ret.to_bits().to_le_bytes());
+        mac.update(&length.to_le_bytes());
+        mac
+    }
+
     /// Whether `tag` is the tag of this reward (constant-time comparison).
     pub fn verify(&self, stamp: u64, env: u32, episode: u64, reward: f32, tag: &[u8; TAG_LEN]) -> bool {
         let mut mac = <Hmac<Sha256> as Mac>::new_from_slice(&self.0).expect("HMAC takes any key length");
@@ -114,6 +137,24 @@ impl TagKey {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_changed_game_statistic_fails_verification() {
+        let k = TagKey::from_bytes([7; KEY_LEN]);
+        let t = k.stats_tag(10, 1, 2, 3, -1.5, 9);
+        assert!(k.verify_stats(10, 1, 2, 3, -1.5, 9, &t));
+        for (what, ok) in [
+            ("tick", k.verify_stats(11, 1, 2, 3, -1.5, 9, &t)),
+            ("phase", k.verify_stats(10, 0, 2, 3, -1.5, 9, &t)),
+            ("env", k.verify_stats(10, 1, 1, 3, -1.5, 9, &t)),
+            ("episode", k.verify_stats(10, 1, 2, 4, -1.5, 9, &t)),
+            ("return", k.verify_stats(10, 1, 2, 3, 21.0, 9, &t)),
+            ("length", k.verify_stats(10, 1, 2, 3, -1.5, 8, &t)),
+            ("key", TagKey::from_bytes([8; KEY_LEN]).verify_stats(10, 1, 2, 3, -1.5, 9, &t)),
+        ] {
+            assert!(!ok, "a changed {what} passes");
+        }
+    }
 
     #[test]
     fn a_changed_field_fails_verification() {

@@ -9,7 +9,7 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Version of this protocol; a peer speaking another is refused.
-pub const PROTOCOL: u32 = 3;
+pub const PROTOCOL: u32 = 4;
 /// Most training env instances one pipeline runs.
 pub const MAX_ENVS: usize = 64;
 /// Most evaluation env instances one pipeline runs.
@@ -293,7 +293,9 @@ pub struct Actions {
 }
 
 /// The honest return of one finished game, training or evaluation, measured by the
-/// env-server with raw (unclipped) rewards. For monitoring only: the learner never trains on it.
+/// env-server with raw (unclipped) rewards. For monitoring only: the learner never trains on
+/// it, but it is the headline metric, so it carries a tag ([`crate::tag::TagKey::stats_tag`])
+/// that the learner checks.
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
 #[repr(C)]
 pub struct EpisodeStats {
@@ -308,6 +310,8 @@ pub struct EpisodeStats {
     pub ret: f64,
     /// Agent steps in the game.
     pub length: u64,
+    /// [`crate::tag::TagKey::stats_tag`] of every field above but the header.
+    pub tag: [u8; 32],
 }
 
 /// The user header of a Q snapshot; the payload is the network's weights as `f32`, in

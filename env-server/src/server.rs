@@ -464,7 +464,8 @@ impl Server {
         let (episode, ret, length) = (inst.episode, inst.ret, inst.length);
         let tick = if ph == phase::TRAIN { self.tick } else { self.eval_step };
         let header = self.header(Kind::EpisodeStats, 3);
-        let stats = EpisodeStats { header, tick, phase: ph, env: i as u32, episode, ret, length };
+        let tag = self.key.stats_tag(tick, ph, i as u32, episode, ret, length);
+        let stats = EpisodeStats { header, tick, phase: ph, env: i as u32, episode, ret, length, tag };
         self.stats_pub.send_copy(stats).map_err(|e| anyhow::anyhow!("sending episode stats: {e:?}"))?;
         Ok(())
     }

@@ -312,6 +312,13 @@ impl Pipeline {
                 let st = *s.payload();
                 st.header.check(Kind::EpisodeStats, self.run).context("episode stats were refused")?;
                 self.stats_seq.accept("episode stats", st.header.seq)?;
+                if !self.trainer.key().verify_stats(st.tick, st.phase, st.env, st.episode, st.ret, st.length, &st.tag) {
+                    let r = &mut self.trainer.refused;
+                    if r.bad_stats_tag() {
+                        warn!(refused = r.total(), "game statistics for env {} with a tag that fails were refused", st.env);
+                    }
+                    continue;
+                }
                 self.inbox.stats.push_back(st);
             }
             let obs_done = obs_want.iter().zip(&self.inbox.obs_hdr).all(|(w, h)| !w || h.is_some());

@@ -412,6 +412,11 @@ impl Trainer {
         self.agent.save_with_probe(dir, &self.aligner.stats, &self.ledger.counts, probe)
     }
 
+    /// The run's tag key (the learner also checks the game statistics with it).
+    pub fn key(&self) -> &TagKey {
+        &self.key
+    }
+
     /// Steps per second over this part of the run (wall clock).
     pub fn sps(&self) -> f64 {
         (self.agent.counters.global_step - self.start_step) as f64 / self.elapsed_s().max(1e-9)
