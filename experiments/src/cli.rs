@@ -214,6 +214,26 @@ pub fn parse_seeds(s: &str, first: u64) -> Result<Vec<u64>> {
     Ok(seeds)
 }
 
+/// Prints how a grid call ended (`label`: the env, and where it ran); its exit code: 0 when
+/// every run asked for finished.
+fn ended(label: &str, o: &runner::Outcome) -> i32 {
+    eprintln!(
+        "[experiments] {label}: {} finished now, {} finished before, {} failed{}",
+        o.finished,
+        o.skipped,
+        o.failed.len(),
+        if o.interrupted { "; interrupted: run the same command again to go on" } else { "" }
+    );
+    for f in &o.failed {
+        eprintln!("[experiments] failed: {f}");
+    }
+    if o.failed.is_empty() && !o.interrupted {
+        0
+    } else {
+        1
+    }
+}
+
 /// Runs one subcommand; `own_bin` is the folder of the `rdattack` binary running it. The
 /// result is the exit code: 0 when everything asked for finished.
 pub fn run(cmd: Cmd, own_bin: &Path) -> Result<i32> {
@@ -265,36 +285,13 @@ pub fn run(cmd: Cmd, own_bin: &Path) -> Result<i32> {
                 jobs: jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)),
                 progress: !no_progress,
             };
-            if on == On::Slurm {
-                let o = crate::slurm::run_grid(&plan, &specs, &r.budget.slurm, detach)?;
-                if !o.detached {
-                    eprintln!(
-                        "[experiments] {} on slurm: {} finished now, {} finished before, {} failed{}",
-                        common.env,
-                        o.finished,
-                        o.skipped,
-                        o.failed.len(),
-                        if o.interrupted { "; interrupted: run the same command again to go on" } else { "" }
-                    );
-                }
-                for f in &o.failed {
-                    eprintln!("[experiments] failed: {f}");
-                }
-                return Ok(if o.failed.is_empty() && !o.interrupted { 0 } else { 1 });
+            match on {
+                On::Slurm => match crate::slurm::run_grid(&plan, &specs, &r.budget.slurm, detach)? {
+                    Some(o) => Ok(ended(&format!("{} on slurm", common.env), &o)),
+                    None => Ok(0),
+                },
+                On::Local => Ok(ended(&common.env, &runner::run_grid(&plan, &specs)?)),
             }
-            let o = runner::run_grid(&plan, &specs)?;
-            eprintln!(
-                "[experiments] {}: {} finished now, {} finished before, {} failed{}",
-                common.env,
-                o.finished,
-                o.skipped,
-                o.failed.len(),
-                if o.interrupted { "; interrupted: run the same command again to go on" } else { "" }
-            );
-            for f in &o.failed {
-                eprintln!("[experiments] failed: {f}");
-            }
-            Ok(if o.failed.is_empty() && !o.interrupted { 0 } else { 1 })
         }
         Cmd::Converge { env, at, run, seeds, out, grid } => {
             check_env(&env)?;

@@ -30,7 +30,7 @@ use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 
 use crate::grid::{RunSpec, Slurm};
-use crate::runner::{self, Job, Plan, Ran};
+use crate::runner::{self, Job, Outcome, Plan, Ran};
 
 /// A task's exit code when the grid folder is not visible on its node.
 pub const NOT_SHARED: i32 = 78;
@@ -213,17 +213,9 @@ fn done(job: &Job) -> bool {
     job.dir.join(common::records::MARKER_FILE).is_file()
 }
 
-/// What `experiments run --on slurm` reports.
-pub struct Submitted {
-    pub skipped: usize,
-    pub finished: usize,
-    pub failed: Vec<String>,
-    pub interrupted: bool,
-    pub detached: bool,
-}
-
-/// Submits the grid's runs still to do and, unless `detach`, waits for them.
-pub fn run_grid(plan: &Plan, specs: &[&RunSpec], resources: &Slurm, detach: bool) -> Result<Submitted> {
+/// Submits the grid's runs still to do and, unless `detach`, waits for them: how the grid
+/// call ended, or `None` when it returned once submitted (`detach`).
+pub fn run_grid(plan: &Plan, specs: &[&RunSpec], resources: &Slurm, detach: bool) -> Result<Option<Outcome>> {
     let (queue, skipped) = runner::pending(plan, specs)?;
     let total = queue.len() + skipped;
     eprintln!(
@@ -233,10 +225,10 @@ pub fn run_grid(plan: &Plan, specs: &[&RunSpec], resources: &Slurm, detach: bool
         plan.steps,
         plan.out.display()
     );
-    let mut outcome = Submitted { skipped, finished: 0, failed: vec![], interrupted: false, detached: detach };
+    let mut outcome = Outcome { skipped, ..Outcome::default() };
     if queue.is_empty() {
         eprintln!("[experiments] all finished, nothing submitted");
-        return Ok(outcome);
+        return Ok((!detach).then_some(outcome));
     }
     check_cluster(resources)?;
     // A submission into this folder that is still queued or running owns its runs.
@@ -262,7 +254,8 @@ pub fn run_grid(plan: &Plan, specs: &[&RunSpec], resources: &Slurm, detach: bool
     let jobs: Vec<Job> = queue.into_iter().collect();
     // A run an earlier submission left stopped at its time limit (or with its node) goes on
     // from its checkpoint; any other unfinished run starts again, as it would locally.
-    let resume: Vec<bool> = jobs.iter().map(|j| previous.as_ref().is_some_and(|p| earlier_resumes(p, j))).collect();
+    let earlier = previous.as_ref().and_then(|p| Some((p, common::records::read_json::<TaskPlan>(&p.plan_file).ok()?)));
+    let resume: Vec<bool> = jobs.iter().map(|j| earlier.as_ref().is_some_and(|(p, tp)| earlier_resumes(p, tp, j))).collect();
     let mut tp = TaskPlan { nonce: nonce.clone(), plan: plan.clone(), bin: bin.clone(), commit, resume, jobs };
     let plan_file = dir.join("plan.json");
     common::records::write_json(&plan_file, &tp)?;
@@ -295,7 +288,7 @@ pub fn run_grid(plan: &Plan, specs: &[&RunSpec], resources: &Slurm, detach: bool
     eprintln!("[experiments] submitted job array {first} ({} tasks)", tp.jobs.len());
     if detach {
         eprintln!("[experiments] detached: `rdattack experiments status --env {} --runs {}` shows the tasks; the same run command submits what is still to do", plan.env, plan.out.display());
-        return Ok(outcome);
+        return Ok(None);
     }
 
     let mut open: BTreeSet<usize> = all.iter().copied().collect();
@@ -308,13 +301,12 @@ pub fn run_grid(plan: &Plan, specs: &[&RunSpec], resources: &Slurm, detach: bool
             eprintln!("[experiments] the tasks still queued or running were cancelled (scancel); the same command submits what is still to do");
         }
     }
-    waited.map(|_| outcome)
+    waited.map(|_| Some(outcome))
 }
 
-/// Whether the job's run, left unfinished by the earlier submission `p`, ended in a way
-/// that resumes.
-fn earlier_resumes(p: &State, job: &Job) -> bool {
-    let Ok(tp) = common::records::read_json::<TaskPlan>(&p.plan_file) else { return false };
+/// Whether the job's run, left unfinished by the earlier submission `p` (of plan `tp`),
+/// ended in a way that resumes.
+fn earlier_resumes(p: &State, tp: &TaskPlan, job: &Job) -> bool {
     let Some(i) = tp.jobs.iter().position(|j| j.dir == job.dir) else { return false };
     let Some(id) = p.job_ids.get(&i) else { return false };
     let (st, code) = ended(id, i);
@@ -332,7 +324,7 @@ fn wait(
     tp: &mut TaskPlan,
     state: &mut State,
     open: &mut BTreeSet<usize>,
-    outcome: &mut Submitted,
+    outcome: &mut Outcome,
     stop: &AtomicBool,
     total: usize,
 ) -> Result<()> {
