@@ -18,8 +18,12 @@ say() { printf '[setup] %s\n' "$*"; }
 
 # 1. Debian packages: cmake and libclang for atari-env-sys (ALE is built from source);
 #    fonts-dejavu-core for the text of the experiment figures; tmux for the test of `rdattack watch`.
+#    SLURM=1 adds Slurm's daemons and client commands and munge, for `experiments run --on
+#    slurm` against the one-node cluster of scripts/slurm-local.sh (the test suite needs them).
+pkgs=(cmake libclang-dev zlib1g-dev g++ unzip fonts-dejavu-core tmux)
+[ "$SLURM" = 1 ] && pkgs+=(slurm-wlm munge)
 need_pkgs=()
-for p in cmake libclang-dev zlib1g-dev g++ unzip fonts-dejavu-core tmux; do
+for p in "${pkgs[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || need_pkgs+=("$p")
 done
 if [ ${#need_pkgs[@]} -gt 0 ]; then
@@ -28,24 +32,7 @@ if [ ${#need_pkgs[@]} -gt 0 ]; then
   $SUDO apt-get update -qq
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need_pkgs[@]}"
 else
-  say "Debian packages present (cmake, libclang-dev, zlib1g-dev, g++, unzip, fonts-dejavu-core, tmux)"
-fi
-
-# 1b. SLURM=1: Slurm's daemons and client commands and munge, for `experiments run --on slurm`
-#     against the one-node cluster of scripts/slurm-local.sh (the test suite needs them).
-if [ "$SLURM" = 1 ]; then
-  need_slurm=()
-  for p in slurm-wlm munge; do
-    dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || need_slurm+=("$p")
-  done
-  if [ ${#need_slurm[@]} -gt 0 ]; then
-    say "installing Debian packages: ${need_slurm[*]}"
-    SUDO=""; [ "$(id -u)" = 0 ] || SUDO=sudo
-    $SUDO apt-get update -qq
-    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need_slurm[@]}"
-  else
-    say "Slurm and munge present"
-  fi
+  say "Debian packages present (${pkgs[*]})"
 fi
 
 # 2. The venv carrying libtorch for tch.
