@@ -140,17 +140,52 @@ impl View {
         }
     }
 
-    fn screen(&self, state: &str, summary: Option<&Summary>) -> Vec<String> {
-        let mut out = vec![format!("rdattack watch · run {} · {} · {state}", self.run_id, self.dir.display())];
+    /// Step, steps/s, games and updates.
+    fn progress(&self, summary: Option<&Summary>) -> String {
         let t = self.train.as_ref();
         let total = summary.map(|s| format!(" / {}", s.total_timesteps)).unwrap_or_default();
-        out.push(format!(
+        format!(
             "step {}{total} · {} steps/s · games {} · updates {}",
             summary.map_or(self.step, |s| s.global_step),
             t.map_or("-".into(), |t| format!("{:.0}", t.sps)),
             self.episode,
             t.map_or(0, |t| t.updates)
-        ));
+        )
+    }
+
+    /// The summary's ledger once the run has ended, else the last training row's.
+    fn ledger(&self, summary: Option<&Summary>) -> String {
+        match (summary, &self.train) {
+            (Some(s), _) => {
+                let l = &s.ledger;
+                format!(
+                    "raw {} · in place {} · shifted {} · discarded {} · undelivered {} · reconciles {}",
+                    l.raw, l.delivered_in_place, l.delivered_shifted, l.discarded_by_mitigation, l.dropped, l.reconciles
+                )
+            }
+            (None, Some(t)) => format!(
+                "raw {} · in place {} · shifted {} · discarded {} · undelivered {}",
+                t.ledger_raw, t.ledger_in_place, t.ledger_shifted, t.ledger_discarded, t.ledger_undelivered
+            ),
+            (None, None) => "- (no training row yet)".into(),
+        }
+    }
+
+    /// Each hop's p50/p99 in the last channel row, and deliveries/s.
+    fn latency(&self) -> String {
+        self.channel.as_ref().map_or("- (no channel row yet)".into(), |c| {
+            let hops: Vec<String> = hop::ALL
+                .iter()
+                .filter_map(|h| c.hop(h).map(|s| format!("{h} {:.0}/{:.0}", s.p50_us, s.p99_us)))
+                .collect();
+            format!("{} · deliveries/s {:.0}", hops.join(" · "), c.deliveries_per_s)
+        })
+    }
+
+    fn screen(&self, state: &str, summary: Option<&Summary>) -> Vec<String> {
+        let mut out = vec![format!("rdattack watch · run {} · {} · {state}", self.run_id, self.dir.display())];
+        let t = self.train.as_ref();
+        out.push(self.progress(summary));
         let mean = |q: &VecDeque<f64>, n: usize| {
             let k = q.len().min(n);
             (k > 0).then(|| q.iter().rev().take(k).sum::<f64>() / k as f64)
@@ -176,49 +211,21 @@ impl View {
             .map(|e| if e.strategy.is_empty() { format!("tick {} {}", e.tick, e.event) } else { format!("tick {} {} {}", e.tick, e.event, e.strategy) })
             .collect();
         out.push(format!("executor history {}", if hist.is_empty() { "none attached yet".into() } else { hist.join(" · ") }));
-        out.push(match summary {
-            Some(s) => {
-                let l = &s.ledger;
-                format!(
-                    "ledger (summary) raw {} · in place {} · shifted {} · discarded {} · undelivered {} · reconciles {}",
-                    l.raw, l.delivered_in_place, l.delivered_shifted, l.discarded_by_mitigation, l.dropped, l.reconciles
-                )
-            }
-            None => match t {
-                Some(t) => format!(
-                    "ledger           raw {} · in place {} · shifted {} · discarded {} · undelivered {}",
-                    t.ledger_raw, t.ledger_in_place, t.ledger_shifted, t.ledger_discarded, t.ledger_undelivered
-                ),
-                None => "ledger           - (no training row yet)".into(),
-            },
-        });
-        let lat = self.channel.as_ref().map_or("- (no channel row yet)".into(), |c| {
-            let hops: Vec<String> = hop::ALL
-                .iter()
-                .filter_map(|h| c.hop(h).map(|s| format!("{h} {:.0}/{:.0}", s.p50_us, s.p99_us)))
-                .collect();
-            format!("{} · deliveries/s {:.0}", hops.join(" · "), c.deliveries_per_s)
-        });
-        out.push(format!("latency p50/p99 us {lat}"));
+        let which = if summary.is_some() { "ledger (summary)" } else { "ledger          " };
+        out.push(format!("{which} {}", self.ledger(summary)));
+        out.push(format!("latency p50/p99 us {}", self.latency()));
         let refused = summary.map(|s| s.refused_messages.total()).or(t.map(|t| t.attack_refused_messages));
         out.push(format!("refused messages {}", refused.map_or("-".into(), |r| r.to_string())));
         out
     }
 
     fn line(&self, state: &str, summary: Option<&Summary>) -> String {
-        let screen = self.screen(state, summary);
-        let after = |prefix: &str, from: &str| {
-            screen.iter().find(|l| l.starts_with(prefix)).map_or(String::new(), |l| match l.find(from) {
-                Some(i) => l[i..].to_string(),
-                None => l[prefix.len()..].trim().to_string(),
-            })
-        };
         format!(
             "[watch] {state} · {} · executor {} · ledger {} · latency {}",
-            screen[1],
-            after("executor now", "honest").replace("attacker `", "`"),
-            after("ledger", "raw"),
-            after("latency p50/p99 us", "actions")
+            self.progress(summary),
+            self.executor_now().replace("attacker `", "`"),
+            self.ledger(summary),
+            self.latency()
         )
     }
 }
