@@ -132,7 +132,7 @@ impl Hops {
     }
 
     /// Per hop, the V2 serialisation of its histogram, in hex (a [`ChannelFile`]'s `hops`).
-    pub fn encode(&self) -> BTreeMap<String, String> {
+    fn encode(&self) -> BTreeMap<String, String> {
         let mut ser = V2Serializer::new();
         self.0
             .iter()
@@ -228,7 +228,7 @@ pub struct Recorder {
 impl Recorder {
     /// `run_dir`: where the file goes (none: only in memory); `process`: its name.
     pub fn new(run_dir: Option<&Path>, process: &str, on: bool) -> Recorder {
-        let file = run_dir.map(|d| (d.join(format!("{FILE_PREFIX}{process}.json")), process.to_string()));
+        let file = run_dir.map(|d| (d.join(Self::file_name(process)), process.to_string()));
         Recorder { hops: Hops::new(), file, every: Duration::from_millis(500), last: Instant::now(), on }
     }
 
@@ -237,6 +237,18 @@ impl Recorder {
         if self.on {
             self.hops.record(hop, sent_ns, crate::clock::monotonic_ns());
         }
+    }
+
+    /// Records one message of `hop` stamped `sent_ns`, received at `recv_ns`.
+    pub fn record_at(&mut self, hop: &str, sent_ns: u64, recv_ns: u64) {
+        if self.on {
+            self.hops.record(hop, sent_ns, recv_ns);
+        }
+    }
+
+    /// The file's name in the run folder.
+    pub fn file_name(process: &str) -> String {
+        format!("{FILE_PREFIX}{process}.json")
     }
 
     /// Rewrites the file when half a second has passed since the last write.

@@ -4,16 +4,20 @@
 //! as a [`ChannelSummary`] at the end.
 
 use common::records::{ChannelRow, ChannelSummary};
-use common::telemetry::{ChannelFile, Hops};
+use common::telemetry::{ChannelFile, Hops, Recorder};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::Instant;
 
+/// The learner's name among the processes' channel files.
+const LEARNER: &str = "learner";
+
 pub struct Channel {
     every: u64,
     run_dir: PathBuf,
-    /// The learner's own hops, over the run and since the last row.
-    own: Hops,
+    /// The learner's own hops: over the run (kept in its file when it stops), and since
+    /// the last row.
+    own: Recorder,
     window: Hops,
     /// The other processes' files as read at the last row.
     seen: BTreeMap<String, Hops>,
@@ -36,9 +40,9 @@ impl Channel {
         Channel {
             seen: BTreeMap::new(),
             every,
-            run_dir,
-            own: Hops::new(),
+            own: Recorder::new(Some(&run_dir), LEARNER, every > 0),
             window: Hops::new(),
+            run_dir,
             deliveries: 0,
             deliveries_window: 0,
             started: now,
@@ -50,10 +54,20 @@ impl Channel {
         self.every > 0
     }
 
+    /// The host clock for a receive time ([`Channel::record`]); 0, and no clock read, when
+    /// telemetry is off.
+    pub fn now(&self) -> u64 {
+        if self.on() {
+            common::clock::monotonic_ns()
+        } else {
+            0
+        }
+    }
+
     /// One message of `hop` stamped `sent_ns`, taken off its channel at `recv_ns`.
     pub fn record(&mut self, hop: &str, sent_ns: u64, recv_ns: u64) {
         if self.on() {
-            self.own.record(hop, sent_ns, recv_ns);
+            self.own.record_at(hop, sent_ns, recv_ns);
             self.window.record(hop, sent_ns, recv_ns);
         }
     }
@@ -73,7 +87,7 @@ impl Channel {
     pub fn row(&mut self, step: u64, episode: u64) -> ChannelRow {
         let mut window = std::mem::take(&mut self.window);
         let files = ChannelFile::read_all(&self.run_dir);
-        let own = format!("{}learner.json", common::telemetry::FILE_PREFIX);
+        let own = Recorder::file_name(LEARNER);
         for (name, hops) in files.iter().filter(|(n, _)| **n != own) {
             window.add(&hops.since(self.seen.get(name)));
         }
@@ -110,9 +124,7 @@ impl Channel {
         if !self.on() {
             return ChannelSummary::default();
         }
-        let own = common::telemetry::ChannelFile { process: "learner".into(), hops: self.own.encode() };
-        let path = self.run_dir.join(format!("{}learner.json", common::telemetry::FILE_PREFIX));
-        if let Err(e) = common::records::write_json(&path, &own) {
+        if let Err(e) = self.own.write() {
             tracing::warn!("channel telemetry: {e:#}");
         }
         ChannelSummary {

@@ -280,7 +280,7 @@ impl Pipeline {
                 got_any = true;
                 let h = *s.user_header();
                 h.header.check(Kind::Obs, self.run).context("an observation was refused")?;
-                self.channel.record(hop::OBSERVATIONS, h.header.sent_ns, common::clock::monotonic_ns());
+                self.channel.record(hop::OBSERVATIONS, h.header.sent_ns, self.channel.now());
                 self.obs_seq.accept("observations", h.header.seq)?;
                 let i = h.env as usize;
                 let limit = if ph == phase::TRAIN { self.n } else { self.e };
@@ -298,7 +298,7 @@ impl Pipeline {
             }
             while let Some(s) = self.delivery_sub.receive().map_err(|e| anyhow!("receiving deliveries: {e:?}"))? {
                 got_any = true;
-                let recv_ns = common::clock::monotonic_ns();
+                let recv_ns = self.channel.now();
                 let d = *s.payload();
                 let origin = s.origin();
                 drop(s);
