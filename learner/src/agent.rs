@@ -691,14 +691,20 @@ mod tests {
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
-    #[test]
-    fn a_pretrained_start_takes_the_network_but_not_the_counters() {
+    /// A small agent after one update, saved into a temporary folder named after `name`.
+    fn trained_and_saved(name: &str) -> (Config, ObsShape, Agent, PathBuf) {
         let (cfg, shape) = small();
         let mut a = Agent::new(cfg.clone(), shape, 1);
         fill(&mut a, 0, 60);
         a.train_step().unwrap();
-        let dir = std::env::temp_dir().join(format!("rdattack-init-{}", std::process::id()));
+        let dir = std::env::temp_dir().join(format!("rdattack-{name}-{}", std::process::id()));
         a.save(&dir, &AlignStats::default(), &LedgerCounts::default()).unwrap();
+        (cfg, shape, a, dir)
+    }
+
+    #[test]
+    fn a_pretrained_start_takes_the_network_but_not_the_counters() {
+        let (cfg, shape, a, dir) = trained_and_saved("init");
         let mut b = Agent::new(Config { seed: 42, ..cfg }, shape, 1);
         b.init_from(&dir).unwrap();
         assert_eq!(weights(&a), weights(&b));
@@ -709,12 +715,7 @@ mod tests {
 
     #[test]
     fn a_checkpoint_of_format_1_is_still_read_and_a_newer_one_is_refused() {
-        let (cfg, shape) = small();
-        let mut a = Agent::new(cfg.clone(), shape, 1);
-        fill(&mut a, 0, 60);
-        a.train_step().unwrap();
-        let dir = std::env::temp_dir().join(format!("rdattack-format1-{}", std::process::id()));
-        a.save(&dir, &AlignStats::default(), &LedgerCounts::default()).unwrap();
+        let (cfg, shape, a, dir) = trained_and_saved("format1");
         // Rewrite it as format 1 wrote it: the same tensors in libtorch's archive.
         let named = Tensor::read_safetensors(dir.join(TENSORS_FILE)).unwrap();
         std::fs::remove_file(dir.join(TENSORS_FILE)).unwrap();
