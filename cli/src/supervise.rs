@@ -633,8 +633,10 @@ fn finish(kids: &mut [Kid], esc: &mut Escalation, run_id: &str, say: &dyn Fn(Str
         std::thread::sleep(POLL);
     }
     if kids.iter().any(|k| k.status.is_some_and(|s| s.signal().is_some())) {
-        if let Err(e) = common::channels::cleanup_stale(run_id) {
-            say(format!("[run] cleaning what the killed processes left: {e:#}"));
+        match common::channels::cleanup_stale(run_id) {
+            Ok(0) => {}
+            Ok(n) => say(format!("[run] removed {n} service(s) a killed process left half made")),
+            Err(e) => say(format!("[run] cleaning what the killed processes left: {e:#}")),
         }
     }
 }

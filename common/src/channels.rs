@@ -46,19 +46,29 @@ pub fn env_info(node: &Node<ipc::Service>, names: &RunNames, create: bool) -> Re
     if !create {
         return build()?.open().map_err(|e| err(&name, e));
     }
-    match build()?.create() {
-        Ok(s) => Ok(s),
-        Err(PublishSubscribeCreateError::AlreadyExists) => {
-            // A killed pipeline leaves its services behind; free them and try once more.
-            cleanup_dead(node);
+    let claimed = match build()?.create() {
+        Ok(s) => s,
+        // A killed pipeline leaves its services behind (or this one half made): free them
+        // and try once more.
+        Err(first @ (PublishSubscribeCreateError::AlreadyExists | PublishSubscribeCreateError::HangsInCreation)) => {
+            match first {
+                PublishSubscribeCreateError::AlreadyExists => cleanup_dead(node),
+                _ => {
+                    remove_hanging_services(names);
+                }
+            }
             match build()?.create() {
-                Ok(s) => Ok(s),
-                Err(PublishSubscribeCreateError::AlreadyExists) => Err(ChannelError::RunIdInUse(names.run_id().into())),
-                Err(e) => Err(err(&name, e)),
+                Ok(s) => s,
+                Err(PublishSubscribeCreateError::AlreadyExists) => return Err(ChannelError::RunIdInUse(names.run_id().into())),
+                Err(e) => return Err(err(&name, e)),
             }
         }
-        Err(e) => Err(err(&name, e)),
-    }
+        Err(e) => return Err(err(&name, e)),
+    };
+    // The run id is this process's now: a service of it that a killed process left hanging
+    // in creation would block every open of it.
+    remove_hanging_services(names);
+    Ok(claimed)
 }
 
 /// How long a publisher waits on one subscriber's full buffer before it gives up on that
@@ -207,11 +217,58 @@ fn build_node(names: &RunNames, role: &str, signals: SignalHandlingMode) -> Resu
 pub use crate::wait::{cleanup_dead, termination_requested};
 
 /// Frees what the killed processes of run `run_id` left in shared memory, from a process
-/// outside the pipeline (the supervisor). Its node leaves signal handling to the caller.
-pub fn cleanup_stale(run_id: &str) -> Result<(), ChannelError> {
-    let node = build_node(&RunNames::new(run_id)?, "supervisor", SignalHandlingMode::Disabled)?;
+/// outside the pipeline (the supervisor, once every process it started has ended). Its
+/// node leaves signal handling to the caller. Returns how many services it found hanging
+/// in creation and removed.
+///
+/// A process killed while it created a service leaves that service's static config
+/// unfinished; iceoryx2's dead-node cleanup does not remove it, and every later open on
+/// the run id fails with `HangsInCreation`. Such a config of one of the run's services
+/// ([`RunNames::services`]) is removed once it is older than iceoryx2's creation timeout
+/// (a live creator finishes well within it).
+pub fn cleanup_stale(run_id: &str) -> Result<usize, ChannelError> {
+    let names = RunNames::new(run_id)?;
+    let removed = remove_hanging_services(&names);
+    let node = build_node(&names, "supervisor", SignalHandlingMode::Disabled)?;
     cleanup_dead(&node);
-    Ok(())
+    Ok(removed)
+}
+
+/// The static config file of `service` (iceoryx2's layout: the service directory, the
+/// prefix, the hash of the messaging pattern and name, the suffix).
+fn static_config_path(service: &str, event: bool) -> Result<std::path::PathBuf, ChannelError> {
+    use iceoryx2::service::messaging_pattern::MessagingPattern;
+    use iceoryx2::service::service_hash::ServiceHash;
+    let pattern = if event { MessagingPattern::Event } else { MessagingPattern::PublishSubscribe };
+    let hash = ServiceHash::new::<<ipc::Service as iceoryx2::service::Service>::ServiceNameHasher>(&service_name(service)?, pattern);
+    let g = &iceoryx2::config::Config::global_config().global;
+    let file = format!("{}{}{}", g.prefix, hash.as_str(), g.service.static_config_storage_suffix);
+    Ok(std::path::Path::new(&g.service_dir().to_string()).join(file))
+}
+
+/// Removes the run's static configs still in creation (the creator's permissions, not yet
+/// the final read-only ones) once they are older than the creation timeout: one younger
+/// is looked at again when it reaches that age, and left if its creator finished it.
+fn remove_hanging_services(names: &RunNames) -> usize {
+    use std::os::unix::fs::PermissionsExt;
+    let timeout = iceoryx2::config::Config::global_config().global.creation_timeout;
+    let in_creation = |path: &std::path::Path| -> Option<Duration> {
+        let meta = std::fs::metadata(path).ok()?;
+        (meta.permissions().mode() & 0o777 == 0o600).then(|| meta.modified().ok()?.elapsed().ok()).flatten()
+    };
+    let mut removed = 0;
+    for (service, event) in names.services() {
+        let Ok(path) = static_config_path(&service, event) else { continue };
+        let Some(age) = in_creation(&path) else { continue };
+        if age <= timeout {
+            std::thread::sleep(timeout - age + Duration::from_millis(10));
+        }
+        if in_creation(&path).is_some() && std::fs::remove_file(&path).is_ok() {
+            tracing::warn!(service, "removed a service a killed process left hanging in creation");
+            removed += 1;
+        }
+    }
+    removed
 }
 
 /// Waits up to `timeout_s` for the env-server of the run to announce itself, and returns

@@ -83,6 +83,24 @@ impl RunNames {
     pub fn attacker_wake(&self) -> String {
         self.name("attacker/wake")
     }
+    /// Every service of the run, each with whether it is an event service (the others are
+    /// publish-subscribe): what [`crate::channels::cleanup_stale`] looks for.
+    pub fn services(&self) -> [(String, bool); 12] {
+        [
+            (self.env_info(), false),
+            (self.obs(), false),
+            (self.raw_reward(), false),
+            (self.delivery(), false),
+            (self.episode_stats(), false),
+            (self.actions(), false),
+            (self.q_snapshot(), false),
+            (self.control(), false),
+            (self.grant(), false),
+            (self.learner_wake(), true),
+            (self.env_wake(), true),
+            (self.attacker_wake(), true),
+        ]
+    }
     /// Node names, so a process is recognisable in `iox2 node list`.
     pub fn node(&self, role: &str) -> String {
         format!("rdattack-{}-{}", role, self.run_id)

@@ -115,6 +115,17 @@ pub(crate) fn stopping() -> bool {
     STOPPING.load(std::sync::atomic::Ordering::SeqCst)
 }
 
+/// Puts SIGINT and SIGTERM under iceoryx2's handler, which only notes them, from the first
+/// line of a pipeline process's `main`. Until a process first asks iceoryx2 about signals,
+/// they keep their default action: a stop that arrived while the process was creating a
+/// service ended it halfway through, and the half-made service blocked the run id.
+pub fn catch_stop_signals() {
+    // The first query installs the handler; a signal noted in between is handed on.
+    if iceoryx2_bb_posix::signal::SignalHandler::termination_requested() {
+        note_termination();
+    }
+}
+
 /// Whether a SIGINT or SIGTERM reached this process.
 pub fn termination_requested(node: &Node<ipc::Service>) -> bool {
     let seen = SIGNALLED.swap(false, std::sync::atomic::Ordering::SeqCst) || node.wait(Duration::ZERO).is_err();

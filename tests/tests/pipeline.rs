@@ -312,7 +312,7 @@ mod supervisor {
         // (ms, counted from training's first metrics line rather than the supervisor's first
         // line): fixed points plus seeded ones, so a failure can be replayed.
         let mut seeded = Points::new("supervisor stops");
-        let mut points = vec![(0u64, false), (3, false), (30, false), (100, true)];
+        let mut points = vec![(0u64, false), (3, false), (10, false), (20, false), (30, false), (100, true)];
         points.extend((0..2).map(|_| (seeded.ms(0, 3_000).as_millis() as u64, false)));
         eprintln!("supervisor stops at {points:?} (ms, after training began)");
         let mut seen = std::collections::BTreeSet::new();
