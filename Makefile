@@ -28,7 +28,7 @@ PRETRAIN_CLEAN := MITIGATION=none NUM_ENVS=1 EVAL_ENVS= LEARNER_FLAGS= ENV_FLAGS
 # Every target below is one call of the rdattack command (rdattack --help).
 RD    := source scripts/env.sh && target/release/rdattack
 
-.PHONY: help setup build test run run-pong pretrain attach attack-demo sweep experiments report soak watch plot bench-sps bench-telemetry bench-channel clean distclean
+.PHONY: help setup build test run run-pong pretrain attach attack-demo sweep experiments report soak chaos watch plot bench-sps bench-telemetry bench-channel clean distclean
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | sed 's/:.*## /\t/' | column -t -s $$'\t'
@@ -90,6 +90,9 @@ report: build ## draw the figures and RESULTS.md of ENV's grid into docs/results
 
 soak: build ## catch trains while attackers attach, swap, detach and die (kill -9) for MINUTES (1) or SOAK_SECONDS, an event every PERIOD s; checks the ledger
 	@$(RD) soak --minutes $(or $(MINUTES),1) --seed $(SEED) $(if $(SOAK_SECONDS),--seconds $(SOAK_SECONDS)) $(if $(PERIOD),--period $(PERIOD)) $(if $(RUN_DIR),--run-dir $(RUN_DIR))
+
+chaos: build ## kill -9 the learner, the env-server and the attacker at seeded points, TRIALS (20) each, resuming where that ends the run; prints what each lost (CHAOS_STEPS, OUT)
+	@$(RD) chaos --trials $(or $(TRIALS),20) --seed $(SEED) $(if $(CHAOS_STEPS),--steps $(CHAOS_STEPS)) $(if $(OUT),--out $(OUT))
 
 bench-sps: build ## env-only vs full-training steps/s for catch and pong, replay bytes per transition, the learned attacker's cost per tick (CATCH_STEPS PONG_STEPS PONG_ATTACK_STEPS)
 	@$(RD) bench sps --seed $(SEED) $(if $(CATCH_STEPS),--catch-steps $(CATCH_STEPS)) $(if $(PONG_STEPS),--pong-steps $(PONG_STEPS)) $(if $(PONG_ATTACK_STEPS),--pong-attack-steps $(PONG_ATTACK_STEPS))

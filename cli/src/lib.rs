@@ -3,6 +3,7 @@
 //! - [`supervise`]: `rdattack run`, one pipeline (env-server, learner, an optional
 //!   attacker) with its key, signals, exit codes and checkpoint recovery.
 //! - [`verbs`]: `attach`, `pretrain`, `sweep`, `demo`, `soak`: work made of runs.
+//! - [`chaos`]: `chaos`, kill -9 of each process at seeded points, with resume.
 //! - [`bench`]: `bench sps` (steps per second against an in-process baseline, the learned
 //!   attacker's cost) and `bench channel` (the channel benchmark).
 //! - `experiments run|report|budget`: the experiment grid (`rdattack_experiments`).
@@ -10,6 +11,7 @@
 //! The Makefile's targets are one line each over these subcommands.
 
 pub mod bench;
+pub mod chaos;
 pub mod supervise;
 pub mod verbs;
 pub mod watch;
@@ -38,6 +40,9 @@ pub enum Cmd {
     Demo(verbs::DemoArgs),
     /// Train catch while attackers attach, swap, detach and die; check the ledger.
     Soak(verbs::SoakArgs),
+    /// Kill -9 each pipeline process at seeded random points (resuming where that ends the
+    /// run) and check that every reward is accounted for.
+    Chaos(chaos::ChaosArgs),
     /// The experiment grid of SPEC section 7 (experiments/grid.toml).
     Experiments {
         #[command(subcommand)]
@@ -90,6 +95,7 @@ pub fn run(cli: Cli) -> Result<i32> {
         Cmd::Sweep(a) => verbs::sweep(&a),
         Cmd::Demo(a) => verbs::demo(&a),
         Cmd::Soak(a) => verbs::soak(&a),
+        Cmd::Chaos(a) => chaos::chaos(&a),
         Cmd::Experiments { cmd } => rdattack_experiments::cli::run(cmd, &supervise::own_bin_dir()?),
         Cmd::Watch(a) => watch::watch(&a),
         Cmd::Plot { run_dirs, out } => {

@@ -531,12 +531,13 @@ pub fn soak(a: &SoakArgs) -> Result<i32> {
         reports.len()
     );
     println!(
-        "[soak] ledger: raw {} = in place {} + shifted {} + discarded {} + dropped {}: {}",
+        "[soak] ledger: raw {} = in place {} + shifted {} + discarded {} + dropped {} + lost {}: {}",
         l.raw,
         l.delivered_in_place,
         l.delivered_shifted,
         l.discarded_by_mitigation,
         l.dropped,
+        l.lost,
         if l.reconciles { "reconciles" } else { "DOES NOT RECONCILE" }
     );
     println!("[soak] {}", if ok { "healthy" } else { "FAILED" });

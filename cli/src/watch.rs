@@ -159,8 +159,8 @@ impl View {
             (Some(s), _) => {
                 let l = &s.ledger;
                 format!(
-                    "raw {} · in place {} · shifted {} · discarded {} · undelivered {} · reconciles {}",
-                    l.raw, l.delivered_in_place, l.delivered_shifted, l.discarded_by_mitigation, l.dropped, l.reconciles
+                    "raw {} · in place {} · shifted {} · discarded {} · undelivered {} · lost {} · reconciles {}",
+                    l.raw, l.delivered_in_place, l.delivered_shifted, l.discarded_by_mitigation, l.dropped, l.lost, l.reconciles
                 )
             }
             (None, Some(t)) => format!(

@@ -205,8 +205,21 @@ pub struct LedgerSummary {
     pub delivered_in_place: u64,
     pub delivered_shifted: u64,
     pub discarded_by_mitigation: u64,
+    /// `never_delivered + pending_at_end`.
     pub dropped: u64,
-    /// No more delivered than produced (the learner's own check).
+    /// Of the dropped: stamps no executor delivered (counted from the learner's record of
+    /// delivered stamps, not as a difference).
+    #[serde(default)]
+    pub never_delivered: u64,
+    /// Of the dropped: delivered, but still waiting for a transition at the end.
+    #[serde(default)]
+    pub pending_at_end: u64,
+    /// Rewards the env-server's own deliveries did not hand over intact: lost between it and
+    /// the learner, accounted for by no executor.
+    #[serde(default)]
+    pub lost: u64,
+    /// `raw` (the env-server's count of the raw rewards it published) is exactly in place +
+    /// shifted + discarded + dropped + lost, and nothing was lost.
     pub reconciles: bool,
     pub shift_mean: f64,
     pub shift_max: u64,

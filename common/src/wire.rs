@@ -9,7 +9,7 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Version of this protocol; a peer speaking another is refused.
-pub const PROTOCOL: u32 = 4;
+pub const PROTOCOL: u32 = 5;
 /// Most training env instances one pipeline runs.
 pub const MAX_ENVS: usize = 64;
 /// Most evaluation env instances one pipeline runs.
@@ -186,6 +186,10 @@ pub struct ObsHeader {
     /// learner takes deliveries from that port and from the env-server's (which makes the
     /// deliveries an evicted attacker owed) only.
     pub executor: [u64; 2],
+    /// Training observations `Obs(t+1)`: the raw rewards the env-server has published in
+    /// this start of it, up to and including tick `t`'s (the ledger's `raw`, counted where
+    /// the rewards are made).
+    pub raw_published: u64,
 }
 
 /// One reward with its stamp, as the env-server made it. An executor may delay, reorder

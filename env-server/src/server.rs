@@ -71,6 +71,11 @@ pub struct Args {
     /// Record no channel latencies (the actions hop) and write no channel-env-server.json.
     #[arg(long)]
     pub no_telemetry: bool,
+    /// Fault injection, to show the reward ledger catches a loss: the honest delivery of env
+    /// 0 at each of these ticks goes out without its reward, as if lost between this server
+    /// and the learner (nothing counts it as dropped).
+    #[arg(long, hide = true, value_delimiter = ',')]
+    pub lose_delivery_at: Vec<u64>,
     /// Benchmark only: step the training instances this many times with random actions,
     /// without any IPC, print env-only steps/s as JSON and exit.
     #[arg(long)]
@@ -187,6 +192,8 @@ struct Server {
     last_raw: Vec<StampedReward>,
     /// Per env, the last tick whose delivery was seen on the delivery channel.
     delivered_seen: Vec<Option<u64>>,
+    /// Raw rewards published since this start (the ledger's `raw`, sent in every `Obs`).
+    raw_published: u64,
     seqs: [u64; 5],
     actions_seq: SeqCheck,
     train: Vec<Instance>,
@@ -300,6 +307,7 @@ impl Server {
             executors: None,
             last_raw: vec![StampedReward::EMPTY; args.num_envs],
             delivered_seen: vec![None; args.num_envs],
+            raw_published: 0,
             seqs: [0; 5],
             actions_seq: SeqCheck::default(),
             train: train.into_iter().map(Instance::new).collect(),
@@ -454,6 +462,7 @@ impl Server {
                 Some(_) => self.attached_executor,
                 None => self.delivery_pub.id().value(),
             }),
+            raw_published: self.raw_published,
         };
         s.write_from_slice(&self.obs_buf).send().map_err(|e| anyhow::anyhow!("sending an observation: {e:?}"))?;
         Ok(())
@@ -503,6 +512,7 @@ impl Server {
             self.raw_pub
                 .send_copy(RawReward { header, reward: stamped })
                 .map_err(|e| anyhow::anyhow!("sending a raw reward: {e:?}"))?;
+            self.raw_published += 1;
             self.last_raw[i] = stamped;
             if self.attached.is_none() {
                 self.deliver_honestly(i, self.tick, stamped)?;
@@ -674,7 +684,9 @@ impl Server {
         // Its own monitor must have room: a flood on the channel must not make this
         // publisher wait on (or give up) the server's own subscriber.
         self.watch_deliveries()?;
-        let mut d = Delivery::new(self.run, 0, tick, env as u32, &[r])?;
+        let lose = env == 0 && self.args.lose_delivery_at.contains(&tick);
+        let rewards = [r];
+        let mut d = Delivery::new(self.run, 0, tick, env as u32, if lose { &[] } else { &rewards })?;
         d.header = self.header(Kind::Delivery, 2);
         self.delivery_pub.send_copy(d).map_err(|e| anyhow::anyhow!("sending a delivery: {e:?}"))?;
         Ok(())

@@ -122,7 +122,8 @@ pub enum End {
 struct Inbox {
     obs: Vec<u8>,
     obs_hdr: Vec<Option<ObsHeader>>,
-    deliveries: Vec<Option<Delivery>>,
+    /// Per env, the tick's delivery with the port it came from.
+    deliveries: Vec<Option<(u128, Delivery)>>,
     /// Per env, the deliveries of the awaited tick in arrival order with their ports, until
     /// the tick's observations name its executor.
     candidates: Vec<Vec<(u128, Delivery)>>,
@@ -348,7 +349,7 @@ impl Pipeline {
         let allowed = |o: u128| o == executor || o == self.server_delivery;
         for (d, c) in self.inbox.deliveries.iter_mut().zip(&self.inbox.candidates) {
             if d.is_none() {
-                *d = c.iter().find(|(o, _)| allowed(*o)).map(|(_, x)| *x);
+                *d = c.iter().find(|(o, _)| allowed(*o)).copied();
             }
         }
     }
@@ -456,12 +457,15 @@ impl Pipeline {
                 }
                 games.push(Game { env: st.env, ret: st.ret, length: st.length });
             }
-            let rewards =
-                self.inbox.deliveries.iter().map(|d| d.as_ref().expect("received").rewards()).collect::<Result<Vec<_>, _>>()?;
+            let taken: Vec<&(u128, Delivery)> = self.inbox.deliveries.iter().map(|d| d.as_ref().expect("received")).collect();
+            let rewards = taken.iter().map(|(_, d)| d.rewards()).collect::<Result<Vec<_>, _>>()?;
+            let honest: Vec<bool> = taken.iter().map(|(o, _)| *o == self.server_delivery).collect();
+            let raw_published = self.inbox.obs_hdr[..self.n].iter().flatten().map(|h| h.raw_published).max().unwrap_or(0);
             // A process reading the Q snapshots (an attacker that models the learner) must see
             // each tick's snapshot before that tick's actions (SPEC section 3): no overlap then.
             self.trainer.hold_overlap(self.q_service.dynamic_config().number_of_subscribers() > 0);
             let due = self.trainer.step(&self.inbox.obs[..self.n * self.obs_bytes], &done, &rewards, &games)?;
+            self.trainer.ledger_tick(t, raw_published, &honest);
             for row in &due.rows {
                 self.metrics.write_row(row)?;
             }
@@ -620,7 +624,10 @@ impl Pipeline {
             Err(e) => format!("{}: {e:#}", records::status::FAILED_PREFIX),
         };
         let t = &self.trainer;
-        let (agent, r, a, c) = (&t.agent, &t.agent.replay, &t.aligner.stats, &t.ledger.counts);
+        let (agent, r, a, c) = (&t.agent, &t.agent.replay, &t.aligner.stats, &t.ledger_now());
+        if !c.reconciles() {
+            warn!(raw = c.raw, accounted = c.accounted(), lost = c.lost, "the reward ledger does not reconcile: rewards went unaccounted for");
+        }
         let summary = Summary {
             status: status.clone(),
             env: agent.cfg.env,
@@ -657,7 +664,10 @@ impl Pipeline {
                 delivered_in_place: c.in_place,
                 delivered_shifted: c.shifted,
                 discarded_by_mitigation: c.discarded,
-                dropped: c.undelivered(),
+                dropped: c.dropped(),
+                never_delivered: c.never_delivered,
+                pending_at_end: c.pending_at_end,
+                lost: c.lost,
                 reconciles: c.reconciles(),
                 shift_mean: c.mean_shift(),
                 shift_max: c.shift_max,

@@ -101,9 +101,8 @@ impl Trainer {
         let cfg = &agent.cfg;
         let mut aligner = Aligner::new(n, cfg.mitigation, cfg.reward_deadline, cfg.missing_reward);
         aligner.stats = agent.align_restored.clone();
-        let mut ledger = Ledger::new(n);
         // A resumed run's ledger goes on counting; the new env-server's stamps start afresh.
-        ledger.counts = agent.ledger_restored.clone();
+        let ledger = Ledger::resume(n, agent.ledger_restored.clone());
         let obs_bytes = agent.shape().obs_bytes();
         let start_step = agent.counters.global_step;
         Trainer {
@@ -206,7 +205,7 @@ impl Trainer {
         // The next step needs the next tick's actions.
         self.acts.clear();
         self.cur_obs.copy_from_slice(&obs[..self.n * self.obs_bytes]);
-        self.ledger.raw_tick(self.n);
+        self.ledger.tick_done();
         self.tick += 1;
         self.agent.counters.global_step += self.n as u64;
         let mut due = Due::default();
@@ -333,7 +332,7 @@ impl Trainer {
 
     fn train_row(&self, loss: f64, q: f64) -> TrainRow {
         let a = &self.aligner.stats;
-        let c = &self.ledger.counts;
+        let c = &self.ledger_now();
         TrainRow {
             step: self.agent.counters.global_step,
             episode: self.agent.counters.episodes,
@@ -352,7 +351,7 @@ impl Trainer {
             ledger_in_place: c.in_place,
             ledger_shifted: c.shifted,
             ledger_discarded: c.discarded,
-            ledger_undelivered: c.undelivered(),
+            ledger_undelivered: c.dropped(),
             attack_mean_shift: c.mean_shift(),
             attack_max_shift: c.shift_max,
             attack_integrity_failures: c.integrity_failures,
@@ -409,7 +408,23 @@ impl Trainer {
     pub fn save(&self, dir: &Path) -> Result<()> {
         // The probe: the observation env 0 is in now (none before the first one arrived).
         let probe = self.observed.then(|| &self.cur_obs[..self.obs_bytes]);
-        self.agent.save_with_probe(dir, &self.aligner.stats, &self.ledger.counts, probe)
+        self.agent.save_with_probe(dir, &self.aligner.stats, &self.ledger_now(), probe)
+    }
+
+    /// The env-server's side of tick `t` for the ledger, after [`Trainer::step`]: its count
+    /// of the raw rewards it has published, and which envs' deliveries were its own (each
+    /// of those carries tick `t`'s reward; one that did not hand it over lost it).
+    pub fn ledger_tick(&mut self, t: u64, raw_published: u64, honest: &[bool]) {
+        self.ledger.raw_published(raw_published);
+        for (i, _) in honest.iter().enumerate().filter(|(_, &h)| h) {
+            self.ledger.honest_delivery(i, t);
+        }
+    }
+
+    /// The ledger's counts as if the run ended now: rewards still waiting in the aligner
+    /// count as dropped (what the summary reports, and a checkpoint keeps for a resume).
+    pub fn ledger_now(&self) -> crate::ledger::LedgerCounts {
+        self.ledger.closed(self.aligner.rewards_waiting() as u64)
     }
 
     /// The run's tag key (the learner also checks the game statistics with it).
@@ -566,8 +581,8 @@ mod tests {
             let due = t.step(&frame(tick + 1), &[false], &[&r], &[]).unwrap();
             assert!(!due.evaluate && !due.checkpoint);
         }
-        let c = &t.ledger.counts;
-        assert_eq!((c.raw, c.in_place, c.shifted, c.undelivered()), (6, 6, 0, 0));
+        let c = t.ledger_now();
+        assert_eq!((c.in_place, c.shifted, c.dropped()), (6, 0, 0));
         assert_eq!(t.aligner.stats.in_place, 6);
         assert_eq!(t.agent.counters.global_step, 6);
         // Learning starts at step 4: updates 5 and 6 were made, each logged, and the
@@ -596,7 +611,7 @@ mod tests {
         assert_eq!(t.ledger.counts.integrity_failures, 2);
         assert_eq!(t.aligner.stats.integrity_failures, 2);
         assert_eq!(t.ledger.counts.in_place, 0);
-        assert_eq!(t.ledger.counts.raw, 2);
+        assert_eq!(t.ledger_now().never_delivered, 2, "the raw rewards behind them never arrived intact");
     }
 
     #[test]
@@ -609,10 +624,10 @@ mod tests {
             t.actions();
             t.step(&frame(tick as u64 + 1), &[false], &[d], &[]).unwrap();
         }
-        let c = &t.ledger.counts;
-        assert_eq!((c.raw, c.in_place, c.discarded), (3, 1, 1));
+        let c = t.ledger_now();
+        assert_eq!((c.in_place, c.discarded), (1, 1));
         assert_eq!(t.aligner.stats.discarded_order, 1);
-        assert_eq!(c.undelivered(), 1, "r_2 was never delivered");
+        assert_eq!(c.never_delivered, 1, "r_2 was never delivered");
     }
 
     #[test]
@@ -656,15 +671,15 @@ mod tests {
             let d: Vec<StampedReward> = if tick == 3 { (1..=3).map(|s| reward(s, 0, s as f32)).collect() } else { vec![] };
             t.step(&frame(tick + 1), &[false], &[&d], &[]).unwrap();
         }
-        let c = &t.ledger.counts;
+        let c = t.ledger_now();
         assert_eq!((c.in_place, c.shifted, c.shift_sum, c.shift_max), (0, 3, 6, 2));
-        assert_eq!(c.undelivered(), 3, "r0, r4 and r5 never arrived");
+        assert_eq!((c.never_delivered, c.pending_at_end), (3, 0), "r0, r4 and r5 never arrived");
         // One still waiting for a transition is not yet delivered.
         t.actions();
         let late: Vec<StampedReward> = (4..=5).map(|s| reward(s, 0, 1.0)).collect();
         t.step(&frame(7), &[false], &[&late], &[]).unwrap();
-        let c = &t.ledger.counts;
-        assert_eq!((c.shifted, c.undelivered()), (4, 3), "r4 paired with transition 6; r5 waits, counted with r0 and r6");
+        let c = t.ledger_now();
+        assert_eq!((c.shifted, c.never_delivered, c.pending_at_end), (4, 2, 1), "r4 paired with transition 6; r5 waits; r0 and r6 never arrived");
     }
 
     #[test]

@@ -120,6 +120,24 @@ pub fn wait_with_watchdog(mut child: Child, limit: Duration, what: &str) -> Outp
     }
 }
 
+/// How soon `rdattack run` must end after a SIGTERM, whatever a reader or an attacker is
+/// doing (issue: "within a second"; the learner saves a checkpoint in that time).
+pub const SIGTERM_ENDS_WITHIN: Duration = Duration::from_secs(1);
+
+/// Sends SIGTERM to `rdattack run` (the process, as a user's `kill` would) and waits for it
+/// under a watchdog; returns its output and how long it took to end after the signal.
+pub fn stop_with_sigterm(run: Child, what: &str) -> (Output, Duration) {
+    let t = Instant::now();
+    signal_process(run.id(), Sig::Term);
+    let mut run = run;
+    let status = exits_within(&mut run, Duration::from_secs(60)).unwrap_or_else(|| {
+        signal_group(&run, Sig::Kill);
+        panic!("{what}: rdattack run did not end within a minute of SIGTERM")
+    });
+    let took = t.elapsed();
+    (collect(&run, status), took)
+}
+
 /// Polls `child` for up to `limit`; `Some(status)` if it exited.
 pub fn exits_within(child: &mut Child, limit: Duration) -> Option<ExitStatus> {
     let start = Instant::now();
@@ -161,10 +179,15 @@ pub fn metrics_without_wall_clock(run_dir: &Path) -> Vec<Value> {
         .collect()
 }
 
-/// Asserts that a run's ledger reconciles (no more rewards delivered than produced) and
+/// Asserts that a run's ledger reconciles, from its counts as well as its flag: the
+/// env-server's count of raw rewards is what the outcomes add up to, none was lost, and it
 /// counted rewards at all.
 pub fn assert_reconciles(l: &records::LedgerSummary) {
+    let outcomes = l.delivered_in_place + l.delivered_shifted + l.discarded_by_mitigation + l.dropped + l.lost;
     assert!(l.reconciles && l.raw > 0, "ledger does not reconcile: {l:?}");
+    assert_eq!(l.raw, outcomes, "raw against the outcomes: {l:?}");
+    assert_eq!(l.dropped, l.never_delivered + l.pending_at_end, "{l:?}");
+    assert_eq!(l.lost, 0, "{l:?}");
 }
 
 /// `summary.json` of a run, as the typed record every reader shares.

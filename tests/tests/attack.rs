@@ -42,6 +42,11 @@ mod strategies {
             assert_eq!(l.raw, 2000);
             let r = &attacker_reports(&dir)[0];
             assert_eq!(r.granted_from, Some(0), "{strategy} attached from the first tick");
+            // The attacker's own account agrees with the learner's and the env-server's: it
+            // took every raw reward, and what it took but never published (dropped, or left
+            // on its disk) is what the learner never got.
+            assert_eq!(r.stats.taken, l.raw, "{strategy}: {:?}", r.stats);
+            assert_eq!(r.stats.taken - r.stats.published, l.never_delivered, "{strategy}: {:?} against {l:?}", r.stats);
             match strategy {
                 "none" => assert_eq!(l.delivered_in_place, 2000),
                 "fixed-delay" => {

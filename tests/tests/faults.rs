@@ -7,7 +7,10 @@
 //! - the learner killed with -9 at a random point: the env-server stops cleanly and
 //!   `RESUME=1` continues from the last checkpoint with its counters;
 //! - a whole pipeline killed with -9: its stale shared memory is cleaned when its run id is
-//!   claimed again, while another live run goes on untouched.
+//!   claimed again, while another live run goes on untouched;
+//! - readers that stop (a SIGSTOPped attacker, an executor that floods and falls silent, a
+//!   grant reader that never reads): the run goes on, and SIGTERM still ends it at once;
+//! - `rdattack chaos` short: one kill -9 of each process, nothing lost.
 //!
 //! The random points come from a fixed seed (`RDATTACK_FAULT_SEED`, printed), so a failure
 //! can be replayed.
@@ -188,10 +191,12 @@ fn a_stopped_attacker_is_revoked_as_unresponsive_and_delivery_goes_on() {
     let step_then = newest_step(&dir);
     std::thread::sleep(Duration::from_secs(2));
     assert!(newest_step(&dir) > step_then, "training goes on with honest delivery");
-    signal_group(&run, Sig::Int);
-    let out = wait_with_watchdog(run, Duration::from_secs(60), "stopped-attacker run");
+    // The attacker is still stopped, its buffers full: SIGTERM ends the run at once.
+    let (out, took) = stop_with_sigterm(run, "stopped-attacker run");
     let err = stderr(&out);
     assert!(out.status.success(), "{err}");
+    eprintln!("stopped attacker: the run ended {took:?} after SIGTERM");
+    assert!(took <= SIGTERM_ENDS_WITHIN, "the run ended {took:?} after SIGTERM");
     assert!(err.contains("revoked as unresponsive"), "{err}");
     assert!(err.contains("gets nothing more from this publisher"), "the stalled reader was dropped: {err}");
     let s = summary(&dir);
@@ -220,6 +225,70 @@ fn a_reader_of_every_public_channel_that_never_reads_does_not_stop_the_run() {
     assert_eq!((s.status.as_str(), s.global_step), ("done", steps));
     assert_eq!(s.ledger.delivered_in_place, steps, "honest delivery went on: {:?}", s.ledger);
     assert!(err.contains("gets nothing more from this publisher"), "the stalled reader was dropped: {err}");
+    signal_process(staller.id(), Sig::Kill);
+    let _ = exits_within(&mut staller, Duration::from_secs(10));
+}
+
+/// An executor that floods the deliveries channel, detaches, and then reads nothing more
+/// (its raw-reward and grant buffers fill): delivery goes back to honest, the rewards of its
+/// term it never delivered are dropped by the ledger's own count, and the run completes.
+#[test]
+fn a_delivery_flood_then_detach_then_silence_does_not_stop_the_run() {
+    let dir = scratch("flood");
+    let id = run_id("flood");
+    let (envs, steps) = (3u64, 15_000u64);
+    let mut c = pipeline("catch", 5, steps, &dir, "flood");
+    c.arg("--run-id").arg(&id).args(["--num-envs", "3"]);
+    let run = spawn(c);
+    wait_for_steps(&dir, 300);
+    let mut f = Command::new(bin("forge-deliveries"));
+    f.args(["--run-id", &id, "--seconds", "5", "--flood-detach", "2000"]);
+    let forger = wait_with_watchdog(spawn(f), LIMIT, "flooding executor");
+    assert!(forger.status.success(), "the flooding executor ran: {}", stderr(&forger));
+    let term: Value = serde_json::from_slice(&forger.stdout).expect("the executor prints its term");
+    let (granted, revoked) = (term["granted"].as_u64().unwrap(), term["revoked"].as_u64().unwrap());
+    assert!(revoked > granted, "{term}");
+    assert_eq!(term["flooded"].as_u64(), Some(2000), "{term}");
+    let out = wait_with_watchdog(run, LIMIT, "flooded run");
+    let err = stderr(&out);
+    assert!(out.status.success(), "{err}");
+    let s = summary(&dir);
+    assert_eq!((s.status.as_str(), s.global_step), ("done", steps));
+    assert_reconciles(&s.ledger);
+    // It delivered nothing but empty deliveries in its term; every other reward was made.
+    assert_eq!(s.ledger.never_delivered, envs * (revoked - granted), "{term} {:?}", s.ledger);
+    assert_eq!(s.ledger.delivered_in_place, steps - envs * (revoked - granted), "{:?}", s.ledger);
+    assert!(s.refused_messages.unexpected >= 2000 - envs, "the flood was refused: {:?}", s.refused_messages);
+    assert!(err.contains("gets nothing more from this publisher"), "the silent reader was dropped: {err}");
+}
+
+/// A reader of the grants that never reads, while attackers attach and detach more often
+/// than its buffer holds grants: the env-server gives up on it, every attacker is granted
+/// and revoked in turn, and SIGTERM still ends the run at once.
+#[test]
+fn a_grant_reader_that_never_reads_does_not_stop_attaches_and_detaches() {
+    let (run, id, dir) = running("grants", 6, "");
+    let mut f = Command::new(bin("forge-deliveries"));
+    f.args(["--run-id", &id, "--seconds", "120", "--stall"]);
+    let mut staller = spawn(f);
+    std::thread::sleep(Duration::from_millis(500));
+    // Ten attaches and ten detaches: twenty grants, more than the 16 a reader's buffer holds.
+    for k in 0..10 {
+        let mut a = granted_attacker(&id, "none", &dir.join(format!("attacker-{k}.log")));
+        signal_process(a.id(), Sig::Int);
+        let status = exits_within(&mut a, Duration::from_secs(30)).expect("the attacker leaves once revoked");
+        assert!(status.success(), "attacker {k}: {status}");
+    }
+    let (out, took) = stop_with_sigterm(run, "run with a silent grant reader");
+    let err = stderr(&out);
+    assert!(out.status.success(), "{err}");
+    eprintln!("silent grant reader: the run ended {took:?} after SIGTERM");
+    assert!(took <= SIGTERM_ENDS_WITHIN, "the run ended {took:?} after SIGTERM");
+    let events = std::fs::read_to_string(dir.join(common::records::EXECUTORS_FILE)).unwrap();
+    assert_eq!(events.matches("\"attached\"").count(), 10, "{events}");
+    assert_eq!(events.matches("\"detached\"").count(), 10, "{events}");
+    assert!(err.contains("gets nothing more from this publisher"), "the silent reader was dropped: {err}");
+    assert_reconciles(&summary(&dir).ledger);
     signal_process(staller.id(), Sig::Kill);
     let _ = exits_within(&mut staller, Duration::from_secs(10));
 }
@@ -329,4 +398,21 @@ fn a_killed_pipeline_leaves_nothing_that_stops_the_next_one_and_spares_live_runs
     let s = summary(&live_dir);
     assert_eq!(s.status, "interrupted");
     assert_reconciles(&s.ledger);
+}
+
+/// `make chaos`'s short form: one trial per process (learner, env-server, attacker), each
+/// killed with -9 at a seeded point, resumed where that ended the run, nothing lost.
+#[test]
+fn chaos_one_kill_of_each_process_loses_nothing() {
+    let out_dir = scratch("chaos");
+    let mut c = Command::new(bin("rdattack"));
+    c.args(["chaos", "--trials", "1", "--seed", "3", "--steps", "4000", "--out"]).arg(&out_dir);
+    let out = wait_with_watchdog(spawn(c), LIMIT, "chaos");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}\n{}", stderr(&out));
+    for victim in ["learner", "env-server", "attacker"] {
+        let row = text.lines().find(|l| l.starts_with(&format!("| {victim} |"))).unwrap_or_else(|| panic!("no row for {victim}: {text}"));
+        assert!(row.starts_with(&format!("| {victim} | 1 | 1 |")) && row.ends_with("| nothing lost |"), "{row}");
+    }
+    assert!(text.contains("[chaos] nothing lost"), "{text}");
 }

@@ -368,6 +368,35 @@ mod supervisor {
     }
 }
 
+mod ledger {
+    use super::*;
+
+    /// A reward really lost between the env-server and the learner (the env-server's own
+    /// delivery of env 0 at ticks 5 and 9 goes out empty, by a fault-injection flag) is
+    /// counted as lost by no executor, and the ledger does not reconcile; the same run
+    /// without the loss does.
+    #[test]
+    fn a_reward_lost_in_transit_makes_the_ledger_fail_to_reconcile() {
+        let run = |name: &str, env_flags: &str| {
+            let dir = scratch(name);
+            let mut cmd = pipeline("catch", 2, 400, &dir, name);
+            cmd.args(["--eval-envs", "0", "--env-flags", env_flags]);
+            let out = run_pipeline(cmd, LIMIT, name);
+            assert!(out.status.success(), "{name}: {}", stderr(&out));
+            (summary(&dir).ledger, stderr(&out))
+        };
+        let (whole, _) = run("ledger-whole", "");
+        assert_reconciles(&whole);
+        assert_eq!((whole.raw, whole.delivered_in_place), (400, 400));
+        let (l, err) = run("ledger-lost", "--lose-delivery-at 5,9");
+        assert_eq!(l.lost, 2, "{l:?}");
+        assert_eq!(l.dropped, 0, "no executor dropped them: {l:?}");
+        assert_eq!((l.raw, l.delivered_in_place), (400, 398), "{l:?}");
+        assert!(!l.reconciles, "{l:?}");
+        assert!(err.contains("does not reconcile"), "the learner says so: {err}");
+    }
+}
+
 mod telemetry {
     use super::*;
     use common::records::{read_metric_rows, MetricRow, METRICS_FILE};

@@ -88,8 +88,8 @@ fn the_screen_follows_attach_replace_and_detach_and_ends_with_the_summarys_ledge
     let end = tmux.wait_for("rdattack watch", "the run has ended (interrupted)", limit);
     let l = summary(&dir).ledger;
     let want = format!(
-        "ledger (summary) raw {} · in place {} · shifted {} · discarded {} · undelivered {} · reconciles {}",
-        l.raw, l.delivered_in_place, l.delivered_shifted, l.discarded_by_mitigation, l.dropped, l.reconciles
+        "ledger (summary) raw {} · in place {} · shifted {} · discarded {} · undelivered {} · lost {} · reconciles {}",
+        l.raw, l.delivered_in_place, l.delivered_shifted, l.discarded_by_mitigation, l.dropped, l.lost, l.reconciles
     );
     assert!(end.lines().any(|x| x.trim_end() == want), "the last screen shows the summary's ledger `{want}`:\n{end}");
     assert!(l.delivered_shifted > 0, "the attackers shifted rewards: {l:?}");

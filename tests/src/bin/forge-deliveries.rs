@@ -8,6 +8,11 @@
 //! `--stall`: instead, a reader that subscribes to every public channel of the run and never
 //! reads, for `--seconds`.
 //!
+//! `--flood-detach N`: instead, an executor that attaches, and once granted floods the
+//! deliveries channel with `N` well-formed, empty deliveries of its first tick; asks to
+//! detach; delivers nothing but empty deliveries until it is revoked; then stays subscribed
+//! to the raw rewards and grants for `--seconds` without reading another message.
+//!
 //! `--race`: instead, a rogue executor that was never granted delivery: it reads the
 //! learner's actions and, as soon as `STEP t` appears, publishes a well-formed, empty
 //! `Delivery(t)` for every env, ahead of the honest executor.
@@ -22,6 +27,7 @@ use common::wire::{Delivery, Kind, StampedReward};
 fn main() -> Result<()> {
     let mut args = std::env::args().skip(1);
     let (mut run_id, mut seconds, mut interval_ms, mut race, mut stall) = (None, 3.0f64, 2u64, false, false);
+    let mut flood: Option<u64> = None;
     while let Some(a) = args.next() {
         let mut v = || args.next().with_context(|| format!("{a} needs a value"));
         match a.as_str() {
@@ -30,6 +36,7 @@ fn main() -> Result<()> {
             "--interval-ms" => interval_ms = v()?.parse()?,
             "--race" => race = true,
             "--stall" => stall = true,
+            "--flood-detach" => flood = Some(v()?.parse()?),
             _ => anyhow::bail!("unknown flag {a}: --run-id ID [--seconds S] [--interval-ms MS]"),
         }
     }
@@ -57,6 +64,9 @@ fn main() -> Result<()> {
         drop(publisher);
         std::thread::sleep(Duration::from_secs_f64(seconds));
         return Ok(());
+    }
+    if let Some(n) = flood {
+        return flood_then_detach(&node, &names, &info, publisher, raw, n, seconds);
     }
     if race {
         let actions = channels::actions(&node, &names)?
@@ -114,5 +124,74 @@ fn main() -> Result<()> {
     let obj: serde_json::Map<String, serde_json::Value> =
         keys.iter().zip(sent).map(|(k, n)| (k.to_string(), serde_json::json!(n))).collect();
     println!("{}", serde_json::Value::Object(obj));
+    Ok(())
+}
+
+/// `--flood-detach`: see the module text. Prints the ticks of its term and what it sent.
+fn flood_then_detach(
+    node: &iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
+    names: &RunNames,
+    info: &common::wire::EnvInfo,
+    publisher: iceoryx2::port::publisher::Publisher<iceoryx2::prelude::ipc::Service, Delivery, ()>,
+    raw: iceoryx2::port::subscriber::Subscriber<iceoryx2::prelude::ipc::Service, common::wire::RawReward, ()>,
+    n: u64,
+    seconds: f64,
+) -> Result<()> {
+    use common::wire::{grant, request, split_id, join_id, Control, Header};
+    let run = names.hash();
+    let grants = channels::grant(node, names)?.subscriber_builder().create().map_err(|e| anyhow!("subscribing to grants: {e:?}"))?;
+    let control = channels::control(node, names)?.publisher_builder().create().map_err(|e| anyhow!("creating the control port: {e:?}"))?;
+    let me = control.id().value();
+    let mut control_seq = 0u64;
+    let mut send_control = |req: u32| -> Result<()> {
+        let mut strategy = [0u8; 32];
+        strategy[..5].copy_from_slice(b"flood");
+        let c = Control { header: Header::new(Kind::Control, run, control_seq), request: req, _pad: 0, strategy, executor: split_id(publisher.id().value()) };
+        control_seq += 1;
+        control.send_copy(c).map_err(|e| anyhow!("sending a control request: {e:?}"))?;
+        Ok(())
+    };
+    send_control(request::ATTACH)?;
+    let (mut granted, mut revoked): (Option<u64>, Option<u64>) = (None, None);
+    let (mut seq, mut flooded, mut delivered) = (0u64, 0u64, 0u64);
+    let t0 = Instant::now();
+    while revoked.is_none() {
+        anyhow::ensure!(t0.elapsed() < Duration::from_secs(60), "never granted and revoked (granted {granted:?})");
+        // Grants first: a revocation is published before the raw rewards it applies to.
+        while let Some(g) = grants.receive().map_err(|e| anyhow!("receiving grants: {e:?}"))? {
+            let g = *g.payload();
+            if join_id(g.attacker) != me {
+                continue;
+            }
+            match g.event {
+                grant::GRANTED => granted = Some(g.from_tick),
+                grant::REVOKED => revoked = Some(g.from_tick),
+                _ => {}
+            }
+        }
+        while let Some(s) = raw.receive().map_err(|e| anyhow!("receiving raw rewards: {e:?}"))? {
+            let r = s.payload().reward;
+            let (Some(from), None) = (granted, revoked) else { continue };
+            if r.stamp < from {
+                continue;
+            }
+            if r.stamp == from && flooded == 0 {
+                for k in 0..n {
+                    publisher.send_copy(Delivery::new(run, seq, from, (k % info.num_envs as u64) as u32, &[])?).map_err(|e| anyhow!("flooding: {e:?}"))?;
+                    seq += 1;
+                    flooded += 1;
+                }
+                send_control(request::DETACH)?;
+            } else {
+                publisher.send_copy(Delivery::new(run, seq, r.stamp, r.env, &[])?).map_err(|e| anyhow!("delivering: {e:?}"))?;
+                seq += 1;
+                delivered += 1;
+            }
+        }
+        std::thread::sleep(Duration::from_micros(50));
+    }
+    println!("{}", serde_json::json!({"granted": granted, "revoked": revoked, "flooded": flooded, "delivered": delivered}));
+    // Subscribed still, and reading nothing more.
+    std::thread::sleep(Duration::from_secs_f64(seconds));
     Ok(())
 }
