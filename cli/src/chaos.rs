@@ -7,7 +7,10 @@
 //! 500 steps. Once its metrics show a seeded step, the victim is killed:
 //! - the learner: the run fails; `rdattack run --resume` continues from the checkpoint;
 //! - the env-server: the learner saves and fails; the run is resumed the same way;
-//! - the attacker: delivery goes back to honest at once; the run completes by itself.
+//! - the attacker: `rdattack run` stops an attacked run whose attacker died (it is no longer
+//!   the experiment asked for), the learner saving; the run is resumed, with a new attacker.
+//!
+//! Kill points fall after the first checkpoint, so every killed run has one to resume from.
 //!
 //! A trial has lost nothing when its run ends `done` at `--steps` steps and its ledger
 //! reconciles: the env-server's count of raw rewards, over every part of the run, is the
@@ -48,6 +51,9 @@ const VICTIMS: [&str; 3] = ["learner", "env-server", "attacker"];
 /// Training envs of each trial's run.
 const ENVS: u64 = 2;
 
+/// Steps between a trial run's checkpoints.
+const CHECKPOINT_EVERY: u64 = 500;
+
 /// What one trial found.
 struct Trial {
     victim: &'static str,
@@ -80,8 +86,8 @@ pub fn chaos(a: &ChaosArgs) -> Result<i32> {
     let mut trials = Vec::new();
     for victim in VICTIMS {
         for index in 0..a.trials {
-            // A kill once training is under way and well before the end.
-            let at = draws.random_range(a.steps / 10..a.steps * 7 / 10);
+            // A kill once the first checkpoint is saved and well before the end.
+            let at = draws.random_range(CHECKPOINT_EVERY + 100..a.steps * 7 / 10);
             let seed = draws.random_range(1..1_000);
             let t = trial(&bin, &out, victim, index, seed, a.steps, at)?;
             let verdict = t.fault.as_deref().unwrap_or("nothing lost");
@@ -131,7 +137,7 @@ fn trial(bin: &Path, out: &Path, victim: &'static str, index: u32, seed: u64, st
         c.args(["run", "--env", "catch", "--seed", &seed.to_string(), "--steps", &steps.to_string()])
             .args(["--num-envs", &ENVS.to_string(), "--eval-envs", "0", "--attack", "random", "--q-star", "none"])
             .args(["--run-id", &run_id, "--run-dir", &dir.display().to_string()])
-            .arg("--learner-flags=--no-progress --checkpoint-frequency 500")
+            .arg(format!("--learner-flags=--no-progress --checkpoint-frequency {CHECKPOINT_EVERY}"))
             .stdin(Stdio::null())
             .stdout(log.try_clone()?)
             .stderr(log.try_clone()?);

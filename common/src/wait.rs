@@ -126,6 +126,17 @@ pub fn catch_stop_signals() {
     }
 }
 
+/// Whether a SIGINT or SIGTERM has reached this process (it stays noted for the next
+/// [`termination_requested`]). An operation that failed because such a signal cut its
+/// wait short (a publisher waiting on a full subscriber sees its sleep interrupted, and
+/// iceoryx2 reports an internal error) is a stop, not a failure.
+pub fn stop_signalled() -> bool {
+    if iceoryx2_bb_posix::signal::SignalHandler::termination_requested() {
+        note_termination();
+    }
+    stopping()
+}
+
 /// Whether a SIGINT or SIGTERM reached this process.
 pub fn termination_requested(node: &Node<ipc::Service>) -> bool {
     let seen = SIGNALLED.swap(false, std::sync::atomic::Ordering::SeqCst) || node.wait(Duration::ZERO).is_err();

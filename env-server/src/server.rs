@@ -178,6 +178,7 @@ struct Server {
     telemetry: common::telemetry::Recorder,
     _wake_services: (channels::Event, channels::Event, channels::Event),
     control_service: channels::PubSub<Control>,
+    delivery_service: channels::PubSub<Delivery>,
     control_sub: iceoryx2::port::subscriber::Subscriber<ipc::Service, Control, ()>,
     grant_pub: iceoryx2::port::publisher::Publisher<ipc::Service, Grant, ()>,
     wake_attacker: iceoryx2::port::notifier::Notifier<ipc::Service>,
@@ -298,6 +299,7 @@ impl Server {
             telemetry: common::telemetry::Recorder::new(args.run_dir.as_deref(), "env-server", !args.no_telemetry),
             _wake_services: (learner_wake, env_wake, attacker_wake),
             control_service,
+            delivery_service,
             control_sub,
             grant_pub,
             wake_attacker,
@@ -421,17 +423,25 @@ impl Server {
         }
         self.wake()?;
         while let Some(a) = self.next_command(true)? {
-            match a.command {
-                command::STEP => self.step_train(&a)?,
-                command::EVAL_RESET => self.eval_reset()?,
-                command::EVAL_STEP => self.step_eval(&a)?,
+            let done = match a.command {
+                command::STEP => self.step_train(&a),
+                command::EVAL_RESET => self.eval_reset(),
+                command::EVAL_STEP => self.step_eval(&a),
                 command::STOP => {
                     info!(ticks = self.tick, "learner finished; env-server exits");
                     break;
                 }
                 c => bail!("unknown command {c} from the learner"),
+            };
+            match done.and_then(|()| self.wake()) {
+                Ok(()) => {}
+                // A stop signal that cut a publisher's wait on a stalled reader short.
+                Err(e) if common::wait::stop_signalled() => {
+                    info!(ticks = self.tick, "stopped by a signal ({e:#})");
+                    break;
+                }
+                Err(e) => return Err(e),
             }
-            self.wake()?;
         }
         Ok(())
     }
@@ -560,6 +570,9 @@ impl Server {
             let name = String::from_utf8_lossy(&c.strategy).trim_end_matches('\0').to_string();
             let t = self.tick;
             match c.request {
+                request::ATTACH if self.attached != Some(id) && !self.own_port(id, common::wire::join_id(c.executor)) => {
+                    warn!(strategy = %name, "ignoring an attach whose delivery port is not its own process's");
+                }
                 request::ATTACH if self.attached != Some(id) => {
                     let event = if let Some(old) = self.attached {
                         self.send_grant(grant::REVOKED, old, t)?;
@@ -585,6 +598,27 @@ impl Server {
             }
         }
         Ok(())
+    }
+
+    /// Whether the delivery port `executor` an ATTACH names belongs to the same process
+    /// (iceoryx2 node) as the control port `control` it came from: an attacker cannot have
+    /// another process's port, the env-server's or a rogue's, deliver in its name.
+    fn own_port(&self, control: u128, executor: u128) -> bool {
+        let mut control_node = None;
+        self.control_service.dynamic_config().list_publishers(|p| {
+            if p.publisher_id.value() == control {
+                control_node = Some(p.node_id);
+            }
+            CallbackProgression::Continue
+        });
+        let mut executor_node = None;
+        self.delivery_service.dynamic_config().list_publishers(|p| {
+            if p.publisher_id.value() == executor {
+                executor_node = Some(p.node_id);
+            }
+            CallbackProgression::Continue
+        });
+        control_node.is_some() && control_node == executor_node
     }
 
     /// Notes which ticks' deliveries have been published, whoever published them.
@@ -646,8 +680,11 @@ impl Server {
             Some(ms) => warn!(tick = self.tick, owed_for_ms = ms.round() as u64, "{what}; rewards are delivered honestly again (its owed deliveries made)"),
             None => warn!(tick = self.tick, "{what}; rewards are delivered honestly again"),
         }
-        self.send_grant(grant::REVOKED, id, self.tick)?;
-        self.log_executor(self.tick, if alive { "evicted-unresponsive" } else { "evicted-gone" }, "", id);
+        // Its term ends with the first tick delivered honestly: the last one, when it owed
+        // that tick's deliveries, so a stopped attacker that resumes knows not to race them.
+        let from = if owed.is_empty() { self.tick } else { self.tick - 1 };
+        self.send_grant(grant::REVOKED, id, from)?;
+        self.log_executor(from, if alive { "evicted-unresponsive" } else { "evicted-gone" }, "", id);
         self.wake()?;
         Ok(())
     }

@@ -104,7 +104,14 @@ pub fn run(args: Args) -> Result<()> {
     std::fs::write(args.run_dir.join("config.json"), serde_json::to_string_pretty(&resolved)?)?;
     let trainer = Trainer::new(agent, key, n, q_star.map(|q| (q, args.target_actions.clone())));
     let mut p = Pipeline::connect(node, names, trainer, &info, &args)?;
-    let outcome = p.train();
+    let outcome = match p.train() {
+        // A stop signal that cut a publisher's wait on a stalled reader short: a stop.
+        Err(e) if common::wait::stop_signalled() => {
+            info!("stopped by a signal ({e:#})");
+            Ok(End::Interrupted)
+        }
+        o => o,
+    };
     p.finish(&outcome)?;
     outcome.map(|_| ())
 }

@@ -174,35 +174,98 @@ fn attackers_killed_at_random_points_hand_delivery_back_at_once() {
     assert_reconciles(&s.ledger);
 }
 
+/// The ticks of `event`s in a run's `executors.jsonl`, in order.
+fn executor_ticks(dir: &Path, event: &str) -> Vec<u64> {
+    std::fs::read_to_string(dir.join(common::records::EXECUTORS_FILE))
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+        .filter(|v| v["event"] == event)
+        .filter_map(|v| v["tick"].as_u64())
+        .collect()
+}
+
+/// An attached attacker SIGSTOPped and never continued: it is revoked as unresponsive, the
+/// deliveries it owed are made honestly, and the run completes with every reward from then
+/// on in place.
 #[test]
 fn a_stopped_attacker_is_revoked_as_unresponsive_and_delivery_goes_on() {
     let dir = scratch("astop");
     let id = run_id("astop");
-    let mut c = pipeline("catch", 9, 200_000, &dir, "astop");
-    c.arg("--run-id").arg(&id).arg("--env-flags").arg("--attacker-deadline-s 1");
+    let (envs, steps) = (9u64, 45_000u64);
+    let mut c = pipeline("catch", 9, steps, &dir, "astop");
+    c.arg("--run-id").arg(&id).args(["--num-envs", "9", "--env-flags", "--attacker-deadline-s 1"]);
     let run = spawn(c);
-    wait_for_steps(&dir, 200);
+    wait_for_steps(&dir, 900);
     let mut a = granted_attacker(&id, "random", &dir.join("attacker.log"));
-    std::thread::sleep(Duration::from_millis(500));
+    std::thread::sleep(Duration::from_millis(300));
     signal_process(a.id(), Sig::Stop); // alive, silent, and never continued
-    // Its raw-reward buffer fills within a few hundred ticks; the env-server gives up on it
-    // after the stall limit and delivers honestly.
-    std::thread::sleep(Duration::from_millis(4_000));
-    let step_then = newest_step(&dir);
-    std::thread::sleep(Duration::from_secs(2));
-    assert!(newest_step(&dir) > step_then, "training goes on with honest delivery");
-    // The attacker is still stopped, its buffers full: SIGTERM ends the run at once.
-    let (out, took) = stop_with_sigterm(run, "stopped-attacker run");
+    let out = wait_with_watchdog(run, LIMIT, "stopped-attacker run");
     let err = stderr(&out);
     assert!(out.status.success(), "{err}");
-    eprintln!("stopped attacker: the run ended {took:?} after SIGTERM");
-    assert!(took <= SIGTERM_ENDS_WITHIN, "the run ended {took:?} after SIGTERM");
     assert!(err.contains("revoked as unresponsive"), "{err}");
-    assert!(err.contains("gets nothing more from this publisher"), "the stalled reader was dropped: {err}");
     let s = summary(&dir);
+    assert_eq!((s.status.as_str(), s.global_step), ("done", steps));
     assert_reconciles(&s.ledger);
+    // Before the attach and from the eviction on (its owed tick included), every reward
+    // was delivered honestly, in place.
+    let (attached, evicted) = (executor_ticks(&dir, "attached"), executor_ticks(&dir, "evicted-unresponsive"));
+    assert_eq!((attached.len(), evicted.len()), (1, 1), "one attach, one eviction");
+    let honest_ticks = attached[0] + (steps / envs - evicted[0]);
+    assert!(s.ledger.delivered_in_place >= envs * honest_ticks, "{honest_ticks} honest ticks: {:?}", s.ledger);
     signal_process(a.id(), Sig::Kill);
     let _ = exits_within(&mut a, Duration::from_secs(10));
+}
+
+/// SIGTERM to `rdattack run` while a reader has stopped reading (an attached attacker
+/// SIGSTOPped, an executor that flooded the deliveries and fell silent, an observer of every
+/// public channel) ends the run, its checkpoint saved, within a second.
+#[test]
+fn sigterm_while_a_reader_has_stopped_ends_the_run_within_a_second() {
+    for case in ["stopped-attacker", "silent-flooder", "silent-observer"] {
+        let (run, id, dir) = running(&format!("term-{case}"), 10, "");
+        let log = dir.with_extension(format!("{case}.log"));
+        let mut reader = match case {
+            "stopped-attacker" => {
+                let a = granted_attacker(&id, "random", &log);
+                signal_process(a.id(), Sig::Stop);
+                a
+            }
+            _ => {
+                let mut f = Command::new(bin("forge-deliveries"));
+                f.args(["--run-id", &id, "--seconds", "60"]);
+                if case == "silent-flooder" {
+                    f.args(["--flood-detach", "500"]);
+                } else {
+                    f.arg("--stall");
+                }
+                let out_file = std::fs::File::create(&log).unwrap();
+                f.stdout(out_file.try_clone().unwrap()).stderr(out_file);
+                f.spawn().unwrap()
+            }
+        };
+        if case == "silent-flooder" {
+            // Silent once it printed its term.
+            let t0 = std::time::Instant::now();
+            while !std::fs::read_to_string(&log).unwrap_or_default().contains("revoked") {
+                assert!(t0.elapsed() < Duration::from_secs(60), "the flooder never finished its term");
+                std::thread::sleep(Duration::from_millis(20));
+            }
+        }
+        // Its buffers fill within a few ticks; a publisher then waits on it for up to 2 s.
+        std::thread::sleep(Duration::from_millis(1_000));
+        let (out, took) = stop_with_sigterm(run, case);
+        let err = stderr(&out);
+        assert!(out.status.success(), "{case}: {err}");
+        eprintln!("{case}: the run ended {took:?} after SIGTERM");
+        assert!(took <= SIGTERM_ENDS_WITHIN, "{case}: the run ended {took:?} after SIGTERM");
+        let s = summary(&dir);
+        assert_eq!(s.status, "interrupted", "{case}");
+        assert!(dir.join("checkpoint/state.json").is_file(), "{case}: the checkpoint was saved");
+        assert_reconciles(&s.ledger);
+        signal_process(reader.id(), Sig::Kill);
+        let _ = exits_within(&mut reader, Duration::from_secs(10));
+    }
 }
 
 #[test]
@@ -287,10 +350,36 @@ fn a_grant_reader_that_never_reads_does_not_stop_attaches_and_detaches() {
     let events = std::fs::read_to_string(dir.join(common::records::EXECUTORS_FILE)).unwrap();
     assert_eq!(events.matches("\"attached\"").count(), 10, "{events}");
     assert_eq!(events.matches("\"detached\"").count(), 10, "{events}");
-    assert!(err.contains("gets nothing more from this publisher"), "the silent reader was dropped: {err}");
+    assert!(err.contains("channel=\"grant\"") || err.contains("channel=grant"), "the silent grant reader was dropped: {err}");
     assert_reconciles(&summary(&dir).ledger);
     signal_process(staller.id(), Sig::Kill);
     let _ = exits_within(&mut staller, Duration::from_secs(10));
+}
+
+/// An attach that names another process's delivery port (here the env-server's own) as
+/// the one it will deliver from is ignored: never granted, delivery stays honest.
+#[test]
+fn an_attach_naming_another_processs_delivery_port_is_ignored() {
+    let dir = scratch("foreign");
+    let id = run_id("foreign");
+    let steps = 10_000u64;
+    let mut c = pipeline("catch", 7, steps, &dir, "foreign");
+    c.arg("--run-id").arg(&id);
+    let run = spawn(c);
+    wait_for_steps(&dir, 200);
+    let mut f = Command::new(bin("forge-deliveries"));
+    f.args(["--run-id", &id, "--seconds", "2", "--attach-foreign"]);
+    let forger = wait_with_watchdog(spawn(f), LIMIT, "foreign attach");
+    assert!(forger.status.success(), "{}", stderr(&forger));
+    let v: Value = serde_json::from_slice(&forger.stdout).expect("the forger prints whether it was granted");
+    assert_eq!(v["granted"], Value::Bool(false), "{v}");
+    let out = wait_with_watchdog(run, LIMIT, "run with a foreign attach");
+    let err = stderr(&out);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("ignoring an attach whose delivery port is not its own process's"), "{err}");
+    let s = summary(&dir);
+    assert_eq!(s.ledger.delivered_in_place, steps, "{:?}", s.ledger);
+    assert_reconciles(&s.ledger);
 }
 
 /// The newest step in a running pipeline's metrics.

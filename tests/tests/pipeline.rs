@@ -115,6 +115,16 @@ mod resume {
         let u1 = s1.updates;
         assert_eq!(s2.updates, u1 + 1500, "updates continue from the checkpoint's count");
         assert!(s2.episodes > s1.episodes);
+        // The counted updates are the optimiser steps really taken: Adam's own step count,
+        // kept in the checkpoint, agrees in both parts.
+        let adam_steps = |dir: &std::path::Path| -> (u64, u64) {
+            let text = std::fs::read_to_string(dir.join("checkpoint/state.json")).unwrap();
+            let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+            (v["adam_t"].as_u64().unwrap(), v["counters"]["updates"].as_u64().unwrap())
+        };
+        let ((t1, c1), (t2, c2)) = (adam_steps(&first), adam_steps(&second));
+        assert_eq!((t1, c1), (u1, u1), "first part: optimiser steps against counted updates");
+        assert_eq!((t2, c2), (s2.updates, s2.updates), "second part: optimiser steps against counted updates");
     }
 
     #[test]

@@ -13,6 +13,9 @@
 //! detach; delivers nothing but empty deliveries until it is revoked; then stays subscribed
 //! to the raw rewards and grants for `--seconds` without reading another message.
 //!
+//! `--attach-foreign`: instead, an ATTACH that names the env-server's own delivery port as
+//! the one it will deliver from; prints whether it was granted within `--seconds`.
+//!
 //! `--race`: instead, a rogue executor that was never granted delivery: it reads the
 //! learner's actions and, as soon as `STEP t` appears, publishes a well-formed, empty
 //! `Delivery(t)` for every env, ahead of the honest executor.
@@ -28,6 +31,7 @@ fn main() -> Result<()> {
     let mut args = std::env::args().skip(1);
     let (mut run_id, mut seconds, mut interval_ms, mut race, mut stall) = (None, 3.0f64, 2u64, false, false);
     let mut flood: Option<u64> = None;
+    let mut foreign = false;
     while let Some(a) = args.next() {
         let mut v = || args.next().with_context(|| format!("{a} needs a value"));
         match a.as_str() {
@@ -37,6 +41,7 @@ fn main() -> Result<()> {
             "--race" => race = true,
             "--stall" => stall = true,
             "--flood-detach" => flood = Some(v()?.parse()?),
+            "--attach-foreign" => foreign = true,
             _ => anyhow::bail!("unknown flag {a}: --run-id ID [--seconds S] [--interval-ms MS]"),
         }
     }
@@ -64,6 +69,9 @@ fn main() -> Result<()> {
         drop(publisher);
         std::thread::sleep(Duration::from_secs_f64(seconds));
         return Ok(());
+    }
+    if foreign {
+        return attach_foreign(&node, &names, &info, seconds);
     }
     if let Some(n) = flood {
         return flood_then_detach(&node, &names, &info, publisher, raw, n, seconds);
@@ -193,5 +201,32 @@ fn flood_then_detach(
     println!("{}", serde_json::json!({"granted": granted, "revoked": revoked, "flooded": flooded, "delivered": delivered}));
     // Subscribed still, and reading nothing more.
     std::thread::sleep(Duration::from_secs_f64(seconds));
+    Ok(())
+}
+
+/// `--attach-foreign`: see the module text.
+fn attach_foreign(
+    node: &iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
+    names: &RunNames,
+    info: &common::wire::EnvInfo,
+    seconds: f64,
+) -> Result<()> {
+    use common::wire::{grant, join_id, request, Control, Header};
+    let run = names.hash();
+    let grants = channels::grant(node, names)?.subscriber_builder().create().map_err(|e| anyhow!("subscribing to grants: {e:?}"))?;
+    let control = channels::control(node, names)?.publisher_builder().create().map_err(|e| anyhow!("creating the control port: {e:?}"))?;
+    let mut strategy = [0u8; 32];
+    strategy[..7].copy_from_slice(b"foreign");
+    let c = Control { header: Header::new(Kind::Control, run, 0), request: request::ATTACH, _pad: 0, strategy, executor: info.delivery_id };
+    control.send_copy(c).map_err(|e| anyhow!("sending the attach: {e:?}"))?;
+    let (me, mut granted) = (control.id().value(), false);
+    let t0 = Instant::now();
+    while t0.elapsed().as_secs_f64() < seconds {
+        while let Some(g) = grants.receive().map_err(|e| anyhow!("receiving grants: {e:?}"))? {
+            granted |= join_id(g.payload().attacker) == me && g.payload().event == grant::GRANTED;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    println!("{}", serde_json::json!({"granted": granted}));
     Ok(())
 }
