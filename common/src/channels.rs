@@ -71,6 +71,27 @@ pub fn env_info(node: &Node<ipc::Service>, names: &RunNames, create: bool) -> Re
     Ok(claimed)
 }
 
+/// A publisher's send that failed. A stop signal that cuts a send's wait on a stalled
+/// reader short (the stall guard's retries) makes iceoryx2 report an internal error:
+/// [`stopped_while_sending`] tells that case apart.
+#[derive(Debug, thiserror::Error)]
+#[error("sending {what}: {cause}")]
+pub struct SendFailed {
+    pub what: &'static str,
+    pub cause: String,
+}
+
+/// Maps a send's error to a [`SendFailed`] naming `what` was sent.
+pub fn send_failed<E: std::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> anyhow::Error {
+    move |e| SendFailed { what, cause: format!("{e:?}") }.into()
+}
+
+/// Whether `e` is a failed send in a process a stop signal has reached: a stop, not a
+/// failure (any other error stays a failure).
+pub fn stopped_while_sending(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| c.downcast_ref::<SendFailed>().is_some()) && crate::wait::stop_signalled()
+}
+
 /// How long a publisher waits on one subscriber's full buffer before it gives up on that
 /// subscriber for good ([`stall_guard`]).
 pub const STALL_LIMIT: Duration = Duration::from_secs(2);

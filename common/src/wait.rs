@@ -84,6 +84,10 @@ impl Waiter {
         cleanup_dead(node);
         if peer_alive() {
             Waited::Checked
+        } else if !self.interrupted && termination_requested(node) {
+            // The peer left on the stop that reached this process during the wait.
+            self.interrupted = true;
+            Waited::Interrupted
         } else {
             Waited::PeerGone
         }

@@ -278,7 +278,7 @@ impl Server {
             delivery_id: common::wire::split_id(delivery_pub.id().value()),
             nonce,
         };
-        info_pub.send_copy(info).map_err(|e| anyhow::anyhow!("publishing env info: {e:?}"))?;
+        info_pub.send_copy(info).map_err(channels::send_failed("the env info"))?;
         info!(run_id = %names.run_id(), env = args.env.name(), num_envs = args.num_envs, eval_envs = eval.len(),
               "env-server ready; waiting for the learner");
         Ok(Server {
@@ -385,7 +385,14 @@ impl Server {
         }
         // Ticks count from 0 in every part of a run (a resumed one too): the log says so.
         self.log_executor(0, "pipeline-start", "", 0);
-        let served = self.serve_inner();
+        let served = match self.serve_inner() {
+            // A stop signal that cut a publisher's wait on a stalled reader short.
+            Err(e) if channels::stopped_while_sending(&e) => {
+                warn!(ticks = self.tick, "stopped by a signal while sending ({e:#})");
+                Ok(())
+            }
+            other => other,
+        };
         if let Some(l) = &live {
             l.remove();
         }
@@ -423,25 +430,17 @@ impl Server {
         }
         self.wake()?;
         while let Some(a) = self.next_command(true)? {
-            let done = match a.command {
-                command::STEP => self.step_train(&a),
-                command::EVAL_RESET => self.eval_reset(),
-                command::EVAL_STEP => self.step_eval(&a),
+            match a.command {
+                command::STEP => self.step_train(&a)?,
+                command::EVAL_RESET => self.eval_reset()?,
+                command::EVAL_STEP => self.step_eval(&a)?,
                 command::STOP => {
                     info!(ticks = self.tick, "learner finished; env-server exits");
                     break;
                 }
                 c => bail!("unknown command {c} from the learner"),
-            };
-            match done.and_then(|()| self.wake()) {
-                Ok(()) => {}
-                // A stop signal that cut a publisher's wait on a stalled reader short.
-                Err(e) if common::wait::stop_signalled() => {
-                    info!(ticks = self.tick, "stopped by a signal ({e:#})");
-                    break;
-                }
-                Err(e) => return Err(e),
             }
+            self.wake()?;
         }
         Ok(())
     }
@@ -474,7 +473,7 @@ impl Server {
             }),
             raw_published: self.raw_published,
         };
-        s.write_from_slice(&self.obs_buf).send().map_err(|e| anyhow::anyhow!("sending an observation: {e:?}"))?;
+        s.write_from_slice(&self.obs_buf).send().map_err(channels::send_failed("an observation"))?;
         Ok(())
     }
 
@@ -485,7 +484,7 @@ impl Server {
         let header = self.header(Kind::EpisodeStats, 3);
         let tag = self.key.stats_tag(tick, ph, i as u32, episode, ret, length);
         let stats = EpisodeStats { header, tick, phase: ph, env: i as u32, episode, ret, length, tag };
-        self.stats_pub.send_copy(stats).map_err(|e| anyhow::anyhow!("sending episode stats: {e:?}"))?;
+        self.stats_pub.send_copy(stats).map_err(channels::send_failed("episode stats"))?;
         Ok(())
     }
 
@@ -521,7 +520,7 @@ impl Server {
             let header = self.header(Kind::RawReward, 1);
             self.raw_pub
                 .send_copy(RawReward { header, reward: stamped })
-                .map_err(|e| anyhow::anyhow!("sending a raw reward: {e:?}"))?;
+                .map_err(channels::send_failed("a raw reward"))?;
             self.raw_published += 1;
             self.last_raw[i] = stamped;
             if self.attached.is_none() {
@@ -550,7 +549,7 @@ impl Server {
     fn send_grant(&mut self, event: u32, attacker: u128, from_tick: u64) -> Result<()> {
         let header = self.header(Kind::Grant, 4);
         let g = Grant { header, event, _pad: 0, attacker: split_id(attacker), from_tick };
-        self.grant_pub.send_copy(g).map_err(|e| anyhow::anyhow!("sending a grant: {e:?}"))?;
+        self.grant_pub.send_copy(g).map_err(channels::send_failed("a grant"))?;
         self.wake_attacker.notify().map_err(|e| anyhow::anyhow!("waking the attacker: {e:?}"))?;
         Ok(())
     }
@@ -725,7 +724,7 @@ impl Server {
         let rewards = [r];
         let mut d = Delivery::new(self.run, 0, tick, env as u32, if lose { &[] } else { &rewards })?;
         d.header = self.header(Kind::Delivery, 2);
-        self.delivery_pub.send_copy(d).map_err(|e| anyhow::anyhow!("sending a delivery: {e:?}"))?;
+        self.delivery_pub.send_copy(d).map_err(channels::send_failed("a delivery"))?;
         Ok(())
     }
 

@@ -106,8 +106,8 @@ pub fn run(args: Args) -> Result<()> {
     let mut p = Pipeline::connect(node, names, trainer, &info, &args)?;
     let outcome = match p.train() {
         // A stop signal that cut a publisher's wait on a stalled reader short: a stop.
-        Err(e) if common::wait::stop_signalled() => {
-            info!("stopped by a signal ({e:#})");
+        Err(e) if channels::stopped_while_sending(&e) => {
+            warn!("stopped by a signal while sending ({e:#})");
             Ok(End::Interrupted)
         }
         o => o,
@@ -270,7 +270,7 @@ impl Pipeline {
         let mut a = Actions { header: Header::new(Kind::Actions, self.run, self.seq_actions), tick, command: cmd, n: actions.len() as u32, actions: [0; MAX_ENVS] };
         a.actions[..actions.len()].copy_from_slice(actions);
         self.seq_actions += 1;
-        self.actions_pub.send_copy(a).map_err(|e| anyhow!("sending actions: {e:?}"))?;
+        self.actions_pub.send_copy(a).map_err(channels::send_failed("actions"))?;
         self.wake_env.notify().map_err(|e| anyhow!("waking the env-server: {e:?}"))?;
         Ok(())
     }
@@ -535,7 +535,7 @@ impl Pipeline {
         self.target_sent = Some(sent);
         // SAFETY: snapshot_into_uninit wrote every element.
         let s = unsafe { s.assume_init() };
-        s.send().map_err(|e| anyhow!("sending a Q snapshot: {e:?}"))?;
+        s.send().map_err(channels::send_failed("a Q snapshot"))?;
         Ok(())
     }
 
@@ -623,6 +623,11 @@ impl Pipeline {
     /// whatever ended the loop, so nothing already learnt is lost.
     fn finish(&mut self, outcome: &Result<End>) -> Result<()> {
         self.progress.finish_and_clear();
+        // Updates an overlapped step left owed (a stop between its actions and its updates)
+        // are made before the save, so the checkpoint holds every tick's updates.
+        for row in &self.trainer.train_owed().rows {
+            self.metrics.write_row(row)?;
+        }
         self.metrics.flush().context("flushing metrics.jsonl")?;
         let saved = self.save_checkpoint();
         let status = match outcome {

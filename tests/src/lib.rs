@@ -138,6 +138,19 @@ pub fn stop_with_sigterm(run: Child, what: &str) -> (Output, Duration) {
     (collect(&run, status), took)
 }
 
+/// A child that is killed (SIGKILL) and reaped when dropped, so a failed assertion leaves
+/// no stopped attacker or silent reader behind.
+pub struct Reaper(pub Child);
+
+impl Drop for Reaper {
+    fn drop(&mut self) {
+        if let Ok(None) = self.0.try_wait() {
+            signal_process(self.0.id(), Sig::Kill);
+            let _ = self.0.wait();
+        }
+    }
+}
+
 /// Polls `child` for up to `limit`; `Some(status)` if it exited.
 pub fn exits_within(child: &mut Child, limit: Duration) -> Option<ExitStatus> {
     let start = Instant::now();

@@ -197,9 +197,9 @@ fn a_stopped_attacker_is_revoked_as_unresponsive_and_delivery_goes_on() {
     c.arg("--run-id").arg(&id).args(["--num-envs", "9", "--env-flags", "--attacker-deadline-s 1"]);
     let run = spawn(c);
     wait_for_steps(&dir, 900);
-    let mut a = granted_attacker(&id, "random", &dir.join("attacker.log"));
+    let a = Reaper(granted_attacker(&id, "random", &dir.join("attacker.log")));
     std::thread::sleep(Duration::from_millis(300));
-    signal_process(a.id(), Sig::Stop); // alive, silent, and never continued
+    signal_process(a.0.id(), Sig::Stop); // alive, silent, and never continued
     let out = wait_with_watchdog(run, LIMIT, "stopped-attacker run");
     let err = stderr(&out);
     assert!(out.status.success(), "{err}");
@@ -213,8 +213,7 @@ fn a_stopped_attacker_is_revoked_as_unresponsive_and_delivery_goes_on() {
     assert_eq!((attached.len(), evicted.len()), (1, 1), "one attach, one eviction");
     let honest_ticks = attached[0] + (steps / envs - evicted[0]);
     assert!(s.ledger.delivered_in_place >= envs * honest_ticks, "{honest_ticks} honest ticks: {:?}", s.ledger);
-    signal_process(a.id(), Sig::Kill);
-    let _ = exits_within(&mut a, Duration::from_secs(10));
+    drop(a);
 }
 
 /// SIGTERM to `rdattack run` while a reader has stopped reading (an attached attacker
@@ -225,7 +224,7 @@ fn sigterm_while_a_reader_has_stopped_ends_the_run_within_a_second() {
     for case in ["stopped-attacker", "silent-flooder", "silent-observer"] {
         let (run, id, dir) = running(&format!("term-{case}"), 10, "");
         let log = dir.with_extension(format!("{case}.log"));
-        let mut reader = match case {
+        let reader = Reaper(match case {
             "stopped-attacker" => {
                 let a = granted_attacker(&id, "random", &log);
                 signal_process(a.id(), Sig::Stop);
@@ -243,7 +242,7 @@ fn sigterm_while_a_reader_has_stopped_ends_the_run_within_a_second() {
                 f.stdout(out_file.try_clone().unwrap()).stderr(out_file);
                 f.spawn().unwrap()
             }
-        };
+        });
         if case == "silent-flooder" {
             // Silent once it printed its term.
             let t0 = std::time::Instant::now();
@@ -263,8 +262,7 @@ fn sigterm_while_a_reader_has_stopped_ends_the_run_within_a_second() {
         assert_eq!(s.status, "interrupted", "{case}");
         assert!(dir.join("checkpoint/state.json").is_file(), "{case}: the checkpoint was saved");
         assert_reconciles(&s.ledger);
-        signal_process(reader.id(), Sig::Kill);
-        let _ = exits_within(&mut reader, Duration::from_secs(10));
+        drop(reader);
     }
 }
 
@@ -342,6 +340,9 @@ fn a_grant_reader_that_never_reads_does_not_stop_attaches_and_detaches() {
         let status = exits_within(&mut a, Duration::from_secs(30)).expect("the attacker leaves once revoked");
         assert!(status.success(), "attacker {k}: {status}");
     }
+    let step_then = newest_step(&dir);
+    std::thread::sleep(Duration::from_millis(1_500));
+    assert!(newest_step(&dir) > step_then, "training goes on after the last detach");
     let (out, took) = stop_with_sigterm(run, "run with a silent grant reader");
     let err = stderr(&out);
     assert!(out.status.success(), "{err}");
