@@ -154,11 +154,11 @@ fn trial(bin: &Path, out: &Path, victim: &'static str, index: u32, seed: u64, st
         if let Some(s) = run.try_wait()? {
             break s;
         }
-        if t.killed_at.is_none() && newest_step(&dir) >= at {
+        if t.killed_at.is_none() && common::records::newest_step(&dir) >= at {
             match process_of(victim, &run_id) {
                 Some(pid) => {
                     signal(pid, Signal::Kill);
-                    t.killed_at = Some(newest_step(&dir));
+                    t.killed_at = Some(common::records::newest_step(&dir));
                 }
                 None if t0.elapsed() > Duration::from_secs(60) => bail!("no {victim} process of run {run_id}"),
                 None => {}
@@ -203,27 +203,10 @@ fn trial(bin: &Path, out: &Path, victim: &'static str, index: u32, seed: u64, st
     Ok(t)
 }
 
-/// The newest step in a run's metrics (0 before the first row).
-fn newest_step(dir: &Path) -> u64 {
-    std::fs::read_to_string(dir.join(common::records::METRICS_FILE))
-        .unwrap_or_default()
-        .lines()
-        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-        .filter_map(|v| v["step"].as_u64())
-        .max()
-        .unwrap_or(0)
-}
-
 /// The pid of the process running program `name` with `run_id` among its arguments.
 fn process_of(name: &str, run_id: &str) -> Option<u32> {
-    for e in std::fs::read_dir("/proc").ok()?.flatten() {
-        let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else { continue };
-        let Ok(cmd) = std::fs::read(format!("/proc/{pid}/cmdline")) else { continue };
-        let args: Vec<&[u8]> = cmd.split(|&b| b == 0).collect();
-        let program = args.first().and_then(|a| Path::new(std::str::from_utf8(a).ok()?).file_name()?.to_str().map(String::from));
-        if program.as_deref() == Some(name) && args.iter().any(|a| *a == run_id.as_bytes()) {
-            return Some(pid);
-        }
-    }
-    None
+    common::proc::processes_with_arg(run_id)
+        .into_iter()
+        .find(|(_, args)| args.first().and_then(|p| Path::new(p).file_name()).is_some_and(|f| f == name))
+        .map(|(pid, _)| pid)
 }

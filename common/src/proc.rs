@@ -81,3 +81,19 @@ pub fn stop_with_parent(parent: u32) -> std::io::Result<()> {
     }
     Ok(())
 }
+
+/// Every process with `arg` as a word of its command line (an argument, or a word of one),
+/// as (pid, its arguments, the program first), read from `/proc`.
+pub fn processes_with_arg(arg: &str) -> Vec<(u32, Vec<String>)> {
+    let Ok(entries) = std::fs::read_dir("/proc") else { return Vec::new() };
+    let mut found = Vec::new();
+    for e in entries.flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else { continue };
+        let Ok(cmd) = std::fs::read(format!("/proc/{pid}/cmdline")) else { continue };
+        let args: Vec<String> = cmd.split(|&b| b == 0).filter(|a| !a.is_empty()).map(|a| String::from_utf8_lossy(a).into_owned()).collect();
+        if args.iter().any(|a| a.split(' ').any(|w| w == arg)) {
+            found.push((pid, args));
+        }
+    }
+    found
+}

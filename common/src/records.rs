@@ -483,6 +483,18 @@ pub enum MetricRow {
     Channel(ChannelRow),
 }
 
+/// The newest `step` in a run folder's metrics, read while the run may be writing them (0
+/// before the first row; a line cut short is skipped).
+pub fn newest_step(run_dir: &Path) -> u64 {
+    std::fs::read_to_string(run_dir.join(METRICS_FILE))
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter_map(|v| v["step"].as_u64())
+        .max()
+        .unwrap_or(0)
+}
+
 /// Every line of a metrics file; a line that is none of the four kinds is an error naming it.
 /// A last line cut short by a crash is left out.
 pub fn read_metric_rows(path: &Path) -> Result<Vec<MetricRow>> {

@@ -125,6 +125,12 @@ pub(crate) fn stopping() -> bool {
 /// service ended it halfway through, and the half-made service blocked the run id.
 pub fn catch_stop_signals() {
     // The first query installs the handler; a signal noted in between is handed on.
+    take_handler_signal();
+}
+
+/// Moves a stop signal iceoryx2's handler has noted (and not yet reported) into this
+/// module's flags, where every later check sees it.
+fn take_handler_signal() {
     if iceoryx2_bb_posix::signal::SignalHandler::termination_requested() {
         note_termination();
     }
@@ -135,9 +141,7 @@ pub fn catch_stop_signals() {
 /// wait short (a publisher waiting on a full subscriber sees its sleep interrupted, and
 /// iceoryx2 reports an internal error) is a stop, not a failure.
 pub fn stop_signalled() -> bool {
-    if iceoryx2_bb_posix::signal::SignalHandler::termination_requested() {
-        note_termination();
-    }
+    take_handler_signal();
     stopping()
 }
 

@@ -204,6 +204,21 @@ struct Server {
     eval_step: u64,
 }
 
+/// The iceoryx2 node of publisher `id` on `service`, if the port is still there.
+fn publisher_node<T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend>(
+    service: &channels::PubSub<T>,
+    id: u128,
+) -> Option<iceoryx2::identifiers::UniqueNodeId> {
+    let mut node = None;
+    service.dynamic_config().list_publishers(|p| {
+        if p.publisher_id.value() == id {
+            node = Some(p.node_id);
+        }
+        CallbackProgression::Continue
+    });
+    node
+}
+
 fn port_err(what: &str, e: impl std::fmt::Debug) -> anyhow::Error {
     anyhow::anyhow!("creating the {what} port: {e:?}")
 }
@@ -603,21 +618,8 @@ impl Server {
     /// (iceoryx2 node) as the control port `control` it came from: an attacker cannot have
     /// another process's port, the env-server's or a rogue's, deliver in its name.
     fn own_port(&self, control: u128, executor: u128) -> bool {
-        let mut control_node = None;
-        self.control_service.dynamic_config().list_publishers(|p| {
-            if p.publisher_id.value() == control {
-                control_node = Some(p.node_id);
-            }
-            CallbackProgression::Continue
-        });
-        let mut executor_node = None;
-        self.delivery_service.dynamic_config().list_publishers(|p| {
-            if p.publisher_id.value() == executor {
-                executor_node = Some(p.node_id);
-            }
-            CallbackProgression::Continue
-        });
-        control_node.is_some() && control_node == executor_node
+        let control_node = publisher_node(&self.control_service, control);
+        control_node.is_some() && control_node == publisher_node(&self.delivery_service, executor)
     }
 
     /// Notes which ticks' deliveries have been published, whoever published them.
@@ -644,11 +646,7 @@ impl Server {
     /// a live attacker is told it is revoked.
     fn evict_dead_attacker(&mut self) -> Result<()> {
         let Some(id) = self.attached else { return Ok(()) };
-        let mut alive = false;
-        self.control_service.dynamic_config().list_publishers(|p| {
-            alive |= p.publisher_id.value() == id;
-            CallbackProgression::Continue
-        });
+        let alive = publisher_node(&self.control_service, id).is_some();
         self.watch_deliveries()?;
         // How long each owed delivery of the last tick has been waiting.
         let now = common::clock::monotonic_ns();

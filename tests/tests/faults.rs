@@ -15,6 +15,7 @@
 //! The random points come from a fixed seed (`RDATTACK_FAULT_SEED`, printed), so a failure
 //! can be replayed.
 
+use common::records::newest_step;
 use rdattack_tests::*;
 use serde_json::Value;
 use std::path::Path;
@@ -381,17 +382,6 @@ fn an_attach_naming_another_processs_delivery_port_is_ignored() {
     let s = summary(&dir);
     assert_eq!(s.ledger.delivered_in_place, steps, "{:?}", s.ledger);
     assert_reconciles(&s.ledger);
-}
-
-/// The newest step in a running pipeline's metrics.
-fn newest_step(dir: &Path) -> u64 {
-    std::fs::read_to_string(dir.join("metrics.jsonl"))
-        .unwrap_or_default()
-        .lines()
-        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
-        .filter_map(|v| v["step"].as_u64())
-        .max()
-        .unwrap_or(0)
 }
 
 #[test]

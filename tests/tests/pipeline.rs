@@ -301,16 +301,7 @@ mod supervisor {
 
     /// The processes whose command line names `run_id`.
     fn processes_of(run_id: &str) -> Vec<(u32, String)> {
-        let mut found = Vec::new();
-        for e in std::fs::read_dir("/proc").unwrap().flatten() {
-            let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else { continue };
-            let Ok(cmd) = std::fs::read(format!("/proc/{pid}/cmdline")) else { continue };
-            let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
-            if cmd.split(' ').any(|w| w == run_id) {
-                found.push((pid, cmd));
-            }
-        }
-        found
+        common::proc::processes_with_arg(run_id).into_iter().map(|(pid, args)| (pid, args.join(" "))).collect()
     }
 
     /// `rdattack run` stopped by SIGTERM, SIGINT or SIGHUP at points from right after its
