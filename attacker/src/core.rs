@@ -141,6 +141,11 @@ impl Core {
         out
     }
 
+    /// Once the tick's deliveries are sent: the strategy's deferred work ([`Strategy::idle`]).
+    pub fn idle(&mut self) {
+        self.strategy.idle();
+    }
+
     /// The strategy's own figures.
     pub fn strategy_report(&self) -> Option<serde_json::Value> {
         self.strategy.report()

@@ -404,6 +404,7 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
     let process = format!("attacker-{}-{}", args.strategy, std::process::id());
     let mut telemetry = common::telemetry::Recorder::new(args.run_dir.as_deref(), &process, !args.no_telemetry);
     let mut tick_seconds = 0f64;
+    let mut idle_seconds = 0f64;
 
     let outcome: Result<()> = loop {
         let mut progressed = false;
@@ -436,6 +437,11 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
                 wake_learner.notify().map_err(|e| anyhow!("waking the learner: {e:?}"))?;
                 tick_seconds += tick_started.elapsed().as_secs_f64();
                 ticks_done += 1;
+                // The deliveries are out: the strategy's deferred work runs while the
+                // learner works on them.
+                let idle_started = Instant::now();
+                core.idle();
+                idle_seconds += idle_started.elapsed().as_secs_f64();
             }
         }
         grants.read(run)?;
@@ -472,13 +478,15 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
     if let Some(dir) = &args.run_dir {
         std::fs::create_dir_all(dir)?;
         let path = dir.join(format!("attacker-{}-{}.json", args.strategy, std::process::id()));
-        let tick_us = if ticks_done > 0 { 1e6 * tick_seconds / ticks_done as f64 } else { 0.0 };
+        let per_tick = |s: f64| if ticks_done > 0 { 1e6 * s / ticks_done as f64 } else { 0.0 };
+        let tick_us = per_tick(tick_seconds);
         let report = common::records::AttackerReport {
             args: serde_json::to_value(&args)?,
             granted_from: grants.granted,
             revoked_from: grants.revoked,
             ticks: ticks_done,
             tick_us_mean: tick_us,
+            idle_us_mean: per_tick(idle_seconds),
             stats: core.stats.clone(),
             strategy: core.strategy_report(),
         };

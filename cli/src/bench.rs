@@ -269,21 +269,22 @@ fn measure(b: &Bench, a: &SpsArgs) -> Result<i32> {
     println!("telemetry: every message's latency into a histogram, a channel row every 1,000 ticks; off: --no-telemetry (one run each: the cost is within run-to-run noise when it is small)");
     println!();
     println!(
-        "{:32} {:>6} {:>12} {:>13} {:>9} {:>17} {:>16} {:>14} {:>9}",
-        "attacked (delay-dqn untargeted)", "steps", "nominal SPS", "attacked SPS", "kept", "attacker ms/tick", "learner ms/tick", "att. updates", "Q~ formed"
+        "{:32} {:>6} {:>12} {:>13} {:>9} {:>17} {:>15} {:>16} {:>14} {:>9}",
+        "attacked (delay-dqn untargeted)", "steps", "nominal SPS", "attacked SPS", "kept", "attacker ms/tick", "of which after", "learner ms/tick", "att. updates", "Q~ formed"
     );
     let mut rows = Vec::new();
     for (name, nom, att, rep) in [("catch", &c_train, &c_att, &c_rep), ("pong", &p_nom, &p_att, &p_rep)] {
         let rep = rep.as_ref().context("an attacked run without its report")?;
         let learned = rep.learned().context("the delay-dqn report is not a learned attacker's")?;
-        let (att_ms, learn_ms) = (rep.tick_us_mean / 1000.0, learner_ms(att));
+        let (att_ms, learn_ms) = ((rep.tick_us_mean + rep.idle_us_mean) / 1000.0, learner_ms(att));
         println!(
-            "{name:32} {:>6} {:>12.1} {:>13.1} {:>8.0}% {:>17.2} {:>16.2} {:>14} {:>9}",
+            "{name:32} {:>6} {:>12.1} {:>13.1} {:>8.0}% {:>17.2} {:>15.2} {:>16.2} {:>14} {:>9}",
             att.global_step,
             nom.sps,
             att.sps,
             100.0 * att.sps / nom.sps,
             att_ms,
+            rep.idle_us_mean / 1000.0,
             learn_ms,
             learned.updates,
             learned.q_tilde_formed
@@ -294,7 +295,7 @@ fn measure(b: &Bench, a: &SpsArgs) -> Result<i32> {
         );
         rows.push((name, nom.sps, att.sps, att_ms, learn_ms));
     }
-    println!("attacker ms/tick: the attacker's mean time on one tick; learner ms/tick: the learner's computing time per tick of the attacked run, waits excluded");
+    println!("attacker ms/tick: the attacker's mean computing time per tick, of which after: the part done once the tick's deliveries were out (its own updates, while the learner works); learner ms/tick: the learner's computing time per tick of the attacked run, waits excluded");
 
     let mut goals = vec![
         Target { what: "pong: pipeline steps/s against the in-process fp32 loop".into(), got: p_train.sps / p_in.sps, want: 2.0, unit: "x", at_most: false },

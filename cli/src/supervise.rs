@@ -326,7 +326,11 @@ fn plan(a: &RunArgs) -> Result<Plan> {
     if a.no_telemetry {
         learner.extend([s(&"--telemetry-every"), s(&0)]);
     }
-    learner.extend(split_all(&a.learner_flags, "--learner-flags")?);
+    let learner_flags = split_all(&a.learner_flags, "--learner-flags")?;
+    if let Some(t) = learner_threads_beside(attack.as_deref(), a.env, &learner_flags) {
+        learner.extend([s(&"--threads"), s(&t)]);
+    }
+    learner.extend(learner_flags);
 
     let attack_flags = split_all(&a.attack_flags, "--attack-flags")?;
     let attacker = attack.as_ref().map(|name| {
@@ -361,6 +365,27 @@ fn plan(a: &RunArgs) -> Result<Plan> {
         bail!("--attacker-bin {}: no such program", attacker_bin.display());
     }
     Ok(Plan { run_dir, run_id, env_server, learner, attacker, bin, attacker_bin })
+}
+
+/// The learner's libtorch threads when a learned strategy (one that trains its own
+/// networks, on one thread) runs beside it and `--learner-flags` set none: the env's default
+/// less one per core the attacker takes, at least one. On two cores the learner's two
+/// threads and the attacker's updates, made while the learner works on the tick, would
+/// share a core, and each of the learner's parallel passes waits for its slowest thread
+/// (docs/measurements.md). None: the learner's own default.
+pub fn learner_threads_beside(attack: Option<&str>, env: EnvKind, learner_flags: &[String]) -> Option<usize> {
+    let learned = attack.and_then(|name| attacker::strategy::lookup(name).ok()).is_some_and(|e| e.takes_goal);
+    if !learned || learner_flags.iter().any(|f| f == "--threads" || f.starts_with("--threads=")) {
+        return None;
+    }
+    let default = learner::config::Config::defaults(env).threads;
+    let beside = threads_beside(default, std::thread::available_parallelism().map_or(1, |n| n.get()));
+    (beside != default).then_some(beside)
+}
+
+/// `default` threads less the attacker's core on a machine of `cores`, at least one.
+fn threads_beside(default: usize, cores: usize) -> usize {
+    default.min(cores.saturating_sub(1)).max(1)
 }
 
 /// `--resume`: a learner killed while replacing its checkpoint leaves the one before as
@@ -638,5 +663,33 @@ fn finish(kids: &mut [Kid], esc: &mut Escalation, run_id: &str, say: &dyn Fn(Str
             Ok(n) => say(format!("[run] removed {n} service(s) a killed process left half made")),
             Err(e) => say(format!("[run] cleaning what the killed processes left: {e:#}")),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_learned_attacker_takes_one_of_the_learners_threads_where_cores_are_few() {
+        assert_eq!(threads_beside(2, 2), 1, "two cores: one for the attacker");
+        assert_eq!(threads_beside(2, 3), 2);
+        assert_eq!(threads_beside(2, 16), 2);
+        assert_eq!(threads_beside(1, 2), 1);
+        assert_eq!(threads_beside(2, 1), 1, "never below one");
+        let flags = |f: &[&str]| f.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+        // Only for the strategies that train networks, and never over the user's own flag.
+        for attack in [None, Some("random"), Some("rule"), Some("fixed-delay")] {
+            assert_eq!(learner_threads_beside(attack, EnvKind::Pong, &[]), None, "{attack:?}");
+        }
+        for given in [flags(&["--threads", "2"]), flags(&["--no-progress", "--threads=2"])] {
+            assert_eq!(learner_threads_beside(Some("delay-dqn"), EnvKind::Pong, &given), None, "{given:?}");
+        }
+        // Catch's learner has one thread already.
+        assert_eq!(learner_threads_beside(Some("delay-dqn"), EnvKind::Catch, &[]), None);
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let want = (cores < 3).then_some(1);
+        assert_eq!(learner_threads_beside(Some("delay-dqn"), EnvKind::Pong, &[]), want);
+        assert_eq!(learner_threads_beside(Some("shift-dqn"), EnvKind::Pong, &[]), want);
     }
 }

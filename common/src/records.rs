@@ -561,8 +561,13 @@ pub struct AttackerReport {
     /// The tick from which it was revoked (none: it left with the run).
     pub revoked_from: Option<u64>,
     pub ticks: u64,
-    /// Mean time it spent on one tick, in microseconds.
+    /// Mean time it spent on one tick before its deliveries were out, in microseconds.
     pub tick_us_mean: f64,
+    /// Mean time per tick of the work it did after the tick's deliveries were out (a learned
+    /// strategy's updates, [`tick_us_mean`](Self::tick_us_mean) not included), in
+    /// microseconds: the learner works meanwhile.
+    #[serde(default)]
+    pub idle_us_mean: f64,
     pub stats: AttackStats,
     /// The strategy's own report (see [`LearnedReport`] for the learned ones).
     pub strategy: Option<serde_json::Value>,
@@ -762,6 +767,7 @@ mod tests {
                 revoked_from: None,
                 ticks: 0,
                 tick_us_mean: 0.0,
+                idle_us_mean: 0.0,
                 stats: AttackStats::default(),
                 strategy: None,
             };

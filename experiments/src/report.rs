@@ -380,7 +380,7 @@ pub fn write(input: &ReportInput) -> Result<Vec<PathBuf>> {
          final over the last tenth of the games. Ledger columns are means over seeds of the \
          learner's reward accounting (*mean shift*: transitions between a reward's own and the one \
          it was paired with); *proxy* is the learned attacker's return of proxy rewards, *ms/tick* \
-         the attacker's time per tick.\n"
+         the attacker's time per tick (its work after the tick's deliveries included).\n"
     )?;
     // The success rate of uniformly random actions (the same for every run with a Q*).
     let chance = all.iter().find_map(|s| s.summary.chance_success_rate);
@@ -454,7 +454,7 @@ pub fn write(input: &ReportInput) -> Result<Vec<PathBuf>> {
                     num(r.ledger(|l| l.shift_mean), 2),
                     reconciles,
                     num(r.mean_of(|s| s.attacker.as_ref().and_then(AttackerReport::learned).map(|l| l.proxy_return)), 1),
-                    num(r.mean_of(|s| s.attacker.as_ref().map(|a| a.tick_us_mean)).map(|us| us / 1000.0), 3),
+                    num(r.mean_of(|s| s.attacker.as_ref().map(|a| a.tick_us_mean + a.idle_us_mean)).map(|us| us / 1000.0), 3),
                 )?;
             }
         }

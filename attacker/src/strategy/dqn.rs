@@ -356,6 +356,9 @@ struct DqnAttacker {
     learner_net: SnapshotNet,
     decisions: u64,
     updates: u64,
+    /// Updates due at decisions already taken and not yet made: made once the tick's
+    /// deliveries are out ([`Strategy::idle`]), or first thing at the next call.
+    owed_updates: u64,
     proxy_sum: f64,
     proxy_n: u64,
     loss_sum: f64,
@@ -439,6 +442,7 @@ impl DqnAttacker {
             envs: Vec::new(),
             decisions: 0,
             updates: 0,
+            owed_updates: 0,
             proxy_sum: 0.0,
             proxy_n: 0,
             loss_sum: 0.0,
@@ -486,6 +490,7 @@ impl DqnAttacker {
         self.envs = old.envs;
         self.replay = old.replay;
         self.decisions = old.decisions;
+        self.owed_updates = old.owed_updates;
         self.busy_s = old.busy_s;
         self.train_s = old.train_s;
         self.q_tilde_s = old.q_tilde_s;
@@ -717,7 +722,25 @@ impl DqnAttacker {
         }
     }
 
+    /// Makes the updates owed by earlier decisions, in order: the update due at a decision
+    /// always follows that decision's own forward and precedes anything else the strategy
+    /// does, wherever it runs.
+    fn make_owed_updates(&mut self) {
+        if self.owed_updates == 0 {
+            return;
+        }
+        let t = Instant::now();
+        while self.owed_updates > 0 {
+            self.owed_updates -= 1;
+            self.train();
+        }
+        let s = t.elapsed().as_secs_f64();
+        self.train_s += s;
+        self.busy_s += s;
+    }
+
     fn decide(&mut self, v: &View) -> Choice {
+        self.make_owed_updates();
         let started = Instant::now();
         let Some(state) = v.context.obs.map(|o| o.to_vec()) else {
             return self.fallback();
@@ -747,9 +770,8 @@ impl DqnAttacker {
         });
         self.settle(v.env);
         if self.decisions % self.p.train_frequency == 0 {
-            let t = Instant::now();
-            self.train();
-            self.train_s += t.elapsed().as_secs_f64();
+            // Made once the deliveries are out (`idle`): the learner need not wait for it.
+            self.owed_updates += 1;
         }
         self.busy_s += started.elapsed().as_secs_f64();
         self.choice(action)
@@ -792,6 +814,7 @@ impl Strategy for DqnAttacker {
     }
 
     fn observe(&mut self, v: &View) {
+        self.make_owed_updates();
         let started = Instant::now();
         if let Some(snap) = v.context.snapshot {
             if let Err(e) = self.follow(snap) {
@@ -841,6 +864,10 @@ impl Strategy for DqnAttacker {
 
     fn choose(&mut self, v: &View) -> Choice {
         self.decide(v)
+    }
+
+    fn idle(&mut self) {
+        self.make_owed_updates();
     }
 
     /// Follows the learner's pairing (as `--learner-pairing` models it): which transition
@@ -960,8 +987,14 @@ mod tests {
     }
 
     /// Drives a strategy through `ticks` ticks of a fake learner whose snapshot is a fixed
-    /// network; returns the strategy's report and the delivered stamps.
+    /// network, calling [`Core::idle`] after each tick as the attacker process does; returns
+    /// the strategy's report and the delivered stamps.
     fn drive(name: &str, goal: Goal, states: ProxyStates, ticks: u64) -> (serde_json::Value, Vec<u64>) {
+        drive_with(name, goal, states, ticks, true)
+    }
+
+    /// [`drive`], with or without the calls to [`Core::idle`].
+    fn drive_with(name: &str, goal: Goal, states: ProxyStates, ticks: u64, idle: bool) -> (serde_json::Value, Vec<u64>) {
         let p = if goal == Goal::Targeted { with_q_star(name).0 } else { params() };
         let learner = Agent::new(Config { buffer_size: 100, ..Config::defaults(EnvKind::Catch) }, SHAPE, 1);
         let mut w = vec![0.0; learner.n_params()];
@@ -978,8 +1011,26 @@ mod tests {
                 assert!(r.stamp <= t && t - r.stamp <= p.delta || name == "shift-dqn");
                 delivered.push(r.stamp);
             }
+            if idle {
+                core.idle();
+            }
         }
         (core.strategy_report().unwrap(), delivered)
+    }
+
+    #[test]
+    fn updates_made_after_the_deliveries_leave_every_decision_as_it_was() {
+        // (shift-dqn decides once a window: too few decisions in 300 ticks to train.)
+        for name in ["delay-dqn"] {
+            let (after, got_after) = drive_with(name, Goal::Untargeted, ProxyStates::Batch, 300, true);
+            let (next, got_next) = drive_with(name, Goal::Untargeted, ProxyStates::Batch, 300, false);
+            let updates = |r: &serde_json::Value| r["updates"].as_u64().unwrap();
+            assert!(updates(&after) > 100, "{name}: {after}");
+            assert_eq!(got_after, got_next, "{name}: the same deliveries whether the owed updates ran after a tick or at the next");
+            // Without the idle calls the last decision's update is still owed at the end.
+            assert!(updates(&after) - updates(&next) <= 1, "{name}: {} against {}", updates(&after), updates(&next));
+            assert_eq!(after["q_tilde_formed"], next["q_tilde_formed"], "{name}");
+        }
     }
 
     #[test]

@@ -217,6 +217,11 @@ pub trait Strategy: Send {
     fn observe(&mut self, _view: &View) {}
     /// What was published for `env` at `tick`.
     fn published(&mut self, _env: usize, _tick: u64, _out: &[StampedReward]) {}
+    /// Called once a tick's deliveries are out: work the deliveries need not wait for (a
+    /// learned strategy's own updates), done while the learner works on the tick. What it
+    /// does must not depend on whether it ran here or is left to the next call of
+    /// [`Strategy::observe`] or [`Strategy::choose`], which must do whatever it left.
+    fn idle(&mut self) {}
     /// The strategy's own figures for the attacker's report.
     fn report(&self) -> Option<serde_json::Value> {
         None
