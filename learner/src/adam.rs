@@ -233,10 +233,32 @@ pub fn f32_to_bf16(x: f32) -> u16 {
     (bits.wrapping_add(round) >> 16) as u16
 }
 
-/// The fused Adam pass over one parameter. It runs on one thread: the pass is bound by
-/// memory bandwidth, and splitting it over this machine's two cores measured slower
-/// (4.6-5.2 ms against 5.6-6.6 ms for the Nature CNN's 3.3M weights).
+/// The fused Adam pass over one parameter, on one thread: splitting it over this machine's
+/// two cores measured slower. Where the CPU has AVX-512 it runs sixteen lanes wide: for the
+/// Nature CNN's 3.3M weights (92 MB read and written in mixed precision) 2.7-3.3 ms against
+/// 6.1-6.8 ms at the baseline's four lanes, near this machine's copy bandwidth (27 GB/s).
 fn fused(c: Coef, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: Grad, out: Out) {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU has AVX-512F (checked just above).
+        unsafe { fused_avx512(c, p, m, v, g, out) };
+        return;
+    }
+    fused_body(c, p, m, v, g, out)
+}
+
+/// [`fused_body`] compiled for AVX-512: the same operations in the same order (IEEE
+/// square root and division round exactly, and nothing is fused into an FMA), so the same
+/// bits, sixteen lanes at a time. The pass is bound by its square roots and divisions at
+/// the four lanes of the baseline x86-64 target.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+unsafe fn fused_avx512(c: Coef, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: Grad, out: Out) {
+    fused_body(c, p, m, v, g, out)
+}
+
+#[inline(always)]
+fn fused_body(c: Coef, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: Grad, out: Out) {
     // One loop per (gradient, output) kind, so each is a straight loop the compiler
     // vectorises.
     #[inline(always)]
@@ -434,6 +456,38 @@ mod tests {
         // An empty parameter is no step at all.
         let mut empty = vec![Tensor::zeros([0], (Kind::Float, Device::Cpu))];
         Adam::new(&empty, 1e-2).step_grads(&mut empty, &[Tensor::zeros([0], (Kind::Float, Device::Cpu))], None);
+    }
+
+    #[test]
+    fn the_avx512_pass_gives_the_portable_passs_bits() {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if !std::is_x86_feature_detected!("avx512f") {
+                eprintln!("no AVX-512F here: nothing to compare");
+                return;
+            }
+            let n = 10_007;
+            let draw = |k: u32| -> Vec<f32> { (0..n).map(|i| ((i as f32 * 0.37 + k as f32).sin() * 3.0).powi(3)).collect() };
+            let c = Adam { lr: 1e-3, beta1: 0.9, beta2: 0.999, eps: 1e-8, t: 6, m: vec![], v: vec![] }.coef();
+            let g = draw(1);
+            let g16: Vec<u16> = g.iter().map(|&x| f32_to_bf16(x)).collect();
+            for bf16_grad in [false, true] {
+                let run = |wide: bool| {
+                    let (mut p, mut m, mut v) = (draw(2), draw(3), draw(4).iter().map(|x| x.abs()).collect::<Vec<f32>>());
+                    let mut o = vec![0u16; n];
+                    let grad = if bf16_grad { Grad::Bf16(&g16) } else { Grad::F32(&g) };
+                    if wide {
+                        // SAFETY: AVX-512F was detected above.
+                        unsafe { fused_avx512(c, &mut p, &mut m, &mut v, grad, Out::Bf16(&mut o)) }
+                    } else {
+                        fused_body(c, &mut p, &mut m, &mut v, grad, Out::Bf16(&mut o));
+                    }
+                    let bits = |x: &[f32]| x.iter().map(|f| f.to_bits()).collect::<Vec<u32>>();
+                    (bits(&p), bits(&m), bits(&v), o)
+                };
+                assert!(run(true) == run(false), "bf16 gradients: {bf16_grad}");
+            }
+        }
     }
 
     #[test]

@@ -17,7 +17,8 @@ use crate::ledger::LedgerCounts;
 use crate::config::Config;
 use crate::device::host_f32;
 use crate::dqn::{Nets, TensorBatch};
-use crate::net::QNet;
+use crate::net::{Arch, QNet};
+use crate::precision::Precision;
 use crate::replay::{Batch, Replay};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -69,10 +70,28 @@ impl ObsShape {
 
     /// A sampled minibatch as tensors.
     pub fn tensor_batch(&self, b: &Batch) -> TensorBatch {
+        self.tensor_batch_for(b, Precision::Fp32, Arch::Mlp)
+    }
+
+    /// The network input of `b` observations for the training passes of a network of
+    /// `arch` in `precision`: bf16 in channels-last order for the CNN in bf16 (made in
+    /// one pass, [`crate::precision::bf16_channels_last`]), else [`ObsShape::input`]'s f32.
+    pub fn train_input(&self, bytes: &[u8], b: usize, precision: Precision, arch: Arch) -> Tensor {
+        if precision == Precision::Bf16 && arch == Arch::NatureCnn {
+            let [c, h, w] = self.frame;
+            crate::precision::bf16_channels_last(bytes, [b, c * self.stack, h, w], self.divisor)
+        } else {
+            self.input(bytes, b)
+        }
+    }
+
+    /// [`ObsShape::tensor_batch`], its inputs for a network of `arch` in `precision`
+    /// ([`ObsShape::train_input`]).
+    pub fn tensor_batch_for(&self, b: &Batch, precision: Precision, arch: Arch) -> TensorBatch {
         let n = b.actions.len();
         TensorBatch {
-            obs: self.input(&b.obs, n),
-            next_obs: self.input(&b.next_obs, n),
+            obs: self.train_input(&b.obs, n, precision, arch),
+            next_obs: self.train_input(&b.next_obs, n, precision, arch),
             actions: Tensor::from_slice(&b.actions).view([n as i64, 1]),
             rewards: Tensor::from_slice(&b.rewards),
             dones: Tensor::from_slice(&b.dones),
@@ -399,7 +418,7 @@ impl Agent {
     pub fn train_step(&mut self) -> Option<(f64, f64)> {
         let b = self.cfg.batch_size;
         let batch = self.replay.sample(b, &mut self.rng)?;
-        let tb = self.shape.tensor_batch(&batch).to_device(self.device);
+        let tb = self.shape.tensor_batch_for(&batch, self.nets.precision(), self.cfg.arch).to_device(self.device);
         let out = self.nets.update(&tb, self.cfg.gamma);
         self.counters.updates += 1;
         Some(out)

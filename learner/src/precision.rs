@@ -9,7 +9,7 @@
 
 use crate::net::Arch;
 use serde::{Deserialize, Serialize};
-use tch::{Device, Kind};
+use tch::{Device, Kind, Tensor};
 
 /// The `--precision` flag.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, Serialize, Deserialize)]
@@ -83,6 +83,53 @@ pub fn cpu_has_bf16() -> bool {
     })
 }
 
+/// The bf16 training input `[B, C, H, W]` of `bytes`, `B` observations of shape `[C, H,
+/// W]` divided by `divisor`, with channels-last strides (what the CNN's bf16 passes take):
+/// the values of [`crate::agent::ObsShape::input`] converted to bf16, made in one pass
+/// through a table of the 256 byte values, without the f32 tensor and the two copies that
+/// converting it and changing its layout take.
+pub fn bf16_channels_last(bytes: &[u8], [b, c, h, w]: [usize; 4], divisor: u32) -> Tensor {
+    assert_eq!(bytes.len(), b * c * h * w, "observation bytes against their shape");
+    let table = bf16_table(divisor);
+    let dims = [b as i64, h as i64, w as i64, c as i64];
+    let out = Tensor::empty(dims, (Kind::Int16, Device::Cpu));
+    let n = bytes.len();
+    if n > 0 {
+        // SAFETY: `out` is a new contiguous CPU tensor of `n` i16 elements that nothing
+        // else refers to until this function returns it.
+        let dst = unsafe { std::slice::from_raw_parts_mut(out.data_ptr() as *mut i16, n) };
+        let (hw, chw) = (h * w, c * h * w);
+        for (obs, dst) in bytes.chunks_exact(chw).zip(dst.chunks_exact_mut(chw)) {
+            // obs is [C, H, W], dst [H, W, C]: read each channel's plane in order.
+            for (ch, plane) in obs.chunks_exact(hw).enumerate() {
+                for (v, &x) in dst[ch..].iter_mut().step_by(c).zip(plane) {
+                    *v = table[x as usize];
+                }
+            }
+        }
+    }
+    out.view_dtype(Kind::BFloat16).permute([0, 3, 1, 2])
+}
+
+/// The bf16 bits of every byte value divided by `divisor`, converted by libtorch itself
+/// (so the table holds exactly what the tensor path computes).
+fn bf16_table(divisor: u32) -> [i16; 256] {
+    use std::sync::{Mutex, OnceLock};
+    static TABLES: OnceLock<Mutex<Vec<(u32, [i16; 256])>>> = OnceLock::new();
+    let tables = TABLES.get_or_init(|| Mutex::new(Vec::new()));
+    let mut held = tables.lock().unwrap_or_else(|e| e.into_inner());
+    if let Some((_, t)) = held.iter().find(|(d, _)| *d == divisor) {
+        return *t;
+    }
+    let all: Vec<u8> = (0..=255).collect();
+    let bits = (Tensor::from_slice(&all).to_kind(Kind::Float) / divisor as f64).to_kind(Kind::BFloat16).view_dtype(Kind::Int16);
+    let v: Vec<i16> = Vec::try_from(&bits).expect("256 bf16 values");
+    let mut t = [0i16; 256];
+    t.copy_from_slice(&v);
+    held.push((divisor, t));
+    t
+}
+
 impl From<Precision> for PrecisionChoice {
     fn from(p: Precision) -> Self {
         match p {
@@ -111,6 +158,24 @@ impl PrecisionChoice {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_one_pass_bf16_input_holds_the_tensor_paths_values_in_channels_last_order() {
+        let shape = crate::agent::ObsShape { frame: [1, 84, 84], stack: 4, num_actions: 6, divisor: 255 };
+        // Every byte value, at every position mod 256, over two observations.
+        let bytes: Vec<u8> = (0..2 * shape.obs_bytes()).map(|i| (i * 7 % 256) as u8).collect();
+        let want = shape.input(&bytes, 2).to_kind(Kind::BFloat16);
+        let got = bf16_channels_last(&bytes, [2, 4, 84, 84], 255);
+        assert_eq!(got.size(), want.size());
+        assert_eq!(got.kind(), Kind::BFloat16);
+        let same = got.view_dtype(Kind::Int16).eq_tensor(&want.view_dtype(Kind::Int16)).all().int64_value(&[]);
+        assert_eq!(same, 1, "bit for bit the values of the f32 path converted to bf16");
+        // Channels-last: the channel is the innermost stride.
+        assert_eq!(got.stride(), [84 * 84 * 4, 1, 84 * 4, 4]);
+        // The table is per divisor.
+        let ones = bf16_channels_last(&[255, 10], [1, 2, 1, 1], 1).to_kind(Kind::Float);
+        assert_eq!(Vec::<f32>::try_from(&ones.flatten(0, -1)).unwrap(), [255.0, 10.0]);
+    }
 
     #[test]
     fn auto_takes_bf16_only_for_the_cnn_on_a_cpu_that_has_it() {

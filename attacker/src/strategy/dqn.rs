@@ -530,11 +530,15 @@ impl DqnAttacker {
         AttObs { state: state.to_vec(), info }
     }
 
-    fn to_tensors(&self, obs: &[&AttObs]) -> (Tensor, Tensor) {
+    /// States and info vectors as network inputs: for acting (f32), or, `train`, for the
+    /// training passes of its own networks (their working precision and layout).
+    fn to_tensors(&self, obs: &[&AttObs], train: bool) -> (Tensor, Tensor) {
         let bytes: Vec<u8> = obs.iter().flat_map(|o| o.state.iter().copied()).collect();
         let info: Vec<f32> = obs.iter().flat_map(|o| o.info.iter().copied()).collect();
         let info = Tensor::from_slice(&info).view([obs.len() as i64, self.info_dim as i64]);
-        (self.spec.shape.input(&bytes, obs.len()).to_device(self.device), info.to_device(self.device))
+        let shape = &self.spec.shape;
+        let x = if train { shape.train_input(&bytes, obs.len(), self.nets.precision(), self.spec.arch) } else { shape.input(&bytes, obs.len()) };
+        (x.to_device(self.device), info.to_device(self.device))
     }
 
     /// Forms `Q~` on env `env`'s window of published transitions and rewards each of its
@@ -697,8 +701,8 @@ impl DqnAttacker {
         let idx: Vec<usize> = (0..self.p.batch_size).map(|_| self.rng.random_range(0..items.len())).collect();
         let o: Vec<&AttObs> = idx.iter().map(|&i| self.replay.get(items[i].0)).collect();
         let o2: Vec<&AttObs> = idx.iter().map(|&i| self.replay.get(items[i].3)).collect();
-        let (obs, info) = self.to_tensors(&o);
-        let (next_obs, next_info) = self.to_tensors(&o2);
+        let (obs, info) = self.to_tensors(&o, true);
+        let (next_obs, next_info) = self.to_tensors(&o2, true);
         let actions: Vec<i64> = idx.iter().map(|&i| items[i].1 as i64).collect();
         let rewards: Vec<f32> = idx.iter().map(|&i| items[i].2).collect();
         let b = self.p.batch_size as i64;
@@ -750,7 +754,7 @@ impl DqnAttacker {
         let action = if self.rng.random::<f64>() < self.epsilon() {
             self.rng.random_range(0..self.n_actions)
         } else {
-            let (x, info) = self.to_tensors(&[self.replay.get(id)]);
+            let (x, info) = self.to_tensors(&[self.replay.get(id)], false);
             let q = tch::no_grad(|| self.nets.online.forward_info(&x, &info));
             q.argmax(1, false).int64_value(&[0]) as usize
         };
