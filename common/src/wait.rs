@@ -45,9 +45,14 @@ pub struct Waiter {
 /// event-only waiting, the measured default (docs/measurements.md: on two cores a spinning
 /// process takes the core its peer needs).
 pub fn spin_for(role: &str) -> Duration {
+    spin_set_for(role).unwrap_or(Duration::ZERO)
+}
+
+/// The spin the environment sets for process `role` ([`spin_for`]), if it sets one.
+pub fn spin_set_for(role: &str) -> Option<Duration> {
     let own = format!("RDATTACK_SPIN_US_{}", role.to_uppercase().replace('-', "_"));
     let us = [own.as_str(), "RDATTACK_SPIN_US"].iter().find_map(|k| std::env::var(k).ok()).and_then(|v| v.trim().parse::<u64>().ok());
-    Duration::from_micros(us.unwrap_or(0))
+    us.map(Duration::from_micros)
 }
 
 impl Waiter {
@@ -55,6 +60,11 @@ impl Waiter {
     /// `spin` ([`spin_for`]) since the last progress.
     pub fn new(listener: Listener<ipc::Service>, spin: Duration) -> Waiter {
         Waiter { listener, last_progress: Instant::now(), interrupted: false, spin }
+    }
+
+    /// Spins `spin` from the next wait on.
+    pub fn set_spin(&mut self, spin: Duration) {
+        self.spin = spin;
     }
 
     /// Called after draining every subscriber: `progressed` says whether anything arrived.

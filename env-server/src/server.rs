@@ -22,7 +22,7 @@ use iceoryx2::prelude::*;
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
 use std::path::PathBuf;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 use tracing::{info, warn};
 
 /// Seeds of evaluation instances start this far above the training seeds.
@@ -223,6 +223,9 @@ fn port_err(what: &str, e: impl std::fmt::Debug) -> anyhow::Error {
     anyhow::anyhow!("creating the {what} port: {e:?}")
 }
 
+/// The spin of [`Server::spin`] for the small games.
+const OWN_EXECUTOR_SPIN: Duration = Duration::from_millis(2);
+
 impl Server {
     fn new(args: Args, train: Vec<Box<dyn Env>>, eval: Vec<Box<dyn Env>>, key: TagKey) -> Result<Self> {
         let names = RunNames::new(&args.run_id)?;
@@ -310,7 +313,7 @@ impl Server {
             stats_pub,
             actions_sub,
             wake_learner,
-            waiter: Waiter::new(listener, common::wait::spin_for("env-server")),
+            waiter: Waiter::new(listener, Duration::ZERO),
             telemetry: common::telemetry::Recorder::new(args.run_dir.as_deref(), "env-server", !args.no_telemetry),
             _wake_services: (learner_wake, env_wake, attacker_wake),
             control_service,
@@ -342,9 +345,25 @@ impl Server {
         h
     }
 
+    /// How long to keep polling for the learner's next actions before blocking: what
+    /// `RDATTACK_SPIN_US[_ENV_SERVER]` sets, else [`OWN_EXECUTOR_SPIN`] for the small
+    /// built-in games while this server delivers its own rewards, else none. A catch
+    /// learner answers within a few hundred microseconds, and a blocked server costs it a
+    /// cross-core wake-up on every tick (docs/measurements.md: catch 2,520-2,570 steps/s
+    /// blocking, 3,000-3,270 spinning); an Atari learner answers after milliseconds, and
+    /// with an attacker attached its work and the learner's need both cores (spinning
+    /// measured 25% and 45% slower there).
+    fn spin(&self) -> Duration {
+        common::wait::spin_set_for("env-server").unwrap_or(match self.args.env {
+            EnvKind::Catch | EnvKind::MinatarBreakout if self.attached.is_none() => OWN_EXECUTOR_SPIN,
+            _ => Duration::ZERO,
+        })
+    }
+
     /// Waits for the learner's next command. `None`: stop (signal, STOP, or the learner is gone).
     fn next_command(&mut self, connected: bool) -> Result<Option<Actions>> {
         let started = Instant::now();
+        self.waiter.set_spin(self.spin());
         loop {
             if let Some(sample) = self.actions_sub.receive().map_err(|e| anyhow::anyhow!("receiving actions: {e:?}"))? {
                 let a = *sample.payload();
