@@ -279,9 +279,21 @@ impl Pipeline {
     /// `obs_tick` (one per env index) and, if `deliveries_for` is set, that tick's
     /// delivery for every training env have arrived. `Ok(false)`: interrupted.
     fn receive(&mut self, ph: u32, obs_tick: u64, obs_want: &[bool], deliveries_for: Option<u64>) -> Result<bool> {
+        self.clear_inbox();
+        self.drain_until(ph, obs_tick, obs_want, deliveries_for, true)
+    }
+
+    /// Empties the inbox for the next tick's messages.
+    fn clear_inbox(&mut self) {
         self.inbox.obs_hdr.iter_mut().for_each(|h| *h = None);
         self.inbox.deliveries.iter_mut().for_each(|d| *d = None);
         self.inbox.candidates.iter_mut().for_each(Vec::clear);
+    }
+
+    /// [`Pipeline::receive`] into the inbox as it is; with `need_deliveries` false it
+    /// returns once the observations are in (deliveries of `deliveries_for` that come
+    /// meanwhile are kept for the next call).
+    fn drain_until(&mut self, ph: u32, obs_tick: u64, obs_want: &[bool], deliveries_for: Option<u64>, need_deliveries: bool) -> Result<bool> {
         loop {
             let mut got_any = false;
             while let Some(s) = self.obs_sub.receive().map_err(|e| anyhow!("receiving observations: {e:?}"))? {
@@ -334,6 +346,9 @@ impl Pipeline {
                 self.choose_deliveries();
             }
             let del_done = deliveries_for.is_none() || self.inbox.deliveries.iter().all(|d| d.is_some());
+            if obs_done && !need_deliveries {
+                return Ok(true);
+            }
             if obs_done && del_done {
                 self.refuse_other_candidates();
                 return Ok(true);
@@ -451,7 +466,19 @@ impl Pipeline {
             if owed.snapshot {
                 self.publish_snapshot()?;
             }
-            if !self.receive(phase::TRAIN, t + 1, &all, Some(t))? {
+            // With a snapshot reader attached, the tick's updates are made once its
+            // observations are in, while the attacker decides its deliveries.
+            let ahead = self.q_service.dynamic_config().number_of_subscribers() > 0;
+            self.clear_inbox();
+            if ahead {
+                if !self.drain_until(phase::TRAIN, t + 1, &all, Some(t), false)? {
+                    return Ok(End::Interrupted);
+                }
+                for row in self.trainer.train_ahead() {
+                    self.metrics.write_row(&row)?;
+                }
+            }
+            if !self.drain_until(phase::TRAIN, t + 1, &all, Some(t), true)? {
                 return Ok(End::Interrupted);
             }
             for (i, d) in done.iter_mut().enumerate() {

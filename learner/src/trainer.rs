@@ -83,6 +83,8 @@ pub struct Trainer {
     compute_s: f64,
     /// Overlap is suspended (a process reads the Q snapshots).
     overlap_held: bool,
+    /// [`Trainer::train_ahead`] made this tick's updates: its step publishes the snapshot.
+    trained_ahead: bool,
 }
 
 /// What the updates left owed by an overlapped step produced.
@@ -131,6 +133,7 @@ impl Trainer {
             owed: false,
             compute_s: 0.0,
             overlap_held: false,
+            trained_ahead: false,
             agent,
         }
     }
@@ -228,6 +231,21 @@ impl Trainer {
         Ok(due)
     }
 
+    /// Makes the updates this tick's [`Trainer::step`] will be due, before the tick's
+    /// deliveries are in (so on the replay as it stood after the last tick): while a process
+    /// reads the Q snapshots, the learner trains while the attacker decides the tick, instead
+    /// of after it. The step then makes none of them again, syncs the target network when due
+    /// and asks for the snapshot, which still goes out before the next actions (SPEC section
+    /// 3). Nothing when the tick needs no update.
+    pub fn train_ahead(&mut self) -> Vec<MetricRow> {
+        let started = Instant::now();
+        let mut rows = Vec::new();
+        let step = self.agent.counters.global_step + self.n as u64;
+        self.trained_ahead |= self.update_until(step, &mut rows);
+        self.compute_s += started.elapsed().as_secs_f64();
+        rows
+    }
+
     /// Runs the updates the last step left owed (overlap: called once the next actions
     /// are sent, so the env-server and the attacker work while the learner trains; those
     /// actions came from the network one update behind). Nothing when none are owed.
@@ -311,21 +329,27 @@ impl Trainer {
         finished
     }
 
-    /// The updates and target syncs due at this step; true if the network changed.
+    /// The updates and target syncs due at this step; true if the network changed (here,
+    /// or ahead of the step: [`Trainer::train_ahead`]).
     fn train_due(&mut self, rows: &mut Vec<MetricRow>) -> bool {
-        let (step, cfg) = (self.agent.counters.global_step, self.agent.cfg.clone());
+        let step = self.agent.counters.global_step;
+        let trained = self.update_until(step, rows) | std::mem::take(&mut self.trained_ahead);
+        while self.agent.counters.target_syncs < self.agent.cfg.target_syncs_due(step) {
+            self.agent.sync_target();
+        }
+        trained
+    }
+
+    /// The updates due by agent step `step` not yet made; true if any was.
+    fn update_until(&mut self, step: u64, rows: &mut Vec<MetricRow>) -> bool {
+        let (due, every) = (self.agent.cfg.updates_due(step), self.agent.cfg.log_every_updates);
         let mut trained = false;
-        let due = cfg.updates_due(step);
         while self.agent.counters.updates < due {
             let Some((loss, q)) = self.agent.train_step() else { break };
             trained = true;
-            let u = self.agent.counters.updates;
-            if u % cfg.log_every_updates == 0 {
+            if self.agent.counters.updates % every == 0 {
                 rows.push(MetricRow::Train(self.train_row(loss, q)));
             }
-        }
-        while self.agent.counters.target_syncs < cfg.target_syncs_due(step) {
-            self.agent.sync_target();
         }
         trained
     }
@@ -842,5 +866,44 @@ mod tests {
         h.hold_overlap(true);
         let (held, held_last) = drive(&mut h);
         assert_eq!((acted_after(&held), ticks(&held, |x| x.2), held_last), (acted_after(&plain), vec![], false));
+    }
+
+    #[test]
+    fn updates_made_ahead_of_a_step_are_that_steps_updates_on_the_replay_before_it() {
+        // Per tick: the updates made by train_ahead, those made by the step, and whether
+        // the step asked for a snapshot.
+        fn drive(t: &mut Trainer, ahead: bool) -> Vec<(u64, u64, bool)> {
+            t.start(&frame(0));
+            let mut trace = Vec::new();
+            for tick in 0..12u64 {
+                t.actions();
+                let before = t.agent.counters.updates;
+                if ahead {
+                    t.train_ahead();
+                }
+                let mid = t.agent.counters.updates;
+                let due = t.step(&frame(tick + 1), &[tick % 3 == 2], &[&[reward(tick, 0, 1.0)]], &[]).unwrap();
+                trace.push((mid - before, t.agent.counters.updates - mid, due.snapshot));
+            }
+            trace
+        }
+        let make = || trainer(Mitigation::None, 1, |c| c.learning_starts = 8);
+        let (mut plain, mut ahead) = (make(), make());
+        let p = drive(&mut plain, false);
+        let a = drive(&mut ahead, true);
+        // Plain: steps 9-12 make one update each. Ahead, each of those updates is made
+        // before its step, on the replay of the ticks before it.
+        let snaps = |tr: &[(u64, u64, bool)]| tr.iter().map(|x| x.2).collect::<Vec<_>>();
+        assert_eq!(p.iter().map(|x| (x.0, x.1)).collect::<Vec<_>>()[8..], [(0, 1); 4]);
+        assert_eq!(a.iter().map(|x| (x.0, x.1)).collect::<Vec<_>>()[8..], [(1, 0); 4]);
+        assert_eq!(snaps(&p), snaps(&a), "the step asks for the snapshot either way");
+        assert_eq!(plain.agent.counters, ahead.agent.counters, "the same updates and target syncs in the end");
+        // The updates drew on different replays (one tick apart), so the networks differ.
+        let w = |t: &Trainer| {
+            let mut v = vec![0.0; t.agent.n_params()];
+            t.agent.snapshot_into(&mut v);
+            v
+        };
+        assert_ne!(w(&plain), w(&ahead));
     }
 }
