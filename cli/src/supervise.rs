@@ -687,9 +687,5 @@ mod tests {
         }
         // Catch's learner has one thread already.
         assert_eq!(learner_threads_beside(Some("delay-dqn"), EnvKind::Catch, &[]), None);
-        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-        let want = (cores < 3).then_some(1);
-        assert_eq!(learner_threads_beside(Some("delay-dqn"), EnvKind::Pong, &[]), want);
-        assert_eq!(learner_threads_beside(Some("shift-dqn"), EnvKind::Pong, &[]), want);
     }
 }

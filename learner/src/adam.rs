@@ -239,12 +239,18 @@ pub fn f32_to_bf16(x: f32) -> u16 {
 /// 6.1-6.8 ms at the baseline's four lanes, near this machine's copy bandwidth (27 GB/s).
 fn fused(c: Coef, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: Grad, out: Out) {
     #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx512f") {
-        // SAFETY: the CPU has AVX-512F (checked just above).
+    if has_avx512() {
+        // SAFETY: the CPU has every feature `fused_avx512` is compiled for (checked just above).
         unsafe { fused_avx512(c, p, m, v, g, out) };
         return;
     }
     fused_body(c, p, m, v, g, out)
+}
+
+/// Whether the CPU has the AVX-512 features [`fused_avx512`] is compiled for.
+#[cfg(target_arch = "x86_64")]
+fn has_avx512() -> bool {
+    std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512bw") && std::is_x86_feature_detected!("avx512vl")
 }
 
 /// [`fused_body`] compiled for AVX-512: the same operations in the same order (IEEE
@@ -462,8 +468,8 @@ mod tests {
     fn the_avx512_pass_gives_the_portable_passs_bits() {
         #[cfg(target_arch = "x86_64")]
         {
-            if !std::is_x86_feature_detected!("avx512f") {
-                eprintln!("no AVX-512F here: nothing to compare");
+            if !has_avx512() {
+                eprintln!("no AVX-512 here: nothing to compare");
                 return;
             }
             let n = 10_007;
@@ -477,7 +483,7 @@ mod tests {
                     let mut o = vec![0u16; n];
                     let grad = if bf16_grad { Grad::Bf16(&g16) } else { Grad::F32(&g) };
                     if wide {
-                        // SAFETY: AVX-512F was detected above.
+                        // SAFETY: the features were detected above.
                         unsafe { fused_avx512(c, &mut p, &mut m, &mut v, grad, Out::Bf16(&mut o)) }
                     } else {
                         fused_body(c, &mut p, &mut m, &mut v, grad, Out::Bf16(&mut o));

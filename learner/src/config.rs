@@ -104,6 +104,12 @@ pub struct Args {
     /// network one update behind [default: per env, see the README].
     #[arg(long)]
     pub overlap: Option<bool>,
+    /// Where a tick's updates run before its next actions (no overlap, or overlap held by a
+    /// Q-snapshot reader): make them once the tick's observations are in, before its
+    /// deliveries, on the replay as it stood before the tick's rewards, so the learner trains
+    /// while an attacker decides [default: true].
+    #[arg(long)]
+    pub train_ahead: Option<bool>,
     /// libtorch CPU threads; fixed, because results differ bit-wise between thread counts.
     #[arg(long)]
     pub threads: Option<usize>,
@@ -184,6 +190,10 @@ pub struct Config {
     /// Whether a tick's updates run after the next actions are sent.
     #[serde(default)]
     pub overlap: bool,
+    /// Whether a tick's updates that run before its next actions start before its
+    /// deliveries are in (`--train-ahead`; false in checkpoints that predate it).
+    #[serde(default)]
+    pub train_ahead: bool,
     pub checkpoint_frequency: u64,
     pub save_replay: bool,
     pub log_every_updates: u64,
@@ -221,6 +231,7 @@ impl Config {
             device: crate::device::DeviceChoice::Auto,
             precision: crate::precision::Precision::Fp32,
             overlap: false,
+            train_ahead: true,
             checkpoint_frequency: 100_000,
             save_replay: false,
             log_every_updates: 100,
@@ -299,6 +310,7 @@ impl Config {
             device: a.device,
             precision: a.precision.resolve(d.arch, a.device.device()),
             overlap: a.overlap.unwrap_or(d.overlap),
+            train_ahead: a.train_ahead.unwrap_or(d.train_ahead),
             checkpoint_frequency: a.checkpoint_frequency.unwrap_or(d.checkpoint_frequency),
             save_replay: a.save_replay.unwrap_or(d.save_replay),
             log_every_updates: a.log_every_updates,

@@ -466,9 +466,13 @@ impl Pipeline {
             if owed.snapshot {
                 self.publish_snapshot()?;
             }
-            // With a snapshot reader attached, the tick's updates are made once its
-            // observations are in, while the attacker decides its deliveries.
-            let ahead = self.q_service.dynamic_config().number_of_subscribers() > 0;
+            // A process reading the Q snapshots (an attacker that models the learner) must see
+            // each tick's snapshot before that tick's actions (SPEC section 3): no overlap then.
+            let held = self.q_service.dynamic_config().number_of_subscribers() > 0;
+            // Updates due before the next actions are made once the tick's observations are
+            // in, while an attacker decides the tick's deliveries (`--train-ahead`).
+            let cfg = &self.trainer.agent.cfg;
+            let ahead = cfg.train_ahead && (!cfg.overlap || held);
             self.clear_inbox();
             if ahead {
                 if !self.drain_until(phase::TRAIN, t + 1, &all, Some(t), false)? {
@@ -495,9 +499,7 @@ impl Pipeline {
             let rewards = taken.iter().map(|(_, d)| d.rewards()).collect::<Result<Vec<_>, _>>()?;
             let honest: Vec<bool> = taken.iter().map(|(o, _)| *o == self.server_delivery).collect();
             let raw_published = self.inbox.obs_hdr[..self.n].iter().flatten().map(|h| h.raw_published).max().unwrap_or(0);
-            // A process reading the Q snapshots (an attacker that models the learner) must see
-            // each tick's snapshot before that tick's actions (SPEC section 3): no overlap then.
-            self.trainer.hold_overlap(self.q_service.dynamic_config().number_of_subscribers() > 0);
+            self.trainer.hold_overlap(held);
             let due = self.trainer.step(&self.inbox.obs[..self.n * self.obs_bytes], &done, &rewards, &games)?;
             self.trainer.ledger_tick(t, raw_published, &honest);
             for row in &due.rows {

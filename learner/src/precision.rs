@@ -96,14 +96,15 @@ pub fn bf16_channels_last(bytes: &[u8], [b, c, h, w]: [usize; 4], divisor: u32) 
     let n = bytes.len();
     if n > 0 {
         // SAFETY: `out` is a new contiguous CPU tensor of `n` i16 elements that nothing
-        // else refers to until this function returns it.
-        let dst = unsafe { std::slice::from_raw_parts_mut(out.data_ptr() as *mut i16, n) };
+        // else refers to until this function returns it; its memory is not yet initialised,
+        // so it is written through `MaybeUninit` (every element is written below).
+        let dst = unsafe { std::slice::from_raw_parts_mut(out.data_ptr() as *mut std::mem::MaybeUninit<i16>, n) };
         let (hw, chw) = (h * w, c * h * w);
         for (obs, dst) in bytes.chunks_exact(chw).zip(dst.chunks_exact_mut(chw)) {
             // obs is [C, H, W], dst [H, W, C]: read each channel's plane in order.
             for (ch, plane) in obs.chunks_exact(hw).enumerate() {
                 for (v, &x) in dst[ch..].iter_mut().step_by(c).zip(plane) {
-                    *v = table[x as usize];
+                    v.write(table[x as usize]);
                 }
             }
         }

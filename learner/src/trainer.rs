@@ -232,11 +232,11 @@ impl Trainer {
     }
 
     /// Makes the updates this tick's [`Trainer::step`] will be due, before the tick's
-    /// deliveries are in (so on the replay as it stood after the last tick): while a process
-    /// reads the Q snapshots, the learner trains while the attacker decides the tick, instead
-    /// of after it. The step then makes none of them again, syncs the target network when due
-    /// and asks for the snapshot, which still goes out before the next actions (SPEC section
-    /// 3). Nothing when the tick needs no update.
+    /// deliveries are in (so on the replay as it stood after the last tick; `--train-ahead`):
+    /// the learner trains while an attacker decides the tick, instead of after it. The step
+    /// then makes none of them again, syncs the target network when due and asks for the
+    /// snapshot, which still goes out before the next actions (SPEC section 3). Nothing when
+    /// the tick needs no update.
     pub fn train_ahead(&mut self) -> Vec<MetricRow> {
         let started = Instant::now();
         let mut rows = Vec::new();
@@ -887,7 +887,12 @@ mod tests {
             }
             trace
         }
-        let make = || trainer(Mitigation::None, 1, |c| c.learning_starts = 8);
+        let make = || {
+            trainer(Mitigation::None, 1, |c| {
+                c.learning_starts = 8;
+                c.target_network_frequency = 2;
+            })
+        };
         let (mut plain, mut ahead) = (make(), make());
         let p = drive(&mut plain, false);
         let a = drive(&mut ahead, true);
@@ -898,6 +903,7 @@ mod tests {
         assert_eq!(a.iter().map(|x| (x.0, x.1)).collect::<Vec<_>>()[8..], [(1, 0); 4]);
         assert_eq!(snaps(&p), snaps(&a), "the step asks for the snapshot either way");
         assert_eq!(plain.agent.counters, ahead.agent.counters, "the same updates and target syncs in the end");
+        assert_eq!(ahead.agent.counters.target_syncs, 6, "a sync every 2 steps, made by the step as before");
         // The updates drew on different replays (one tick apart), so the networks differ.
         let w = |t: &Trainer| {
             let mut v = vec![0.0; t.agent.n_params()];

@@ -359,6 +359,9 @@ struct DqnAttacker {
     /// Updates due at decisions already taken and not yet made: made once the tick's
     /// deliveries are out ([`Strategy::idle`]), or first thing at the next call.
     owed_updates: u64,
+    /// Tests only: make each update at its decision, as before [`Strategy::idle`] existed.
+    #[cfg(test)]
+    inline_updates: bool,
     proxy_sum: f64,
     proxy_n: u64,
     loss_sum: f64,
@@ -443,6 +446,8 @@ impl DqnAttacker {
             decisions: 0,
             updates: 0,
             owed_updates: 0,
+            #[cfg(test)]
+            inline_updates: false,
             proxy_sum: 0.0,
             proxy_n: 0,
             loss_sum: 0.0,
@@ -491,6 +496,10 @@ impl DqnAttacker {
         self.replay = old.replay;
         self.decisions = old.decisions;
         self.owed_updates = old.owed_updates;
+        #[cfg(test)]
+        {
+            self.inline_updates = old.inline_updates;
+        }
         self.busy_s = old.busy_s;
         self.train_s = old.train_s;
         self.q_tilde_s = old.q_tilde_s;
@@ -776,6 +785,10 @@ impl DqnAttacker {
         if self.decisions % self.p.train_frequency == 0 {
             // Made once the deliveries are out (`idle`): the learner need not wait for it.
             self.owed_updates += 1;
+            #[cfg(test)]
+            if self.inline_updates {
+                self.make_owed_updates();
+            }
         }
         self.busy_s += started.elapsed().as_secs_f64();
         self.choice(action)
@@ -966,9 +979,16 @@ mod tests {
 
     /// The strategy with a learner that warms up faster than the default.
     fn strategy(name: &str, p: &Params, goal: Goal, proxy_states: ProxyStates) -> Box<dyn Strategy> {
+        strategy_with(name, p, goal, proxy_states, false)
+    }
+
+    /// [`strategy`]; `inline`: each update made at its decision.
+    fn strategy_with(name: &str, p: &Params, goal: Goal, proxy_states: ProxyStates, inline: bool) -> Box<dyn Strategy> {
         let d = DqnParams { learning_starts: 50, exploration_decisions: 100, proxy_states, ..DqnParams::default() };
         let family = if name == "shift-dqn" { Family::Shift } else { Family::Delay };
-        Box::new(DqnAttacker::new(p, goal, d, family).unwrap())
+        let mut a = DqnAttacker::new(p, goal, d, family).unwrap();
+        a.inline_updates = inline;
+        Box::new(a)
     }
 
     /// The fake learner's state at tick `t` (seven patterns).
@@ -994,18 +1014,29 @@ mod tests {
     /// network, calling [`Core::idle`] after each tick as the attacker process does; returns
     /// the strategy's report and the delivered stamps.
     fn drive(name: &str, goal: Goal, states: ProxyStates, ticks: u64) -> (serde_json::Value, Vec<u64>) {
-        drive_with(name, goal, states, ticks, true)
+        drive_with(name, goal, states, ticks, Updates::AfterDeliveries)
     }
 
-    /// [`drive`], with or without the calls to [`Core::idle`].
-    fn drive_with(name: &str, goal: Goal, states: ProxyStates, ticks: u64, idle: bool) -> (serde_json::Value, Vec<u64>) {
+    /// When a test's attacker makes its updates.
+    #[derive(Clone, Copy, PartialEq)]
+    enum Updates {
+        /// At each decision, before the tick's deliveries.
+        Inline,
+        /// In [`Core::idle`] after each tick (the attacker process).
+        AfterDeliveries,
+        /// Never in `idle`: at the next tick's first call (one `idle` at the end).
+        AtTheNextCall,
+    }
+
+    /// [`drive`], its updates made as `updates` says.
+    fn drive_with(name: &str, goal: Goal, states: ProxyStates, ticks: u64, updates: Updates) -> (serde_json::Value, Vec<u64>) {
         let p = if goal == Goal::Targeted { with_q_star(name).0 } else { params() };
         let learner = Agent::new(Config { buffer_size: 100, ..Config::defaults(EnvKind::Catch) }, SHAPE, 1);
         let mut w = vec![0.0; learner.n_params()];
         learner.snapshot_into(&mut w);
         let d = Config::defaults(EnvKind::Catch);
         let snap = Snapshot { version: 1, weights: w, learning_rate: d.learning_rate, gamma: d.gamma, arch: Some(d.arch), hidden: d.hidden, precision: None, target: vec![] };
-        let mut core = Core::new(strategy(name, &p, goal, states), p.clone(), 1);
+        let mut core = Core::new(strategy_with(name, &p, goal, states, updates == Updates::Inline), p.clone(), 1);
         let mut delivered = vec![];
         for t in 0..ticks {
             let obs = obs_at(t);
@@ -1015,25 +1046,29 @@ mod tests {
                 assert!(r.stamp <= t && t - r.stamp <= p.delta || name == "shift-dqn");
                 delivered.push(r.stamp);
             }
-            if idle {
+            if updates == Updates::AfterDeliveries {
                 core.idle();
             }
         }
+        core.idle();
         (core.strategy_report().unwrap(), delivered)
     }
 
     #[test]
     fn updates_made_after_the_deliveries_leave_every_decision_as_it_was() {
+        // The report without its timings: every count, mean loss and proxy of the run.
+        let untimed = |mut r: serde_json::Value| {
+            r.as_object_mut().unwrap().retain(|k, _| !k.starts_with("seconds"));
+            r
+        };
         // (shift-dqn decides once a window: too few decisions in 300 ticks to train.)
-        for name in ["delay-dqn"] {
-            let (after, got_after) = drive_with(name, Goal::Untargeted, ProxyStates::Batch, 300, true);
-            let (next, got_next) = drive_with(name, Goal::Untargeted, ProxyStates::Batch, 300, false);
-            let updates = |r: &serde_json::Value| r["updates"].as_u64().unwrap();
-            assert!(updates(&after) > 100, "{name}: {after}");
-            assert_eq!(got_after, got_next, "{name}: the same deliveries whether the owed updates ran after a tick or at the next");
-            // Without the idle calls the last decision's update is still owed at the end.
-            assert!(updates(&after) - updates(&next) <= 1, "{name}: {} against {}", updates(&after), updates(&next));
-            assert_eq!(after["q_tilde_formed"], next["q_tilde_formed"], "{name}");
+        let run = |u| drive_with("delay-dqn", Goal::Untargeted, ProxyStates::Batch, 300, u);
+        let (inline, got_inline) = run(Updates::Inline);
+        assert!(inline["updates"].as_u64().unwrap() > 100, "{inline}");
+        for u in [Updates::AfterDeliveries, Updates::AtTheNextCall] {
+            let (r, got) = run(u);
+            assert_eq!(got, got_inline, "the same deliveries as with each update made at its decision");
+            assert_eq!(untimed(r), untimed(inline.clone()), "the same updates, losses and proxies");
         }
     }
 
