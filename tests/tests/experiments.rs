@@ -52,6 +52,14 @@ fn the_grid_runs_resumes_and_draws_its_figures_from_the_runs() {
     std::fs::remove_file(runs.join("rule__s2/experiment.json")).unwrap();
     let out = experiments(&run_args);
     assert!(out.status.success() && stderr(&out).contains("(25 already finished, 1 to run)"), "{}", stderr(&out));
+    // An attacked run starts again from nothing; an unattacked one left unfinished with a
+    // checkpoint goes on from it.
+    assert!(!std::fs::read_to_string(runs.join("rule__s2.log")).unwrap().contains("resumed"));
+    std::fs::remove_file(runs.join("nominal__s1/experiment.json")).unwrap();
+    let out = experiments(&run_args);
+    assert!(out.status.success() && stderr(&out).contains("(25 already finished, 1 to run)"), "{}", stderr(&out));
+    let log = std::fs::read_to_string(runs.join("nominal__s1.log")).unwrap();
+    assert!(log.contains("resumed checkpoint="), "the nominal run went on from its checkpoint:\n{log}");
 
     // Figures and table.
     let figs = tmp.join("results").join("catch");
