@@ -175,6 +175,8 @@ struct Server {
     actions_sub: iceoryx2::port::subscriber::Subscriber<ipc::Service, Actions, ()>,
     wake_learner: iceoryx2::port::notifier::Notifier<ipc::Service>,
     waiter: Waiter,
+    /// The spin `RDATTACK_SPIN_US[_ENV_SERVER]` sets, read once at the start.
+    spin_set: Option<Duration>,
     telemetry: common::telemetry::Recorder,
     _wake_services: (channels::Event, channels::Event, channels::Event),
     control_service: channels::PubSub<Control>,
@@ -314,6 +316,7 @@ impl Server {
             actions_sub,
             wake_learner,
             waiter: Waiter::new(listener, Duration::ZERO),
+            spin_set: common::wait::spin_set_for("env-server"),
             telemetry: common::telemetry::Recorder::new(args.run_dir.as_deref(), "env-server", !args.no_telemetry),
             _wake_services: (learner_wake, env_wake, attacker_wake),
             control_service,
@@ -354,7 +357,7 @@ impl Server {
     /// with an attacker attached its work and the learner's need both cores (spinning
     /// measured 25% and 45% slower there).
     fn spin(&self) -> Duration {
-        common::wait::spin_set_for("env-server").unwrap_or(match self.args.env {
+        self.spin_set.unwrap_or(match self.args.env {
             EnvKind::Catch | EnvKind::MinatarBreakout if self.attached.is_none() => OWN_EXECUTOR_SPIN,
             _ => Duration::ZERO,
         })
