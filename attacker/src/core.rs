@@ -151,6 +151,16 @@ impl Core {
         self.strategy.report()
     }
 
+    /// The strategy's state for a resumed run ([`crate::saved`]), its files written into `dir`.
+    pub fn save_state(&self, dir: &std::path::Path) -> Result<Option<serde_json::Value>, crate::strategy::StrategyError> {
+        self.strategy.save_state(dir)
+    }
+
+    /// Takes back a state [`Core::save_state`] saved.
+    pub fn load_state(&mut self, dir: &std::path::Path, state: &serde_json::Value) -> Result<(), crate::strategy::StrategyError> {
+        self.strategy.load_state(dir, state)
+    }
+
     /// Counts what is still held as left behind (the attacker is leaving).
     pub fn leave(&mut self) {
         self.stats.left_on_disk += self.disks.iter().map(|d| d.len() as u64).sum::<u64>();

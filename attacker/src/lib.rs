@@ -4,12 +4,14 @@
 //!
 //! - [`strategy`]: the [`strategy::Strategy`] trait, the strategies and their registry.
 //! - [`core`]: [`core::Core`], the disks and the two attack families, free of IPC.
+//! - [`saved`]: the state a resumed run keeps of its attacker.
 //! - [`run`]: the process: [`run::Args`], [`run::parse`] and [`run::main_with`] (an attacker
 //!   binary with more strategies is `main_with` over a [`strategy::Registry`]).
 
 pub mod core;
 pub mod proxy;
 pub mod run;
+pub mod saved;
 pub mod strategy;
 
 /// How to add a strategy (`attacker/STRATEGIES.md`); its example compiles as a doc test.

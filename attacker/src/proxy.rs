@@ -132,6 +132,27 @@ impl QTilde {
     pub fn precision(&self) -> learner::precision::Precision {
         self.nets.precision()
     }
+
+    /// What a resumed run keeps of it: the times it was formed, and, when its Adam persists,
+    /// its step count and tensors (fresh, each update starts from the snapshot alone).
+    pub fn saved(&self) -> (u64, Option<(u64, Vec<(String, Tensor)>)>) {
+        (self.formed, self.persistent.then(|| (self.nets.adam.t, self.nets.named_tensors())))
+    }
+
+    /// Takes back what [`QTilde::saved`] gave: `tensors` finds its tensors by name.
+    pub fn restore<'a>(
+        &mut self,
+        formed: u64,
+        adam_t: Option<u64>,
+        tensors: impl Fn(&str) -> Option<&'a Tensor>,
+    ) -> Result<(), learner::dqn::NamedError> {
+        if let (true, Some(t)) = (self.persistent, adam_t) {
+            self.nets.load_named(tensors)?;
+            self.nets.adam.t = t;
+        }
+        self.formed = formed;
+        Ok(())
+    }
 }
 
 /// The learner's network as of its newest Q snapshot: built once, its weights reloaded

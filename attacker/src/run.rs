@@ -91,6 +91,15 @@ pub struct Args {
     /// share the cores, and several libtorch pools on few cores slow every process down).
     #[arg(long, default_value_t = 1)]
     pub threads: i32,
+    /// Take back the strategy's state from <run-dir>/attacker-state (a run resumed from the
+    /// learner's checkpoint): a learned attacker goes on with its networks, optimiser and
+    /// exploration; none saved starts it afresh; a corrupt or foreign one is an error.
+    #[arg(long, requires = "run_dir")]
+    pub resume: bool,
+    /// Ticks between saves of a learned strategy's state into <run-dir>/attacker-state (it
+    /// is saved when the attacker leaves, too); 0: only then.
+    #[arg(long, default_value_t = 10_000)]
+    pub save_every: u64,
     /// Record no channel latencies (raw rewards, Q snapshots) and write no channel file.
     #[arg(long)]
     pub no_telemetry: bool,
@@ -390,6 +399,26 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
     };
     let mut core = Core::new(strat, params, n);
     setup(&args.strategy, &mut core);
+    let state_dir = args.run_dir.as_ref().map(|d| d.join(crate::saved::STATE_DIR));
+    let resumed_state_tick = match (&state_dir, args.resume) {
+        (Some(dir), true) => {
+            let tick = crate::saved::load(dir, &args.strategy, &mut core)?;
+            match tick {
+                Some(t) => info!(state = %dir.display(), tick = t, "the strategy's saved state is taken back"),
+                None => info!(state = %dir.display(), "no saved state of the strategy: it starts afresh"),
+            }
+            tick
+        }
+        _ => None,
+    };
+    // After the tick `t` it had delivered last: saves a learned strategy's state.
+    let save_state = |core: &Core, t: u64| -> Result<()> {
+        if let Some(dir) = &state_dir {
+            crate::saved::save(dir, &args.strategy, t, core)?;
+        }
+        Ok(())
+    };
+    let mut last_tick: Option<u64> = None;
     // Subscribed before asking for the grant: from its first granted tick the learner knows
     // a process reads its snapshots (and stops overlapping, SPEC section 3).
     let mut view = if core.needs_context() { Some(LearnerView::open(&node, &names, n, args.learner_learning_rate)?) } else { None };
@@ -442,6 +471,13 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
                 let idle_started = Instant::now();
                 core.idle();
                 idle_seconds += idle_started.elapsed().as_secs_f64();
+                last_tick = Some(t);
+                if args.save_every > 0 && ticks_done % args.save_every == 0 {
+                    // A failed save loses only the resume from here: the attack goes on.
+                    if let Err(e) = save_state(&core, t) {
+                        warn!("{e:#}");
+                    }
+                }
             }
         }
         grants.read(run)?;
@@ -470,6 +506,13 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
             }
         }
     };
+    core.idle();
+    if let Some(t) = last_tick {
+        // What it learnt is kept even when the loop failed (a peer gone wrong).
+        if let Err(e) = save_state(&core, t) {
+            warn!("{e:#}");
+        }
+    }
     core.leave();
     if let Err(e) = telemetry.write() {
         warn!("channel telemetry: {e:#}");
@@ -489,6 +532,7 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
             idle_us_mean: per_tick(idle_seconds),
             stats: core.stats.clone(),
             strategy: core.strategy_report(),
+            resumed_state_tick,
         };
         common::records::write_json(&path, &report)?;
     }

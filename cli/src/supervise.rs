@@ -350,6 +350,10 @@ fn plan(a: &RunArgs) -> Result<Plan> {
         if let Some(g) = a.goal {
             v.extend([s(&"--goal"), s(&g.name())]);
         }
+        if a.resume {
+            // A learned attacker goes on with what it had learnt (attacker::saved).
+            v.push(s(&"--resume"));
+        }
         v.extend(device.iter().flatten().cloned());
         if a.no_telemetry {
             v.push(s(&"--no-telemetry"));

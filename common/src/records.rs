@@ -571,6 +571,10 @@ pub struct AttackerReport {
     pub stats: AttackStats,
     /// The strategy's own report (see [`LearnedReport`] for the learned ones).
     pub strategy: Option<serde_json::Value>,
+    /// A resumed run's attacker that took back a saved state (`attacker --resume`): the tick
+    /// it had been saved after. Its strategy's counts go on from that state's.
+    #[serde(default)]
+    pub resumed_state_tick: Option<u64>,
 }
 
 impl AttackerReport {
@@ -770,6 +774,7 @@ mod tests {
                 idle_us_mean: 0.0,
                 stats: AttackStats::default(),
                 strategy: None,
+                resumed_state_tick: None,
             };
             write_json(&d.join(format!("attacker-{strategy}-{pid}.json")), &r).unwrap();
         }

@@ -1,10 +1,10 @@
 //! Runs the grid: every (run, seed) the chosen experiments need, each a full pipeline
 //! started through `rdattack run`, a few at a time. A finished run leaves
 //! `experiment.json` in its folder and is skipped next time, so an interrupted grid resumes;
-//! a folder without it is an unfinished run. An unattacked one with a checkpoint continues
-//! from it (its learner's checkpoint is its whole state but for the games in play, which
-//! start afresh); an attacked one is started again from nothing (an attacker's state is not
-//! checkpointed, so an attacked run cannot be continued half-way).
+//! a folder without it is an unfinished run. One with a checkpoint continues from it (its
+//! learner's checkpoint is its whole state but for the games in play, which start afresh;
+//! a learned attacker takes back the state it saved, `attacker::saved`); one without is
+//! started again from nothing.
 
 use std::collections::VecDeque;
 use std::io::{Read, Seek, SeekFrom};
@@ -170,10 +170,9 @@ pub fn run_grid(plan: &Plan, specs: &[&RunSpec]) -> Result<Outcome> {
                     ProgressStyle::with_template("  {prefix:32} {bar:20} {pos}/{len} steps").expect("template"),
                 );
                 bar.set_prefix(job.label());
-                // A long nominal run cut off (Ctrl-C, the end of a sitting) loses only the
-                // steps since its last checkpoint.
-                let resume = job.spec.attack.is_none();
-                let r = run_one(plan, &job, bin, commit, machine, stop, &bar, resume);
+                // A long run cut off (Ctrl-C, the end of a sitting) loses only the steps
+                // since its last checkpoint; its attacker goes on from its saved state.
+                let r = run_one(plan, &job, bin, commit, machine, stop, &bar, true);
                 bar.finish_and_clear();
                 bars.remove(&bar);
                 overall.inc(1);

@@ -348,7 +348,35 @@ fn sync_path(path: &Path) -> anyhow::Result<()> {
     std::fs::File::open(path).and_then(|f| f.sync_all()).with_context(|| format!("syncing {} to disk", path.display()))
 }
 
-fn sha256_file(path: &Path) -> Result<String, CheckpointError> {
+/// Puts the folder `tmp`, fully written, in the place of `dir`: every file and the folder
+/// made durable before anything is replaced, then the renames and their parent; only then
+/// is the previous `dir` (moved aside to `<dir>.old`) let go. A save cut off between its
+/// two renames leaves only `<dir>.old`, which the next save (or `rdattack run --resume`)
+/// takes back.
+pub fn replace_dir(tmp: &Path, dir: &Path) -> anyhow::Result<()> {
+    use anyhow::Context;
+    for f in std::fs::read_dir(tmp)? {
+        sync_path(&f?.path())?;
+    }
+    sync_path(tmp)?;
+    let old = dir.with_extension("old");
+    if !dir.exists() && old.exists() {
+        std::fs::rename(&old, dir).with_context(|| format!("restoring {} from {}", dir.display(), old.display()))?;
+    }
+    let _ = std::fs::remove_dir_all(&old);
+    if dir.exists() {
+        std::fs::rename(dir, &old).with_context(|| format!("moving aside {}", dir.display()))?;
+    }
+    std::fs::rename(tmp, dir).with_context(|| format!("moving the new {} into place", dir.display()))?;
+    if let Some(parent) = dir.parent().filter(|p| !p.as_os_str().is_empty()) {
+        sync_path(parent)?;
+    }
+    let _ = std::fs::remove_dir_all(&old);
+    Ok(())
+}
+
+/// The SHA-256 of a file's bytes, in hex (what checkpoints record of each file).
+pub fn sha256_file(path: &Path) -> Result<String, CheckpointError> {
     let bytes = std::fs::read(path).map_err(|e| CheckpointError::Io { path: path.into(), cause: e.to_string() })?;
     Ok(hex::encode(Sha256::digest(&bytes)))
 }
@@ -474,16 +502,7 @@ impl Agent {
         let tmp = dir.with_extension("tmp");
         let _ = std::fs::remove_dir_all(&tmp);
         std::fs::create_dir_all(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-        let n = &self.nets;
-        let (_, target) = sorted_vars(&n.target_vs);
-        let mut named: Vec<(String, Tensor)> = Vec::new();
-        for (i, name) in n.names.iter().enumerate() {
-            // Host copies, so a checkpoint saved on a GPU opens on a CPU-only machine.
-            named.push((format!("online.{name}"), host_f32(&n.params[i])));
-            named.push((format!("target.{name}"), host_f32(&target[i])));
-            named.push((format!("adam_m.{name}"), host_f32(&n.adam.m[i])));
-            named.push((format!("adam_v.{name}"), host_f32(&n.adam.v[i])));
-        }
+        let named = self.nets.named_tensors();
         let tensors = tmp.join(TENSORS_FILE);
         Tensor::write_safetensors(&named, &tensors).with_context(|| format!("writing {}", tensors.display()))?;
         let mut files = vec![(TENSORS_FILE.to_string(), sha256_file(&tensors)?)];
@@ -518,27 +537,7 @@ impl Agent {
             files,
         };
         std::fs::write(tmp.join("state.json"), serde_json::to_string_pretty(&state)?)?;
-        // Durable before it replaces anything: every file and the folder on disk, then the
-        // renames and their parent; only then is the previous checkpoint let go.
-        for f in std::fs::read_dir(&tmp)? {
-            sync_path(&f?.path())?;
-        }
-        sync_path(&tmp)?;
-        let old = dir.with_extension("old");
-        // A save cut off between its two renames left only `.old`: it is the checkpoint.
-        if !dir.exists() && old.exists() {
-            std::fs::rename(&old, dir).with_context(|| format!("restoring {} from {}", dir.display(), old.display()))?;
-        }
-        let _ = std::fs::remove_dir_all(&old);
-        if dir.exists() {
-            std::fs::rename(dir, &old).with_context(|| format!("moving aside {}", dir.display()))?;
-        }
-        std::fs::rename(&tmp, dir).with_context(|| format!("moving the new checkpoint to {}", dir.display()))?;
-        if let Some(parent) = dir.parent().filter(|p| !p.as_os_str().is_empty()) {
-            sync_path(parent)?;
-        }
-        let _ = std::fs::remove_dir_all(&old);
-        Ok(())
+        replace_dir(&tmp, dir)
     }
 
     /// The agent a checkpoint holds, on the CPU, built from its own configuration.
@@ -601,32 +600,15 @@ impl Agent {
             )));
         }
         let (tensors_path, map) = read_tensors(dir, state.format)?;
-        let get = |k: String| {
-            map.get(&k).ok_or_else(|| CheckpointError::Corrupt { path: tensors_path.clone(), cause: format!("no tensor {k}") })
-        };
-        let nets = &mut self.nets;
-        let (_, mut target) = sorted_vars(&nets.target_vs);
-        for (i, n) in nets.names.clone().iter().enumerate() {
-            let pairs: [(&mut Tensor, String); 4] = [
-                (&mut nets.params[i], format!("online.{n}")),
-                (&mut target[i], format!("target.{n}")),
-                (&mut nets.adam.m[i], format!("adam_m.{n}")),
-                (&mut nets.adam.v[i], format!("adam_v.{n}")),
-            ];
-            for (dst, key) in pairs {
-                let src = get(key.clone())?;
-                if src.size() != dst.size() {
-                    return Err(mismatch(format!("{key} has shape {:?}, expected {:?}", src.size(), dst.size())));
-                }
-                tch::no_grad(|| dst.copy_(src));
-            }
-        }
+        self.nets.load_named(|k| map.get(k)).map_err(|e| match e {
+            crate::dqn::NamedError::Missing(_) => CheckpointError::Corrupt { path: tensors_path.clone(), cause: e.to_string() },
+            crate::dqn::NamedError::Shape { .. } => mismatch(e.to_string()),
+        })?;
         if state.files.iter().any(|(n, _)| n == "replay.bin") {
             let p = dir.join("replay.bin");
             let bytes = std::fs::read(&p).map_err(|e| CheckpointError::Io { path: p.clone(), cause: e.to_string() })?;
             self.replay = bincode::deserialize(&bytes).map_err(|e| CheckpointError::Corrupt { path: p, cause: e.to_string() })?;
         }
-        self.nets.refresh_work();
         self.nets.adam.t = state.adam_t;
         self.rng = state.rng;
         self.counters = state.counters;

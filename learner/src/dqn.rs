@@ -78,6 +78,15 @@ pub struct Nets {
     work: Option<Work>,
 }
 
+/// Why [`Nets::load_named`] refused a set of tensors.
+#[derive(Debug, thiserror::Error)]
+pub enum NamedError {
+    #[error("no tensor {0}")]
+    Missing(String),
+    #[error("{key} has shape {got:?}, expected {want:?}")]
+    Shape { key: String, got: Vec<i64>, want: Vec<i64> },
+}
+
 impl Nets {
     /// Online and target networks made by `build` on `device` (the target a copy of the
     /// online one), drawn with libtorch's generator seeded by `seed`, an Adam of learning
@@ -236,6 +245,48 @@ impl Nets {
             });
             self.refresh_work();
         }
+    }
+
+    /// Host f32 copies of everything trained, by name: `online.<var>`, `target.<var>`,
+    /// `adam_m.<var>`, `adam_v.<var>` (a checkpoint's tensors, openable on a CPU-only machine).
+    pub fn named_tensors(&self) -> Vec<(String, Tensor)> {
+        let (_, target) = sorted_vars(&self.target_vs);
+        let mut named = Vec::with_capacity(4 * self.names.len());
+        for (i, name) in self.names.iter().enumerate() {
+            named.push((format!("online.{name}"), crate::device::host_f32(&self.params[i])));
+            named.push((format!("target.{name}"), crate::device::host_f32(&target[i])));
+            named.push((format!("adam_m.{name}"), crate::device::host_f32(&self.adam.m[i])));
+            named.push((format!("adam_v.{name}"), crate::device::host_f32(&self.adam.v[i])));
+        }
+        named
+    }
+
+    /// Restores what [`Nets::named_tensors`] saved (Adam's step count is the caller's), then
+    /// the working copies; `get` finds a tensor by name. Changes nothing if a tensor is missing
+    /// or of another shape.
+    pub fn load_named<'a>(&mut self, get: impl Fn(&str) -> Option<&'a Tensor>) -> Result<(), NamedError> {
+        let (_, mut target) = sorted_vars(&self.target_vs);
+        let mut found = Vec::with_capacity(4 * self.names.len());
+        for (i, n) in self.names.iter().enumerate() {
+            let dsts = [&self.params[i], &target[i], &self.adam.m[i], &self.adam.v[i]];
+            for (dst, key) in dsts.into_iter().zip(["online", "target", "adam_m", "adam_v"].map(|k| format!("{k}.{n}"))) {
+                let src = get(&key).ok_or_else(|| NamedError::Missing(key.clone()))?;
+                if src.size() != dst.size() {
+                    return Err(NamedError::Shape { key, got: src.size(), want: dst.size() });
+                }
+                found.push(src);
+            }
+        }
+        let mut found = found.into_iter();
+        tch::no_grad(|| {
+            for i in 0..self.names.len() {
+                for dst in [&mut self.params[i], &mut target[i], &mut self.adam.m[i], &mut self.adam.v[i]] {
+                    dst.copy_(found.next().expect("one per destination"));
+                }
+            }
+        });
+        self.refresh_work();
+        Ok(())
     }
 
     /// Number of weights of the online network.

@@ -52,14 +52,26 @@ fn the_grid_runs_resumes_and_draws_its_figures_from_the_runs() {
     std::fs::remove_file(runs.join("rule__s2/experiment.json")).unwrap();
     let out = experiments(&run_args);
     assert!(out.status.success() && stderr(&out).contains("(25 already finished, 1 to run)"), "{}", stderr(&out));
-    // An attacked run starts again from nothing; an unattacked one left unfinished with a
-    // checkpoint goes on from it.
-    assert!(!std::fs::read_to_string(runs.join("rule__s2.log")).unwrap().contains("resumed"));
-    std::fs::remove_file(runs.join("nominal__s1/experiment.json")).unwrap();
+    // A run left unfinished with a checkpoint goes on from it: a strategy without state is
+    // rebuilt from its seed, a learned one takes back the state its attacker saved.
+    let log = std::fs::read_to_string(runs.join("rule__s2.log")).unwrap();
+    assert!(log.contains("resumed checkpoint=") && log.contains("no saved state of the strategy"), "{log}");
+    assert!(!runs.join("rule__s2/attacker-state").exists(), "rule keeps no state");
+    for name in ["nominal__s1", "delay-dqn__s1"] {
+        std::fs::remove_file(runs.join(name).join("experiment.json")).unwrap();
+    }
     let out = experiments(&run_args);
-    assert!(out.status.success() && stderr(&out).contains("(25 already finished, 1 to run)"), "{}", stderr(&out));
+    assert!(out.status.success() && stderr(&out).contains("(24 already finished, 2 to run)"), "{}", stderr(&out));
     let log = std::fs::read_to_string(runs.join("nominal__s1.log")).unwrap();
     assert!(log.contains("resumed checkpoint="), "the nominal run went on from its checkpoint:\n{log}");
+    let log = std::fs::read_to_string(runs.join("delay-dqn__s1.log")).unwrap();
+    assert!(log.contains("the strategy's saved state is taken back"), "the learned attacker went on from its state:\n{log}");
+    let reports = common::records::AttackerReport::read_all(&runs.join("delay-dqn__s1")).unwrap();
+    let (first, resumed) = (&reports[0], reports.last().unwrap());
+    let last = first.granted_from.unwrap() + first.ticks - 1;
+    assert_eq!(resumed.resumed_state_tick, Some(last), "saved after the first part's last tick");
+    let decisions = |r: &common::records::AttackerReport| r.learned().unwrap().decisions;
+    assert!(decisions(resumed) >= decisions(first), "its decisions go on from the saved count");
 
     // Figures and table.
     let figs = tmp.join("results").join("catch");

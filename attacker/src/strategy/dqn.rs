@@ -329,6 +329,37 @@ impl Replay {
     }
 }
 
+/// What a resumed run keeps of a learned attacker ([`crate::saved`]): all but its replay
+/// and its view of the learner's pending transitions. Its tensors are in [`TENSORS`].
+#[derive(serde::Serialize, serde::Deserialize)]
+struct SavedDqn {
+    /// The learner's network it modelled (its own trunk is built alike).
+    arch: learner::net::Arch,
+    hidden: i64,
+    /// Its own network's shape: an attack with another `--disk`, `--k` or
+    /// `--allow-wait` cannot take it back.
+    info_dim: usize,
+    n_actions: usize,
+    goal: Goal,
+    adam_t: u64,
+    rng: ChaCha8Rng,
+    decisions: u64,
+    updates: u64,
+    proxy_sum: f64,
+    proxy_n: u64,
+    loss_sum: f64,
+    loss_n: u64,
+    by_case: [[(f64, u64); 3]; 2],
+    tilde_own_target: u64,
+    q_tilde_formed: u64,
+    /// `Q~`'s Adam step count, when it persists.
+    q_tilde_adam_t: Option<u64>,
+}
+
+/// The learned attacker's tensors in its saved state: its networks and Adam's moments
+/// (`own.*`), and `Q~`'s when its Adam persists (`q_tilde.*`).
+const TENSORS: &str = "tensors.safetensors";
+
 struct DqnAttacker {
     /// The attack's bounds it was made with (to rebuild its models of the learner).
     base: Params,
@@ -472,12 +503,17 @@ impl DqnAttacker {
     /// an architecture code this build does not know is taken as the modelled one.
     fn follow(&mut self, snap: &Snapshot) -> Result<(), StrategyError> {
         let Some(arch) = snap.arch else { return Ok(()) };
-        if (arch, snap.hidden) == (self.spec.arch, self.spec.hidden) {
+        self.follow_net(arch, snap.hidden)
+    }
+
+    /// [`DqnAttacker::follow`] for a learner of network `arch` and width `hidden`.
+    fn follow_net(&mut self, arch: learner::net::Arch, hidden: i64) -> Result<(), StrategyError> {
+        if (arch, hidden) == (self.spec.arch, self.spec.hidden) {
             return Ok(());
         }
         let spec = LearnerSpec {
             arch,
-            hidden: snap.hidden,
+            hidden,
             ..self.spec
         };
         let fresh = DqnAttacker::new(
@@ -490,7 +526,7 @@ impl DqnAttacker {
             self.family,
         )?;
         let old = std::mem::replace(self, fresh);
-        tracing::info!(arch = ?arch, hidden = snap.hidden, "the learner's snapshot names its network; the attacker's models of it follow");
+        tracing::info!(arch = ?arch, hidden, "the learner's snapshot names its network; the attacker's models of it follow");
         // The pending decisions' observations live in the replay.
         self.envs = old.envs;
         self.replay = old.replay;
@@ -920,6 +956,68 @@ impl Strategy for DqnAttacker {
         }
     }
 
+    fn save_state(&self, dir: &std::path::Path) -> Result<Option<serde_json::Value>, StrategyError> {
+        let fail = |e: &dyn std::fmt::Display| StrategyError::State(format!("saving the learned attacker's state: {e}"));
+        let (formed, tilde) = self.tilde.saved();
+        let mut named: Vec<(String, Tensor)> = self.nets.named_tensors().into_iter().map(|(k, t)| (format!("own.{k}"), t)).collect();
+        if let Some((_, t)) = &tilde {
+            named.extend(t.iter().map(|(k, t)| (format!("q_tilde.{k}"), t.shallow_clone())));
+        }
+        Tensor::write_safetensors(&named, dir.join(TENSORS)).map_err(|e| fail(&e))?;
+        let saved = SavedDqn {
+            arch: self.spec.arch,
+            hidden: self.spec.hidden,
+            info_dim: self.info_dim,
+            n_actions: self.n_actions,
+            goal: self.goal,
+            adam_t: self.nets.adam.t,
+            rng: self.rng.clone(),
+            decisions: self.decisions,
+            updates: self.updates,
+            proxy_sum: self.proxy_sum,
+            proxy_n: self.proxy_n,
+            loss_sum: self.loss_sum,
+            loss_n: self.loss_n,
+            by_case: self.by_case,
+            tilde_own_target: self.tilde_own_target,
+            q_tilde_formed: formed,
+            q_tilde_adam_t: tilde.map(|(t, _)| t),
+        };
+        serde_json::to_value(saved).map(Some).map_err(|e| fail(&e))
+    }
+
+    fn load_state(&mut self, dir: &std::path::Path, state: &serde_json::Value) -> Result<(), StrategyError> {
+        let fail = |e: &dyn std::fmt::Display| StrategyError::State(format!("the learned attacker's saved state: {e}"));
+        let saved: SavedDqn = serde_json::from_value(state.clone()).map_err(|e| fail(&e))?;
+        if saved.goal != self.goal {
+            return Err(fail(&format!("it was saved by a {} attack, this one is {}", saved.goal.name(), self.goal.name())));
+        }
+        self.follow_net(saved.arch, saved.hidden)?;
+        if (saved.info_dim, saved.n_actions) != (self.info_dim, self.n_actions) {
+            return Err(fail(&format!(
+                "its network has {} info inputs and {} actions, this attack's {} and {} (resume with the --disk, --k and --allow-wait it was saved with)",
+                saved.info_dim, saved.n_actions, self.info_dim, self.n_actions
+            )));
+        }
+        let map: std::collections::HashMap<String, Tensor> =
+            Tensor::read_safetensors(dir.join(TENSORS)).map_err(|e| fail(&e))?.into_iter().collect();
+        self.nets.load_named(|k| map.get(&format!("own.{k}"))).map_err(|e| fail(&e))?;
+        self.tilde
+            .restore(saved.q_tilde_formed, saved.q_tilde_adam_t, |k| map.get(&format!("q_tilde.{k}")))
+            .map_err(|e| fail(&e))?;
+        self.nets.adam.t = saved.adam_t;
+        self.rng = saved.rng;
+        self.decisions = saved.decisions;
+        self.updates = saved.updates;
+        self.proxy_sum = saved.proxy_sum;
+        self.proxy_n = saved.proxy_n;
+        self.loss_sum = saved.loss_sum;
+        self.loss_n = saved.loss_n;
+        self.by_case = saved.by_case;
+        self.tilde_own_target = saved.tilde_own_target;
+        Ok(())
+    }
+
     fn report(&self) -> Option<serde_json::Value> {
         let report = common::records::LearnedReport {
             goal: self.goal.name().to_string(),
@@ -1167,6 +1265,49 @@ mod tests {
             a.published(0, t, &[r]);
         }
         a
+    }
+
+    #[test]
+    fn a_saved_state_taken_back_decides_as_the_attacker_that_saved_it() {
+        let d = DqnParams { learning_starts: 50, exploration_decisions: 100, ..DqnParams::default() };
+        let mut a = drive_direct(d.clone(), 300);
+        a.idle();
+        assert!(a.updates > 0 && a.tilde.formed() > 0, "it has learnt something to keep");
+        let dir = std::env::temp_dir().join(format!("rdattack-dqn-state-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let state = a.save_state(&dir).unwrap().expect("a learned attacker keeps its state");
+        let p = params();
+        let mut b = DqnAttacker::new(&p, Goal::Untargeted, d.clone(), Family::Delay).unwrap();
+        b.load_state(&dir, &state).unwrap();
+        let (ra, rb) = (a.report().unwrap(), b.report().unwrap());
+        for k in ["decisions", "updates", "epsilon", "td_loss_mean", "proxy_return", "q_tilde_formed", "proxy_by_case"] {
+            assert_eq!(ra[k], rb[k], "{k}");
+        }
+        assert_eq!(b.replay.items.len(), 0, "the replay is not kept");
+        // The next decisions, with no update between them: the same networks, exploration
+        // and generator give the same choices; a fresh attacker's differ.
+        let mut fresh = DqnAttacker::new(&p, Goal::Untargeted, d, Family::Delay).unwrap();
+        let snap = snapshot();
+        let mut choices = [Vec::new(), Vec::new(), Vec::new()];
+        for (k, x) in [&mut a, &mut b, &mut fresh].into_iter().enumerate() {
+            x.p.train_frequency = u64::MAX;
+            for t in 300..340u64 {
+                let obs = obs_at(t);
+                let ctx = Context { obs: Some(&obs), snapshot: Some(&snap), action: Some((t % 3) as u32), episode_start: false };
+                let v = View { tick: t, env: 0, disk: &[], params: &p, context: ctx };
+                x.observe(&v);
+                choices[k].push(x.choose(&v));
+            }
+        }
+        assert_eq!(choices[0], choices[1]);
+        assert_ne!(choices[0], choices[2], "a fresh attacker decides otherwise");
+        // Another attack's network cannot take it back.
+        let wider = Params { disk: p.disk + 1, ..p.clone() };
+        let mut c = DqnAttacker::new(&wider, Goal::Untargeted, DqnParams::default(), Family::Delay).unwrap();
+        let e = c.load_state(&dir, &state).unwrap_err().to_string();
+        assert!(e.contains("--disk"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]

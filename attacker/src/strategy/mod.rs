@@ -27,7 +27,7 @@ pub use rule::{RuleArgs, RuleVariant};
 
 use clap::ArgMatches;
 use common::wire::StampedReward;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// Which attack family a strategy belongs to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -93,7 +93,7 @@ pub enum DelayVariant {
 }
 
 /// The goal of a learned attacker (SPEC section 1).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Goal {
     /// Minimise the learned policy's reward (proxy: paper eq. 3).
@@ -226,6 +226,16 @@ pub trait Strategy: Send {
     fn report(&self) -> Option<serde_json::Value> {
         None
     }
+    /// What a resumed run keeps of the strategy ([`crate::saved`]): its state, after writing
+    /// any files of it into `dir` (an empty folder); `None` (the default) if it has nothing
+    /// to keep beyond its seed.
+    fn save_state(&self, _dir: &Path) -> Result<Option<serde_json::Value>, StrategyError> {
+        Ok(None)
+    }
+    /// Takes back what [`Strategy::save_state`] saved, from `state` and the files in `dir`.
+    fn load_state(&mut self, _dir: &Path, _state: &serde_json::Value) -> Result<(), StrategyError> {
+        Err(StrategyError::State("this strategy keeps no state, yet a saved one names it".into()))
+    }
 }
 
 /// Makes a strategy from the attack's bounds and the strategy's own parsed flags.
@@ -354,6 +364,9 @@ pub enum StrategyError {
     /// The `Q*` checkpoint could not be loaded.
     #[error("--q-star: {0}")]
     QStar(String),
+    /// A saved state could not be written or taken back.
+    #[error("{0}")]
+    State(String),
 }
 
 /// This crate's registry entry called `name`.
