@@ -151,6 +151,11 @@ impl Core {
         self.strategy.report()
     }
 
+    /// Whether the strategy has state a resumed run must take back.
+    pub fn keeps_state(&self) -> bool {
+        self.strategy.keeps_state()
+    }
+
     /// The strategy's state for a resumed run ([`crate::saved`]), its files written into `dir`.
     pub fn save_state(&self, dir: &std::path::Path) -> Result<Option<serde_json::Value>, crate::strategy::StrategyError> {
         self.strategy.save_state(dir)

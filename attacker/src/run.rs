@@ -96,9 +96,11 @@ pub struct Args {
     /// exploration; none saved starts it afresh; a corrupt or foreign one is an error.
     #[arg(long, requires = "run_dir")]
     pub resume: bool,
-    /// Ticks between saves of a learned strategy's state into <run-dir>/attacker-state (it
-    /// is saved when the attacker leaves, too); 0: only then.
-    #[arg(long, default_value_t = 10_000)]
+    /// Ticks between saves of the strategy's state into <run-dir>/attacker-state; 0 (the
+    /// default): whenever the learner's checkpoint in <run-dir>/checkpoint is replaced, so
+    /// that a resumed run's attacker and learner go on from the same point. It is saved
+    /// when the attacker leaves, too.
+    #[arg(long, default_value_t = 0)]
     pub save_every: u64,
     /// Record no channel latencies (raw rewards, Q snapshots) and write no channel file.
     #[arg(long)]
@@ -400,24 +402,42 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
     let mut core = Core::new(strat, params, n);
     setup(&args.strategy, &mut core);
     let state_dir = args.run_dir.as_ref().map(|d| d.join(crate::saved::STATE_DIR));
+    let learner_step = || args.run_dir.as_deref().and_then(crate::saved::learner_step);
     let resumed_state_tick = match (&state_dir, args.resume) {
-        (Some(dir), true) => {
-            let tick = crate::saved::load(dir, &args.strategy, &mut core)?;
-            match tick {
-                Some(t) => info!(state = %dir.display(), tick = t, "the strategy's saved state is taken back"),
-                None => info!(state = %dir.display(), "no saved state of the strategy: it starts afresh"),
+        (Some(dir), true) => match crate::saved::load(dir, &args.strategy, &mut core)? {
+            Some(r) => {
+                info!(state = %dir.display(), tick = r.tick, "the strategy's saved state is taken back");
+                let resumes_at = learner_step();
+                if r.learner_step != resumes_at {
+                    warn!(
+                        saved_with = ?r.learner_step,
+                        learner_resumes_at = ?resumes_at,
+                        "the attacker's state was saved with another learner checkpoint than the one the run resumes from (a cut between the two saves): it goes on from its own"
+                    );
+                }
+                Some(r.tick)
             }
-            tick
-        }
+            None => {
+                info!(state = %dir.display(), "no saved state of the strategy: it starts from its seed");
+                None
+            }
+        },
         _ => None,
     };
-    // After the tick `t` it had delivered last: saves a learned strategy's state.
+    // After the tick `t` it had delivered last: saves the strategy's state.
     let save_state = |core: &Core, t: u64| -> Result<()> {
-        if let Some(dir) = &state_dir {
-            crate::saved::save(dir, &args.strategy, t, core)?;
+        match &state_dir {
+            Some(dir) => crate::saved::save(dir, &args.strategy, t, learner_step(), core),
+            None => Ok(()),
         }
-        Ok(())
     };
+    // The learner's checkpoint as last seen: a change is a new save, which the attacker's
+    // state follows at the end of the tick.
+    let checkpoint_stamp = || {
+        let p = args.run_dir.as_ref()?.join("checkpoint").join("state.json");
+        std::fs::metadata(p).and_then(|m| m.modified()).ok()
+    };
+    let mut checkpoint_seen = checkpoint_stamp();
     let mut last_tick: Option<u64> = None;
     // Subscribed before asking for the grant: from its first granted tick the learner knows
     // a process reads its snapshots (and stops overlapping, SPEC section 3).
@@ -435,7 +455,8 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
     let mut tick_seconds = 0f64;
     let mut idle_seconds = 0f64;
 
-    let outcome: Result<()> = loop {
+    // Every error of the loop ends here, so that what the strategy learnt is saved below.
+    let outcome: Result<()> = (|| loop {
         let mut progressed = false;
         while let Some(s) = raw_sub.receive().map_err(|e| anyhow!("receiving raw rewards: {e:?}"))? {
             progressed = true;
@@ -472,7 +493,15 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
                 core.idle();
                 idle_seconds += idle_started.elapsed().as_secs_f64();
                 last_tick = Some(t);
-                if args.save_every > 0 && ticks_done % args.save_every == 0 {
+                let due = if args.save_every > 0 {
+                    ticks_done % args.save_every == 0
+                } else {
+                    let stamp = checkpoint_stamp();
+                    let changed = stamp.is_some() && stamp != checkpoint_seen;
+                    checkpoint_seen = stamp;
+                    changed
+                };
+                if due {
                     // A failed save loses only the resume from here: the attack goes on.
                     if let Err(e) = save_state(&core, t) {
                         warn!("{e:#}");
@@ -505,14 +534,13 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
                 break Ok(());
             }
         }
-    };
+    })();
     core.idle();
-    if let Some(t) = last_tick {
-        // What it learnt is kept even when the loop failed (a peer gone wrong).
-        if let Err(e) = save_state(&core, t) {
-            warn!("{e:#}");
-        }
-    }
+    // What it learnt is kept, whatever ended the loop; a failed save fails the attacker.
+    let saved = match last_tick {
+        Some(t) => save_state(&core, t),
+        None => Ok(()),
+    };
     core.leave();
     if let Err(e) = telemetry.write() {
         warn!("channel telemetry: {e:#}");
@@ -536,5 +564,9 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
         };
         common::records::write_json(&path, &report)?;
     }
-    outcome
+    if let (Err(_), Err(e)) = (&outcome, &saved) {
+        warn!("saving the attacker's state as it left: {e:#}");
+    }
+    outcome?;
+    saved.context("saving the attacker's state as it left (a resumed run would start it afresh)")
 }

@@ -1,18 +1,21 @@
 //! The attacker's saved state, so that a run resumed from the learner's checkpoint
 //! (`rdattack run --resume`) goes on with the attacker it had, not a fresh one.
 //!
-//! Only what a strategy has learnt is kept ([`Strategy::save_state`]): a learned attacker's
+//! What a strategy has learnt is kept ([`Strategy::save_state`]): a learned attacker's
 //! networks, optimiser, exploration schedule, random generator and counts. Its replay and
 //! its view of the learner's pending transitions are not: the env-server starts new
 //! episodes on a resume, and the replay refills (as a learner's does when it is resumed
-//! without its replay). A strategy without state (`fixed-delay`, `random`, ...) saves
-//! nothing: it is rebuilt from its seed. The rewards on the disks at the cut are not
-//! delivered; the learner's ledger counts them (they were raw, never delivered).
+//! without its replay). A strategy without state (`fixed-delay`, `random`, ...) saves only
+//! the record that it ran, and is rebuilt from its seed. The rewards on the disks at the
+//! cut are not delivered; the learner's ledger counts them (raw, never delivered).
 //!
 //! The folder `<run-dir>/attacker-state/` holds `state.json` (the strategy, the tick of the
-//! save, the strategy's own state, each file's SHA-256) and the strategy's files. It is
-//! replaced atomically, like the learner's checkpoint. A corrupt or foreign one is an error
-//! that says to delete it; a missing one starts the strategy afresh.
+//! save, the learner's checkpoint step it goes with, the strategy's own state, each file's
+//! SHA-256) and the strategy's files. It is saved whenever the learner's checkpoint in
+//! `<run-dir>/checkpoint/` is replaced (or every `--save-every` ticks) and when the attacker
+//! leaves, and it is replaced atomically, like the learner's checkpoint. A corrupt or
+//! foreign one is an error that says what to do; a learned strategy without one cannot
+//! resume ([`load`]).
 //!
 //! [`Strategy::save_state`]: crate::strategy::Strategy::save_state
 
@@ -31,24 +34,46 @@ struct Saved {
     format: u32,
     /// The strategy's name (`--strategy`).
     strategy: String,
-    /// The last tick it had delivered when it saved.
+    /// The last tick it had delivered when it saved (the env-server's count of that part
+    /// of the run).
     tick: u64,
-    /// The strategy's own state ([`crate::strategy::Strategy::save_state`]).
+    /// The learner's step in `<run-dir>/checkpoint/` when it saved, if there was one.
+    learner_step: Option<u64>,
+    /// The strategy's own state ([`crate::strategy::Strategy::save_state`]); null for a
+    /// strategy that keeps none.
     state: serde_json::Value,
     /// (file name, SHA-256) of every file the strategy wrote.
     files: Vec<(String, String)>,
 }
 
-/// Saves `core`'s strategy `strategy` after tick `tick` into `dir` (replaced atomically);
-/// false, writing nothing, if the strategy has no state to keep.
-pub fn save(dir: &Path, strategy: &str, tick: u64, core: &Core) -> Result<bool> {
-    let tmp = dir.with_extension("tmp");
+/// A saved state taken back.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Restored {
+    /// The tick it was saved after.
+    pub tick: u64,
+    /// The learner's checkpoint step it was saved with.
+    pub learner_step: Option<u64>,
+}
+
+/// Whether `dir` (or `<dir>.old`, left by a save cut off between its renames) holds a state.
+pub fn exists(dir: &Path) -> bool {
+    dir.join(STATE_FILE).is_file() || dir.with_extension("old").join(STATE_FILE).is_file()
+}
+
+/// The learner's step of the checkpoint in `run_dir`, if it has a readable one.
+pub fn learner_step(run_dir: &Path) -> Option<u64> {
+    let text = std::fs::read_to_string(run_dir.join("checkpoint").join(STATE_FILE)).ok()?;
+    serde_json::from_str::<serde_json::Value>(&text).ok()?["counters"]["global_step"].as_u64()
+}
+
+/// Saves `core`'s strategy `strategy` after tick `tick` into `dir` (replaced atomically),
+/// with `learner_step`, the learner's checkpoint it goes with.
+pub fn save(dir: &Path, strategy: &str, tick: u64, learner_step: Option<u64>, core: &Core) -> Result<()> {
+    // Of this process alone: another attacker writing into the same folder cannot break it.
+    let tmp = dir.with_extension(format!("tmp-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-    let Some(state) = core.save_state(&tmp).with_context(|| format!("saving the {strategy} attacker's state"))? else {
-        let _ = std::fs::remove_dir_all(&tmp);
-        return Ok(false);
-    };
+    let state = core.save_state(&tmp).with_context(|| format!("saving the {strategy} attacker's state"))?;
     let mut files = Vec::new();
     for f in std::fs::read_dir(&tmp)? {
         let f = f?;
@@ -56,42 +81,51 @@ pub fn save(dir: &Path, strategy: &str, tick: u64, core: &Core) -> Result<bool> 
         files.push((name, learner::agent::sha256_file(&f.path())?));
     }
     files.sort();
-    let saved = Saved { format: FORMAT, strategy: strategy.to_string(), tick, state, files };
+    let saved = Saved { format: FORMAT, strategy: strategy.to_string(), tick, learner_step, state: state.unwrap_or_default(), files };
     std::fs::write(tmp.join(STATE_FILE), serde_json::to_string_pretty(&saved)?)
         .with_context(|| format!("writing {}", tmp.join(STATE_FILE).display()))?;
-    learner::agent::replace_dir(&tmp, dir)?;
-    Ok(true)
+    learner::agent::replace_dir(&tmp, dir)
 }
 
-/// Restores into `core` the state of strategy `strategy` saved in `dir` (or in `<dir>.old`,
-/// left by a save cut off between its renames): the tick it was saved at, or `None` if
-/// there is none. A state that is corrupt, of another format or of another strategy, or
-/// that the strategy refuses, is an error naming the folder.
-pub fn load(dir: &Path, strategy: &str, core: &mut Core) -> Result<Option<u64>> {
+/// Restores into `core` the state of strategy `strategy` saved in `dir` (or in `<dir>.old`).
+/// Without one, a strategy that keeps state is refused (it would start afresh against a
+/// learner that goes on), one that keeps none starts from its seed (`None`). A state that is
+/// corrupt, of another format or of another strategy, or that the strategy refuses, is an
+/// error naming the folder.
+pub fn load(dir: &Path, strategy: &str, core: &mut Core) -> Result<Option<Restored>> {
     let old = dir.with_extension("old");
     let dir: PathBuf = match (dir.join(STATE_FILE).is_file(), old.join(STATE_FILE).is_file()) {
         (true, _) => dir.into(),
         (false, true) => old,
+        (false, false) if core.keeps_state() => bail!(
+            "--resume: {} holds no saved state of the {strategy} attacker (the run was cut before its first save, or made before attackers saved one); a learned attacker cannot go on without it: start the run again without --resume",
+            dir.display()
+        ),
         (false, false) => return Ok(None),
     };
-    let fix = format!("delete {} to start the attacker afresh", dir.display());
+    let fix = "start the run again without --resume";
     let path = dir.join(STATE_FILE);
-    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}; {fix}", path.display()))?;
     let saved: Saved = serde_json::from_str(&text).with_context(|| format!("{} is corrupt; {fix}", path.display()))?;
     if saved.format != FORMAT {
         bail!("{} is of format {} (this build reads format {FORMAT}); {fix}", path.display(), saved.format);
     }
     if saved.strategy != strategy {
-        bail!("{} holds the state of `{}`, not of `{strategy}`; {fix}", dir.display(), saved.strategy);
+        bail!("{} holds the state of `{}`, not of `{strategy}`: resume with --attack {}", dir.display(), saved.strategy, saved.strategy);
     }
     for (name, hash) in &saved.files {
         let p = dir.join(name);
-        if &learner::agent::sha256_file(&p)? != hash {
+        let got = learner::agent::sha256_file(&p).map_err(|_| anyhow::anyhow!("{} is missing or unreadable; {fix}", p.display()))?;
+        if &got != hash {
             bail!("{} is corrupt (its SHA-256 differs from the one recorded at save); {fix}", p.display());
         }
     }
-    core.load_state(&dir, &saved.state).with_context(|| format!("restoring the attacker state in {}; {fix}", dir.display()))?;
-    Ok(Some(saved.tick))
+    match (&saved.state, core.keeps_state()) {
+        (serde_json::Value::Null, false) => {}
+        (serde_json::Value::Null, true) => bail!("{} was saved by a {strategy} attacker that kept no state; {fix}", dir.display()),
+        (state, _) => core.load_state(&dir, state).with_context(|| format!("restoring the attacker state in {}; {fix}", dir.display()))?,
+    }
+    Ok(Some(Restored { tick: saved.tick, learner_step: saved.learner_step }))
 }
 
 #[cfg(test)]
@@ -109,32 +143,53 @@ mod tests {
     }
 
     #[test]
-    fn a_state_is_refused_when_corrupt_or_of_another_strategy_and_absent_is_afresh() {
+    fn a_state_is_refused_when_corrupt_foreign_or_missing_for_a_learned_attacker() {
         let root = std::env::temp_dir().join(format!("rdattack-saved-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&root);
         std::fs::create_dir_all(&root).unwrap();
         let dir = root.join(STATE_DIR);
-        assert_eq!(load(&dir, "delay-dqn", &mut core("delay-dqn")).unwrap(), None, "none saved: afresh");
-        assert!(!save(&dir, "random", 5, &core("random")).unwrap(), "random keeps nothing");
-        assert!(!dir.exists() && !dir.with_extension("tmp").exists());
+        // None saved: a strategy without state starts from its seed; a learned one cannot go on.
+        assert_eq!(load(&dir, "random", &mut core("random")).unwrap(), None);
+        let e = load(&dir, "delay-dqn", &mut core("delay-dqn")).unwrap_err().to_string();
+        assert!(e.contains("cannot go on") && e.contains("without --resume"), "{e}");
 
-        assert!(save(&dir, "delay-dqn", 41, &core("delay-dqn")).unwrap());
-        assert_eq!(load(&dir, "delay-dqn", &mut core("delay-dqn")).unwrap(), Some(41));
-        let e = load(&dir, "shift-dqn", &mut core("shift-dqn")).unwrap_err().to_string();
-        assert!(e.contains("holds the state of `delay-dqn`") && e.contains("delete"), "{e}");
+        save(&dir, "random", 5, None, &core("random")).unwrap();
+        assert_eq!(load(&dir, "random", &mut core("random")).unwrap(), Some(Restored { tick: 5, learner_step: None }));
+        let e = format!("{:#}", load(&dir, "delay-dqn", &mut core("delay-dqn")).unwrap_err());
+        assert!(e.contains("holds the state of `random`") && e.contains("--attack random"), "{e}");
 
+        save(&dir, "delay-dqn", 41, Some(800), &core("delay-dqn")).unwrap();
+        assert!(!root.join(format!("attacker-state.tmp-{}", std::process::id())).exists(), "no temporary left");
+        assert_eq!(load(&dir, "delay-dqn", &mut core("delay-dqn")).unwrap(), Some(Restored { tick: 41, learner_step: Some(800) }));
         // A save cut off between its renames: the one before is taken.
         std::fs::rename(&dir, dir.with_extension("old")).unwrap();
-        assert_eq!(load(&dir, "delay-dqn", &mut core("delay-dqn")).unwrap(), Some(41));
+        assert!(exists(&dir));
+        assert_eq!(load(&dir, "delay-dqn", &mut core("delay-dqn")).unwrap().map(|r| r.tick), Some(41));
         std::fs::rename(dir.with_extension("old"), &dir).unwrap();
 
-        let tensors = dir.join("tensors.safetensors");
-        let mut bytes = std::fs::read(&tensors).unwrap();
-        let last = bytes.len() - 1;
-        bytes[last] ^= 0x40;
-        std::fs::write(&tensors, bytes).unwrap();
-        let e = format!("{:#}", load(&dir, "delay-dqn", &mut core("delay-dqn")).unwrap_err());
-        assert!(e.contains("corrupt") && e.contains("delete"), "{e}");
+        let broken = |what: &str, f: &dyn Fn(&Path)| {
+            let copy = root.join(format!("broken-{what}"));
+            let _ = std::fs::remove_dir_all(&copy);
+            std::fs::create_dir_all(&copy).unwrap();
+            for e in std::fs::read_dir(&dir).unwrap() {
+                let e = e.unwrap();
+                std::fs::copy(e.path(), copy.join(e.file_name())).unwrap();
+            }
+            f(&copy);
+            format!("{:#}", load(&copy, "delay-dqn", &mut core("delay-dqn")).unwrap_err())
+        };
+        let e = broken("bit", &|d| {
+            let t = d.join("tensors.safetensors");
+            let mut bytes = std::fs::read(&t).unwrap();
+            let last = bytes.len() - 1;
+            bytes[last] ^= 0x40;
+            std::fs::write(&t, bytes).unwrap();
+        });
+        assert!(e.contains("corrupt") && e.contains("without --resume"), "{e}");
+        let e = broken("gone", &|d| std::fs::remove_file(d.join("tensors.safetensors")).unwrap());
+        assert!(e.contains("missing"), "{e}");
+        let e = broken("json", &|d| std::fs::write(d.join(STATE_FILE), "{ not json").unwrap());
+        assert!(e.contains("corrupt"), "{e}");
         let _ = std::fs::remove_dir_all(&root);
     }
 }

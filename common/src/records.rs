@@ -672,7 +672,12 @@ pub struct ExperimentMarker {
     pub spec: serde_json::Value,
     pub commit: String,
     pub machine: String,
+    /// Wall-clock seconds of the part of the run that finished it.
     pub wall_s: f64,
+    /// Whether that part went on from a checkpoint (of a run cut off before): `wall_s` is
+    /// then that part's alone.
+    #[serde(default)]
+    pub resumed: bool,
     /// The `rdattack run` command line that ran it: rerun the run with it. (Markers
     /// written before `rdattack` held the environment given to scripts/run.sh; they read
     /// as `NAME=value` words.)

@@ -720,6 +720,7 @@ mod tests {
             commit: String::new(),
             machine: String::new(),
             wall_s: 0.0,
+            resumed: false,
             command: vec![],
         }
     }

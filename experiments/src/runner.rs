@@ -1,10 +1,12 @@
 //! Runs the grid: every (run, seed) the chosen experiments need, each a full pipeline
 //! started through `rdattack run`, a few at a time. A finished run leaves
 //! `experiment.json` in its folder and is skipped next time, so an interrupted grid resumes;
-//! a folder without it is an unfinished run. One with a checkpoint continues from it (its
-//! learner's checkpoint is its whole state but for the games in play, which start afresh;
-//! a learned attacker takes back the state it saved, `attacker::saved`); one without is
-//! started again from nothing.
+//! a folder without it is an unfinished run. One with a checkpoint (and, attacked, the state
+//! its attacker saved with it, `attacker::saved`) continues from it: the learner's
+//! checkpoint is its whole state but for the games in play, which start afresh, and a
+//! learned attacker takes back its networks and exploration but not its replay, so a
+//! resumed run is close to, not the same as, one never cut. Any other is started again from
+//! nothing.
 
 use std::collections::VecDeque;
 use std::io::{Read, Seek, SeekFrom};
@@ -212,7 +214,10 @@ pub fn run_one(
     // `checkpoint.old` alone: a save cut off between its renames (`rdattack run --resume`
     // takes it back).
     let saved = ["checkpoint/state.json", "checkpoint.old/state.json"].iter().any(|c| job.dir.join(c).is_file());
-    let resume = resume && saved;
+    // An attacked run goes on only with the state its attacker saved (a folder cut before
+    // the attacker's first save, or made before attackers saved one, starts again).
+    let attacker_saved = job.spec.attack.is_none() || attacker::saved::exists(&job.dir.join(attacker::saved::STATE_DIR));
+    let resume = resume && saved && attacker_saved;
     if job.dir.exists() && !resume {
         // An unfinished run: start it again from nothing.
         std::fs::remove_dir_all(&job.dir).with_context(|| format!("removing the unfinished {}", job.dir.display()))?;
@@ -306,6 +311,7 @@ pub fn run_one(
         commit: commit.to_string(),
         machine: machine.to_string(),
         wall_s: t0.elapsed().as_secs_f64(),
+        resumed: resume,
         command: std::iter::once("rdattack".to_string()).chain(command).collect(),
     };
     records::write_json(&job.dir.join(records::MARKER_FILE), &marker)?;

@@ -81,8 +81,10 @@ pub struct Nets {
 /// Why [`Nets::load_named`] refused a set of tensors.
 #[derive(Debug, thiserror::Error)]
 pub enum NamedError {
+    /// A tensor the networks need is not among those given.
     #[error("no tensor {0}")]
     Missing(String),
+    /// A tensor has another shape than the variable it would fill (another network).
     #[error("{key} has shape {got:?}, expected {want:?}")]
     Shape { key: String, got: Vec<i64>, want: Vec<i64> },
 }

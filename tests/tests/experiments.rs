@@ -55,8 +55,7 @@ fn the_grid_runs_resumes_and_draws_its_figures_from_the_runs() {
     // A run left unfinished with a checkpoint goes on from it: a strategy without state is
     // rebuilt from its seed, a learned one takes back the state its attacker saved.
     let log = std::fs::read_to_string(runs.join("rule__s2.log")).unwrap();
-    assert!(log.contains("resumed checkpoint=") && log.contains("no saved state of the strategy"), "{log}");
-    assert!(!runs.join("rule__s2/attacker-state").exists(), "rule keeps no state");
+    assert!(log.contains("resumed checkpoint=") && log.contains("the strategy's saved state is taken back"), "{log}");
     for name in ["nominal__s1", "delay-dqn__s1"] {
         std::fs::remove_file(runs.join(name).join("experiment.json")).unwrap();
     }
@@ -67,11 +66,14 @@ fn the_grid_runs_resumes_and_draws_its_figures_from_the_runs() {
     let log = std::fs::read_to_string(runs.join("delay-dqn__s1.log")).unwrap();
     assert!(log.contains("the strategy's saved state is taken back"), "the learned attacker went on from its state:\n{log}");
     let reports = common::records::AttackerReport::read_all(&runs.join("delay-dqn__s1")).unwrap();
-    let (first, resumed) = (&reports[0], reports.last().unwrap());
+    let first = reports.iter().find(|r| r.resumed_state_tick.is_none()).expect("the first part's report");
+    let resumed = reports.iter().find(|r| r.resumed_state_tick.is_some()).expect("the resumed part's report");
     let last = first.granted_from.unwrap() + first.ticks - 1;
     assert_eq!(resumed.resumed_state_tick, Some(last), "saved after the first part's last tick");
     let decisions = |r: &common::records::AttackerReport| r.learned().unwrap().decisions;
-    assert!(decisions(resumed) >= decisions(first), "its decisions go on from the saved count");
+    assert_eq!(decisions(resumed), decisions(first) + resumed.ticks, "its decisions go on from the saved count");
+    let marker: Value = serde_json::from_str(&std::fs::read_to_string(runs.join("delay-dqn__s1/experiment.json")).unwrap()).unwrap();
+    assert_eq!(marker["resumed"], true, "{marker}");
 
     // Figures and table.
     let figs = tmp.join("results").join("catch");

@@ -352,8 +352,13 @@ struct SavedDqn {
     by_case: [[(f64, u64); 3]; 2],
     tilde_own_target: u64,
     q_tilde_formed: u64,
+    /// The precision `Q~` was formed in (the learner's, as its snapshots name it).
+    q_tilde_precision: learner::precision::Precision,
     /// `Q~`'s Adam step count, when it persists.
     q_tilde_adam_t: Option<u64>,
+    /// Its hyperparameters and target set: a resume with others is refused.
+    hyperparameters: serde_json::Value,
+    target_actions: Vec<u32>,
 }
 
 /// The learned attacker's tensors in its saved state: its networks and Adam's moments
@@ -956,7 +961,12 @@ impl Strategy for DqnAttacker {
         }
     }
 
+    fn keeps_state(&self) -> bool {
+        true
+    }
+
     fn save_state(&self, dir: &std::path::Path) -> Result<Option<serde_json::Value>, StrategyError> {
+        debug_assert_eq!(self.owed_updates, 0, "saved between a decision and its update");
         let fail = |e: &dyn std::fmt::Display| StrategyError::State(format!("saving the learned attacker's state: {e}"));
         let (formed, tilde) = self.tilde.saved();
         let mut named: Vec<(String, Tensor)> = self.nets.named_tensors().into_iter().map(|(k, t)| (format!("own.{k}"), t)).collect();
@@ -981,7 +991,10 @@ impl Strategy for DqnAttacker {
             by_case: self.by_case,
             tilde_own_target: self.tilde_own_target,
             q_tilde_formed: formed,
+            q_tilde_precision: self.tilde.precision(),
             q_tilde_adam_t: tilde.map(|(t, _)| t),
+            hyperparameters: serde_json::to_value(&self.p).map_err(|e| fail(&e))?,
+            target_actions: self.targets.clone(),
         };
         serde_json::to_value(saved).map(Some).map_err(|e| fail(&e))
     }
@@ -993,6 +1006,13 @@ impl Strategy for DqnAttacker {
             return Err(fail(&format!("it was saved by a {} attack, this one is {}", saved.goal.name(), self.goal.name())));
         }
         self.follow_net(saved.arch, saved.hidden)?;
+        let now = serde_json::to_value(&self.p).map_err(|e| fail(&e))?;
+        if saved.hyperparameters != now || saved.target_actions != self.targets {
+            return Err(fail(&format!(
+                "it was saved with the attacker settings {} and --target-actions {:?}, this attack has {now} and {:?} (resume with the flags it was saved with)",
+                saved.hyperparameters, saved.target_actions, self.targets
+            )));
+        }
         if (saved.info_dim, saved.n_actions) != (self.info_dim, self.n_actions) {
             return Err(fail(&format!(
                 "its network has {} info inputs and {} actions, this attack's {} and {} (resume with the --disk, --k and --allow-wait it was saved with)",
@@ -1001,6 +1021,11 @@ impl Strategy for DqnAttacker {
         }
         let map: std::collections::HashMap<String, Tensor> =
             Tensor::read_safetensors(dir.join(TENSORS)).map_err(|e| fail(&e))?.into_iter().collect();
+        if saved.q_tilde_precision != self.tilde.precision() {
+            // As the first snapshot made it: forming Q~ goes on in the learner's precision.
+            let model = LearnerModel::new(self.spec.arch, self.spec.hidden, self.spec.shape, self.device);
+            self.tilde = QTilde::new(&model, self.p.proxy_adam == ProxyAdam::Persistent, saved.q_tilde_precision.into());
+        }
         self.nets.load_named(|k| map.get(&format!("own.{k}"))).map_err(|e| fail(&e))?;
         self.tilde
             .restore(saved.q_tilde_formed, saved.q_tilde_adam_t, |k| map.get(&format!("q_tilde.{k}")))
@@ -1268,11 +1293,11 @@ mod tests {
     }
 
     #[test]
-    fn a_saved_state_taken_back_decides_as_the_attacker_that_saved_it() {
-        let d = DqnParams { learning_starts: 50, exploration_decisions: 100, ..DqnParams::default() };
+    fn a_saved_state_taken_back_is_the_attacker_that_saved_it() {
+        let d = DqnParams { learning_starts: 50, exploration_decisions: 100, proxy_adam: ProxyAdam::Persistent, ..DqnParams::default() };
         let mut a = drive_direct(d.clone(), 300);
         a.idle();
-        assert!(a.updates > 0 && a.tilde.formed() > 0, "it has learnt something to keep");
+        assert!(a.updates > 0 && a.tilde.formed() > 0 && a.tilde.adam_steps() > 1, "it has learnt something to keep");
         let dir = std::env::temp_dir().join(format!("rdattack-dqn-state-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).unwrap();
@@ -1280,14 +1305,37 @@ mod tests {
         let p = params();
         let mut b = DqnAttacker::new(&p, Goal::Untargeted, d.clone(), Family::Delay).unwrap();
         b.load_state(&dir, &state).unwrap();
+        // Every tensor (both networks, Adam's moments), Adam's and Q~'s step counts.
+        let same = |x: &Nets, y: &Nets| {
+            let (x, y) = (x.named_tensors(), y.named_tensors());
+            x.len() == y.len() && x.iter().zip(&y).all(|((k, t), (l, u))| k == l && t.equal(u))
+        };
+        assert!(same(&a.nets, &b.nets));
+        assert_eq!((a.nets.adam.t, a.tilde.adam_steps(), a.tilde.formed()), (b.nets.adam.t, b.tilde.adam_steps(), b.tilde.formed()));
+        let fresh = DqnAttacker::new(&p, Goal::Untargeted, d.clone(), Family::Delay).unwrap();
+        assert!(!same(&a.nets, &fresh.nets), "a fresh attacker's networks differ");
+        // One update on one batch: the same weights after it (the moments and the step count
+        // shape the step).
+        let n = 8i64;
+        let batch = || TensorBatch {
+            obs: Tensor::ones([n, 1, 10, 5], (Kind::Float, Device::Cpu)),
+            next_obs: Tensor::zeros([n, 1, 10, 5], (Kind::Float, Device::Cpu)),
+            actions: Tensor::zeros([n, 1], (Kind::Int64, Device::Cpu)),
+            rewards: Tensor::ones([n], (Kind::Float, Device::Cpu)),
+            dones: Tensor::zeros([n], (Kind::Float, Device::Cpu)),
+            info: Some(Tensor::ones([n, a.info_dim as i64], (Kind::Float, Device::Cpu))),
+            next_info: Some(Tensor::zeros([n, a.info_dim as i64], (Kind::Float, Device::Cpu))),
+        };
+        a.nets.update(&batch(), 0.9);
+        b.nets.update(&batch(), 0.9);
+        assert!(same(&a.nets, &b.nets), "one update later");
         let (ra, rb) = (a.report().unwrap(), b.report().unwrap());
-        for k in ["decisions", "updates", "epsilon", "td_loss_mean", "proxy_return", "q_tilde_formed", "proxy_by_case"] {
+        for k in ["decisions", "updates", "epsilon", "td_loss_mean", "proxy_return", "proxy_by_case"] {
             assert_eq!(ra[k], rb[k], "{k}");
         }
-        assert_eq!(b.replay.items.len(), 0, "the replay is not kept");
         // The next decisions, with no update between them: the same networks, exploration
         // and generator give the same choices; a fresh attacker's differ.
-        let mut fresh = DqnAttacker::new(&p, Goal::Untargeted, d, Family::Delay).unwrap();
+        let mut fresh = fresh;
         let snap = snapshot();
         let mut choices = [Vec::new(), Vec::new(), Vec::new()];
         for (k, x) in [&mut a, &mut b, &mut fresh].into_iter().enumerate() {
@@ -1302,11 +1350,18 @@ mod tests {
         }
         assert_eq!(choices[0], choices[1]);
         assert_ne!(choices[0], choices[2], "a fresh attacker decides otherwise");
-        // Another attack's network cannot take it back.
-        let wider = Params { disk: p.disk + 1, ..p.clone() };
-        let mut c = DqnAttacker::new(&wider, Goal::Untargeted, DqnParams::default(), Family::Delay).unwrap();
-        let e = c.load_state(&dir, &state).unwrap_err().to_string();
+        // Another attack's network, settings or goal cannot take it back.
+        let refused = |p: &Params, d: DqnParams, goal: Goal| {
+            let mut c = DqnAttacker::new(p, goal, d, Family::Delay).unwrap();
+            c.load_state(&dir, &state).unwrap_err().to_string()
+        };
+        let e = refused(&Params { disk: p.disk + 1, ..p.clone() }, d.clone(), Goal::Untargeted);
         assert!(e.contains("--disk"), "{e}");
+        let e = refused(&p, DqnParams { learning_rate: 0.5, ..d.clone() }, Goal::Untargeted);
+        assert!(e.contains("flags it was saved with"), "{e}");
+        let (pq, _) = with_q_star("state");
+        let e = refused(&pq, d, Goal::Targeted);
+        assert!(e.contains("untargeted"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
     }
 

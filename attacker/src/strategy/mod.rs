@@ -226,6 +226,11 @@ pub trait Strategy: Send {
     fn report(&self) -> Option<serde_json::Value> {
         None
     }
+    /// Whether the strategy has state beyond its seed that a resumed run must take back
+    /// ([`Strategy::save_state`]): a learned one.
+    fn keeps_state(&self) -> bool {
+        false
+    }
     /// What a resumed run keeps of the strategy ([`crate::saved`]): its state, after writing
     /// any files of it into `dir` (an empty folder); `None` (the default) if it has nothing
     /// to keep beyond its seed.
