@@ -583,17 +583,33 @@ pub fn write_convergence(env: &str, budgets: &[(u64, String, RunResult)], neglig
 }
 
 /// Writes `<results>/RESULTS.md`, the index of the results pages: one row per finding the
-/// grid's experiments compare, a column per env whose page has a `findings.json`, each cell
-/// the paired difference with its interval and the verdict, as that page computed them.
+/// grid's experiments compare, a column per env whose page has a `findings.json` (and one
+/// per page of another budget of it, `<env>-<steps>/`), each cell the paired difference
+/// with its interval and the verdict, as that page computed them.
 pub fn write_index(results: &Path, grid: &crate::grid::Grid) -> Result<PathBuf> {
     // The paper's games and the small ones always have a column; another env when it has findings.
     let always = ["catch", "minatar-breakout", "pong"];
     let mut envs: Vec<(String, Option<EnvFindings>)> = Vec::new();
+    let read = |dir: &str| -> Result<Option<EnvFindings>> {
+        let f = results.join(dir).join(FINDINGS_FILE);
+        Ok(if f.exists() { Some(records::read_json(&f)?) } else { None })
+    };
     for env in crate::grid::envs() {
-        let f = results.join(env).join(FINDINGS_FILE);
-        let found: Option<EnvFindings> = if f.exists() { Some(records::read_json(&f)?) } else { None };
+        let found = read(env)?;
         if found.is_some() || always.contains(&env) {
             envs.push((env.to_string(), found));
+        }
+        // Its pages at other budgets, by steps.
+        let mut budgets: Vec<(u64, String)> = std::fs::read_dir(results)
+            .with_context(|| format!("reading {}", results.display()))?
+            .filter_map(|e| e.ok()?.file_name().into_string().ok())
+            .filter_map(|name| Some((name.strip_prefix(env)?.strip_prefix('-')?.parse().ok()?, name)))
+            .collect();
+        budgets.sort();
+        for (_, dir) in budgets {
+            if let Some(found) = read(&dir)? {
+                envs.push((dir, Some(found)));
+            }
         }
     }
     if envs.iter().all(|e| e.1.is_none()) {

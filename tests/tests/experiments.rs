@@ -125,6 +125,21 @@ fn the_grid_runs_resumes_and_draws_its_figures_from_the_runs() {
     let index = std::fs::read_to_string(tmp.join("results").join("RESULTS.md")).unwrap();
     let row = index.lines().find(|l| l.contains("random delay lowers the return")).expect("an index row");
     assert!(row.contains(&format!("**{}**", want.replace('-', " "))), "{row}");
+    // A page of another budget (`<env>-<steps>`) is a column of its own, beside the env's.
+    let other = tmp.join("results").join("catch-40");
+    std::fs::create_dir_all(&other).unwrap();
+    let mut found = found.clone();
+    found["steps"] = 40.into();
+    found["findings"].as_array_mut().unwrap().retain(|f| f["claim"] == "random delay lowers the return");
+    found["findings"][0]["verdict"] = "does-not-hold".into();
+    std::fs::write(other.join("findings.json"), found.to_string()).unwrap();
+    let out = experiments(&["index", "--results", &tmp.join("results").display().to_string()]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let index = std::fs::read_to_string(tmp.join("results").join("RESULTS.md")).unwrap();
+    assert!(index.contains("| [catch](catch/RESULTS.md) | [catch-40](catch-40/RESULTS.md) |"), "{index}");
+    assert!(index.contains("[`catch-40`](catch-40/RESULTS.md): 40 learner steps per run"), "{index}");
+    let row = index.lines().find(|l| l.contains("random delay lowers the return")).expect("an index row");
+    assert!(row.contains(&format!("**{}** | ", want.replace('-', " "))) && row.contains("**does not hold**"), "{row}");
 
     // A malformed grid is refused before anything runs.
     let bad = tmp.join("bad.toml");
