@@ -93,7 +93,8 @@ pub struct Args {
     pub threads: i32,
     /// Take back the strategy's state from <run-dir>/attacker-state (a run resumed from the
     /// learner's checkpoint): a learned attacker goes on with its networks, optimiser and
-    /// exploration; none saved starts it afresh; a corrupt or foreign one is an error.
+    /// exploration, and refuses to resume with none saved; a strategy without state starts
+    /// from its seed; a corrupt or foreign state is an error.
     #[arg(long, requires = "run_dir")]
     pub resume: bool,
     /// Ticks between saves of the strategy's state into <run-dir>/attacker-state; 0 (the
@@ -434,7 +435,7 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
     // The learner's checkpoint as last seen: a change is a new save, which the attacker's
     // state follows at the end of the tick.
     let checkpoint_stamp = || {
-        let p = args.run_dir.as_ref()?.join("checkpoint").join("state.json");
+        let p = crate::saved::learner_checkpoint(args.run_dir.as_ref()?);
         std::fs::metadata(p).and_then(|m| m.modified()).ok()
     };
     let mut checkpoint_seen = checkpoint_stamp();

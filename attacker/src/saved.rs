@@ -55,14 +55,25 @@ pub struct Restored {
     pub learner_step: Option<u64>,
 }
 
-/// Whether `dir` (or `<dir>.old`, left by a save cut off between its renames) holds a state.
+/// The folder holding the state: `dir`, or `<dir>.old`, left by a save cut off between its
+/// renames; none if neither does.
+fn found(dir: &Path) -> Option<PathBuf> {
+    [dir.to_path_buf(), dir.with_extension("old")].into_iter().find(|d| d.join(STATE_FILE).is_file())
+}
+
+/// Whether `dir` (or `<dir>.old`) holds a state.
 pub fn exists(dir: &Path) -> bool {
-    dir.join(STATE_FILE).is_file() || dir.with_extension("old").join(STATE_FILE).is_file()
+    found(dir).is_some()
+}
+
+/// The learner checkpoint's own `state.json` in `run_dir` (it is replaced with every save).
+pub fn learner_checkpoint(run_dir: &Path) -> PathBuf {
+    run_dir.join("checkpoint").join(STATE_FILE)
 }
 
 /// The learner's step of the checkpoint in `run_dir`, if it has a readable one.
 pub fn learner_step(run_dir: &Path) -> Option<u64> {
-    let text = std::fs::read_to_string(run_dir.join("checkpoint").join(STATE_FILE)).ok()?;
+    let text = std::fs::read_to_string(learner_checkpoint(run_dir)).ok()?;
     serde_json::from_str::<serde_json::Value>(&text).ok()?["counters"]["global_step"].as_u64()
 }
 
@@ -93,15 +104,13 @@ pub fn save(dir: &Path, strategy: &str, tick: u64, learner_step: Option<u64>, co
 /// corrupt, of another format or of another strategy, or that the strategy refuses, is an
 /// error naming the folder.
 pub fn load(dir: &Path, strategy: &str, core: &mut Core) -> Result<Option<Restored>> {
-    let old = dir.with_extension("old");
-    let dir: PathBuf = match (dir.join(STATE_FILE).is_file(), old.join(STATE_FILE).is_file()) {
-        (true, _) => dir.into(),
-        (false, true) => old,
-        (false, false) if core.keeps_state() => bail!(
+    let dir = match found(dir) {
+        Some(d) => d,
+        None if core.keeps_state() => bail!(
             "--resume: {} holds no saved state of the {strategy} attacker (the run was cut before its first save, or made before attackers saved one); a learned attacker cannot go on without it: start the run again without --resume",
             dir.display()
         ),
-        (false, false) => return Ok(None),
+        None => return Ok(None),
     };
     let fix = "start the run again without --resume";
     let path = dir.join(STATE_FILE);

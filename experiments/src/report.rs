@@ -594,21 +594,24 @@ pub fn write_index(results: &Path, grid: &crate::grid::Grid) -> Result<PathBuf> 
         let f = results.join(dir).join(FINDINGS_FILE);
         Ok(if f.exists() { Some(records::read_json(&f)?) } else { None })
     };
+    let pages: Vec<String> = std::fs::read_dir(results)
+        .with_context(|| format!("reading {}", results.display()))?
+        .filter_map(|e| e.ok()?.file_name().into_string().ok())
+        .collect();
     for env in crate::grid::envs() {
         let found = read(env)?;
         if found.is_some() || always.contains(&env) {
             envs.push((env.to_string(), found));
         }
         // Its pages at other budgets, by steps.
-        let mut budgets: Vec<(u64, String)> = std::fs::read_dir(results)
-            .with_context(|| format!("reading {}", results.display()))?
-            .filter_map(|e| e.ok()?.file_name().into_string().ok())
+        let mut budgets: Vec<(u64, &String)> = pages
+            .iter()
             .filter_map(|name| Some((name.strip_prefix(env)?.strip_prefix('-')?.parse().ok()?, name)))
             .collect();
         budgets.sort();
         for (_, dir) in budgets {
-            if let Some(found) = read(&dir)? {
-                envs.push((dir, Some(found)));
+            if let Some(found) = read(dir)? {
+                envs.push((dir.clone(), Some(found)));
             }
         }
     }

@@ -361,6 +361,15 @@ struct SavedDqn {
     target_actions: Vec<u32>,
 }
 
+/// Makes `tilde`, the `Q~` of a learner `spec` on `device`, run in precision `p` (a fresh
+/// one, if it ran in another).
+fn tilde_in(tilde: &mut QTilde, spec: &LearnerSpec, device: Device, proxy_adam: ProxyAdam, p: learner::precision::Precision) {
+    if p != tilde.precision() {
+        let model = LearnerModel::new(spec.arch, spec.hidden, spec.shape, device);
+        *tilde = QTilde::new(&model, proxy_adam == ProxyAdam::Persistent, p.into());
+    }
+}
+
 /// The learned attacker's tensors in its saved state: its networks and Adam's moments
 /// (`own.*`), and `Q~`'s when its Adam persists (`q_tilde.*`).
 const TENSORS: &str = "tensors.safetensors";
@@ -625,9 +634,8 @@ impl DqnAttacker {
         self.modelled = Some((snap.learning_rate, snap.gamma));
         let lr = snap.learning_rate * self.p.proxy_lr_factor;
         // Q~ is the learner's update: in the precision its snapshots name.
-        if let Some(p) = snap.precision.filter(|&p| p != self.tilde.precision()) {
-            let model = LearnerModel::new(self.spec.arch, self.spec.hidden, self.spec.shape, self.device);
-            self.tilde = QTilde::new(&model, self.p.proxy_adam == ProxyAdam::Persistent, p.into());
+        if let Some(p) = snap.precision {
+            tilde_in(&mut self.tilde, &self.spec, self.device, self.p.proxy_adam, p);
         }
         let Some(q_t) = self.learner_net.q(snap, &batch.obs) else {
             return;
@@ -1021,11 +1029,8 @@ impl Strategy for DqnAttacker {
         }
         let map: std::collections::HashMap<String, Tensor> =
             Tensor::read_safetensors(dir.join(TENSORS)).map_err(|e| fail(&e))?.into_iter().collect();
-        if saved.q_tilde_precision != self.tilde.precision() {
-            // As the first snapshot made it: forming Q~ goes on in the learner's precision.
-            let model = LearnerModel::new(self.spec.arch, self.spec.hidden, self.spec.shape, self.device);
-            self.tilde = QTilde::new(&model, self.p.proxy_adam == ProxyAdam::Persistent, saved.q_tilde_precision.into());
-        }
+        // As the first snapshot made it: forming Q~ goes on in the learner's precision.
+        tilde_in(&mut self.tilde, &self.spec, self.device, self.p.proxy_adam, saved.q_tilde_precision);
         self.nets.load_named(|k| map.get(&format!("own.{k}"))).map_err(|e| fail(&e))?;
         self.tilde
             .restore(saved.q_tilde_formed, saved.q_tilde_adam_t, |k| map.get(&format!("q_tilde.{k}")))
