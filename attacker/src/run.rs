@@ -289,6 +289,8 @@ pub fn main_tampering(registry: Registry, alter: fn(&str) -> Option<crate::core:
 }
 
 fn main_setup(registry: Registry, setup: impl FnOnce(&str, &mut Core)) -> std::process::ExitCode {
+    // Before libtorch starts a thread: they inherit it (common::fpenv).
+    common::fpenv::flush_denormals();
     common::wait::catch_stop_signals();
     let (args, flags) = match parse(&registry, std::env::args_os().collect()) {
         Ok(x) => x,

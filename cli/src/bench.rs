@@ -221,6 +221,8 @@ fn measure(b: &Bench, a: &SpsArgs) -> Result<i32> {
         println!("{row}");
     }
     println!("libtorch-Adam: the same passes in f32 with libtorch's Adam (a CleanRL-shaped step); fp32 and bf16: Nets::update");
+    println!("{}", learner::stepbench::subnormal_adam(0.35, a.step_reps));
+    println!("(the share a Pong learner's checkpoint at 300k steps held; every process that trains flushes them: common::fpenv)");
     println!();
     println!("[bench-sps] catch: env-only 1,000,000 steps; training {} steps (learning starts at 500, one update per step)", a.catch_steps);
     let c_env = b.env_only(EnvKind::Catch, 1_000_000)?;

@@ -16,10 +16,13 @@
 //!   the processes keep of them in a run folder.
 //! - [`wait`]: the one wait loop of every pipeline process, with its timings.
 //! - [`proc`]: signals between the project's processes (the one kill(2) binding).
+//! - [`fpenv`]: the floating-point environment of the processes that train (subnormals
+//!   flushed to zero).
 
 pub mod channels;
 pub mod clock;
 pub mod config;
+pub mod fpenv;
 pub mod logging;
 pub mod names;
 pub mod proc;

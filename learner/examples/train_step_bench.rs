@@ -3,6 +3,8 @@
 //! (the CleanRL-shaped step). `rdattack bench sps` prints the same table.
 //! `cargo run --release --example train_step_bench -p learner`
 fn main() {
+    common::fpenv::flush_denormals();
+    println!("{}", learner::stepbench::subnormal_adam(0.35, 30));
     println!("{}", learner::stepbench::HEADER);
     for row in learner::stepbench::train_step_table(&[2, 1], 30) {
         println!("{row}");

@@ -93,6 +93,10 @@ impl Nets {
     /// Online and target networks made by `build` on `device` (the target a copy of the
     /// online one), drawn with libtorch's generator seeded by `seed`, an Adam of learning
     /// rate `lr`, and, in bf16, working copies of both networks.
+    ///
+    /// Makes the calling thread, the one that will run the updates, flush subnormal floats
+    /// to zero ([`common::fpenv`]): Adam's moments otherwise collect there and slow each
+    /// step several-fold in a long run.
     pub fn new(
         device: Device,
         seed: Option<i64>,
@@ -100,6 +104,7 @@ impl Nets {
         precision: Precision,
         build: impl Fn(&nn::Path) -> QNet,
     ) -> Result<Nets, tch::TchError> {
+        common::fpenv::flush_denormals();
         let pair = || -> Result<_, tch::TchError> {
             let online_vs = nn::VarStore::new(device);
             let online = build(&online_vs.root());

@@ -158,3 +158,61 @@ pub fn train_step_table(threads: &[usize], reps: usize) -> Vec<StepRow> {
     tch::set_num_threads(before);
     rows
 }
+
+/// One Adam step over Pong's Nature CNN (3.3M weights, f32) whose first moments are as a
+/// long run leaves them: `subnormal_share` of them subnormal, with a zero gradient (a weight
+/// that no longer learns), the rest normal. Milliseconds per step (median of `reps`) with
+/// subnormals kept and with them flushed to zero ([`common::fpenv`]), on this thread.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct SubnormalAdam {
+    pub weights: usize,
+    pub subnormal_share: f64,
+    pub kept_ms: f64,
+    pub flushed_ms: f64,
+}
+
+/// Times [`SubnormalAdam`]; leaves this thread's setting as it found it.
+pub fn subnormal_adam(subnormal_share: f64, reps: usize) -> SubnormalAdam {
+    let n = NETS[0];
+    let vs = nn::VarStore::new(Device::Cpu);
+    let _net = QNet::new(&vs.root(), n.arch, n.in_shape, n.actions, n.hidden);
+    let (_, params) = crate::agent::sorted_vars(&vs);
+    let weights: usize = params.iter().map(|p| p.numel()).sum();
+    let time = |flush: bool| {
+        // Made with subnormals kept: made on a flushing thread, they would be zeros.
+        let (mut params, grads, m) = common::fpenv::with_flushing(false, || tch::no_grad(|| {
+            let masks: Vec<Tensor> = params.iter().map(|p| p.rand_like().lt(subnormal_share)).collect();
+            let m: Vec<Tensor> = params
+                .iter()
+                .zip(&masks)
+                .map(|(p, dead)| (p.randn_like() * 1e-4).masked_fill(dead, 1e-40))
+                .collect();
+            let grads: Vec<Tensor> = params
+                .iter()
+                .zip(&masks)
+                .map(|(p, dead)| (p.randn_like() * 1e-3).masked_fill(dead, 0.0))
+                .collect();
+            let params: Vec<Tensor> = params.iter().map(|p| p.detach().copy()).collect();
+            (params, grads, m)
+        }));
+        let mut adam = crate::adam::Adam::new(&params, 1e-4);
+        adam.m = m;
+        adam.v = params.iter().map(|p| tch::no_grad(|| p.rand_like() * 1e-8)).collect();
+        common::fpenv::with_flushing(flush, || median_ms(reps, || adam.step_grads(&mut params, &grads, None)))
+    };
+    SubnormalAdam { weights, subnormal_share, kept_ms: time(false), flushed_ms: time(true) }
+}
+
+impl std::fmt::Display for SubnormalAdam {
+    fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        write!(
+            f,
+            "adam over {:.1}M weights, {:.0}% of first moments subnormal: kept {:.2} ms, flushed to zero {:.2} ms ({:.1}x)",
+            self.weights as f64 / 1e6,
+            self.subnormal_share * 100.0,
+            self.kept_ms,
+            self.flushed_ms,
+            self.kept_ms / self.flushed_ms
+        )
+    }
+}

@@ -37,6 +37,8 @@ struct Args {
 }
 
 fn main() -> Result<()> {
+    // As the learner does (common::fpenv): the same arithmetic in both loops.
+    common::fpenv::flush_denormals();
     let a = Args::parse();
     let d = Config::defaults(a.env);
     let cfg = Config {
