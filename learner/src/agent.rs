@@ -384,6 +384,8 @@ pub fn sha256_file(path: &Path) -> Result<String, CheckpointError> {
 impl Agent {
     /// Fresh networks seeded by `cfg.seed`.
     pub fn new(cfg: Config, shape: ObsShape, num_envs: usize) -> Agent {
+        // Before libtorch's thread count: pools made from here on inherit it (common::fpenv).
+        common::fpenv::flush_denormals();
         tch::set_num_threads(cfg.threads as i32);
         let device = cfg.device.device();
         let in_shape = shape.net_shape();

@@ -94,9 +94,10 @@ impl Nets {
     /// online one), drawn with libtorch's generator seeded by `seed`, an Adam of learning
     /// rate `lr`, and, in bf16, working copies of both networks.
     ///
-    /// Makes the calling thread, the one that will run the updates, flush subnormal floats
-    /// to zero ([`common::fpenv`]): Adam's moments otherwise collect there and slow each
-    /// step several-fold in a long run.
+    /// Makes the calling thread, the one that will run the fused Adam pass, flush subnormal
+    /// floats to zero ([`common::fpenv`]): Adam's moments otherwise collect there and slow
+    /// each step several-fold in a long run. libtorch's worker threads made before keep
+    /// their own setting; the processes set it in `main`, before any.
     pub fn new(
         device: Device,
         seed: Option<i64>,

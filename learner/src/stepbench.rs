@@ -159,9 +159,10 @@ pub fn train_step_table(threads: &[usize], reps: usize) -> Vec<StepRow> {
     rows
 }
 
-/// One Adam step over Pong's Nature CNN (3.3M weights, f32) whose first moments are as a
-/// long run leaves them: `subnormal_share` of them subnormal, with a zero gradient (a weight
-/// that no longer learns), the rest normal. Milliseconds per step (median of `reps`) with
+/// One mixed-precision Adam step over Pong's Nature CNN (3.3M f32 weights, bf16 gradients,
+/// bf16 working copies written, as a bf16 update runs it) whose first moments are as a long
+/// run leaves them: `subnormal_share` of them subnormal, with a zero gradient (a weight that
+/// no longer learns), the rest normal. Milliseconds per step (median of `reps`) with
 /// subnormals kept and with them flushed to zero ([`common::fpenv`]), on this thread.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct SubnormalAdam {
@@ -190,7 +191,7 @@ pub fn subnormal_adam(subnormal_share: f64, reps: usize) -> SubnormalAdam {
             let grads: Vec<Tensor> = params
                 .iter()
                 .zip(&masks)
-                .map(|(p, dead)| (p.randn_like() * 1e-3).masked_fill(dead, 0.0))
+                .map(|(p, dead)| (p.randn_like() * 1e-3).masked_fill(dead, 0.0).to_kind(Kind::BFloat16))
                 .collect();
             let params: Vec<Tensor> = params.iter().map(|p| p.detach().copy()).collect();
             (params, grads, m)
@@ -198,7 +199,8 @@ pub fn subnormal_adam(subnormal_share: f64, reps: usize) -> SubnormalAdam {
         let mut adam = crate::adam::Adam::new(&params, 1e-4);
         adam.m = m;
         adam.v = params.iter().map(|p| tch::no_grad(|| p.rand_like() * 1e-8)).collect();
-        common::fpenv::with_flushing(flush, || median_ms(reps, || adam.step_grads(&mut params, &grads, None)))
+        let mut work: Vec<Tensor> = params.iter().map(|p| p.to_kind(Kind::BFloat16)).collect();
+        common::fpenv::with_flushing(flush, || median_ms(reps, || adam.step_grads(&mut params, &grads, Some(&mut work))))
     };
     SubnormalAdam { weights, subnormal_share, kept_ms: time(false), flushed_ms: time(true) }
 }
@@ -207,7 +209,7 @@ impl std::fmt::Display for SubnormalAdam {
     fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
         write!(
             f,
-            "adam over {:.1}M weights, {:.0}% of first moments subnormal: kept {:.2} ms, flushed to zero {:.2} ms ({:.1}x)",
+            "adam (bf16 gradients and copies) over {:.1}M weights, {:.0}% of first moments subnormal: kept {:.2} ms, flushed to zero {:.2} ms ({:.1}x)",
             self.weights as f64 / 1e6,
             self.subnormal_share * 100.0,
             self.kept_ms,
