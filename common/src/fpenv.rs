@@ -5,9 +5,9 @@
 //! that never changes) decays by `beta1` each step into the subnormal range, and there it
 //! stops: `0.9` times the smallest subnormal rounds back to itself. Arithmetic on
 //! subnormals takes a microcode assist on x86, tens to hundreds of cycles an operation. A
-//! Pong checkpoint at 300k steps held 1.1M subnormal first moments out of 3.3M, and its
-//! learner trained at less than half the speed of a fresh one (`docs/measurements.md`,
-//! 2026-12-17). With flush-to-zero and denormals-are-zero such a value is 0.
+//! Pong checkpoint at 300k steps held 1.16M subnormal floats, 815k of them one layer's
+//! 1.6M first moments, and its learner, resumed, trained at half the speed it has with
+//! them flushed (`docs/measurements.md`, 2026-12-17). With flush-to-zero and denormals-are-zero such a value is 0.
 //!
 //! The setting belongs to a thread; a thread created afterwards inherits it (`pthread_create`
 //! copies the creator's floating-point environment), while a thread that already exists
