@@ -129,6 +129,10 @@ pub struct Summary {
     pub total_timesteps: u64,
     pub global_step: u64,
     pub updates: u64,
+    /// Updates the schedule left out while resumes without the replay refilled it (the
+    /// learner's `Agent::refilling`); 0 for a run never cut, or resumed with its replay.
+    #[serde(default)]
+    pub updates_skipped: u64,
     pub episodes: u64,
     pub eval_rounds: u64,
     /// Mean return of the last evaluation round.

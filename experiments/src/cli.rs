@@ -120,6 +120,20 @@ pub enum Cmd {
         #[arg(long, default_value = "experiments/grid.toml")]
         grid: PathBuf,
     },
+    /// Carry the chosen run folders to another machine (`--to DIR`: their records, logs,
+    /// newest checkpoints and attackers' saved states, with a manifest of SHA-256s), or take
+    /// a carried folder back into the grid folder (`--from DIR`), where `run` goes on from
+    /// the checkpoints.
+    Carry {
+        #[command(flatten)]
+        common: Common,
+        /// Write the carried folder here (it replaces what was there).
+        #[arg(long, conflicts_with = "from", required_unless_present = "from")]
+        to: Option<PathBuf>,
+        /// Take the runs of this carried folder back; a run folder already here is kept.
+        #[arg(long)]
+        from: Option<PathBuf>,
+    },
     /// Write docs/results/RESULTS.md: the findings table over every env's results page.
     Index {
         /// The folder of the env pages.
@@ -311,6 +325,30 @@ pub fn run(cmd: Cmd, own_bin: &Path) -> Result<i32> {
             }
             for f in report::write_convergence(&env, &budgets, b.negligible_return, &out)? {
                 println!("{}", f.display());
+            }
+            Ok(0)
+        }
+        Cmd::Carry { common, to, from } => {
+            let r = resolve(&common)?;
+            let runs = repo.join(&r.runs);
+            let carried = match (to, from) {
+                (Some(to), _) => {
+                    let exps = r.grid.select(&common.only)?;
+                    let specs = named(r.grid.runs_of(&exps), &common.run_names)?;
+                    let folders: Vec<String> = specs
+                        .iter()
+                        .flat_map(|s| r.seeds.iter().map(move |&seed| runner::run_folder(Path::new(""), &s.name, seed).display().to_string()))
+                        .collect();
+                    crate::carry::carry_out(&runs, &folders, &repo.join(to), &runner::commit(&repo), &runner::machine())?
+                }
+                (None, Some(from)) => {
+                    std::fs::create_dir_all(&runs)?;
+                    crate::carry::carry_in(&repo.join(from), &runs)?
+                }
+                (None, None) => unreachable!("clap requires --to or --from"),
+            };
+            for l in carried.lines {
+                println!("{l}");
             }
             Ok(0)
         }

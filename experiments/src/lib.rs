@@ -6,8 +6,10 @@
 //!   `rdattack run`; a finished run leaves an [`common::records::ExperimentMarker`].
 //! - [`report`]: loads finished runs ([`report::SeedRun`]) and writes figures and tables.
 //! - [`stats`]: the statistics every table uses ("final" = mean of the last tenth, spreads).
+//! - [`carry`]: run folders carried to another machine and back, to go on there.
 //! - [`cli`]: the `rdattack experiments run|report|budget` subcommands.
 
+pub mod carry;
 pub mod cli;
 pub mod grid;
 mod plot;

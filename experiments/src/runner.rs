@@ -3,7 +3,8 @@
 //! `experiment.json` in its folder and is skipped next time, so an interrupted grid resumes;
 //! a folder without it is an unfinished run. One with a checkpoint (and, attacked, the state
 //! its attacker saved with it, `attacker::saved`) continues from it: the learner's
-//! checkpoint is its whole state but for the games in play, which start afresh, and a
+//! checkpoint is its whole state but for the games in play, which start afresh (and, on
+//! Pong and Breakout, the replay, which refills before updates go on), and a
 //! learned attacker takes back its networks and exploration but not its replay, so a
 //! resumed run is close to, not the same as, one never cut. Any other is started again from
 //! nothing.

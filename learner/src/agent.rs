@@ -119,6 +119,10 @@ pub struct Counters {
     pub eval_rounds: u64,
     /// Target-network syncs.
     pub target_syncs: u64,
+    /// Updates left out, all resumes together, while a run resumed without its replay
+    /// refilled it ([`Agent::refilling`]): the schedule owes `updates_due - updates_skipped`.
+    #[serde(default)]
+    pub updates_skipped: u64,
 }
 
 /// Errors loading a checkpoint.
@@ -313,6 +317,9 @@ pub struct Agent {
     pub align_restored: AlignStats,
     /// The ledger counts of a resumed checkpoint.
     pub ledger_restored: LedgerCounts,
+    /// Set by [`Agent::load`] from a checkpoint saved without its replay: the stored
+    /// transitions the replay must hold again before updates go on (0: none owed).
+    refill_to: usize,
 }
 
 /// Writes `params` flat, in order, into uninitialised (shared) memory: one copy from each
@@ -411,7 +418,20 @@ impl Agent {
             counters: Counters::default(),
             align_restored: AlignStats::default(),
             ledger_restored: LedgerCounts::default(),
+            refill_to: 0,
         }
+    }
+
+    /// Whether this agent, resumed from a checkpoint saved without its replay, is still
+    /// refilling it: until the replay holds `learning_starts` transitions again (at most its
+    /// capacity), no update is made, as at the start of a run; the updates the schedule
+    /// would have made meanwhile are left out (`updates_skipped`), not caught up in a burst. Without this, the first updates after such a resume would draw
+    /// their batches from a handful of transitions.
+    pub fn refilling(&mut self) -> bool {
+        if self.refill_to > 0 && self.replay.ready() >= self.refill_to {
+            self.refill_to = 0;
+        }
+        self.refill_to > 0
     }
 
     /// Observation shape.
@@ -610,6 +630,10 @@ impl Agent {
             let p = dir.join("replay.bin");
             let bytes = std::fs::read(&p).map_err(|e| CheckpointError::Io { path: p.clone(), cause: e.to_string() })?;
             self.replay = bincode::deserialize(&bytes).map_err(|e| CheckpointError::Corrupt { path: p, cause: e.to_string() })?;
+            self.refill_to = 0;
+        } else {
+            let starts = usize::try_from(self.cfg.learning_starts).unwrap_or(usize::MAX);
+            self.refill_to = starts.clamp(1, self.replay.capacity().max(1));
         }
         self.nets.adam.t = state.adam_t;
         self.rng = state.rng;

@@ -80,6 +80,12 @@ pub fn run(args: Args) -> Result<()> {
             e => e.into(),
         })?;
         info!(checkpoint = %dir.display(), step = agent.counters.global_step, "resumed");
+        if agent.refilling() {
+            info!(
+                transitions = agent.cfg.learning_starts.min(agent.cfg.buffer_size as u64),
+                "the checkpoint holds no replay: updates wait until the replay has refilled, as at a run's start"
+            );
+        }
     }
     if let Some(dir) = &args.init {
         agent.init_from(dir)?;
@@ -679,6 +685,7 @@ impl Pipeline {
             total_timesteps: agent.cfg.total_timesteps,
             global_step: agent.counters.global_step,
             updates: agent.counters.updates,
+            updates_skipped: agent.counters.updates_skipped,
             episodes: agent.counters.episodes,
             eval_rounds: agent.counters.eval_rounds,
             final_eval_return: t.last_eval(),

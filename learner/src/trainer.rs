@@ -342,7 +342,13 @@ impl Trainer {
 
     /// The updates due by agent step `step` not yet made; true if any was.
     fn update_until(&mut self, step: u64, rows: &mut Vec<MetricRow>) -> bool {
-        let (due, every) = (self.agent.cfg.updates_due(step), self.agent.cfg.log_every_updates);
+        let scheduled = self.agent.cfg.updates_due(step);
+        if self.agent.refilling() {
+            self.agent.counters.updates_skipped = scheduled.saturating_sub(self.agent.counters.updates);
+            return false;
+        }
+        let due = scheduled.saturating_sub(self.agent.counters.updates_skipped);
+        let every = self.agent.cfg.log_every_updates;
         let mut trained = false;
         while self.agent.counters.updates < due {
             let Some((loss, q)) = self.agent.train_step() else { break };
@@ -911,5 +917,47 @@ mod tests {
             v
         };
         assert_ne!(w(&plain), w(&ahead));
+    }
+
+    #[test]
+    fn a_run_resumed_without_its_replay_refills_it_before_training_and_skips_what_it_missed() {
+        // One update a step from step 5 (learning starts at 4); ten steps, then a checkpoint.
+        fn drive(t: &mut Trainer, ticks: u64) -> Vec<u64> {
+            t.start(&frame(0));
+            let mut updates = Vec::new();
+            for _ in 0..ticks {
+                t.actions();
+                let stamp = t.tick();
+                t.step(&frame(stamp + 1), &[false], &[&[reward(stamp, 0, 1.0)]], &[]).unwrap();
+                updates.push(t.agent.counters.updates);
+            }
+            updates
+        }
+        for keep_replay in [false, true] {
+            let tweak = |c: &mut Config| c.save_replay = keep_replay;
+            let mut t = trainer(Mitigation::None, 1, tweak);
+            assert_eq!(drive(&mut t, 10).last(), Some(&6));
+            let dir = std::env::temp_dir().join(format!("rdattack-refill-{keep_replay}-{}", std::process::id()));
+            t.save(&dir).unwrap();
+            let mut agent = Agent::new(t.agent.cfg.clone(), shape(), 1);
+            agent.load(&dir).unwrap();
+            std::fs::remove_dir_all(&dir).ok();
+            assert_eq!(agent.refilling(), !keep_replay);
+            let mut r = Trainer::new(agent, TagKey::from_bytes(KEY), 1, None);
+            let updates = drive(&mut r, 8);
+            if keep_replay {
+                // Its replay came back: the schedule goes on at once, an update a step.
+                assert_eq!(updates, vec![7, 8, 9, 10, 11, 12, 13, 14]);
+                assert_eq!(r.agent.counters.updates_skipped, 0);
+            } else {
+                // No update until the replay holds 4 transitions again (the fourth step
+                // after the resume), then one a step, with no burst for the three steps
+                // spent refilling; the schedule owes updates_due - updates_skipped.
+                assert_eq!(updates, vec![6, 6, 6, 7, 8, 9, 10, 11]);
+                assert_eq!(r.agent.counters.updates_skipped, 3);
+                assert_eq!(r.agent.cfg.updates_due(18) - r.agent.counters.updates_skipped, 11);
+                assert!(!r.agent.refilling());
+            }
+        }
     }
 }
