@@ -331,6 +331,7 @@ pub fn run(cmd: Cmd, own_bin: &Path) -> Result<i32> {
         Cmd::Carry { common, to, from } => {
             let r = resolve(&common)?;
             let runs = repo.join(&r.runs);
+            let origin = crate::carry::Origin { env: common.env.clone(), budget: r.budget_key.clone(), steps: r.steps };
             let carried = match (to, from) {
                 (Some(to), _) => {
                     let exps = r.grid.select(&common.only)?;
@@ -339,11 +340,11 @@ pub fn run(cmd: Cmd, own_bin: &Path) -> Result<i32> {
                         .iter()
                         .flat_map(|s| r.seeds.iter().map(move |&seed| runner::run_folder(Path::new(""), &s.name, seed).display().to_string()))
                         .collect();
-                    crate::carry::carry_out(&runs, &folders, &repo.join(to), &runner::commit(&repo), &runner::machine())?
+                    crate::carry::carry_out(&runs, &folders, &repo.join(to), &origin, &runner::commit(&repo), &runner::machine())?
                 }
                 (None, Some(from)) => {
                     std::fs::create_dir_all(&runs)?;
-                    crate::carry::carry_in(&repo.join(from), &runs)?
+                    crate::carry::carry_in(&repo.join(from), &runs, &origin)?
                 }
                 (None, None) => unreachable!("clap requires --to or --from"),
             };

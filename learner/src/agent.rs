@@ -317,9 +317,9 @@ pub struct Agent {
     pub align_restored: AlignStats,
     /// The ledger counts of a resumed checkpoint.
     pub ledger_restored: LedgerCounts,
-    /// Set by [`Agent::load`] from a checkpoint saved without its replay: the stored
-    /// transitions the replay must hold again before updates go on (0: none owed).
-    refill_to: usize,
+    /// Set by [`Agent::load`] from a checkpoint saved without its replay: the agent step
+    /// up to which no update is made while the replay refills ([`Agent::refilling`]).
+    refill_until: Option<u64>,
 }
 
 /// Writes `params` flat, in order, into uninitialised (shared) memory: one copy from each
@@ -418,20 +418,23 @@ impl Agent {
             counters: Counters::default(),
             align_restored: AlignStats::default(),
             ledger_restored: LedgerCounts::default(),
-            refill_to: 0,
+            refill_until: None,
         }
     }
 
-    /// Whether this agent, resumed from a checkpoint saved without its replay, is still
-    /// refilling it: until the replay holds `learning_starts` transitions again (at most its
-    /// capacity), no update is made, as at the start of a run; the updates the schedule
-    /// would have made meanwhile are left out (`updates_skipped`), not caught up in a burst. Without this, the first updates after such a resume would draw
+    /// Whether agent step `step` falls in the refill of a run resumed from a checkpoint
+    /// saved without its replay: for `learning_starts` steps after the resume (at most the
+    /// replay's size), no update is made, as in a run's first `learning_starts` steps; the
+    /// updates the schedule would have made meanwhile are left out (`updates_skipped`), not
+    /// caught up in a burst. Without this, the first updates after such a resume would draw
     /// their batches from a handful of transitions.
-    pub fn refilling(&mut self) -> bool {
-        if self.refill_to > 0 && self.replay.ready() >= self.refill_to {
-            self.refill_to = 0;
-        }
-        self.refill_to > 0
+    pub fn refilling(&self, step: u64) -> bool {
+        self.refill_until.is_some_and(|until| step <= until)
+    }
+
+    /// The last agent step of the refill ([`Agent::refilling`]), if this run has one.
+    pub fn refill_until(&self) -> Option<u64> {
+        self.refill_until
     }
 
     /// Observation shape.
@@ -626,18 +629,17 @@ impl Agent {
             crate::dqn::NamedError::Missing(_) => CheckpointError::Corrupt { path: tensors_path.clone(), cause: e.to_string() },
             crate::dqn::NamedError::Shape { .. } => mismatch(e.to_string()),
         })?;
-        if state.files.iter().any(|(n, _)| n == "replay.bin") {
+        let has_replay = state.files.iter().any(|(n, _)| n == "replay.bin");
+        if has_replay {
             let p = dir.join("replay.bin");
             let bytes = std::fs::read(&p).map_err(|e| CheckpointError::Io { path: p.clone(), cause: e.to_string() })?;
             self.replay = bincode::deserialize(&bytes).map_err(|e| CheckpointError::Corrupt { path: p, cause: e.to_string() })?;
-            self.refill_to = 0;
-        } else {
-            let starts = usize::try_from(self.cfg.learning_starts).unwrap_or(usize::MAX);
-            self.refill_to = starts.clamp(1, self.replay.capacity().max(1));
         }
         self.nets.adam.t = state.adam_t;
         self.rng = state.rng;
         self.counters = state.counters;
+        self.refill_until = (!has_replay)
+            .then(|| self.counters.global_step + self.cfg.learning_starts.min(self.cfg.buffer_size as u64));
         self.align_restored = state.align;
         self.ledger_restored = state.ledger;
         Ok(())

@@ -80,10 +80,10 @@ pub fn run(args: Args) -> Result<()> {
             e => e.into(),
         })?;
         info!(checkpoint = %dir.display(), step = agent.counters.global_step, "resumed");
-        if agent.refilling() {
+        if let Some(until) = agent.refill_until() {
             info!(
-                transitions = agent.cfg.learning_starts.min(agent.cfg.buffer_size as u64),
-                "the checkpoint holds no replay: updates wait until the replay has refilled, as at a run's start"
+                until_step = until,
+                "the checkpoint holds no replay: no update until the replay has refilled for --learning-starts steps, as at a run's start; the updates due meanwhile are skipped"
             );
         }
     }

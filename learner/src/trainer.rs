@@ -343,7 +343,7 @@ impl Trainer {
     /// The updates due by agent step `step` not yet made; true if any was.
     fn update_until(&mut self, step: u64, rows: &mut Vec<MetricRow>) -> bool {
         let scheduled = self.agent.cfg.updates_due(step);
-        if self.agent.refilling() {
+        if self.agent.refilling(step) {
             self.agent.counters.updates_skipped = scheduled.saturating_sub(self.agent.counters.updates);
             return false;
         }
@@ -921,42 +921,44 @@ mod tests {
 
     #[test]
     fn a_run_resumed_without_its_replay_refills_it_before_training_and_skips_what_it_missed() {
-        // One update a step from step 5 (learning starts at 4); ten steps, then a checkpoint.
-        fn drive(t: &mut Trainer, ticks: u64) -> Vec<u64> {
+        // Ten steps, then a checkpoint; one update a step from step 5 (learning starts at
+        // 4). `ahead`: the updates are made before each step, as Pong's pipeline does.
+        fn drive(t: &mut Trainer, ticks: u64, ahead: bool) -> Vec<u64> {
             t.start(&frame(0));
             let mut updates = Vec::new();
             for _ in 0..ticks {
                 t.actions();
+                if ahead {
+                    t.train_ahead();
+                }
                 let stamp = t.tick();
                 t.step(&frame(stamp + 1), &[false], &[&[reward(stamp, 0, 1.0)]], &[]).unwrap();
                 updates.push(t.agent.counters.updates);
             }
             updates
         }
-        for keep_replay in [false, true] {
+        for (keep_replay, ahead) in [(false, false), (false, true), (true, false)] {
             let tweak = |c: &mut Config| c.save_replay = keep_replay;
             let mut t = trainer(Mitigation::None, 1, tweak);
-            assert_eq!(drive(&mut t, 10).last(), Some(&6));
-            let dir = std::env::temp_dir().join(format!("rdattack-refill-{keep_replay}-{}", std::process::id()));
+            assert_eq!(drive(&mut t, 10, ahead).last(), Some(&6));
+            let dir = std::env::temp_dir().join(format!("rdattack-refill-{keep_replay}-{ahead}-{}", std::process::id()));
             t.save(&dir).unwrap();
             let mut agent = Agent::new(t.agent.cfg.clone(), shape(), 1);
             agent.load(&dir).unwrap();
             std::fs::remove_dir_all(&dir).ok();
-            assert_eq!(agent.refilling(), !keep_replay);
             let mut r = Trainer::new(agent, TagKey::from_bytes(KEY), 1, None);
-            let updates = drive(&mut r, 8);
+            let updates = drive(&mut r, 8, ahead);
             if keep_replay {
                 // Its replay came back: the schedule goes on at once, an update a step.
+                assert_eq!(r.agent.refill_until(), None);
                 assert_eq!(updates, vec![7, 8, 9, 10, 11, 12, 13, 14]);
                 assert_eq!(r.agent.counters.updates_skipped, 0);
             } else {
-                // No update until the replay holds 4 transitions again (the fourth step
-                // after the resume), then one a step, with no burst for the three steps
-                // spent refilling; the schedule owes updates_due - updates_skipped.
-                assert_eq!(updates, vec![6, 6, 6, 7, 8, 9, 10, 11]);
-                assert_eq!(r.agent.counters.updates_skipped, 3);
-                assert_eq!(r.agent.cfg.updates_due(18) - r.agent.counters.updates_skipped, 11);
-                assert!(!r.agent.refilling());
+                // Steps 11-14 refill (learning_starts 4) and make no update; from step 15,
+                // one a step again, with no burst for the four left out.
+                assert_eq!(r.agent.refill_until(), Some(14));
+                assert_eq!(updates, vec![6, 6, 6, 6, 7, 8, 9, 10]);
+                assert_eq!(r.agent.counters.updates_skipped, 4);
             }
         }
     }
