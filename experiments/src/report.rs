@@ -112,6 +112,27 @@ pub struct SeedRun {
     pub summary: Summary,
     /// The attacker's report (attacked runs).
     pub attacker: Option<AttackerReport>,
+    /// The processes the run took (1, plus one per resume) and their wall-clock seconds
+    /// together, from the training rows' `time/elapsed_s`, which starts again at 0 in a
+    /// resumed process (the rows a cut dropped, past its checkpoint, are not counted).
+    pub parts: usize,
+    pub wall_s: f64,
+}
+
+/// (processes, their wall-clock seconds together) from the `time/elapsed_s` of a run's
+/// training rows in order: a value below the one before starts another process.
+fn parts_and_wall(elapsed: impl IntoIterator<Item = f64>) -> (usize, f64) {
+    let (mut parts, mut done, mut last) = (0, 0.0, f64::NEG_INFINITY);
+    for e in elapsed {
+        if e < last || parts == 0 {
+            if parts > 0 {
+                done += last;
+            }
+            parts += 1;
+        }
+        last = e;
+    }
+    (parts, if parts > 0 { done + last } else { 0.0 })
 }
 
 impl SeedRun {
@@ -121,16 +142,19 @@ impl SeedRun {
         let rows = records::read_metric_rows(&dir.join(METRICS_FILE))?;
         let mut evals = Vec::new();
         let mut train_success = Vec::new();
+        let mut elapsed = Vec::new();
         for r in rows {
             match r {
                 MetricRow::Eval(e) => evals.push((e.episode as f64, e.ret, e.success_rate)),
                 MetricRow::Episode(e) => train_success.extend(e.success_rate.map(|s| (e.episode as f64, s))),
-                MetricRow::Train(_) | MetricRow::Channel(_) => {}
+                MetricRow::Train(t) => elapsed.push(t.elapsed_s),
+                MetricRow::Channel(_) => {}
             }
         }
         let summary = Summary::read(dir)?;
         let attacker = AttackerReport::read_all(dir)?.pop();
-        Ok(Some(SeedRun { seed, marker, evals, train_success, summary, attacker }))
+        let (parts, wall_s) = parts_and_wall(elapsed);
+        Ok(Some(SeedRun { seed, marker, evals, train_success, summary, attacker, parts, wall_s }))
     }
 
     fn metric(&self, m: Metric) -> Vec<(f64, f64)> {
@@ -525,6 +549,33 @@ pub fn write(input: &ReportInput) -> Result<Vec<PathBuf>> {
         .filter(|r| r.seeds.len() < seeds.len())
         .map(|r| format!("`{}` ({} of {} seeds)", r.spec.name, r.seeds.len(), seeds.len()))
         .collect();
+    writeln!(
+        md,
+        "## Runs\n\nEach finished run: its precision, the processes it took (one plus one per resume) \
+         and their wall-clock together (from its training rows, without the work a cut lost past its \
+         checkpoint), its updates and those left out while a resume without the replay refilled it, \
+         and where the part that finished it ran.\n"
+    )?;
+    writeln!(md, "| run | seed | precision | processes | wall-clock (h) | updates | updates skipped | machine | commit |")?;
+    writeln!(md, "|---|---|---|---|---|---|---|---|---|")?;
+    for r in &input.results {
+        for s in &r.seeds {
+            writeln!(
+                md,
+                "| `{}` | {} | {} | {} | {:.2} | {} | {} | {} | `{}` |",
+                r.spec.name,
+                s.seed,
+                s.summary.precision,
+                s.parts,
+                s.wall_s / 3600.0,
+                s.summary.updates,
+                s.summary.updates_skipped,
+                s.marker.machine,
+                s.marker.commit
+            )?;
+        }
+    }
+    writeln!(md)?;
     if !missing.is_empty() {
         writeln!(md, "Unfinished runs (left out of the curves and tables above): {}.\n", missing.join(", "))?;
     }
@@ -713,6 +764,14 @@ mod tests {
         assert_eq!(fmt_spread(None), "–");
     }
 
+    #[test]
+    fn a_runs_wall_clock_adds_up_the_processes_its_resumes_started() {
+        assert_eq!(parts_and_wall([]), (0, 0.0));
+        assert_eq!(parts_and_wall([1.0, 2.0, 5.0]), (1, 5.0));
+        // Cut at 5 s, resumed (3 s), cut again at 4 s, resumed to 2 s.
+        assert_eq!(parts_and_wall([1.0, 5.0, 0.5, 3.0, 4.0, 1.0, 2.0]), (3, 11.0));
+    }
+
     fn summary() -> Summary {
         let ledger = serde_json::json!({"raw": 0, "delivered_in_place": 0, "delivered_shifted": 0,
             "discarded_by_mitigation": 0, "dropped": 0, "reconciles": true, "shift_mean": 0.0, "shift_max": 0,
@@ -750,7 +809,7 @@ mod tests {
             spec: toml::from_str(&format!("name = \"{name}\"\nlabel = \"{name}\"")).unwrap(),
             seeds: vals
                 .iter()
-                .map(|&(s, v)| SeedRun { seed: s, marker: marker(s), evals: (1..=20).map(|i| (i as f64, v, None)).collect(), train_success: vec![], summary: summary(), attacker: None })
+                .map(|&(s, v)| SeedRun { seed: s, marker: marker(s), evals: (1..=20).map(|i| (i as f64, v, None)).collect(), train_success: vec![], summary: summary(), attacker: None, parts: 1, wall_s: 0.0 })
                 .collect(),
         }
     }
@@ -809,6 +868,8 @@ mod tests {
             train_success: vec![],
             summary: summary(),
             attacker: None,
+            parts: 1,
+            wall_s: 0.0,
         };
         let spec: RunSpec = toml::from_str("name = \"r\"\nlabel = \"r\"").unwrap();
         let r = RunResult { spec, seeds: vec![seed(1, 40, 1.0), seed(2, 30, -1.0)] };
