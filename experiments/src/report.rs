@@ -373,7 +373,8 @@ pub fn write(input: &ReportInput) -> Result<Vec<PathBuf>> {
     seeds.sort();
     seeds.dedup();
     let steps = all[0].marker.steps;
-    let wall: f64 = all.iter().map(|s| s.marker.wall_s).sum();
+    // Every process of a resumed run (a run without training rows: the marker's part).
+    let wall: f64 = all.iter().map(|s| s.wall_s.max(s.marker.wall_s)).sum();
     writeln!(md, "# Results: `{}`\n", input.env)?;
     writeln!(
         md,
