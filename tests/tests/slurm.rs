@@ -150,9 +150,9 @@ fn the_smoke_grid_on_slurm_equals_the_local_one_and_a_cancelled_task_runs_again(
         let (r, rm) = report(&onslurm, &tmp.join("report-slurm"));
         assert!(l == r, "the findings differ between the local and the slurm grid");
         assert!(!lm.contains("slurm node") && rm.contains("slurm node"), "{lm} / {rm}");
-        // RESULTS.md differs only in the folder's name, the machine line and its
-        // wall-clock column (the attacker's time per tick); every number behind a finding
-        // is in findings.json, compared above.
+        // RESULTS.md differs only in the folder's name, the machine line and column and
+        // the wall-clock columns (the attacker's time per tick, the Runs table's hours);
+        // every number behind a finding is in findings.json, compared above.
 
         // A second call: nothing to do.
         let out = wait_with_watchdog(spawn(experiments(c, &s)), LIMIT, "second slurm call");
