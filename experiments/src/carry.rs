@@ -3,9 +3,9 @@
 //!
 //! `experiments carry --to DIR` copies the run folders of the chosen runs and seeds, as the
 //! grid folder holds them, into DIR: every record at a folder's top level (config, metrics,
-//! summary, marker, ...), its log, its newest learner checkpoint and attacker state
-//! (`checkpoint`, or `checkpoint.old` when a save was cut between its renames; likewise
-//! `attacker-state`), and `carried.json`, which names the env, budget and steps and lists
+//! summary, marker, ...), its log and, unless it has finished, its newest learner
+//! checkpoint and attacker state (`checkpoint`, or `checkpoint.old` when a save was cut
+//! between its renames; likewise `attacker-state`), and `carried.json`, which names the env, budget and steps and lists
 //! each file with its size and SHA-256. Each copied checkpoint is checked against the hashes
 //! in its own `state.json`, so a checkpoint replaced while it was being copied is refused.
 //! DIR is written aside and swapped in with renames, so a carry cut short leaves the previous
@@ -149,9 +149,13 @@ fn carry_run(runs: &Path, folder: &str, tmp: &Path) -> Result<CarriedRun> {
     if log.is_file() {
         files.push(log);
     }
-    // Of each pair the first with a state (the learner's checkpoint first).
-    let saved: Vec<Option<PathBuf>> =
-        SAVED.iter().map(|pair| pair.iter().map(|d| run.join(d)).find(|d| d.join(STATE_FILE).is_file())).collect();
+    // Of each pair the first with a state (the learner's checkpoint first); none for a
+    // finished run, whose report needs only its records.
+    let finished = run.join(common::records::MARKER_FILE).is_file();
+    let saved: Vec<Option<PathBuf>> = SAVED
+        .iter()
+        .map(|pair| pair.iter().map(|d| run.join(d)).find(|d| !finished && d.join(STATE_FILE).is_file()))
+        .collect();
     for dir in saved.iter().flatten() {
         files.extend(files_in(dir)?);
     }
@@ -174,7 +178,6 @@ fn carry_run(runs: &Path, folder: &str, tmp: &Path) -> Result<CarriedRun> {
         }
     }
     let checkpoint_step = saved[0].as_deref().and_then(checkpoint_step);
-    let finished = run.join(common::records::MARKER_FILE).is_file();
     Ok(CarriedRun { folder: folder.to_string(), checkpoint_step, finished, files: carried })
 }
 
@@ -361,6 +364,7 @@ mod tests {
         saved(&runs.join("b__s1/checkpoint.old"), 300, &[5]);
         saved(&runs.join("b__s1/attacker-state.old"), 0, &[6]);
         write(&runs.join("c__s1/experiment.json"), b"{}");
+        saved(&runs.join("c__s1/checkpoint"), 400, &[7]);
         runs
     }
 
@@ -380,8 +384,9 @@ mod tests {
         assert!(out.lines[0].contains("checkpoint at step 200"), "{}", out.lines[0]);
         assert!(out.lines[1].contains("checkpoint at step 300"), "{}", out.lines[1]);
         assert!(out.lines[2].ends_with("finished"), "{}", out.lines[2]);
-        // What is left out: the older checkpoint, a record half-written, other folders.
-        for absent in ["a__s1/checkpoint.old", "a__s1/summary.json.tmp", "a__s1/elsewhere", "d__s1"] {
+        // What is left out: the older checkpoint, a record half-written, other folders, a
+        // finished run's checkpoint.
+        for absent in ["a__s1/checkpoint.old", "a__s1/summary.json.tmp", "a__s1/elsewhere", "d__s1", "c__s1/checkpoint"] {
             assert!(!to.join(absent).exists(), "{absent} was carried");
         }
 
