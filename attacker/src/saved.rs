@@ -73,7 +73,13 @@ pub fn learner_checkpoint(run_dir: &Path) -> PathBuf {
 
 /// The learner's step of the checkpoint in `run_dir`, if it has a readable one.
 pub fn learner_step(run_dir: &Path) -> Option<u64> {
-    let text = std::fs::read_to_string(learner_checkpoint(run_dir)).ok()?;
+    checkpoint_step(&run_dir.join("checkpoint"))
+}
+
+/// The agent step of the learner checkpoint folder `dir` (`checkpoint`, `checkpoint.old`,
+/// a Q*), if its `state.json` is readable.
+pub fn checkpoint_step(dir: &Path) -> Option<u64> {
+    let text = std::fs::read_to_string(dir.join(STATE_FILE)).ok()?;
     serde_json::from_str::<serde_json::Value>(&text).ok()?["counters"]["global_step"].as_u64()
 }
 

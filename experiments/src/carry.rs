@@ -18,8 +18,8 @@
 use std::path::{Component, Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
+use attacker::saved::checkpoint_step;
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
 
 /// The manifest of a carried folder.
 pub const MANIFEST: &str = "carried.json";
@@ -74,15 +74,9 @@ pub struct Carried {
     pub lines: Vec<String>,
 }
 
+/// The SHA-256 a checkpoint records of a file (the learner's, so the two always agree).
 fn sha256_file(path: &Path) -> Result<String> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    Ok(hex::encode(Sha256::digest(&bytes)))
-}
-
-/// The agent step of the learner checkpoint in `dir`, from its `state.json`.
-fn checkpoint_step(dir: &Path) -> Option<u64> {
-    let state: serde_json::Value = common::records::read_json(&dir.join(STATE_FILE)).ok()?;
-    state["counters"]["global_step"].as_u64()
+    Ok(learner::agent::sha256_file(path)?)
 }
 
 /// The plain files directly in `dir`, sorted by name.
@@ -340,7 +334,7 @@ mod tests {
     /// file and its SHA-256.
     fn saved(dir: &Path, step: u64, bytes: &[u8]) {
         write(&dir.join("tensors.safetensors"), bytes);
-        let sha = hex::encode(Sha256::digest(bytes));
+        let sha = sha256_file(&dir.join("tensors.safetensors")).unwrap();
         let state = serde_json::json!({"counters": {"global_step": step}, "files": [["tensors.safetensors", sha]]});
         write(&dir.join(STATE_FILE), state.to_string().as_bytes());
     }
