@@ -13,7 +13,9 @@
 //!
 //! `experiments carry --from DIR` checks every file against `carried.json` first, then copies
 //! each run folder into the grid folder, where `experiments run` goes on from its checkpoint
-//! as on the machine that made it. A run folder already there is kept, with a message.
+//! as on the machine that made it. A run folder already there is kept, with a message; the
+//! command fails (exit 1, after copying the rest) if a kept folder is behind its carried
+//! checkpoint, so the stale one is not resumed unnoticed.
 
 use std::path::{Component, Path, PathBuf};
 
@@ -72,6 +74,8 @@ struct CarriedFile {
 #[derive(Debug, Default)]
 pub struct Carried {
     pub lines: Vec<String>,
+    /// Folders kept (`--from`) whose own checkpoint is behind the carried one, or absent.
+    pub kept_behind: Vec<String>,
 }
 
 /// The SHA-256 a checkpoint records of a file (the learner's, so the two always agree).
@@ -287,6 +291,9 @@ pub fn carry_in(from: &Path, runs: &Path, origin: &Origin) -> Result<Carried> {
         let dst = runs.join(&run.folder);
         if dst.exists() {
             let here = SAVED[0].iter().find_map(|c| checkpoint_step(&dst.join(c)));
+            if !run.finished && here < run.checkpoint_step {
+                out.kept_behind.push(dst.display().to_string());
+            }
             out.lines.push(format!(
                 "{}: kept the folder already in {} (checkpoint {}); remove it to take the carried one (checkpoint {})",
                 run.folder,
@@ -406,7 +413,12 @@ mod tests {
         std::fs::remove_dir_all(fresh.join("b__s1")).unwrap();
         let again = carry_in(&to, &fresh, &origin()).unwrap();
         assert!(again.lines[0].contains("kept the folder already"), "{}", again.lines[0]);
+        assert!(again.kept_behind.is_empty(), "the kept folder's checkpoint is the carried one's: {:?}", again.kept_behind);
         assert_eq!(std::fs::read(fresh.join("a__s1/metrics.jsonl")).unwrap(), b"mine");
+        // A kept folder without the carried checkpoint is named, for the command to fail on.
+        std::fs::remove_dir_all(fresh.join("a__s1/checkpoint")).unwrap();
+        let behind = carry_in(&to, &fresh, &origin()).unwrap();
+        assert_eq!(behind.kept_behind, [fresh.join("a__s1").display().to_string()]);
         assert!(fresh.join("b__s1/checkpoint.old/state.json").is_file());
         carry_out(&runs, &folders[..1], &to, &origin(), "def", "here").unwrap();
         assert!(!to.join("c__s1").exists(), "the previous carry was replaced");

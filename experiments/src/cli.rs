@@ -351,6 +351,14 @@ pub fn run(cmd: Cmd, own_bin: &Path) -> Result<i32> {
             for l in carried.lines {
                 println!("{l}");
             }
+            if !carried.kept_behind.is_empty() {
+                eprintln!(
+                    "error: {} kept folder(s) are behind the carried checkpoint; nothing in them was changed. To take the carried runs, move them aside and carry again: {}",
+                    carried.kept_behind.len(),
+                    carried.kept_behind.join(" ")
+                );
+                return Ok(1);
+            }
             Ok(0)
         }
         Cmd::Index { results, grid } => {

@@ -153,6 +153,11 @@ struct State {
     adam_t: u64,
     rng: ChaCha8Rng,
     files: Vec<(String, String)>,
+    /// The last step of a refill still under way when this was saved (absent in older
+    /// builds' checkpoints): a checkpoint that keeps its replay mid-refill holds only the
+    /// refill's transitions, so the refill goes on after it.
+    #[serde(default)]
+    refill_until: Option<u64>,
 }
 
 /// Reads and checks `state.json` and the hashes of the files it lists.
@@ -560,6 +565,7 @@ impl Agent {
             adam_t: self.nets.adam.t,
             rng: self.rng.clone(),
             files,
+            refill_until: self.refill_until.filter(|&until| self.counters.global_step < until),
         };
         std::fs::write(tmp.join("state.json"), serde_json::to_string_pretty(&state)?)?;
         replace_dir(&tmp, dir)
@@ -638,8 +644,11 @@ impl Agent {
         self.nets.adam.t = state.adam_t;
         self.rng = state.rng;
         self.counters = state.counters;
-        self.refill_until = (!has_replay)
-            .then(|| self.counters.global_step + self.cfg.learning_starts.min(self.cfg.buffer_size as u64));
+        self.refill_until = if has_replay {
+            state.refill_until.filter(|&until| self.counters.global_step < until)
+        } else {
+            Some(self.counters.global_step + self.cfg.learning_starts.min(self.cfg.buffer_size as u64))
+        };
         self.align_restored = state.align;
         self.ledger_restored = state.ledger;
         Ok(())

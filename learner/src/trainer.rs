@@ -961,5 +961,24 @@ mod tests {
                 assert_eq!(r.agent.counters.updates_skipped, 4);
             }
         }
+        // Saved mid-refill with its replay (steps 11-12 of the refill to 14): the replay
+        // holds only the refill's transitions, so the next resume goes on refilling to 14.
+        let mut t = trainer(Mitigation::None, 1, |c| c.save_replay = false);
+        drive(&mut t, 10, false);
+        let dir = std::env::temp_dir().join(format!("rdattack-refill-mid-{}", std::process::id()));
+        t.save(&dir).unwrap();
+        let mut agent = Agent::new(t.agent.cfg.clone(), shape(), 1);
+        agent.load(&dir).unwrap();
+        agent.cfg.save_replay = true;
+        let mut r = Trainer::new(agent, TagKey::from_bytes(KEY), 1, None);
+        assert_eq!(drive(&mut r, 2, false), vec![6, 6]);
+        r.save(&dir).unwrap();
+        let mut agent = Agent::new(r.agent.cfg.clone(), shape(), 1);
+        agent.load(&dir).unwrap();
+        std::fs::remove_dir_all(&dir).ok();
+        assert_eq!(agent.refill_until(), Some(14), "the refill is not ended by a replay saved during it");
+        let mut r = Trainer::new(agent, TagKey::from_bytes(KEY), 1, None);
+        assert_eq!(drive(&mut r, 4, false), vec![6, 6, 7, 8]);
+        assert_eq!(r.agent.counters.updates_skipped, 4);
     }
 }
