@@ -291,7 +291,10 @@ pub fn carry_in(from: &Path, runs: &Path, origin: &Origin) -> Result<Carried> {
         let dst = runs.join(&run.folder);
         if dst.exists() {
             let here = SAVED[0].iter().find_map(|c| checkpoint_step(&dst.join(c)));
-            if !run.finished && here < run.checkpoint_step {
+            // Behind: unfinished here while the carried run finished, or an older (or no)
+            // checkpoint than the carried one; a finished folder here is never behind.
+            let done_here = dst.join(common::records::MARKER_FILE).is_file();
+            if !done_here && (run.finished || here < run.checkpoint_step) {
                 out.kept_behind.push(dst.display().to_string());
             }
             out.lines.push(format!(
@@ -419,6 +422,14 @@ mod tests {
         std::fs::remove_dir_all(fresh.join("a__s1/checkpoint")).unwrap();
         let behind = carry_in(&to, &fresh, &origin()).unwrap();
         assert_eq!(behind.kept_behind, [fresh.join("a__s1").display().to_string()]);
+        // A finished run kept unfinished is behind; kept finished, it never is.
+        std::fs::remove_file(fresh.join("c__s1/experiment.json")).unwrap();
+        let behind = carry_in(&to, &fresh, &origin()).unwrap();
+        assert_eq!(behind.kept_behind.len(), 2, "{:?}", behind.kept_behind);
+        assert!(behind.kept_behind[1].ends_with("c__s1"), "{:?}", behind.kept_behind);
+        write(&fresh.join("a__s1/experiment.json"), b"{}");
+        write(&fresh.join("c__s1/experiment.json"), b"{}");
+        assert!(carry_in(&to, &fresh, &origin()).unwrap().kept_behind.is_empty());
         assert!(fresh.join("b__s1/checkpoint.old/state.json").is_file());
         carry_out(&runs, &folders[..1], &to, &origin(), "def", "here").unwrap();
         assert!(!to.join("c__s1").exists(), "the previous carry was replaced");

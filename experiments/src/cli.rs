@@ -353,8 +353,9 @@ pub fn run(cmd: Cmd, own_bin: &Path) -> Result<i32> {
             }
             if !carried.kept_behind.is_empty() {
                 eprintln!(
-                    "error: {} kept folder(s) are behind the carried checkpoint; nothing in them was changed. To take the carried runs, move them aside and carry again: {}",
+                    "error: {} kept folder(s) are behind their carried runs; nothing in them was changed. To take the carried runs, move these folders and their .log files out of {} and carry again: {}",
                     carried.kept_behind.len(),
+                    runs.display(),
                     carried.kept_behind.join(" ")
                 );
                 return Ok(1);

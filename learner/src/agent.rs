@@ -322,8 +322,9 @@ pub struct Agent {
     pub align_restored: AlignStats,
     /// The ledger counts of a resumed checkpoint.
     pub ledger_restored: LedgerCounts,
-    /// Set by [`Agent::load`] from a checkpoint saved without its replay: the agent step
-    /// up to which no update is made while the replay refills ([`Agent::refilling`]).
+    /// Set by [`Agent::load`] from a checkpoint saved without its replay, or saved with
+    /// it during a refill: the agent step up to which no update is made while the replay
+    /// refills ([`Agent::refilling`]).
     refill_until: Option<u64>,
 }
 
@@ -428,7 +429,7 @@ impl Agent {
     }
 
     /// Whether agent step `step` falls in the refill of a run resumed from a checkpoint
-    /// saved without its replay: for `learning_starts` steps after the resume (at most the
+    /// saved without its replay (or with it, during a refill): for `learning_starts` steps after the resume (at most the
     /// replay's size), no update is made, as in a run's first `learning_starts` steps; the
     /// updates the schedule would have made meanwhile are left out (`updates_skipped`), not
     /// caught up in a burst. Without this, the first updates after such a resume would draw

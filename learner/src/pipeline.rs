@@ -83,7 +83,7 @@ pub fn run(args: Args) -> Result<()> {
         if let Some(until) = agent.refill_until() {
             info!(
                 until_step = until,
-                "the checkpoint holds no replay: no update until the replay has refilled for --learning-starts steps, as at a run's start; the updates due meanwhile are skipped"
+                "the replay is refilling (the checkpoint holds none, or was saved during a refill): no update until it has refilled for --learning-starts steps, as at a run's start; the updates due meanwhile are skipped"
             );
         }
     }
