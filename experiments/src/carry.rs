@@ -15,7 +15,8 @@
 //! each run folder into the grid folder, where `experiments run` goes on from its checkpoint
 //! as on the machine that made it. A run folder already there is kept, with a message; the
 //! command fails (exit 1, after copying the rest) if a kept folder is behind its carried
-//! checkpoint, so the stale one is not resumed unnoticed.
+//! run (unfinished while the carried one finished, or with an older or no checkpoint), so
+//! the stale one is not resumed unnoticed.
 
 use std::path::{Component, Path, PathBuf};
 

@@ -120,8 +120,9 @@ pub enum Cmd {
         #[arg(long, default_value = "experiments/grid.toml")]
         grid: PathBuf,
     },
-    /// Carry the chosen run folders to another machine (`--to DIR`: their records, logs,
-    /// newest checkpoints and attackers' saved states, with a manifest of SHA-256s), or take
+    /// Carry the chosen run folders to another machine (`--to DIR`: their records, logs and,
+    /// for unfinished runs, newest checkpoints and attackers' saved states, with a manifest
+    /// of SHA-256s), or take
     /// a carried folder back into the grid folder (`--from DIR`), where `run` goes on from
     /// the checkpoints.
     Carry {
