@@ -295,7 +295,10 @@ pub fn carry_in(from: &Path, runs: &Path, origin: &Origin) -> Result<Carried> {
             // Behind: unfinished here while the carried run finished, or an older (or no)
             // checkpoint than the carried one; a finished folder here is never behind.
             let done_here = dst.join(common::records::MARKER_FILE).is_file();
-            if !done_here && (run.finished || here < run.checkpoint_step) {
+            // A learned attacker's run without its saved state starts again from nothing.
+            let carried_att = run.files.iter().any(|f| f.path.starts_with(&format!("{}/{}", run.folder, SAVED[1][0])));
+            let att_here = SAVED[1].iter().any(|d| dst.join(d).is_dir());
+            if !done_here && (run.finished || here < run.checkpoint_step || (carried_att && !att_here)) {
                 out.kept_behind.push(dst.display().to_string());
             }
             out.lines.push(format!(
@@ -339,6 +342,13 @@ mod tests {
     fn write(p: &Path, bytes: &[u8]) {
         std::fs::create_dir_all(p.parent().unwrap()).unwrap();
         std::fs::write(p, bytes).unwrap();
+    }
+
+    fn copy_dir(from: &Path, to: &Path) {
+        for e in std::fs::read_dir(from).unwrap() {
+            let e = e.unwrap();
+            write(&to.join(e.file_name()), &std::fs::read(e.path()).unwrap());
+        }
     }
 
     /// A saved folder as the learner or the attacker writes it: `state.json` listing one
@@ -419,7 +429,13 @@ mod tests {
         assert!(again.lines[0].contains("kept the folder already"), "{}", again.lines[0]);
         assert!(again.kept_behind.is_empty(), "the kept folder's checkpoint is the carried one's: {:?}", again.kept_behind);
         assert_eq!(std::fs::read(fresh.join("a__s1/metrics.jsonl")).unwrap(), b"mine");
-        // A kept folder without the carried checkpoint is named, for the command to fail on.
+        // A kept folder without the carried attacker state, or without the carried
+        // checkpoint, is named, for the command to fail on.
+        std::fs::remove_dir_all(fresh.join("a__s1/attacker-state")).unwrap();
+        let behind = carry_in(&to, &fresh, &origin()).unwrap();
+        assert_eq!(behind.kept_behind, [fresh.join("a__s1").display().to_string()]);
+        copy_dir(&to.join("a__s1/attacker-state"), &fresh.join("a__s1/attacker-state"));
+        assert!(carry_in(&to, &fresh, &origin()).unwrap().kept_behind.is_empty());
         std::fs::remove_dir_all(fresh.join("a__s1/checkpoint")).unwrap();
         let behind = carry_in(&to, &fresh, &origin()).unwrap();
         assert_eq!(behind.kept_behind, [fresh.join("a__s1").display().to_string()]);
