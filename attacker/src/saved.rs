@@ -66,14 +66,17 @@ pub fn exists(dir: &Path) -> bool {
     found(dir).is_some()
 }
 
+/// The learner's checkpoint folder in a run folder.
+pub const LEARNER_CHECKPOINT: &str = "checkpoint";
+
 /// The learner checkpoint's own `state.json` in `run_dir` (it is replaced with every save).
 pub fn learner_checkpoint(run_dir: &Path) -> PathBuf {
-    run_dir.join("checkpoint").join(STATE_FILE)
+    run_dir.join(LEARNER_CHECKPOINT).join(STATE_FILE)
 }
 
 /// The learner's step of the checkpoint in `run_dir`, if it has a readable one.
 pub fn learner_step(run_dir: &Path) -> Option<u64> {
-    checkpoint_step(&run_dir.join("checkpoint"))
+    checkpoint_step(&run_dir.join(LEARNER_CHECKPOINT))
 }
 
 /// The agent step of the learner checkpoint folder `dir` (`checkpoint`, `checkpoint.old`,

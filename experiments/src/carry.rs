@@ -29,7 +29,7 @@ pub const MANIFEST: &str = "carried.json";
 const FORMAT: u32 = 1;
 /// The folders below a run folder that are carried: of each pair, the first that holds a
 /// `state.json` (the second is left by a save cut between its renames).
-const SAVED: [[&str; 2]; 2] = [["checkpoint", "checkpoint.old"], [attacker::saved::STATE_DIR, "attacker-state.old"]];
+const SAVED: [[&str; 2]; 2] = [[attacker::saved::LEARNER_CHECKPOINT, "checkpoint.old"], [attacker::saved::STATE_DIR, "attacker-state.old"]];
 const STATE_FILE: &str = "state.json";
 
 /// Which grid a carry belongs to: `carry --from` takes it only into the same one.
@@ -75,7 +75,7 @@ struct CarriedFile {
 #[derive(Debug, Default)]
 pub struct Carried {
     pub lines: Vec<String>,
-    /// Folders kept (`--from`) whose own checkpoint is behind the carried one, or absent.
+    /// Folders kept (`--from`) that are behind their carried runs ([`carry_in`]).
     pub kept_behind: Vec<String>,
 }
 
@@ -292,11 +292,13 @@ pub fn carry_in(from: &Path, runs: &Path, origin: &Origin) -> Result<Carried> {
         let dst = runs.join(&run.folder);
         if dst.exists() {
             let here = SAVED[0].iter().find_map(|c| checkpoint_step(&dst.join(c)));
-            // Behind: unfinished here while the carried run finished, or an older (or no)
-            // checkpoint than the carried one; a finished folder here is never behind.
+            // Behind: unfinished here while the carried run finished, with an older (or no)
+            // checkpoint than the carried one, or without the attacker state it carries (a
+            // learned attacker's run without it starts again from nothing). A finished
+            // folder here is never behind.
             let done_here = dst.join(common::records::MARKER_FILE).is_file();
-            // A learned attacker's run without its saved state starts again from nothing.
-            let carried_att = run.files.iter().any(|f| f.path.starts_with(&format!("{}/{}", run.folder, SAVED[1][0])));
+            let att_prefix = format!("{}/{}", run.folder, SAVED[1][0]);
+            let carried_att = run.files.iter().any(|f| f.path.starts_with(&att_prefix));
             let att_here = SAVED[1].iter().any(|d| dst.join(d).is_dir());
             if !done_here && (run.finished || here < run.checkpoint_step || (carried_att && !att_here)) {
                 out.kept_behind.push(dst.display().to_string());

@@ -429,10 +429,10 @@ impl Agent {
     }
 
     /// Whether agent step `step` falls in the refill of a run resumed from a checkpoint
-    /// saved without its replay (or with it, during a refill): for `learning_starts` steps after the resume (at most the
-    /// replay's size), no update is made, as in a run's first `learning_starts` steps; the
-    /// updates the schedule would have made meanwhile are left out (`updates_skipped`), not
-    /// caught up in a burst. Without this, the first updates after such a resume would draw
+    /// saved without its replay (or with it, during a refill): for `learning_starts` steps
+    /// after the resume (at most the replay's size), no update is made, as in a run's first
+    /// `learning_starts` steps; the updates the schedule would have made meanwhile are left
+    /// out (`updates_skipped`), not caught up in a burst. Without this, the first updates after such a resume would draw
     /// their batches from a handful of transitions.
     pub fn refilling(&self, step: u64) -> bool {
         self.refill_until.is_some_and(|until| step <= until)
@@ -645,8 +645,9 @@ impl Agent {
         self.nets.adam.t = state.adam_t;
         self.rng = state.rng;
         self.counters = state.counters;
+        // `save` keeps only a refill still ahead of the step it saved.
         self.refill_until = if has_replay {
-            state.refill_until.filter(|&until| self.counters.global_step < until)
+            state.refill_until
         } else {
             Some(self.counters.global_step + self.cfg.learning_starts.min(self.cfg.buffer_size as u64))
         };
