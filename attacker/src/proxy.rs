@@ -22,6 +22,7 @@
 use crate::strategy::Snapshot;
 use learner::agent::{load_flat, ObsShape};
 use learner::dqn::{Nets, TensorBatch};
+use learner::hostmlp::{scaled, HostMlp};
 use learner::net::{with_torch_generator, Arch, QNet};
 use learner::precision::PrecisionChoice;
 use tch::{nn, Device, Kind, Tensor};
@@ -161,13 +162,34 @@ pub struct SnapshotNet {
     vs: nn::VarStore,
     net: QNet,
     version: Option<u64>,
+    /// The network's layout for one-row forwards on the host, straight from a snapshot's
+    /// weights: an MLP on the CPU ([`learner::hostmlp`]).
+    host: Option<HostMlp>,
+    shape: ObsShape,
+    device: Device,
 }
 
 impl SnapshotNet {
     /// An empty network of the learner's architecture.
     pub fn new(model: &LearnerModel) -> Self {
         let (vs, net) = Self::build(model);
-        SnapshotNet { vs, net, version: None }
+        let host = (model.device == Device::Cpu).then(|| HostMlp::of(&vs)).flatten();
+        SnapshotNet { vs, net, version: None, host, shape: model.shape, device: model.device }
+    }
+
+    /// `Q_t(s, ·)` of one observation's bytes under `snapshot`. Where the learner's network
+    /// is an MLP on the CPU, computed on the host from the snapshot's weights as they lie
+    /// (nothing is loaded); otherwise through [`SnapshotNet::q`]. `None` if the weights do
+    /// not fit the architecture. `state` is one observation of the model's shape (its
+    /// callers check it or take it from the learner's own observations).
+    pub fn q_row(&mut self, snapshot: &Snapshot, state: &[u8]) -> Option<Vec<f32>> {
+        debug_assert_eq!(state.len(), self.shape.obs_bytes(), "one observation");
+        if let Some(h) = &self.host {
+            return h.forward(&h.split(&snapshot.weights)?, &scaled(state, self.shape.divisor), &[]);
+        }
+        let x = self.shape.input(state, 1).to_device(self.device);
+        let q = self.q(snapshot, &x)?;
+        learner::device::host_f32(&q).flatten(0, -1).try_into().ok()
     }
 
     /// A network of the model's architecture; its initial weights are overwritten by a
@@ -310,5 +332,41 @@ mod tests {
         }
         assert_eq!(b.target_weights(), target, "the learner never synced");
         assert!(parted >= 3, "the online network as target gives other networks ({parted} of 4 differ)");
+    }
+
+    #[test]
+    fn a_one_row_q_from_a_snapshot_is_the_loaded_networks_q() {
+        // The learned attacker reads the learner's Q_t(s_t) every tick through `q_row`: on
+        // the host, straight from the snapshot's weights, for the built-in games' MLPs.
+        let shape = ObsShape { frame: [1, 10, 5], stack: 1, num_actions: 3, divisor: 1 };
+        let cfg = Config { seed: 9, device: learner::device::DeviceChoice::Cpu, ..Config::defaults(EnvKind::Catch) };
+        let a = Agent::new(cfg.clone(), shape, 1);
+        let mut weights = vec![0.0; a.n_params()];
+        a.snapshot_into(&mut weights);
+        let snapshot = Snapshot {
+            version: 1,
+            weights,
+            learning_rate: cfg.learning_rate,
+            gamma: cfg.gamma,
+            arch: Some(cfg.arch),
+            hidden: cfg.hidden,
+            precision: None,
+            target: Vec::new(),
+        };
+        let model = LearnerModel::new(cfg.arch, cfg.hidden, shape, a.device());
+        let mut net = SnapshotNet::new(&model);
+        assert!(net.host.is_some(), "catch's MLP is read on the host");
+        for k in 0..4 {
+            let state: Vec<u8> = (0..50).map(|i| ((i * 3 + k) % 5 == 0) as u8).collect();
+            let row = net.q_row(&snapshot, &state).expect("the snapshot fits");
+            let q = net.q(&snapshot, &shape.input(&state, 1)).expect("the snapshot fits");
+            let q: Vec<f32> = q.flatten(0, -1).try_into().unwrap();
+            assert_eq!(row.len(), 3);
+            for (r, t) in row.iter().zip(&q) {
+                assert!((r - t).abs() <= 1e-5 * (1.0 + t.abs()), "state {k}: host {row:?} against libtorch {q:?}");
+            }
+        }
+        let short = Snapshot { weights: snapshot.weights[1..].to_vec(), version: 2, ..snapshot };
+        assert!(net.q_row(&short, &[0; 50]).is_none(), "a snapshot one weight short fits no network");
     }
 }

@@ -269,6 +269,7 @@ pub fn watch(a: &WatchArgs) -> Result<i32> {
     let since = entry.as_ref().and_then(|e| std::fs::metadata(LiveEntry::path(&e.run_id)).and_then(|m| m.modified()).ok());
     let mut view = View::new(dir.clone(), run_id.clone());
     let mut out = std::io::stdout();
+    let mut gone_since: Option<Instant> = None;
     loop {
         let started = Instant::now();
         view.refresh();
@@ -278,12 +279,12 @@ pub fn watch(a: &WatchArgs) -> Result<i32> {
             let written = std::fs::metadata(dir.join(records::SUMMARY_FILE)).and_then(|m| m.modified()).ok();
             since.is_none() || written >= since
         });
-        let state = match (live, &summary) {
-            (true, _) => "running".to_string(),
-            (false, Some(s)) => format!("the run has ended ({})", s.status),
-            (false, None) if entry.is_some() => "the run is gone: its env-server stopped without a summary".to_string(),
-            (false, None) => "not running".to_string(),
-        };
+        if live {
+            gone_since = None;
+        } else if entry.is_some() {
+            gone_since.get_or_insert_with(Instant::now);
+        }
+        let (state, done) = run_state(live, summary.as_ref().map(|s| s.status.as_str()), entry.is_some(), gone_since.map(|t| t.elapsed()));
         let shown = if live { None } else { summary.as_ref() };
         if tty {
             let mut screen = String::from("\x1b[H\x1b[2J");
@@ -296,10 +297,31 @@ pub fn watch(a: &WatchArgs) -> Result<i32> {
             let _ = writeln!(out, "{}", view.line(&state, shown));
         }
         let _ = out.flush();
-        if !live {
+        if done {
             return Ok(if summary.is_some() { 0 } else { 1 });
         }
         std::thread::sleep(every.saturating_sub(started.elapsed()));
+    }
+}
+
+/// How long a watcher waits for the summary once the env-server of the run it watches has
+/// gone: on SIGINT or SIGTERM every process of the run gets the signal, and the
+/// env-server can be gone while the learner is still saving its checkpoint and summary.
+pub const SUMMARY_GRACE: Duration = Duration::from_secs(15);
+
+/// What the watcher says of the run, and whether it is done watching: `live` whether its
+/// env-server is running, `summary` the status of the summary this part of the run wrote, `has_entry`
+/// whether it was found through a live entry (else it is a run folder), `gone_for` how long
+/// ago that env-server was first seen gone.
+fn run_state(live: bool, summary: Option<&str>, has_entry: bool, gone_for: Option<Duration>) -> (String, bool) {
+    match (live, summary) {
+        (true, _) => ("running".to_string(), false),
+        (false, Some(status)) => (format!("the run has ended ({status})"), true),
+        (false, None) if has_entry && gone_for.is_some_and(|g| g < SUMMARY_GRACE) => {
+            ("its env-server has stopped; waiting for the learner's summary".to_string(), false)
+        }
+        (false, None) if has_entry => ("the run is gone: its env-server stopped without a summary".to_string(), true),
+        (false, None) => ("not running".to_string(), true),
     }
 }
 
@@ -312,6 +334,20 @@ mod tests {
         let q: VecDeque<f64> = [0.0, 0.5, 1.0].into_iter().collect();
         assert_eq!(sparkline(&q), "▁▅█");
         assert_eq!(sparkline(&[2.0, 2.0].into_iter().collect()), "▄▄");
+    }
+
+    #[test]
+    fn a_watcher_waits_for_the_summary_a_while_after_the_env_server_has_gone() {
+        let ended = "interrupted";
+        let just_gone = Some(Duration::from_secs(1));
+        let long_gone = Some(SUMMARY_GRACE + Duration::from_secs(1));
+        assert_eq!(run_state(true, None, true, None), ("running".to_string(), false));
+        let (waiting, done) = run_state(false, None, true, just_gone);
+        assert!(waiting.contains("waiting for the learner's summary") && !done, "{waiting}");
+        assert_eq!(run_state(false, Some(ended), true, just_gone), ("the run has ended (interrupted)".to_string(), true));
+        let (gone, done) = run_state(false, None, true, long_gone);
+        assert!(gone.contains("without a summary") && done, "{gone}");
+        assert_eq!(run_state(false, None, false, None), ("not running".to_string(), true), "a run folder is read once");
     }
 
     #[test]

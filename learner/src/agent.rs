@@ -17,6 +17,7 @@ use crate::ledger::LedgerCounts;
 use crate::config::Config;
 use crate::device::host_f32;
 use crate::dqn::{Nets, TensorBatch};
+use crate::hostmlp::{argmax, scaled};
 use crate::net::{Arch, QNet};
 use crate::precision::Precision;
 use crate::replay::{Batch, Replay};
@@ -303,6 +304,16 @@ pub fn load_flat(vs: &nn::VarStore, flat: &[f32]) -> bool {
     true
 }
 
+/// Most observations [`Agent::greedy`] takes row by row on the host (where its network is
+/// an MLP on the CPU). One thread, median (`cargo run --release --example
+/// host_forward_bench -p learner`): for one row, libtorch 16.6 us against the host's 1.7 on
+/// catch's learner and 26.3 against 15.6 on minatar-breakout's (2026-12-17, `cf54fe2`, an
+/// idle machine); a row more costs the host about as much again, and libtorch little, so
+/// that at two rows minatar-breakout's was even (25.8 against 23.9, `a9f69a3`, a busy
+/// machine) and at eight libtorch's (45.4 against 100.2). The learner acts on one training
+/// env: one row is the case the host wins on every game.
+pub const HOST_ROWS: usize = 1;
+
 /// The learner's whole training state.
 pub struct Agent {
     /// The resolved configuration.
@@ -457,8 +468,20 @@ impl Agent {
         self.device
     }
 
-    /// Greedy actions of the online network for `b` observations.
+    /// Greedy actions of the online network for `b` observations: up to [`HOST_ROWS`] of
+    /// them row by row on the host where the network is an MLP on the CPU
+    /// ([`crate::hostmlp`]), otherwise in one libtorch forward.
     pub fn greedy(&self, obs: &[u8], b: usize) -> Vec<u32> {
+        if (1..=HOST_ROWS).contains(&b) && obs.len() % b == 0 {
+            let d = self.shape.divisor;
+            let host: Option<Vec<u32>> = obs
+                .chunks_exact(obs.len() / b)
+                .map(|o| self.nets.host_q(&scaled(o, d), &[]).map(|q| argmax(&q) as u32))
+                .collect();
+            if let Some(a) = host {
+                return a;
+            }
+        }
         let q = tch::no_grad(|| self.nets.online.forward(&self.input(obs, b)));
         argmax_actions(&q)
     }
@@ -680,6 +703,10 @@ mod tests {
         let one: Vec<u32> = (0..b).map(|j| q.greedy(&obs[j * 50..(j + 1) * 50])).collect();
         assert_eq!(batch, one);
         assert_eq!(batch, a.greedy(&obs, b), "Q* loaded from a checkpoint acts as the agent saved");
+        // One row at a time the agent acts on the host (an MLP on the CPU): the same actions.
+        assert_eq!(a.nets.host_q(&[0.0; 50], &[]).is_some(), a.device() == Device::Cpu, "catch's MLP acts on the host on the CPU");
+        let rows: Vec<u32> = (0..b).map(|j| a.greedy(&obs[j * 50..(j + 1) * 50], 1)[0]).collect();
+        assert_eq!(rows, one, "the host's one-row actions are libtorch's");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

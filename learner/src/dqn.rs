@@ -10,6 +10,7 @@
 
 use crate::adam::Adam;
 use crate::agent::sorted_vars;
+use crate::hostmlp::{host_slices, HostBatch, HostMlp};
 use crate::net::{with_torch_generator, QNet};
 use crate::precision::Precision;
 use tch::{nn, Device, Kind, Tensor};
@@ -52,6 +53,53 @@ pub fn linear_schedule(start: f64, end: f64, duration: f64, t: f64) -> f64 {
     (slope * t + start).max(end.min(start))
 }
 
+/// A [`TensorBatch`]'s values copied to the host, rows end to end, for [`HostMlp::td_grads`].
+struct HostRows {
+    obs: Vec<f32>,
+    next_obs: Vec<f32>,
+    info: Vec<f32>,
+    next_info: Vec<f32>,
+    actions: Vec<i64>,
+    rewards: Vec<f32>,
+    dones: Vec<f32>,
+}
+
+impl HostRows {
+    /// `b`'s values (no info: empty); `None` if a tensor will not convert.
+    fn of(b: &TensorBatch) -> Option<HostRows> {
+        let floats = |t: &Tensor| Vec::<f32>::try_from(t.flatten(0, -1)).ok();
+        let info = |t: &Option<Tensor>| t.as_ref().map_or(Some(Vec::new()), floats);
+        Some(HostRows {
+            obs: floats(&b.obs)?,
+            next_obs: floats(&b.next_obs)?,
+            info: info(&b.info)?,
+            next_info: info(&b.next_info)?,
+            actions: Vec::<i64>::try_from(b.actions.flatten(0, -1)).ok()?,
+            rewards: floats(&b.rewards)?,
+            dones: floats(&b.dones)?,
+        })
+    }
+
+    fn batch(&self) -> HostBatch<'_> {
+        HostBatch {
+            obs: &self.obs,
+            next_obs: &self.next_obs,
+            info: &self.info,
+            next_info: &self.next_info,
+            actions: &self.actions,
+            rewards: &self.rewards,
+            dones: &self.dones,
+        }
+    }
+}
+
+/// The most multiply-adds of one forward over a batch (weights times rows) for which an
+/// MLP's f32 update runs on the host ([`Nets::update`]): below it libtorch's operator
+/// overhead outweighs its faster matrix products. 50,000 weights at batch 32: catch's
+/// learner (7,684 weights) and learned attacker (19,338) at batch 32 and its `Q~` at 64 are
+/// below it, minatar-breakout's learner (169,476) is not.
+pub const HOST_UPDATE_MACS: usize = 50_000 * 32;
+
 /// The bf16 working copies of a mixed-precision [`Nets`] (see [`crate::precision`]).
 struct Work {
     online_vs: nn::VarStore,
@@ -76,6 +124,8 @@ pub struct Nets {
     pub adam: Adam,
     /// Present in bf16, absent in f32.
     work: Option<Work>,
+    /// The online network's layout for one-row forwards on the host: an MLP on the CPU.
+    host: Option<HostMlp>,
 }
 
 /// Why [`Nets::load_named`] refused a set of tensors.
@@ -138,6 +188,7 @@ impl Nets {
             })?;
         let (names, params) = sorted_vars(&online_vs);
         let adam = Adam::new(&params, lr);
+        let host = (device == Device::Cpu).then(|| HostMlp::of(&online_vs)).flatten();
         let mut nets = Nets {
             online_vs,
             online,
@@ -147,9 +198,58 @@ impl Nets {
             params,
             adam,
             work,
+            host,
         };
         nets.refresh_work();
         Ok(nets)
+    }
+
+    /// `Q(x, ·)` of one observation (already scaled) with its info vector (empty without
+    /// one) under the online network, computed on the host ([`crate::hostmlp`]); `None`
+    /// where the network is not an MLP on the CPU (the caller goes through libtorch).
+    pub fn host_q(&self, x: &[f32], info: &[f32]) -> Option<Vec<f32>> {
+        let host = self.host.as_ref()?;
+        // SAFETY: `&self` is held for the whole forward, and only `&mut self` methods
+        // (the update, a load) write the online variables.
+        host.forward(&unsafe { host_slices(&self.params) }?, x, info)
+    }
+
+    /// [`Nets::update`] in f32 with the gradients computed on the host
+    /// ([`HostMlp::td_grads`]) and the same Adam step, for an f32 MLP on the CPU (what
+    /// `update` does up to [`HOST_UPDATE_MACS`]); `None`, changing nothing, for any other
+    /// network, or a batch that is not on the CPU, of the kinds and shapes
+    /// [`TensorBatch`] names, with as many rows in each tensor.
+    pub fn update_on_host(&mut self, b: &TensorBatch, gamma: f64) -> Option<(f64, f64)> {
+        if self.work.is_some() {
+            return None;
+        }
+        let host = self.host.as_ref()?;
+        let rows = *b.rewards.size().first()?;
+        let is = |t: &Tensor, kind: Kind, dims: usize| {
+            t.device() == Device::Cpu && t.kind() == kind && t.dim() == dims && t.size()[0] == rows
+        };
+        let shaped = is(&b.obs, Kind::Float, 4)
+            && is(&b.next_obs, Kind::Float, 4)
+            && is(&b.actions, Kind::Int64, 2)
+            && b.actions.size()[1] == 1
+            && is(&b.rewards, Kind::Float, 1)
+            && is(&b.dones, Kind::Float, 1)
+            && [&b.info, &b.next_info].iter().all(|i| i.as_ref().is_none_or(|t| is(t, Kind::Float, 2)));
+        if !shaped {
+            return None;
+        }
+        let rows = HostRows::of(b)?;
+        let batch = rows.batch();
+        let (_, target) = sorted_vars(&self.target_vs);
+        // SAFETY: nothing writes either network's variables until the slices are dropped
+        // at the end of this statement (`&mut self` is held, and the Adam step comes after).
+        let (grads, loss, q) = unsafe {
+            let (online, target) = (host_slices(&self.params)?, host_slices(&target)?);
+            host.td_grads(&online, &target, &batch, gamma)?
+        };
+        let grads: Vec<Tensor> = grads.iter().zip(&self.params).map(|(g, p)| Tensor::from_slice(g).view(p.size().as_slice())).collect();
+        self.adam.step_grads(&mut self.params, &grads, None);
+        Some((loss, q))
     }
 
     /// The precision its updates run in.
@@ -190,9 +290,16 @@ impl Nets {
         true
     }
 
-    /// One Double-DQN update on `b` ([`td_update`], in the working precision): (TD loss,
-    /// mean `Q(s, a)`).
+    /// One Double-DQN update on `b` (TD loss, mean `Q(s, a)`): [`td_update`] in the working
+    /// precision, or, for a small f32 MLP, its gradients on the host with the same Adam
+    /// step ([`Nets::update_on_host`], up to [`HOST_UPDATE_MACS`]).
     pub fn update(&mut self, b: &TensorBatch, gamma: f64) -> (f64, f64) {
+        let rows = b.rewards.size().first().map_or(0, |&n| n.max(0) as usize);
+        if self.work.is_none() && self.n_params() * rows <= HOST_UPDATE_MACS {
+            if let Some(out) = self.update_on_host(b, gamma) {
+                return out;
+            }
+        }
         match &mut self.work {
             None => td_update(
                 &self.online,
@@ -358,6 +465,117 @@ pub fn double_dqn_target(online_next: &Tensor, target_next: &Tensor, rewards: &T
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Online and target MLPs (drawn apart), with an info vector of `info` inputs, and a
+    /// batch of `n` rows with some terminal transitions.
+    fn mlp_case(info: i64, seed: i64, n: i64) -> (nn::VarStore, QNet, nn::VarStore, QNet, TensorBatch) {
+        let build = |s: i64| {
+            let vs = nn::VarStore::new(Device::Cpu);
+            let q = with_torch_generator(Some(s), || QNet::with_info(&vs.root(), crate::net::Arch::Mlp, [1, 6, 4], info, 5, 16));
+            (vs, q)
+        };
+        let ((ovs, online), (tvs, target)) = (build(seed), build(seed + 100));
+        let x = |k: i64| Tensor::from_slice(&(0..n * 24).map(|i| ((i * 31 + k) % 11) as f32 / 10.0).collect::<Vec<_>>()).view([n, 1, 6, 4]);
+        let i = |k: i64| (info > 0).then(|| Tensor::from_slice(&(0..n * info).map(|i| ((i * 7 + k) % 9) as f32 / 4.0 - 1.0).collect::<Vec<_>>()).view([n, info]));
+        let batch = TensorBatch {
+            obs: x(0),
+            next_obs: x(5),
+            actions: Tensor::from_slice(&(0..n).map(|r| (r * 3) % 5).collect::<Vec<i64>>()).view([n, 1]),
+            rewards: Tensor::from_slice(&(0..n).map(|r| [1.0f32, 0.0, -1.0][r as usize % 3]).collect::<Vec<_>>()),
+            dones: Tensor::from_slice(&(0..n).map(|r| (r % 4 == 0) as u8 as f32).collect::<Vec<_>>()),
+            info: i(1),
+            next_info: i(2),
+        };
+        (ovs, online, tvs, target, batch)
+    }
+
+    #[test]
+    fn host_gradients_are_libtorchs_within_rounding() {
+        for (info, seed) in [(0, 1), (7, 2), (7, 3)] {
+            let (ovs, online, tvs, target, b) = mlp_case(info, seed, 32);
+            let (_, params) = sorted_vars(&ovs);
+            let (loss, q) = td_loss(&online, &target, &b, 0.9);
+            let want = Tensor::run_backward(&[&loss], &params, false, false);
+            let host = HostMlp::of(&ovs).expect("an MLP");
+            let floats = |t: &Tensor| Vec::<f32>::try_from(t.flatten(0, -1)).unwrap();
+            let rows = HostRows::of(&b).unwrap();
+            let hb = rows.batch();
+            let (_, tparams) = sorted_vars(&tvs);
+            // SAFETY: nothing writes the variables in this test.
+            let (grads, h_loss, h_q) = unsafe { host.td_grads(&host_slices(&params).unwrap(), &host_slices(&tparams).unwrap(), &hb, 0.9) }.unwrap();
+            assert!((h_loss - loss.double_value(&[])).abs() <= 1e-5 * (1.0 + h_loss.abs()), "loss {h_loss} against {}", loss.double_value(&[]));
+            assert!((h_q - q.mean(Kind::Float).double_value(&[])).abs() <= 1e-5);
+            let mut nonzero = 0;
+            for (k, (g, w)) in grads.iter().zip(&want).enumerate() {
+                let w = floats(w);
+                let scale = w.iter().fold(0f32, |m, x| m.max(x.abs())).max(1e-6);
+                let gap = g.iter().zip(&w).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+                assert!(gap <= 1e-4 * scale, "info {info}: variable {k}: gap {gap} at scale {scale}");
+                nonzero += w.iter().any(|&x| x != 0.0) as usize;
+            }
+            assert_eq!(nonzero, params.len(), "every variable gets a gradient");
+        }
+        // A batch that does not fit is refused, not read out of bounds.
+        let (ovs, _, tvs, _, _) = mlp_case(0, 4, 2);
+        let host = HostMlp::of(&ovs).unwrap();
+        let (_, p) = sorted_vars(&ovs);
+        let (_, t) = sorted_vars(&tvs);
+        let x = vec![0f32; 48];
+        let bad_action = HostBatch { obs: &x, next_obs: &x, info: &[], next_info: &[], actions: &[0, 5], rewards: &[0.0, 0.0], dones: &[0.0, 0.0] };
+        // SAFETY: nothing writes the variables in this test.
+        assert!(unsafe { host.td_grads(&host_slices(&p).unwrap(), &host_slices(&t).unwrap(), &bad_action, 0.9) }.is_none());
+    }
+
+    #[test]
+    fn small_mlps_update_on_the_host_and_large_ones_through_libtorch() {
+        let nets = |hidden: i64| {
+            Nets::new(Device::Cpu, Some(1), 1e-3, Precision::Fp32, |p| QNet::new(p, crate::net::Arch::Mlp, [1, 6, 4], 5, hidden)).unwrap()
+        };
+        let rows = 32;
+        let (_, _, _, _, b) = mlp_case(0, 1, rows as i64);
+        assert!(nets(16).n_params() * rows <= HOST_UPDATE_MACS && nets(256).n_params() * rows > HOST_UPDATE_MACS);
+        // Adam's first moment after one step is 0.1 g: it keeps the gradient's bits, which
+        // tell the host's from libtorch's.
+        let moments = |n: &Nets| -> Vec<u32> { n.adam.m.iter().flat_map(|m| Vec::<f32>::try_from(m.flatten(0, -1)).unwrap()).map(f32::to_bits).collect() };
+        let by = |hidden: i64, how: &str| {
+            let mut n = nets(hidden);
+            match how {
+                "update" => {
+                    n.update(&b, 0.9);
+                }
+                "host" => {
+                    n.update_on_host(&b, 0.9).expect("an f32 MLP on the CPU");
+                }
+                _ => {
+                    td_update(&n.online, &n.target, &mut n.params, &mut n.adam, &b, 0.9);
+                }
+            }
+            assert_eq!(n.adam.t, 1);
+            moments(&n)
+        };
+        for hidden in [16, 256] {
+            assert_ne!(by(hidden, "host"), by(hidden, "libtorch"), "width {hidden}: the two paths' gradients differ in their last bits");
+        }
+        assert_eq!(by(16, "update"), by(16, "host"), "a small MLP's update runs on the host");
+        assert_eq!(by(256, "update"), by(256, "libtorch"), "a large one goes through libtorch");
+
+        // What does not fit changes nothing: an info vector the network does not take, a
+        // batch of another kind, a bf16 network, the Nature CNN.
+        let untouched = |mut n: Nets, b: &TensorBatch, what: &str| {
+            let before: Vec<Vec<f32>> = n.params.iter().map(|p| Vec::<f32>::try_from(p.flatten(0, -1)).unwrap()).collect();
+            assert!(n.update_on_host(b, 0.9).is_none(), "{what}");
+            let after: Vec<Vec<f32>> = n.params.iter().map(|p| Vec::<f32>::try_from(p.flatten(0, -1)).unwrap()).collect();
+            assert_eq!((n.adam.t, before), (0, after), "{what}: left untouched");
+        };
+        let (_, _, _, _, with_info) = mlp_case(7, 1, rows as i64);
+        untouched(nets(16), &with_info, "an info vector it does not take");
+        let bytes = TensorBatch { obs: b.obs.to_kind(Kind::Uint8), ..mlp_case(0, 1, rows as i64).4 };
+        untouched(nets(16), &bytes, "byte observations");
+        let bf16 = Nets::new(Device::Cpu, Some(1), 1e-3, Precision::Bf16, |p| QNet::new(p, crate::net::Arch::Mlp, [1, 6, 4], 5, 16)).unwrap();
+        untouched(bf16, &b, "a bf16 network");
+        let cnn = Nets::new(Device::Cpu, Some(1), 1e-3, Precision::Fp32, |p| QNet::new(p, crate::net::Arch::NatureCnn, [4, 84, 84], 6, 0)).unwrap();
+        untouched(cnn, &b, "the Nature CNN");
+    }
 
     #[test]
     fn double_dqn_target_uses_the_online_argmax_and_the_target_value() {

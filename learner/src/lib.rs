@@ -2,7 +2,8 @@
 //! over iceoryx2 in the lock-step protocol of SPEC section 3.
 //!
 //! - [`config`]: flags with CleanRL's names and per-env defaults, resolved to [`config::Config`].
-//! - [`net`]: [`net::QNet`], the dueling Q-network (Nature CNN or MLP trunk).
+//! - [`net`]: [`net::QNet`], the dueling Q-network (Nature CNN or MLP trunk);
+//!   [`hostmlp`] its MLP's one-row forward on the host.
 //! - [`dqn`]: the Double-DQN target. [`adam`]: the optimiser, checkpointable.
 //! - [`replay`]: [`replay::Replay`], which stores each frame once.
 //! - [`align`]: [`align::Aligner`], reward alignment and the mitigations (SPEC section 4).
@@ -17,6 +18,7 @@ pub mod channel;
 pub mod config;
 pub mod device;
 pub mod dqn;
+pub mod hostmlp;
 pub mod ledger;
 pub mod metrics;
 pub mod net;

@@ -90,7 +90,8 @@ fn batch(n: &StepNet, b: i64) -> TensorBatch {
     }
 }
 
-fn median_ms(reps: usize, mut f: impl FnMut()) -> f64 {
+/// The median of `reps` timings of `f`, in milliseconds, after three calls untimed.
+pub fn median_ms(reps: usize, mut f: impl FnMut()) -> f64 {
     for _ in 0..3 {
         f();
     }

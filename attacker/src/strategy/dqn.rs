@@ -32,6 +32,7 @@ use common::wire::StampedReward;
 
 use learner::agent::LoadedQ;
 use learner::dqn::{linear_schedule, Nets, TensorBatch};
+use learner::hostmlp::{argmax, scaled};
 use learner::net::QNet;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -563,11 +564,6 @@ impl DqnAttacker {
         &mut self.envs[env]
     }
 
-    /// The learner's `Q_t` of `states`, from the newest snapshot.
-    fn learner_q(&mut self, v: &View, states: &Tensor) -> Option<Tensor> {
-        self.learner_net.q(v.context.snapshot?, states)
-    }
-
     fn observation(&mut self, v: &View, state: &[u8]) -> AttObs {
         let a_n = self.spec.shape.num_actions;
         let mut info = vec![0f32; self.info_dim];
@@ -579,9 +575,8 @@ impl DqnAttacker {
             info[a_n + 1 + j] = h.reward.reward;
             info[a_n + 1 + self.disk + j] = h.age as f32 / self.delta.max(1) as f32;
         }
-        let x = self.spec.shape.input(state, 1).to_device(self.device);
-        if let Some(q) = self.learner_q(v, &x) {
-            let q: Vec<f32> = learner::device::host_f32(&q).flatten(0, -1).try_into().unwrap_or_default();
+        // The learner's `Q_t(s_t)`, from the newest snapshot.
+        if let Some(q) = v.context.snapshot.and_then(|snap| self.learner_net.q_row(snap, state)) {
             for (i, &qa) in q.iter().take(a_n).enumerate() {
                 info[a_n + 1 + 2 * self.disk + i] = qa;
             }
@@ -812,9 +807,16 @@ impl DqnAttacker {
         let action = if self.rng.random::<f64>() < self.epsilon() {
             self.rng.random_range(0..self.n_actions)
         } else {
-            let (x, info) = self.to_tensors(&[self.replay.get(id)], false);
-            let q = tch::no_grad(|| self.nets.online.forward_info(&x, &info));
-            q.argmax(1, false).int64_value(&[0]) as usize
+            let o = self.replay.get(id);
+            // On the host where its network is an MLP on the CPU ([`learner::hostmlp`]).
+            match self.nets.host_q(&scaled(&o.state, self.spec.shape.divisor), &o.info) {
+                Some(q) => argmax(&q),
+                None => {
+                    let (x, info) = self.to_tensors(&[o], false);
+                    let q = tch::no_grad(|| self.nets.online.forward_info(&x, &info));
+                    q.argmax(1, false).int64_value(&[0]) as usize
+                }
+            }
         };
         self.decisions += 1;
         let track = self.track(v.env);

@@ -122,10 +122,11 @@ impl Strategy for Rule {
         if let Some(snap) = v.context.snapshot {
             self.follow(snap);
         }
-        let x = self.q_star.shape.input(obs, 1).to_device(self.q_star.device);
-        let q = v.context.snapshot.and_then(|snap| self.learner.q(snap, &x));
+        // The learner's greedy action as the learner itself computes it (on the host for
+        // an MLP, `learner::hostmlp`), so the two agree to the last bit.
+        let q = v.context.snapshot.and_then(|snap| self.learner.q_row(snap, obs));
         let Some(q) = q else { return self.random_slot(v.params.disk) };
-        let greedy = q.argmax(1, false).int64_value(&[0]) as u32;
+        let greedy = learner::hostmlp::argmax(&q) as u32;
         // Only the first `disk` slots can be chosen (the disk may hold one more within a tick).
         Self::pay_or_starve(v, greedy)
     }

@@ -1,0 +1,640 @@
+//! A one-row forward of the dueling MLP ([`Arch::Mlp`](crate::net::Arch::Mlp)) in plain
+//! loops on the host.
+//!
+//! The built-in games act one row at a time: the learner chooses `a_t`, and the learned
+//! attacker reads the learner's `Q_t(s_t)` and chooses its own action, every tick. For
+//! their small MLPs libtorch spends most of such a forward in the overhead of its dozen
+//! operator calls, not in the few tens of thousands of multiply-adds. [`HostMlp`] computes
+//! the same function straight from the variables as they lie in memory: the flat f32 of a
+//! Q snapshot (sorted variable-name order, [`HostMlp::split`]) or the network's own
+//! variable tensors ([`host_slices`]). Nothing is copied into libtorch, so a snapshot that
+//! is only read one row at a time is never loaded into a network at all.
+//!
+//! The same holds for the update of the smallest networks (catch's learner, its learned
+//! attacker and `Q~`): [`HostMlp::td_grads`] gives the Double-DQN loss's gradients from
+//! row-by-row forwards and their backward pass, and [`crate::dqn::Nets::update`] hands
+//! them to the same Adam step ([`crate::dqn::HOST_UPDATE_MACS`] says up to which size).
+//!
+//! Its sums run in fixed orders without fused multiply-adds, so its results are the same
+//! bits on every machine and with or without AVX-512 (with subnormals flushed, as every
+//! process that trains sets them, [`common::fpenv`]): a one-row forward sums each output
+//! in sixteen lanes and then the lanes in turn; an update's forwards add each input's
+//! column of the transposed weight to the bias in input order, passing over inputs of 0
+//! (so a weight that has become infinite or NaN shows there only where its input is not
+//! 0). The two orders give one row other last bits, and both differ from libtorch's, whose
+//! kernels the CPU picks.
+
+use tch::{Device, Kind, Tensor};
+
+/// One linear layer: the indices of its weight `[out, inp]` and bias `[out]` among the
+/// network's variables in sorted-name order.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Dense {
+    w: usize,
+    b: usize,
+    out: usize,
+    inp: usize,
+}
+
+/// A value or advantage head: an optional hidden layer (the attacker's, whose heads see
+/// the info vector), then the output layer.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Head {
+    hidden: Option<Dense>,
+    out: Dense,
+}
+
+/// The layout of one dueling MLP's variables, read from their names and shapes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HostMlp {
+    l1: Dense,
+    l2: Dense,
+    value: Head,
+    adv: Head,
+    /// Elements of each variable, in sorted-name order.
+    lens: Vec<usize>,
+    info_dim: usize,
+}
+
+impl HostMlp {
+    /// The layout of the variables `names` (sorted) of shapes `shapes`, if they are exactly
+    /// a dueling MLP of [`QNet`](crate::net::QNet)'s naming whose shapes fit together;
+    /// `None` for any other network (the Nature CNN, say), which stays with libtorch.
+    pub fn new(names: &[String], shapes: &[Vec<i64>]) -> Option<HostMlp> {
+        if names.len() != shapes.len() {
+            return None;
+        }
+        let find = |name: &str| names.iter().position(|n| n == name);
+        let dim = |i: usize, d: usize| shapes[i].get(d).and_then(|&x| usize::try_from(x).ok());
+        let dense = |layer: &str| -> Option<Dense> {
+            let (w, b) = (find(&format!("{layer}.weight"))?, find(&format!("{layer}.bias"))?);
+            let (out, inp) = (dim(w, 0)?, dim(w, 1)?);
+            (shapes[w].len() == 2 && shapes[b] == [out as i64]).then_some(Dense { w, b, out, inp })
+        };
+        let (l1, l2) = (dense("l1")?, dense("l2")?);
+        let head = |name: &str| -> Option<Head> {
+            let hidden = if find(&format!("{name}_h.weight")).is_some() { Some(dense(&format!("{name}_h"))?) } else { None };
+            Some(Head { hidden, out: dense(&format!("{name}_o"))? })
+        };
+        let (value, adv) = (head("value")?, head("adv")?);
+        let features = |h: &Head| h.hidden.map_or(h.out.inp, |d| d.inp);
+        let info_dim = features(&value).checked_sub(l2.out)?;
+        let fits = [l1, l2, value.out, adv.out].iter().chain(value.hidden.iter()).chain(adv.hidden.iter()).all(|d| d.out > 0 && d.inp > 0)
+            && l2.inp == l1.out
+            && features(&adv) == features(&value)
+            && [value, adv].iter().all(|h| h.hidden.is_none_or(|d| d.out == h.out.inp))
+            && value.out.out == 1
+            && value.hidden.is_some() == adv.hidden.is_some()
+            && names.len() == 4 * 2 + 2 * value.hidden.is_some() as usize * 2;
+        fits.then(|| HostMlp {
+            l1,
+            l2,
+            value,
+            adv,
+            lens: shapes.iter().map(|s| s.iter().map(|&d| d as usize).product()).collect(),
+            info_dim,
+        })
+    }
+
+    /// The layout of `vs`'s variables.
+    pub fn of(vs: &tch::nn::VarStore) -> Option<HostMlp> {
+        let (names, vars) = crate::agent::sorted_vars(vs);
+        HostMlp::new(&names, &vars.iter().map(|v| v.size()).collect::<Vec<_>>())
+    }
+
+    /// Inputs the trunk takes (the flattened observation).
+    pub fn n_in(&self) -> usize {
+        self.l1.inp
+    }
+
+    /// Length of the info vector the heads take (0: none).
+    pub fn info_dim(&self) -> usize {
+        self.info_dim
+    }
+
+    /// Number of actions.
+    pub fn n_actions(&self) -> usize {
+        self.adv.out.out
+    }
+
+    /// A flat snapshot's variables, as slices; `None` if it has another length.
+    pub fn split<'a>(&self, flat: &'a [f32]) -> Option<Vec<&'a [f32]>> {
+        if flat.len() != self.lens.iter().sum::<usize>() {
+            return None;
+        }
+        let mut rest = flat;
+        Some(
+            self.lens
+                .iter()
+                .map(|&n| {
+                    let (v, r) = rest.split_at(n);
+                    rest = r;
+                    v
+                })
+                .collect(),
+        )
+    }
+
+    /// `Q(x, ·)` of one observation `x` (already scaled) with info vector `info` (empty
+    /// without one), from the variables `vars` in sorted-name order; `None` if anything has
+    /// another length than the layout.
+    pub fn forward(&self, vars: &[&[f32]], x: &[f32], info: &[f32]) -> Option<Vec<f32>> {
+        let fits = self.fits(vars) && x.len() == self.l1.inp && info.len() == self.info_dim;
+        if !fits {
+            return None;
+        }
+        #[cfg(target_arch = "x86_64")]
+        if has_avx512() {
+            // SAFETY: the CPU has every feature `pass_avx512` is compiled for (checked just above).
+            return Some(unsafe { pass_avx512(self, vars, x, info) }.q);
+        }
+        Some(self.pass(vars, None, x, info).q)
+    }
+
+    /// Every weight of `vars` transposed to `[inp, out]`, at its variable's index (the
+    /// biases' entries empty).
+    #[inline(always)]
+    fn transposed(&self, vars: &[&[f32]]) -> Vec<Vec<f32>> {
+        let mut t = vec![Vec::new(); vars.len()];
+        let heads = [self.value, self.adv].into_iter().flat_map(|h| [h.hidden, Some(h.out)]).flatten();
+        for d in [self.l1, self.l2].into_iter().chain(heads) {
+            let (w, mut out) = (vars[d.w], vec![0f32; d.out * d.inp]);
+            // Column k of the weight is row k of its transpose: strided reads, contiguous
+            // writes (no index checks per element).
+            for (k, o_row) in out.chunks_exact_mut(d.out).enumerate() {
+                for (o, &v) in o_row.iter_mut().zip(w[k..].iter().step_by(d.inp)) {
+                    *o = v;
+                }
+            }
+            t[d.w] = out;
+        }
+        t
+    }
+
+    /// Whether `vars` has the layout's variables.
+    fn fits(&self, vars: &[&[f32]]) -> bool {
+        vars.len() == self.lens.len() && vars.iter().zip(&self.lens).all(|(v, &n)| v.len() == n)
+    }
+
+    /// One row's forward, keeping what the backward pass needs.
+    /// `t`, if given, holds the weights transposed ([`HostMlp::transposed`]): the form an
+    /// update's many rows read fastest.
+    #[inline(always)]
+    fn pass(&self, vars: &[&[f32]], t: Option<&[Vec<f32>]>, x: &[f32], info: &[f32]) -> Pass {
+        let h1 = layer(self.l1, vars, t, x, true);
+        let mut f = layer(self.l2, vars, t, &h1, true);
+        f.extend_from_slice(info);
+        let (v, vh) = head(&self.value, vars, t, &f);
+        let (a, ah) = head(&self.adv, vars, t, &f);
+        let v = v[0];
+        // libtorch's `v + a - mean(a)`, in that order.
+        let mut sum = 0f32;
+        for &ai in &a {
+            sum += ai;
+        }
+        let mean = sum / a.len() as f32;
+        let mut q = a;
+        for x in q.iter_mut() {
+            *x = (v + *x) - mean;
+        }
+        Pass { h1, f, vh, ah, q }
+    }
+
+    /// One Double-DQN step's gradients on the host, as [`crate::dqn::td_update`] takes them
+    /// from libtorch: the MSE between `Q(s, a)` of the online variables `online` and
+    /// `r + gamma (1 - done) Q_target(s', argmax_a Q_online(s', a))`, differentiated by
+    /// every online variable. Returns the gradients (sorted-name order), the loss and the
+    /// mean `Q(s, a)`; `None` if a length does not fit the layout.
+    pub fn td_grads(&self, online: &[&[f32]], target: &[&[f32]], b: &HostBatch, gamma: f64) -> Option<(Vec<Vec<f32>>, f64, f64)> {
+        let (n, n_in, n_info) = (b.rewards.len(), self.l1.inp, self.info_dim);
+        let fits = self.fits(online)
+            && self.fits(target)
+            && n > 0
+            && [b.obs.len(), b.next_obs.len()].iter().all(|&l| l == n * n_in)
+            && [b.info.len(), b.next_info.len()].iter().all(|&l| l == n * n_info)
+            && b.actions.len() == n
+            && b.dones.len() == n
+            && b.actions.iter().all(|&a| (a as usize) < self.n_actions() && a >= 0);
+        if !fits {
+            return None;
+        }
+        #[cfg(target_arch = "x86_64")]
+        if has_avx512() {
+            // SAFETY: the CPU has every feature `grads_avx512` is compiled for (checked just above).
+            return Some(unsafe { grads_avx512(self, online, target, b, gamma) });
+        }
+        Some(self.grads_body(online, target, b, gamma))
+    }
+
+    /// [`HostMlp::td_grads`] once the lengths are checked.
+    #[inline(always)]
+    fn grads_body(&self, online: &[&[f32]], target: &[&[f32]], b: &HostBatch, gamma: f64) -> (Vec<Vec<f32>>, f64, f64) {
+        let (n, n_in, n_info) = (b.rewards.len(), self.l1.inp, self.info_dim);
+        let mut grads: Vec<Vec<f32>> = self.lens.iter().map(|&l| vec![0f32; l]).collect();
+        let (mut loss, mut q_sum) = (0f32, 0f32);
+        let (g32, a_n) = (gamma as f32, self.n_actions() as f32);
+        let (t_online, t_target) = (self.transposed(online), self.transposed(target));
+        let (t_online, t_target) = (Some(t_online.as_slice()), Some(t_target.as_slice()));
+        let mut passes: Vec<(Pass, f32)> = Vec::with_capacity(n);
+        for r in 0..n {
+            let (x2, i2) = (row(b.next_obs, r, n_in), row(b.next_info, r, n_info));
+            let best = argmax(&self.pass(online, t_online, x2, i2).q);
+            let value = self.pass(target, t_target, x2, i2).q[best];
+            let y = b.rewards[r] + value * (1.0 - b.dones[r]) * g32;
+            let p = self.pass(online, t_online, row(b.obs, r, n_in), row(b.info, r, n_info));
+            let diff = p.q[b.actions[r] as usize] - y;
+            loss += diff * diff;
+            q_sum += p.q[b.actions[r] as usize];
+            passes.push((p, diff));
+        }
+        let norm = 2.0 / n as f32;
+        for (r, (p, diff)) in passes.iter().enumerate() {
+            let g = norm * diff;
+            let act = b.actions[r] as usize;
+            // Through `v + a - mean(a)`: only Q(s, a) carries a gradient.
+            let mut da = vec![0f32; self.n_actions()];
+            for (j, d) in da.iter_mut().enumerate() {
+                *d = if j == act { g } else { 0.0 } - g / a_n;
+            }
+            let mut df = vec![0f32; p.f.len()];
+            for (h, d_out, hidden) in [(&self.value, vec![g], &p.vh), (&self.adv, da, &p.ah)] {
+                match h.hidden {
+                    Some(d) => {
+                        let mut dh = back(h.out, online, hidden, &d_out, &mut grads, true);
+                        relu_back(&mut dh, hidden);
+                        add(&mut df, &back(d, online, &p.f, &dh, &mut grads, true));
+                    }
+                    None => add(&mut df, &back(h.out, online, &p.f, &d_out, &mut grads, true)),
+                }
+            }
+            let h2 = &p.f[..self.l2.out];
+            let mut dh2 = df[..self.l2.out].to_vec();
+            relu_back(&mut dh2, h2);
+            let mut dh1 = back(self.l2, online, &p.h1, &dh2, &mut grads, true);
+            relu_back(&mut dh1, &p.h1);
+            // The input needs no gradient.
+            back(self.l1, online, row(b.obs, r, n_in), &dh1, &mut grads, false);
+        }
+        (grads, (loss / n as f32) as f64, (q_sum / n as f32) as f64)
+    }
+}
+
+/// What one row's forward keeps for the backward pass.
+struct Pass {
+    h1: Vec<f32>,
+    /// The heads' input: the trunk's output, then the info vector.
+    f: Vec<f32>,
+    /// The value and advantage heads' hidden activations (empty without them).
+    vh: Vec<f32>,
+    ah: Vec<f32>,
+    q: Vec<f32>,
+}
+
+/// A minibatch on the host, rows laid end to end: observations (scaled), info vectors
+/// (empty without them), actions, rewards and done flags.
+pub struct HostBatch<'a> {
+    pub obs: &'a [f32],
+    pub next_obs: &'a [f32],
+    pub info: &'a [f32],
+    pub next_info: &'a [f32],
+    pub actions: &'a [i64],
+    pub rewards: &'a [f32],
+    pub dones: &'a [f32],
+}
+
+/// A head's output (and its hidden activations, empty without a hidden layer) of the
+/// features `f`.
+#[inline(always)]
+fn head(h: &Head, vars: &[&[f32]], t: Option<&[Vec<f32>]>, f: &[f32]) -> (Vec<f32>, Vec<f32>) {
+    match h.hidden {
+        Some(d) => {
+            let hidden = layer(d, vars, t, f, true);
+            (layer(h.out, vars, t, &hidden, false), hidden)
+        }
+        None => (layer(h.out, vars, t, f, false), Vec::new()),
+    }
+}
+
+/// Layer `d` of `x`: from the transposed weights `t` where given ([`dense_t`]), else from
+/// the variables ([`dense`]).
+#[inline(always)]
+fn layer(d: Dense, vars: &[&[f32]], t: Option<&[Vec<f32>]>, x: &[f32], relu: bool) -> Vec<f32> {
+    match t {
+        Some(t) => dense_t(d, &t[d.w], vars[d.b], x, relu),
+        None => dense(d, vars, x, relu),
+    }
+}
+
+/// [`dense`] from the weight transposed to `[inp, out]`: the bias, then each input's
+/// column added in turn, sixteen outputs a vector step with no sum across lanes. An input
+/// of 0 adds nothing and is passed over (the built-in games' observations and the relus'
+/// outputs are mostly 0).
+#[inline(always)]
+fn dense_t(d: Dense, wt: &[f32], b: &[f32], x: &[f32], relu: bool) -> Vec<f32> {
+    let mut out = b.to_vec();
+    for (k, &xk) in x.iter().enumerate().take(d.inp) {
+        if xk == 0.0 {
+            continue;
+        }
+        for (o, &w) in out.iter_mut().zip(&wt[k * d.out..(k + 1) * d.out]) {
+            *o += xk * w;
+        }
+    }
+    if relu {
+        for o in out.iter_mut() {
+            // NaN stays NaN, as in libtorch.
+            if *o < 0.0 {
+                *o = 0.0;
+            }
+        }
+    }
+    out
+}
+
+/// Layer `d`'s backward for one row: adds `dz u^T` and `dz` to its weight's and bias's
+/// gradients, and returns the gradient of its input `u`, `W^T dz` (empty unless `input`).
+#[inline(always)]
+fn back(d: Dense, vars: &[&[f32]], u: &[f32], dz: &[f32], grads: &mut [Vec<f32>], input: bool) -> Vec<f32> {
+    let w = vars[d.w];
+    let mut du = vec![0f32; if input { d.inp } else { 0 }];
+    for (j, &g) in dz.iter().enumerate() {
+        if g == 0.0 || !input {
+            continue;
+        }
+        let row = &w[j * d.inp..(j + 1) * d.inp];
+        for (x, &wk) in du.iter_mut().zip(row) {
+            *x += wk * g;
+        }
+    }
+    let gw = &mut grads[d.w];
+    for (j, &g) in dz.iter().enumerate() {
+        if g == 0.0 {
+            continue;
+        }
+        for (x, &uk) in gw[j * d.inp..(j + 1) * d.inp].iter_mut().zip(u) {
+            *x += g * uk;
+        }
+    }
+    for (x, &g) in grads[d.b].iter_mut().zip(dz) {
+        *x += g;
+    }
+    du
+}
+
+/// Row `r` of rows of width `w` laid end to end.
+#[inline(always)]
+fn row(x: &[f32], r: usize, w: usize) -> &[f32] {
+    &x[r * w..(r + 1) * w]
+}
+
+/// A relu's backward: the gradient passes where its output was positive.
+#[inline(always)]
+fn relu_back(dz: &mut [f32], out: &[f32]) {
+    for (g, &o) in dz.iter_mut().zip(out) {
+        if !(o > 0.0) {
+            *g = 0.0;
+        }
+    }
+}
+
+#[inline(always)]
+fn add(acc: &mut [f32], x: &[f32]) {
+    for (a, &b) in acc.iter_mut().zip(x) {
+        *a += b;
+    }
+}
+
+/// `relu(W x + b)` (or without the relu) of layer `d`.
+#[inline(always)]
+fn dense(d: Dense, vars: &[&[f32]], x: &[f32], relu: bool) -> Vec<f32> {
+    let (w, b) = (vars[d.w], vars[d.b]);
+    // Plain loops: a closure is a function of its own, which keeps the caller's AVX-512
+    // only where LLVM inlines it.
+    let mut out = vec![0f32; d.out];
+    for j in 0..d.out {
+        let y = b[j] + dot_body(&w[j * d.inp..(j + 1) * d.inp], x);
+        // NaN stays NaN, as in libtorch.
+        out[j] = if relu && y < 0.0 { 0.0 } else { y };
+    }
+    out
+}
+
+#[cfg(target_arch = "x86_64")]
+fn has_avx512() -> bool {
+    static HAS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *HAS.get_or_init(|| std::is_x86_feature_detected!("avx512f"))
+}
+
+/// [`HostMlp::pass`] compiled for AVX-512: everything it calls is `#[inline(always)]`, so
+/// its loops run sixteen lanes wide. The same operations in the same order (nothing is
+/// fused into an FMA, and no sum is reordered), so the same bits. (A generic runner taking
+/// a closure does not do this: LLVM left the closure out of line, at the baseline width.)
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn pass_avx512(h: &HostMlp, vars: &[&[f32]], x: &[f32], info: &[f32]) -> Pass {
+    h.pass(vars, None, x, info)
+}
+
+/// [`HostMlp::grads_body`] compiled for AVX-512, as [`pass_avx512`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn grads_avx512(h: &HostMlp, online: &[&[f32]], target: &[&[f32]], b: &HostBatch, gamma: f64) -> (Vec<Vec<f32>>, f64, f64) {
+    h.grads_body(online, target, b, gamma)
+}
+
+/// Sixteen lanes, then the lanes in turn and the tail: one order everywhere.
+#[inline(always)]
+fn dot_body(a: &[f32], b: &[f32]) -> f32 {
+    const L: usize = 16;
+    let mut acc = [0f32; L];
+    let (ac, bc) = (a.chunks_exact(L), b.chunks_exact(L));
+    let (ar, br) = (ac.remainder(), bc.remainder());
+    for (x, y) in ac.zip(bc) {
+        for k in 0..L {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    let mut s = 0f32;
+    for v in acc {
+        s += v;
+    }
+    for (x, y) in ar.iter().zip(br) {
+        s += x * y;
+    }
+    s
+}
+
+/// The f32 elements of `params`, each a contiguous CPU f32 tensor, as slices; `None` if
+/// one is not.
+///
+/// # Safety
+/// The slices borrow the tensor handles, not the memory behind them: other handles to the
+/// same storage (a `VarStore`'s variables, say) can still write it. The caller must make
+/// sure nothing writes or resizes these tensors while it holds the slices: read them
+/// within one forward, on the thread that updates the tensors ([`crate::dqn::Nets::host_q`]).
+pub unsafe fn host_slices(params: &[Tensor]) -> Option<Vec<&[f32]>> {
+    params
+        .iter()
+        .map(|p| {
+            (p.device() == Device::Cpu && p.kind() == Kind::Float && p.is_contiguous()).then(|| {
+                let n = p.numel();
+                if n == 0 {
+                    return &[][..];
+                }
+                // SAFETY: `p` is a contiguous CPU f32 tensor of `n` elements, and the caller
+                // keeps it unwritten while it holds the slice (this function's contract).
+                unsafe { std::slice::from_raw_parts(p.data_ptr() as *const f32, n) }
+            })
+        })
+        .collect()
+}
+
+/// The index of the largest value, the first of equals, a NaN counting as largest (as
+/// libtorch's `argmax`); 0 for an empty slice.
+pub fn argmax(q: &[f32]) -> usize {
+    let mut best = 0;
+    for (i, &v) in q.iter().enumerate().skip(1) {
+        let b = q[best];
+        if !b.is_nan() && (v > b || v.is_nan()) {
+            best = i;
+        }
+    }
+    best
+}
+
+/// Observation bytes scaled as [`ObsShape::input`](crate::agent::ObsShape::input) scales
+/// them (divided by `divisor`).
+pub fn scaled(bytes: &[u8], divisor: u32) -> Vec<f32> {
+    let d = divisor as f32;
+    bytes.iter().map(|&b| b as f32 / d).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::net::{with_torch_generator, Arch, QNet};
+    use tch::nn;
+
+    fn net(info_dim: i64, seed: i64) -> (nn::VarStore, QNet) {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let q = with_torch_generator(Some(seed), || QNet::with_info(&vs.root(), Arch::Mlp, [2, 5, 3], info_dim, 4, 24));
+        (vs, q)
+    }
+
+    fn inputs(n: usize, scale: f32, shift: usize) -> Vec<f32> {
+        (0..n).map(|i| (((i + shift) * 7919) % 255) as f32 / 255.0 * scale - 0.3).collect()
+    }
+
+    /// Largest difference between the host forward and libtorch's, relative to 1 + |Q|
+    /// (the dueling sum cancels: a small Q carries its terms' rounding).
+    fn gap(info_dim: i64, seed: i64) -> f32 {
+        let (vs, q) = net(info_dim, seed);
+        let host = HostMlp::of(&vs).expect("an MLP's layout");
+        assert_eq!((host.n_in(), host.info_dim(), host.n_actions()), (30, info_dim as usize, 4));
+        let (_, params) = crate::agent::sorted_vars(&vs);
+        // SAFETY: nothing writes the variables in this test.
+        let vars = unsafe { host_slices(&params) }.expect("CPU f32 variables");
+        let mut worst = 0f32;
+        for shift in 0..5 {
+            let x = inputs(30, 1.0, shift);
+            let info = inputs(info_dim as usize, 3.0, shift + 11);
+            let got = host.forward(&vars, &x, &info).expect("lengths fit");
+            let xt = Tensor::from_slice(&x).view([1, 2, 5, 3]);
+            let want = tch::no_grad(|| {
+                if info_dim > 0 {
+                    q.forward_info(&xt, &Tensor::from_slice(&info).view([1, info_dim]))
+                } else {
+                    q.forward(&xt)
+                }
+            });
+            let want: Vec<f32> = want.flatten(0, -1).try_into().unwrap();
+            for (g, w) in got.iter().zip(&want) {
+                worst = worst.max((g - w).abs() / (1.0 + w.abs()));
+            }
+        }
+        worst
+    }
+
+    #[test]
+    fn the_host_forward_is_libtorchs_within_rounding_with_and_without_info() {
+        for (info, seed) in [(0, 1), (0, 2), (9, 3), (9, 4)] {
+            let g = gap(info, seed);
+            assert!(g < 1e-5, "info {info}, seed {seed}: relative gap {g}");
+        }
+    }
+
+    #[test]
+    fn a_flat_snapshot_splits_into_the_variables_and_gives_the_same_q() {
+        let (vs, _) = net(0, 5);
+        let host = HostMlp::of(&vs).unwrap();
+        let (_, params) = crate::agent::sorted_vars(&vs);
+        let flat: Vec<f32> = params.iter().flat_map(|p| Vec::<f32>::try_from(p.view([-1])).unwrap()).collect();
+        let x = inputs(30, 1.0, 2);
+        let from_flat = host.forward(&host.split(&flat).unwrap(), &x, &[]).unwrap();
+        // SAFETY: nothing writes the variables in this test.
+        let from_tensors = host.forward(&unsafe { host_slices(&params) }.unwrap(), &x, &[]).unwrap();
+        assert_eq!(from_flat, from_tensors);
+        assert!(host.split(&flat[1..]).is_none(), "a snapshot one weight short");
+        assert!(host.forward(&host.split(&flat).unwrap(), &x[1..], &[]).is_none(), "an observation one input short");
+        assert!(host.forward(&host.split(&flat).unwrap(), &x, &[0.0]).is_none(), "an info vector it does not take");
+    }
+
+    #[test]
+    fn argmax_takes_the_first_of_equals_and_a_nan_as_libtorch_does() {
+        for q in [vec![1.0f32, 3.0, 3.0, 2.0], vec![0.0, -1.0], vec![2.0, f32::NAN, 5.0, f32::NAN], vec![-0.0, 0.0], vec![7.0]] {
+            let want = Tensor::from_slice(&q).argmax(0, false).int64_value(&[]) as usize;
+            assert_eq!(argmax(&q), want, "{q:?}");
+        }
+    }
+
+    #[test]
+    fn the_nature_cnn_has_no_host_layout() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let _q = QNet::new(&vs.root(), Arch::NatureCnn, [4, 84, 84], 6, 0);
+        assert!(HostMlp::of(&vs).is_none());
+    }
+
+    #[test]
+    fn compiled_for_avx512_it_gives_the_portable_bits() {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if !has_avx512() {
+                eprintln!("no AVX-512 here: nothing to compare");
+                return;
+            }
+            // The one-row forward's dot products at lengths around the sixteen lanes.
+            for n in [1, 15, 16, 17, 64, 100, 257] {
+                let (vs, _) = {
+                    let vs = nn::VarStore::new(Device::Cpu);
+                    let q = with_torch_generator(Some(n as i64), || QNet::with_info(&vs.root(), Arch::Mlp, [1, 1, n], 0, 3, 8));
+                    (vs, q)
+                };
+                let host = HostMlp::of(&vs).unwrap();
+                let (_, params) = crate::agent::sorted_vars(&vs);
+                // SAFETY: nothing writes the variables in this test.
+                let vars = unsafe { host_slices(&params) }.unwrap();
+                let x = inputs(n as usize, 1.0, 2);
+                // SAFETY: checked above.
+                let fast = unsafe { pass_avx512(&host, &vars, &x, &[]) }.q;
+                assert_eq!(fast.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), host.pass(&vars, None, &x, &[]).q.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), "length {n}");
+            }
+            let (vs, _) = net(9, 6);
+            let host = HostMlp::of(&vs).unwrap();
+            let (_, params) = crate::agent::sorted_vars(&vs);
+            // SAFETY: nothing writes the variables in this test.
+            let vars = unsafe { host_slices(&params) }.unwrap();
+            let rows = 8;
+            let (x, x2, info, info2) = (inputs(30 * rows, 1.0, 0), inputs(30 * rows, 1.0, 4), inputs(9 * rows, 2.0, 1), inputs(9 * rows, 2.0, 2));
+            let actions: Vec<i64> = (0..rows as i64).map(|r| r % 4).collect();
+            let (rewards, dones) = (vec![1.0, 0.0, -1.0, 0.0, 1.0, 0.0, 0.0, -1.0], vec![0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0]);
+            let b = HostBatch { obs: &x, next_obs: &x2, info: &info, next_info: &info2, actions: &actions, rewards: &rewards, dones: &dones };
+            let bits = |g: &[Vec<f32>]| g.iter().flatten().map(|v| v.to_bits()).collect::<Vec<_>>();
+            // SAFETY: checked above.
+            let (fast_q, fast_g) = unsafe { (pass_avx512(&host, &vars, &x[..30], &info[..9]).q, grads_avx512(&host, &vars, &vars, &b, 0.9)) };
+            let (q, g) = (host.pass(&vars, None, &x[..30], &info[..9]).q, host.grads_body(&vars, &vars, &b, 0.9));
+            assert_eq!(fast_q.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), q.iter().map(|v| v.to_bits()).collect::<Vec<_>>());
+            assert_eq!(bits(&fast_g.0), bits(&g.0), "gradients");
+            assert_eq!((fast_g.1.to_bits(), fast_g.2.to_bits()), (g.1.to_bits(), g.2.to_bits()));
+        }
+    }
+}
