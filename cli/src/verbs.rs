@@ -224,6 +224,7 @@ pub fn sweep(a: &SweepArgs) -> Result<i32> {
         attack_flags: split_flags(&a.attack_flags, "--attack-flags")?,
         mitigation: a.mitigation.name().to_string(),
         learner_flags: split_flags(&a.learner_flags, "--learner-flags")?,
+        env_flags: Vec::new(),
         pretrained: false,
     };
     let repo = std::env::current_dir()?;

@@ -61,6 +61,12 @@ pub struct Args {
     /// attacker on Atari needs well under a second a tick on a CPU.
     #[arg(long, default_value_t = 120.0)]
     pub attacker_deadline_s: f64,
+    /// Step the training envs at most this many ticks per second, as a real-time control
+    /// loop at a fixed rate would (a robot's, say); evaluation games are not paced. The
+    /// schedule counts from the first tick, so a slow tick is made up by the next ones
+    /// (0: as fast as the learner sends actions).
+    #[arg(long, default_value_t = 0.0)]
+    pub tick_rate: f64,
     /// Where to write the resolved configuration (env-server.json), if anywhere.
     #[arg(long)]
     pub run_dir: Option<PathBuf>,
@@ -103,6 +109,9 @@ pub fn run(args: Args) -> Result<()> {
     }
     if args.eval_envs > MAX_EVAL_ENVS {
         bail!("--eval-envs must be in 0..={MAX_EVAL_ENVS}, got {}", args.eval_envs);
+    }
+    if !args.tick_rate.is_finite() || args.tick_rate < 0.0 {
+        bail!("--tick-rate must be a number of ticks per second, 0 or more (0: not paced), got {}", args.tick_rate);
     }
     let train = make_envs(&args, args.num_envs, args.seed, Role::Train)?;
     if let Some(steps) = args.bench_steps {
@@ -204,6 +213,8 @@ struct Server {
     obs_buf: Vec<u8>,
     tick: u64,
     eval_step: u64,
+    /// When the first training tick was stepped, for `--tick-rate`.
+    paced_from: Option<Instant>,
 }
 
 /// The iceoryx2 node of publisher `id` on `service`, if the port is still there.
@@ -338,6 +349,7 @@ impl Server {
             obs_buf: vec![0; obs_bytes],
             tick: 0,
             eval_step: 0,
+            paced_from: None,
             args,
         })
     }
@@ -525,6 +537,19 @@ impl Server {
         Ok(())
     }
 
+    /// Under `--tick-rate`, sleeps until tick `self.tick` of this part of the run is due.
+    fn pace(&mut self) {
+        if self.args.tick_rate <= 0.0 {
+            return;
+        }
+        let from = *self.paced_from.get_or_insert_with(Instant::now);
+        let due = from + Duration::from_secs_f64(self.tick as f64 / self.args.tick_rate);
+        let now = Instant::now();
+        if due > now {
+            std::thread::sleep(due - now);
+        }
+    }
+
     fn step_train(&mut self, a: &Actions) -> Result<()> {
         if a.tick != self.tick {
             bail!("the learner sent actions for tick {}, expected {}", a.tick, self.tick);
@@ -536,6 +561,7 @@ impl Server {
         if let Some(i) = a.actions[..self.train.len()].iter().position(|&x| x >= num_actions) {
             bail!("action {} out of range 0..{num_actions} for env {i}", a.actions[i]);
         }
+        self.pace();
         self.process_control()?;
         self.watch_deliveries()?;
         for i in 0..self.train.len() {

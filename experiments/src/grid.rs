@@ -98,6 +98,10 @@ pub struct RunSpec {
     pub mitigation: String,
     #[serde(default)]
     pub learner_flags: Vec<String>,
+    /// More env-server flags (`--tick-rate`, say). Left out of the run's marker when empty,
+    /// so the markers of runs from before the field still match.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub env_flags: Vec<String>,
     #[serde(default)]
     pub pretrained: bool,
 }
@@ -243,7 +247,7 @@ impl Grid {
                 bail!("run {:?}: unknown mitigation {:?} (one of none, order, align)", r.name, r.mitigation);
             }
             // Each list item reaches the process as one word of its command line.
-            for f in r.attack_flags.iter().chain(&r.learner_flags) {
+            for f in r.attack_flags.iter().chain(&r.learner_flags).chain(&r.env_flags) {
                 if f.chars().any(char::is_whitespace) || f.is_empty() {
                     bail!("run {:?}: flag {:?} is empty or holds whitespace; give each word as its own list item", r.name, f);
                 }

@@ -261,6 +261,9 @@ pub fn run_one(
     if spec.pretrained {
         command.extend(["--init".into(), q_star.clone()]);
     }
+    if !spec.env_flags.is_empty() {
+        command.extend(["--env-flags".into(), join(&spec.env_flags)?]);
+    }
     if resume {
         command.push("--resume".into());
     }

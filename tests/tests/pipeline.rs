@@ -12,6 +12,23 @@ use std::time::Duration;
 
 const LIMIT: Duration = Duration::from_secs(300);
 
+/// A catch run of `seed` for `steps` with `--eval-envs` and `--env-flags` as given, which
+/// must succeed; its folder and output.
+fn catch_with_env_flags(
+    name: &str,
+    seed: u64,
+    steps: u64,
+    eval_envs: u32,
+    env_flags: &str,
+) -> (std::path::PathBuf, std::process::Output) {
+    let dir = scratch(name);
+    let mut cmd = pipeline("catch", seed, steps, &dir, name);
+    cmd.args(["--eval-envs", &eval_envs.to_string(), "--env-flags", env_flags]);
+    let out = run_pipeline(cmd, LIMIT, name);
+    assert!(out.status.success(), "{name}: {}", stderr(&out));
+    (dir, out)
+}
+
 mod learning {
     use super::*;
 
@@ -93,6 +110,22 @@ mod determinism {
             assert!(out.status.success(), "{}", stderr(&out));
         }
         assert_ne!(metrics_without_wall_clock(&a), metrics_without_wall_clock(&b));
+    }
+
+    /// `--tick-rate` holds the run to its rate and changes nothing else: the metrics are
+    /// those of the same run unpaced.
+    #[test]
+    fn a_paced_run_keeps_its_rate_and_its_results() {
+        let run = |name: &str, env_flags: &str| {
+            let (dir, _) = catch_with_env_flags(name, 5, 600, 2, env_flags);
+            (summary(&dir), metrics_without_wall_clock(&dir))
+        };
+        let (free, free_rows) = run("pace-free", "");
+        let (paced, paced_rows) = run("pace-300", "--tick-rate 300");
+        assert!(paced.sps <= 300.0 * 1.02, "paced at 300 ticks/s, the run went {} steps/s", paced.sps);
+        assert!(paced.global_step == 600 && free.global_step == 600);
+        assert!(free_rows.len() > 10, "only {} metrics lines", free_rows.len());
+        assert_eq!(free_rows, paced_rows);
     }
 }
 
@@ -191,6 +224,19 @@ mod bad_input {
                 .unwrap();
             assert_eq!(out.status.code(), Some(2), "{flag} {value}: {}", stderr(&out));
             assert!(stderr(&out).contains(flag), "{}", stderr(&out));
+        }
+    }
+
+    #[test]
+    fn a_tick_rate_that_is_no_rate_is_refused_naming_the_flag() {
+        for value in ["-5", "inf"] {
+            let out = Command::new(bin("env-server"))
+                .args(["--env", "catch", "--run-id", &run_id("rate"), &format!("--tick-rate={value}")])
+                .env("RDATTACK_KEY", TEST_KEY)
+                .output()
+                .unwrap();
+            assert!(!out.status.success(), "--tick-rate {value} was taken");
+            assert!(stderr(&out).contains("--tick-rate must be"), "{}", stderr(&out));
         }
     }
 
@@ -379,11 +425,7 @@ mod ledger {
     #[test]
     fn a_reward_lost_in_transit_makes_the_ledger_fail_to_reconcile() {
         let run = |name: &str, env_flags: &str| {
-            let dir = scratch(name);
-            let mut cmd = pipeline("catch", 2, 400, &dir, name);
-            cmd.args(["--eval-envs", "0", "--env-flags", env_flags]);
-            let out = run_pipeline(cmd, LIMIT, name);
-            assert!(out.status.success(), "{name}: {}", stderr(&out));
+            let (dir, out) = catch_with_env_flags(name, 2, 400, 0, env_flags);
             (summary(&dir).ledger, stderr(&out))
         };
         let (whole, _) = run("ledger-whole", "");

@@ -165,9 +165,19 @@ fn the_smoke_grid_on_slurm_equals_the_local_one_and_a_cancelled_task_runs_again(
 fn a_task_stopped_at_its_time_limit_resumes_from_its_checkpoint() {
     with_cluster(|c| {
         let tmp = scratch("slurm-timeout");
-        let grid = grid_with(&tmp, |g| g.replacen("cpus = 1\nmemory = \"2G\"\ntime = \"00:10:00\"", "cpus = 1\nmemory = \"2G\"\ntime = \"1\"", 1));
+        // A one-minute limit (Slurm stops the task 60-90 s in: its controller looks every
+        // 30 s) against a run paced to take at least 120 s, however fast the machine.
+        let grid = grid_with(&tmp, |g| {
+            g.replacen("cpus = 1\nmemory = \"2G\"\ntime = \"00:10:00\"", "cpus = 1\nmemory = \"2G\"\ntime = \"1\"", 1).replacen(
+                "name = \"nominal\"\nlabel = \"nominal\"\n",
+                "name = \"nominal\"\nlabel = \"nominal\"\nenv_flags = [\"--tick-rate\", \"1000\"]\n",
+                1,
+            )
+        });
+        let text = std::fs::read_to_string(&grid).unwrap();
+        assert!(text.contains("time = \"1\"") && text.contains("\"--tick-rate\""), "the smoke budget's limit is a minute and its nominal run is paced");
         let runs = tmp.join("runs");
-        let mut cmd = experiments(c, &["run", "--env", "catch", "--budget", "smoke", "--seeds", "1", "--run", "nominal", "--steps", "240000", "--on", "slurm", "--no-progress"]);
+        let mut cmd = experiments(c, &["run", "--env", "catch", "--budget", "smoke", "--seeds", "1", "--run", "nominal", "--steps", "120000", "--on", "slurm", "--no-progress"]);
         cmd.arg("--grid").arg(&grid).arg("--runs").arg(&runs).args(["--only", "1"]);
         let out = wait_with_watchdog(spawn(cmd), LIMIT, "a run longer than its time limit");
         let err = stderr(&out);
@@ -175,8 +185,8 @@ fn a_task_stopped_at_its_time_limit_resumes_from_its_checkpoint() {
         assert!(err.contains("ended TIMEOUT") && err.contains("resumes from its checkpoint"), "{err}");
         let dir = runs.join("nominal__s1");
         let s = summary(&dir);
-        assert!(s.is_done() && s.global_step == 240_000, "{} at {}", s.status, s.global_step);
-        assert_eq!(s.ledger.raw, 240_000, "every step's reward is in the ledger");
+        assert!(s.is_done() && s.global_step == 120_000, "{} at {}", s.status, s.global_step);
+        assert_eq!(s.ledger.raw, 120_000, "every step's reward is in the ledger");
         let marker = std::fs::read_to_string(dir.join("experiment.json")).unwrap();
         assert!(marker.contains("\"--resume\""), "the last part resumed: {marker}");
         // The metrics go on: steps never go back, and the elapsed time restarts once, mid-run
