@@ -27,10 +27,18 @@ use tracing::{info, warn};
 
 /// Seeds of evaluation instances start this far above the training seeds.
 pub const EVAL_SEED_OFFSET: u64 = 10_000;
+/// The rates `--tick-rate` takes besides 0: a pace's wait is at most a second.
+const TICK_RATES: std::ops::RangeInclusive<f64> = 1.0..=1e6;
 
 /// Command-line configuration of the env-server.
 #[derive(Debug, Clone, Parser, Serialize)]
-#[command(name = "env-server", about = "rdattack environment server: environments and the honest reward executor")]
+// A flag given twice takes its last value: `rdattack run --env-flags` come after the
+// defaults it passes (`--attach-wait-s` under `--attack`), so they override them.
+#[command(
+    name = "env-server",
+    about = "rdattack environment server: environments and the honest reward executor",
+    args_override_self = true
+)]
 pub struct Args {
     /// Environment to run.
     #[arg(long, value_enum)]
@@ -61,10 +69,12 @@ pub struct Args {
     /// attacker on Atari needs well under a second a tick on a CPU.
     #[arg(long, default_value_t = 120.0)]
     pub attacker_deadline_s: f64,
-    /// Step the training envs at most this many ticks per second, as a real-time control
-    /// loop at a fixed rate would (a robot's, say); evaluation games are not paced. The
-    /// schedule counts from the first tick, so a slow tick is made up by the next ones
-    /// (0: as fast as the learner sends actions).
+    /// Step the training envs at most this many ticks per second on average, as a
+    /// real-time control loop would (a robot's, say): tick n of this process is not
+    /// stepped before n/rate seconds after its first, so a slow tick or an evaluation
+    /// round (not paced) is made up by the next ticks, and a resumed run paces from its
+    /// resume. 0: as fast as the learner sends actions; otherwise 1 to 1,000,000, so that
+    /// no wait is longer than a second and a stop is answered within one.
     #[arg(long, default_value_t = 0.0)]
     pub tick_rate: f64,
     /// Where to write the resolved configuration (env-server.json), if anywhere.
@@ -110,8 +120,13 @@ pub fn run(args: Args) -> Result<()> {
     if args.eval_envs > MAX_EVAL_ENVS {
         bail!("--eval-envs must be in 0..={MAX_EVAL_ENVS}, got {}", args.eval_envs);
     }
-    if !args.tick_rate.is_finite() || args.tick_rate < 0.0 {
-        bail!("--tick-rate must be a number of ticks per second, 0 or more (0: not paced), got {}", args.tick_rate);
+    if args.tick_rate != 0.0 && !TICK_RATES.contains(&args.tick_rate) {
+        bail!(
+            "--tick-rate must be 0 (not paced) or a number of ticks per second from {} to {}, got {}",
+            TICK_RATES.start(),
+            TICK_RATES.end(),
+            args.tick_rate
+        );
     }
     let train = make_envs(&args, args.num_envs, args.seed, Role::Train)?;
     if let Some(steps) = args.bench_steps {

@@ -229,7 +229,7 @@ mod bad_input {
 
     #[test]
     fn a_tick_rate_that_is_no_rate_is_refused_naming_the_flag() {
-        for value in ["-5", "inf"] {
+        for value in ["-5", "inf", "nan", "0.5", "1e-300", "2e6"] {
             let out = Command::new(bin("env-server"))
                 .args(["--env", "catch", "--run-id", &run_id("rate"), &format!("--tick-rate={value}")])
                 .env("RDATTACK_KEY", TEST_KEY)
@@ -238,6 +238,14 @@ mod bad_input {
             assert!(!out.status.success(), "--tick-rate {value} was taken");
             assert!(stderr(&out).contains("--tick-rate must be"), "{}", stderr(&out));
         }
+        // A flag given twice takes its last value (`rdattack run --env-flags` override the
+        // defaults it passes), so the second rate is the one refused.
+        let out = Command::new(bin("env-server"))
+            .args(["--env", "catch", "--run-id", &run_id("rate"), "--tick-rate=0", "--tick-rate=-5"])
+            .env("RDATTACK_KEY", TEST_KEY)
+            .output()
+            .unwrap();
+        assert!(stderr(&out).contains("--tick-rate must be") && stderr(&out).contains("got -5"), "{}", stderr(&out));
     }
 
     #[test]
