@@ -247,10 +247,16 @@ fn fused(c: Coef, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: Grad, out: Out
     fused_body(c, p, m, v, g, out)
 }
 
-/// Whether the CPU has the AVX-512 features [`fused_avx512`] is compiled for.
+/// Whether the CPU has the AVX-512 features [`fused_avx512`] is compiled for, which
+/// include the one the host MLP's pass ([`crate::hostmlp`]) needs; asked of the CPU once.
 #[cfg(target_arch = "x86_64")]
-fn has_avx512() -> bool {
-    std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512bw") && std::is_x86_feature_detected!("avx512vl")
+pub(crate) fn has_avx512() -> bool {
+    static HAS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *HAS.get_or_init(|| {
+        std::is_x86_feature_detected!("avx512f")
+            && std::is_x86_feature_detected!("avx512bw")
+            && std::is_x86_feature_detected!("avx512vl")
+    })
 }
 
 /// [`fused_body`] compiled for AVX-512: the same operations in the same order (IEEE

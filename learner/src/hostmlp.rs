@@ -24,6 +24,8 @@
 //! 0). The two orders give one row other last bits, and both differ from libtorch's, whose
 //! kernels the CPU picks.
 
+#[cfg(target_arch = "x86_64")]
+use crate::adam::has_avx512;
 use tch::{Device, Kind, Tensor};
 
 /// One linear layer: the indices of its weight `[out, inp]` and bias `[out]` among the
@@ -417,12 +419,6 @@ fn dense(d: Dense, vars: &[&[f32]], x: &[f32], relu: bool) -> Vec<f32> {
         out[j] = if relu && y < 0.0 { 0.0 } else { y };
     }
     out
-}
-
-#[cfg(target_arch = "x86_64")]
-fn has_avx512() -> bool {
-    static HAS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *HAS.get_or_init(|| std::is_x86_feature_detected!("avx512f"))
 }
 
 /// [`HostMlp::pass`] compiled for AVX-512: everything it calls is `#[inline(always)]`, so
