@@ -406,17 +406,50 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
     setup(&args.strategy, &mut core);
     let state_dir = args.run_dir.as_ref().map(|d| d.join(crate::saved::STATE_DIR));
     let learner_step = || args.run_dir.as_deref().and_then(crate::saved::learner_step);
+    // The learner's step when this part of the run began (ticks count from 0 in every
+    // part): the checkpoint it resumes from, 0 for a run without one yet; unknown for an
+    // attacker attached without --resume into a run that has a checkpoint.
+    let part_start = match (args.resume, learner_step()) {
+        (true, s) => s,
+        (false, None) => Some(0),
+        (false, Some(_)) => None,
+    };
+    let mut resumed_offset_ticks = None;
     let resumed_state_tick = match (&state_dir, args.resume) {
         (Some(dir), true) => match crate::saved::load(dir, &args.strategy, &mut core)? {
             Some(r) => {
                 info!(state = %dir.display(), tick = r.tick, "the strategy's saved state is taken back");
-                let resumes_at = learner_step();
-                if r.learner_step != resumes_at {
-                    warn!(
+                match (r.learner_step_after, part_start) {
+                    (Some(after), Some(resumes_at)) => {
+                        let off = crate::saved::offset_ticks(after, resumes_at, n);
+                        resumed_offset_ticks = Some(off);
+                        let side = if off > 0 { "ahead of" } else { "behind" };
+                        match off.unsigned_abs() {
+                            0 => info!(learner_step = resumes_at, "the saved state goes with the learner checkpoint the run resumes from"),
+                            // A stop by signal in the middle of a tick, or the state saved a
+                            // tick after the checkpoint it followed.
+                            1 => info!(
+                                ticks = off,
+                                learner_resumes_at = resumes_at,
+                                "the saved state is 1 tick {side} the learner checkpoint the run resumes from (a stop mid-tick): it goes on from its own"
+                            ),
+                            k => warn!(
+                                ticks = off,
+                                state_learner_step = after,
+                                learner_resumes_at = resumes_at,
+                                "the attacker's state is {k} ticks {side} the learner checkpoint the run resumes from (the run was cut between the two saves): it goes on from its own"
+                            ),
+                        }
+                    }
+                    (Some(after), None) => warn!(
+                        state_learner_step = after,
+                        "the learner checkpoint the run resumes from was unreadable when the attacker started: whether the state goes with it cannot be told; it goes on from its own"
+                    ),
+                    (None, _) => warn!(
                         saved_with = ?r.learner_step,
-                        learner_resumes_at = ?resumes_at,
-                        "the attacker's state was saved with another learner checkpoint than the one the run resumes from (a cut between the two saves): it goes on from its own"
-                    );
+                        learner_resumes_at = ?part_start,
+                        "the attacker's state does not say at which learner step it was saved (saved by an older build, or by an attacker attached without --resume into a resumed run): whether it goes with the learner checkpoint cannot be told; it goes on from its own"
+                    ),
                 }
                 Some(r.tick)
             }
@@ -430,7 +463,14 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
     // After the tick `t` it had delivered last: saves the strategy's state.
     let save_state = |core: &Core, t: u64| -> Result<()> {
         match &state_dir {
-            Some(dir) => crate::saved::save(dir, &args.strategy, t, learner_step(), core),
+            Some(dir) => {
+                let at = crate::saved::SavedAt {
+                    tick: t,
+                    learner_step: learner_step(),
+                    learner_step_after: part_start.map(|s| crate::saved::step_after(s, t, n)),
+                };
+                crate::saved::save(dir, &args.strategy, at, core)
+            }
             None => Ok(()),
         }
     };
@@ -564,6 +604,7 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
             stats: core.stats.clone(),
             strategy: core.strategy_report(),
             resumed_state_tick,
+            resumed_offset_ticks,
         };
         common::records::write_json(&path, &report)?;
     }

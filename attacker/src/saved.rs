@@ -10,8 +10,10 @@
 //! cut are not delivered; the learner's ledger counts them (raw, never delivered).
 //!
 //! The folder `<run-dir>/attacker-state/` holds `state.json` (the strategy, the tick of the
-//! save, the learner's checkpoint step it goes with, the strategy's own state, each file's
-//! SHA-256) and the strategy's files. It is saved whenever the learner's checkpoint in
+//! save, the learner's checkpoint step on disk then, the learner's step once it had trained
+//! on that tick, the strategy's own state, each file's SHA-256) and the strategy's files. On
+//! a resume the last two steps place the state against the checkpoint resumed from, in
+//! ticks ([`offset_ticks`]). It is saved whenever the learner's checkpoint in
 //! `<run-dir>/checkpoint/` is replaced (or every `--save-every` ticks) and when the attacker
 //! leaves, and it is replaced atomically, like the learner's checkpoint. A corrupt or
 //! foreign one is an error that says what to do; a learned strategy without one cannot
@@ -39,6 +41,11 @@ struct Saved {
     tick: u64,
     /// The learner's step in `<run-dir>/checkpoint/` when it saved, if there was one.
     learner_step: Option<u64>,
+    /// The learner's step once it has trained on `tick` ([`step_after`]); none when the
+    /// step this part of the run started from was not known, or in a state saved before
+    /// this field was kept.
+    #[serde(default)]
+    learner_step_after: Option<u64>,
     /// The strategy's own state ([`crate::strategy::Strategy::save_state`]); null for a
     /// strategy that keeps none.
     state: serde_json::Value,
@@ -53,6 +60,22 @@ pub struct Restored {
     pub tick: u64,
     /// The learner's checkpoint step it was saved with.
     pub learner_step: Option<u64>,
+    /// The learner's step once it had trained on `tick`, when it was known.
+    pub learner_step_after: Option<u64>,
+}
+
+/// Where the learner stands once it has trained on tick `tick` of a part of a run that
+/// began at learner step `part_start`: ticks count from 0 in every part (a resumed one too)
+/// and each tick is one step of each of the `envs` training envs.
+pub fn step_after(part_start: u64, tick: u64, envs: usize) -> u64 {
+    part_start + (tick + 1) * envs as u64
+}
+
+/// How many ticks a saved state is ahead of (positive) or behind (negative) the learner
+/// checkpoint at step `resumes_at`, given the learner's step once it had trained on the
+/// state's tick: 0 when they were saved at the same point of the run.
+pub fn offset_ticks(step_after: u64, resumes_at: u64, envs: usize) -> i64 {
+    (step_after as i64 - resumes_at as i64).div_euclid(envs.max(1) as i64)
 }
 
 /// The folder holding the state: `dir`, or `<dir>.old`, left by a save cut off between its
@@ -86,9 +109,17 @@ pub fn checkpoint_step(dir: &Path) -> Option<u64> {
     serde_json::from_str::<serde_json::Value>(&text).ok()?["counters"]["global_step"].as_u64()
 }
 
-/// Saves `core`'s strategy `strategy` after tick `tick` into `dir` (replaced atomically),
-/// with `learner_step`, the learner's checkpoint it goes with.
-pub fn save(dir: &Path, strategy: &str, tick: u64, learner_step: Option<u64>, core: &Core) -> Result<()> {
+/// Where in the run a state is saved: after tick `tick`, with the learner's checkpoint step
+/// then on disk and the learner's step once it has trained on that tick ([`step_after`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SavedAt {
+    pub tick: u64,
+    pub learner_step: Option<u64>,
+    pub learner_step_after: Option<u64>,
+}
+
+/// Saves `core`'s strategy `strategy` into `dir` (replaced atomically), stamped `at`.
+pub fn save(dir: &Path, strategy: &str, at: SavedAt, core: &Core) -> Result<()> {
     // Of this process alone: another attacker writing into the same folder cannot break it.
     let tmp = dir.with_extension(format!("tmp-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&tmp);
@@ -101,7 +132,9 @@ pub fn save(dir: &Path, strategy: &str, tick: u64, learner_step: Option<u64>, co
         files.push((name, learner::agent::sha256_file(&f.path())?));
     }
     files.sort();
-    let saved = Saved { format: FORMAT, strategy: strategy.to_string(), tick, learner_step, state: state.unwrap_or_default(), files };
+    let SavedAt { tick, learner_step, learner_step_after } = at;
+    let saved =
+        Saved { format: FORMAT, strategy: strategy.to_string(), tick, learner_step, learner_step_after, state: state.unwrap_or_default(), files };
     std::fs::write(tmp.join(STATE_FILE), serde_json::to_string_pretty(&saved)?)
         .with_context(|| format!("writing {}", tmp.join(STATE_FILE).display()))?;
     learner::agent::replace_dir(&tmp, dir)
@@ -143,7 +176,7 @@ pub fn load(dir: &Path, strategy: &str, core: &mut Core) -> Result<Option<Restor
         (serde_json::Value::Null, true) => bail!("{} was saved by a {strategy} attacker that kept no state; {fix}", dir.display()),
         (state, _) => core.load_state(&dir, state).with_context(|| format!("restoring the attacker state in {}; {fix}", dir.display()))?,
     }
-    Ok(Some(Restored { tick: saved.tick, learner_step: saved.learner_step }))
+    Ok(Some(Restored { tick: saved.tick, learner_step: saved.learner_step, learner_step_after: saved.learner_step_after }))
 }
 
 #[cfg(test)]
@@ -171,14 +204,16 @@ mod tests {
         let e = load(&dir, "delay-dqn", &mut core("delay-dqn")).unwrap_err().to_string();
         assert!(e.contains("cannot go on") && e.contains("without --resume"), "{e}");
 
-        save(&dir, "random", 5, None, &core("random")).unwrap();
-        assert_eq!(load(&dir, "random", &mut core("random")).unwrap(), Some(Restored { tick: 5, learner_step: None }));
+        let at = |tick, learner_step, learner_step_after| SavedAt { tick, learner_step, learner_step_after };
+        save(&dir, "random", at(5, None, None), &core("random")).unwrap();
+        assert_eq!(load(&dir, "random", &mut core("random")).unwrap(), Some(Restored { tick: 5, learner_step: None, learner_step_after: None }));
         let e = format!("{:#}", load(&dir, "delay-dqn", &mut core("delay-dqn")).unwrap_err());
         assert!(e.contains("holds the state of `random`") && e.contains("--attack random"), "{e}");
 
-        save(&dir, "delay-dqn", 41, Some(800), &core("delay-dqn")).unwrap();
+        save(&dir, "delay-dqn", at(41, Some(800), Some(842)), &core("delay-dqn")).unwrap();
         assert!(!root.join(format!("attacker-state.tmp-{}", std::process::id())).exists(), "no temporary left");
-        assert_eq!(load(&dir, "delay-dqn", &mut core("delay-dqn")).unwrap(), Some(Restored { tick: 41, learner_step: Some(800) }));
+        let restored = Restored { tick: 41, learner_step: Some(800), learner_step_after: Some(842) };
+        assert_eq!(load(&dir, "delay-dqn", &mut core("delay-dqn")).unwrap(), Some(restored));
         // A save cut off between its renames: the one before is taken.
         std::fs::rename(&dir, dir.with_extension("old")).unwrap();
         assert!(exists(&dir));
@@ -208,6 +243,31 @@ mod tests {
         assert!(e.contains("missing"), "{e}");
         let e = broken("json", &|d| std::fs::write(d.join(STATE_FILE), "{ not json").unwrap());
         assert!(e.contains("corrupt"), "{e}");
+
+        // A state saved before the learner's step after its tick was kept still loads,
+        // without it.
+        let path = dir.join(STATE_FILE);
+        let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        assert_eq!(v["learner_step_after"], 842);
+        v.as_object_mut().unwrap().remove("learner_step_after");
+        std::fs::write(&path, v.to_string()).unwrap();
+        assert_eq!(load(&dir, "delay-dqn", &mut core("delay-dqn")).unwrap(), Some(Restored { learner_step_after: None, ..restored }));
         let _ = std::fs::remove_dir_all(&root);
+    }
+
+    #[test]
+    fn a_saved_state_is_placed_against_the_checkpoint_by_ticks() {
+        // A first part from step 0, one env (a run of the 400k grid, stopped by signal):
+        // the attacker left after tick 333,128 and the learner's last checkpoint is at
+        // 333,129, so the two were saved at the same point although the attacker's tag is
+        // the checkpoint before it, 300,000.
+        assert_eq!(step_after(0, 333_128, 1), 333_129);
+        assert_eq!(offset_ticks(step_after(0, 333_128, 1), 333_129, 1), 0);
+        // A resumed part from 333,129 with 4 envs: tick 9 is trained on at 333,169; a cut
+        // after the checkpoint of 333,161 but before the attacker's save after tick 9
+        // leaves it 2 ticks ahead, and one the other way round 3 ticks behind.
+        assert_eq!(step_after(333_129, 9, 4), 333_169);
+        assert_eq!(offset_ticks(333_169, 333_161, 4), 2);
+        assert_eq!(offset_ticks(333_169, 333_181, 4), -3);
     }
 }

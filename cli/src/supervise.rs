@@ -623,7 +623,7 @@ impl Escalation<'_> {
         let n = self.stop.count();
         if n > self.handled {
             if self.handled == 0 {
-                say(format!("[run] signal {}: stopping the run (the learner saves first)", self.stop.received().unwrap_or(0)));
+                say(format!("[run] signal {}: stopping the run (the learner and a learned attacker save before they exit)", self.stop.received().unwrap_or(0)));
                 self.since = Some(Instant::now());
             }
             let sig = match n {

@@ -579,6 +579,13 @@ pub struct AttackerReport {
     /// it had been saved after. Its strategy's counts go on from that state's.
     #[serde(default)]
     pub resumed_state_tick: Option<u64>,
+    /// How many ticks that state was ahead of (positive) or behind (negative) the learner
+    /// checkpoint the run resumed from: 0 when both were saved at the same point, a tick
+    /// either way after a stop by signal mid-tick, more after a kill between the two saves;
+    /// none when nothing was taken back, the state did not say at which step it was saved,
+    /// or the step the run resumed from could not be read.
+    #[serde(default)]
+    pub resumed_offset_ticks: Option<i64>,
 }
 
 impl AttackerReport {
@@ -784,6 +791,7 @@ mod tests {
                 stats: AttackStats::default(),
                 strategy: None,
                 resumed_state_tick: None,
+                resumed_offset_ticks: None,
             };
             write_json(&d.join(format!("attacker-{strategy}-{pid}.json")), &r).unwrap();
         }

@@ -323,7 +323,7 @@ pub fn run_one(
 }
 
 /// Waits for the run, showing its step; on a stop request asks `rdattack run` to stop (its
-/// learner saves first) and waits for it.
+/// learner and a learned attacker save before they exit) and waits for it.
 fn watch(child: &mut Child, stop: &AtomicBool, bar: &ProgressBar, metrics: &Path) -> Result<std::process::ExitStatus> {
     let mut asked = false;
     loop {

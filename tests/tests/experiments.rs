@@ -70,6 +70,10 @@ fn the_grid_runs_resumes_and_draws_its_figures_from_the_runs() {
     let resumed = reports.iter().find(|r| r.resumed_state_tick.is_some()).expect("the resumed part's report");
     let last = first.granted_from.unwrap() + first.ticks - 1;
     assert_eq!(resumed.resumed_state_tick, Some(last), "saved after the first part's last tick");
+    // Saved as it left, after the learner's last checkpoint was tagged: the two still go
+    // together, by the learner's step after that tick.
+    assert_eq!(resumed.resumed_offset_ticks, Some(0), "the state goes with the checkpoint resumed from");
+    assert!(log.contains("the saved state goes with the learner checkpoint the run resumes from"), "{log}");
     let decisions = |r: &common::records::AttackerReport| r.learned().unwrap().decisions;
     assert_eq!(decisions(resumed), decisions(first) + resumed.ticks, "its decisions go on from the saved count");
     let marker: Value = serde_json::from_str(&std::fs::read_to_string(runs.join("delay-dqn__s1/experiment.json")).unwrap()).unwrap();
