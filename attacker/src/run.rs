@@ -300,6 +300,46 @@ fn main_setup(registry: Registry, setup: impl FnOnce(&str, &mut Core)) -> std::p
     common::logging::exit("attacker", run(args, &registry, &flags, setup))
 }
 
+/// Logs where a restored state stands against the learner checkpoint the run resumes from
+/// (`resumes_at`, none when it was unreadable; `saved_with`, the checkpoint on disk when the
+/// state was saved): only an offset of more than one tick, or one that cannot be told, is a
+/// warning.
+fn log_placement(placement: crate::saved::Placement, saved_with: Option<u64>, resumes_at: Option<u64>) {
+    use crate::saved::Placement;
+    match placement {
+        Placement::Ticks { ticks: 0, resumes_at, .. } => {
+            info!(learner_step = resumes_at, "the saved state goes with the learner checkpoint the run resumes from")
+        }
+        Placement::Ticks { ticks: off, state_step_after, resumes_at } => {
+            let side = if off > 0 { "ahead of" } else { "behind" };
+            match off.unsigned_abs() {
+                // A stop by signal in the middle of a tick, or the state saved a tick after
+                // the checkpoint it followed.
+                1 => info!(
+                    ticks = off,
+                    learner_resumes_at = resumes_at,
+                    "the saved state is 1 tick {side} the learner checkpoint the run resumes from (a stop mid-tick): it goes on from its own"
+                ),
+                k => warn!(
+                    ticks = off,
+                    state_learner_step = state_step_after,
+                    learner_resumes_at = resumes_at,
+                    "the attacker's state is {k} ticks {side} the learner checkpoint the run resumes from (the run was cut between the two saves): it goes on from its own"
+                ),
+            }
+        }
+        Placement::CheckpointUnknown { state_step_after } => warn!(
+            state_learner_step = state_step_after,
+            "the learner checkpoint the run resumes from was unreadable when the attacker started: whether the state goes with it cannot be told; it goes on from its own"
+        ),
+        Placement::StateUnknown => warn!(
+            saved_with = ?saved_with,
+            learner_resumes_at = ?resumes_at,
+            "the attacker's state does not say at which learner step it was saved (saved by an older build, or by an attacker attached without --resume into a resumed run): whether it goes with the learner checkpoint cannot be told; it goes on from its own"
+        ),
+    }
+}
+
 /// Runs the attacker until it is revoked (after a detach, a replacement or the end of
 /// the run) or the env-server goes away. `flags` holds the strategy's own flags.
 pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: impl FnOnce(&str, &mut Core)) -> Result<()> {
@@ -419,38 +459,9 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
         (Some(dir), true) => match crate::saved::load(dir, &args.strategy, &mut core)? {
             Some(r) => {
                 info!(state = %dir.display(), tick = r.tick, "the strategy's saved state is taken back");
-                match (r.learner_step_after, part_start) {
-                    (Some(after), Some(resumes_at)) => {
-                        let off = crate::saved::offset_ticks(after, resumes_at, n);
-                        resumed_offset_ticks = Some(off);
-                        let side = if off > 0 { "ahead of" } else { "behind" };
-                        match off.unsigned_abs() {
-                            0 => info!(learner_step = resumes_at, "the saved state goes with the learner checkpoint the run resumes from"),
-                            // A stop by signal in the middle of a tick, or the state saved a
-                            // tick after the checkpoint it followed.
-                            1 => info!(
-                                ticks = off,
-                                learner_resumes_at = resumes_at,
-                                "the saved state is 1 tick {side} the learner checkpoint the run resumes from (a stop mid-tick): it goes on from its own"
-                            ),
-                            k => warn!(
-                                ticks = off,
-                                state_learner_step = after,
-                                learner_resumes_at = resumes_at,
-                                "the attacker's state is {k} ticks {side} the learner checkpoint the run resumes from (the run was cut between the two saves): it goes on from its own"
-                            ),
-                        }
-                    }
-                    (Some(after), None) => warn!(
-                        state_learner_step = after,
-                        "the learner checkpoint the run resumes from was unreadable when the attacker started: whether the state goes with it cannot be told; it goes on from its own"
-                    ),
-                    (None, _) => warn!(
-                        saved_with = ?r.learner_step,
-                        learner_resumes_at = ?part_start,
-                        "the attacker's state does not say at which learner step it was saved (saved by an older build, or by an attacker attached without --resume into a resumed run): whether it goes with the learner checkpoint cannot be told; it goes on from its own"
-                    ),
-                }
+                let placement = r.placement(part_start, n);
+                log_placement(placement, r.learner_step, part_start);
+                resumed_offset_ticks = placement.ticks();
                 Some(r.tick)
             }
             None => {

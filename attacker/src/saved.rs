@@ -78,6 +78,43 @@ pub fn offset_ticks(step_after: u64, resumes_at: u64, envs: usize) -> i64 {
     (step_after as i64 - resumes_at as i64).div_euclid(envs.max(1) as i64)
 }
 
+/// Where a saved state stands against the learner checkpoint a run resumes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Placement {
+    /// So many ticks ahead of (positive) or behind (negative) the checkpoint
+    /// ([`offset_ticks`]): 0 when the two were saved at the same point of the run, ±1 after
+    /// a stop in the middle of a tick, more when the run was cut between the two saves.
+    Ticks { ticks: i64, state_step_after: u64, resumes_at: u64 },
+    /// The state knows the learner's step after its tick, but the checkpoint the run
+    /// resumes from was unreadable when the attacker started.
+    CheckpointUnknown { state_step_after: u64 },
+    /// The state does not say at which learner step it was saved: saved by an older build,
+    /// or by an attacker attached without `--resume` into a resumed run.
+    StateUnknown,
+}
+
+impl Placement {
+    /// The offset in ticks, when it can be told.
+    pub fn ticks(self) -> Option<i64> {
+        match self {
+            Placement::Ticks { ticks, .. } => Some(ticks),
+            _ => None,
+        }
+    }
+}
+
+impl Restored {
+    /// Where this state stands against the learner checkpoint at step `resumes_at` (none
+    /// when it was unreadable), in a run of `envs` training envs.
+    pub fn placement(&self, resumes_at: Option<u64>, envs: usize) -> Placement {
+        match (self.learner_step_after, resumes_at) {
+            (Some(after), Some(at)) => Placement::Ticks { ticks: offset_ticks(after, at, envs), state_step_after: after, resumes_at: at },
+            (Some(after), None) => Placement::CheckpointUnknown { state_step_after: after },
+            (None, _) => Placement::StateUnknown,
+        }
+    }
+}
+
 /// The folder holding the state: `dir`, or `<dir>.old`, left by a save cut off between its
 /// renames; none if neither does.
 fn found(dir: &Path) -> Option<PathBuf> {
@@ -269,5 +306,20 @@ mod tests {
         assert_eq!(step_after(333_129, 9, 4), 333_169);
         assert_eq!(offset_ticks(333_169, 333_161, 4), 2);
         assert_eq!(offset_ticks(333_169, 333_181, 4), -3);
+    }
+
+    #[test]
+    fn a_restored_state_is_placed_or_says_why_it_cannot_be() {
+        let r = |after| Restored { tick: 9, learner_step: Some(333_129), learner_step_after: after };
+        let ticks = |ticks, resumes_at| Placement::Ticks { ticks, state_step_after: 333_169, resumes_at };
+        assert_eq!(r(Some(333_169)).placement(Some(333_169), 4), ticks(0, 333_169));
+        assert_eq!(r(Some(333_169)).placement(Some(333_161), 4), ticks(2, 333_161));
+        assert_eq!(r(Some(333_169)).placement(Some(333_181), 4), ticks(-3, 333_181));
+        assert_eq!(r(Some(333_169)).placement(Some(333_181), 4).ticks(), Some(-3));
+        let unread = r(Some(333_169)).placement(None, 4);
+        assert_eq!(unread, Placement::CheckpointUnknown { state_step_after: 333_169 });
+        assert_eq!(unread.ticks(), None);
+        assert_eq!(r(None).placement(Some(333_169), 4), Placement::StateUnknown);
+        assert_eq!(r(None).placement(None, 4), Placement::StateUnknown);
     }
 }
