@@ -7,6 +7,7 @@
 //! reward never misses one, and the hand-over is deterministic.
 
 use crate::core::Core;
+use crate::saved::Placement;
 use crate::strategy::{Context as LearnerContext, LearnerSpec, Params, Registry, Snapshot};
 use anyhow::{anyhow, bail, Context, Result};
 use clap::Parser;
@@ -300,39 +301,36 @@ fn main_setup(registry: Registry, setup: impl FnOnce(&str, &mut Core)) -> std::p
     common::logging::exit("attacker", run(args, &registry, &flags, setup))
 }
 
-/// Logs where a restored state stands against the learner checkpoint the run resumes from
-/// (`resumes_at`, none when it was unreadable; `saved_with`, the checkpoint on disk when the
-/// state was saved): only an offset of more than one tick, or one that cannot be told, is a
-/// warning.
-fn log_placement(placement: crate::saved::Placement, saved_with: Option<u64>, resumes_at: Option<u64>) {
-    use crate::saved::Placement;
+/// Logs where a restored state stands against the learner checkpoint the run resumes from:
+/// at info where it is expected ([`Placement::expected`]), as a warning otherwise.
+fn log_placement(placement: Placement) {
     match placement {
         Placement::Ticks { ticks: 0, resumes_at, .. } => {
             info!(learner_step = resumes_at, "the saved state goes with the learner checkpoint the run resumes from")
         }
-        Placement::Ticks { ticks: off, state_step_after, resumes_at } => {
-            let side = if off > 0 { "ahead of" } else { "behind" };
-            match off.unsigned_abs() {
-                // A stop by signal in the middle of a tick, or the state saved a tick after
-                // the checkpoint it followed.
-                1 => info!(
-                    ticks = off,
+        Placement::Ticks { ticks, state_step_after, resumes_at } => {
+            let side = if ticks > 0 { "ahead of" } else { "behind" };
+            if placement.expected() {
+                info!(
+                    ticks,
                     learner_resumes_at = resumes_at,
                     "the saved state is 1 tick {side} the learner checkpoint the run resumes from (a stop mid-tick): it goes on from its own"
-                ),
-                k => warn!(
-                    ticks = off,
+                )
+            } else {
+                warn!(
+                    ticks,
                     state_learner_step = state_step_after,
                     learner_resumes_at = resumes_at,
-                    "the attacker's state is {k} ticks {side} the learner checkpoint the run resumes from (the run was cut between the two saves): it goes on from its own"
-                ),
+                    "the attacker's state is {} ticks {side} the learner checkpoint the run resumes from (the run was cut between the two saves): it goes on from its own",
+                    ticks.unsigned_abs()
+                )
             }
         }
         Placement::CheckpointUnknown { state_step_after } => warn!(
             state_learner_step = state_step_after,
             "the learner checkpoint the run resumes from was unreadable when the attacker started: whether the state goes with it cannot be told; it goes on from its own"
         ),
-        Placement::StateUnknown => warn!(
+        Placement::StateUnknown { saved_with, resumes_at } => warn!(
             saved_with = ?saved_with,
             learner_resumes_at = ?resumes_at,
             "the attacker's state does not say at which learner step it was saved (saved by an older build, or by an attacker attached without --resume into a resumed run): whether it goes with the learner checkpoint cannot be told; it goes on from its own"
@@ -460,7 +458,7 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
             Some(r) => {
                 info!(state = %dir.display(), tick = r.tick, "the strategy's saved state is taken back");
                 let placement = r.placement(part_start, n);
-                log_placement(placement, r.learner_step, part_start);
+                log_placement(placement);
                 resumed_offset_ticks = placement.ticks();
                 Some(r.tick)
             }

@@ -81,16 +81,29 @@ pub fn offset_ticks(step_after: u64, resumes_at: u64, envs: usize) -> i64 {
 /// Where a saved state stands against the learner checkpoint a run resumes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Placement {
-    /// So many ticks ahead of (positive) or behind (negative) the checkpoint
-    /// ([`offset_ticks`]): 0 when the two were saved at the same point of the run, ±1 after
-    /// a stop in the middle of a tick, more when the run was cut between the two saves.
-    Ticks { ticks: i64, state_step_after: u64, resumes_at: u64 },
+    /// Both steps are known.
+    Ticks {
+        /// Ticks ahead of (positive) or behind (negative) the checkpoint ([`offset_ticks`]):
+        /// 0 when the two were saved at the same point of the run; ±1 after a stop by
+        /// signal in the middle of a tick, or a state saved a tick after the checkpoint it
+        /// followed; more when the run was cut between the two saves.
+        ticks: i64,
+        /// The learner's step once it had trained on the state's tick.
+        state_step_after: u64,
+        /// The step of the checkpoint the run resumes from.
+        resumes_at: u64,
+    },
     /// The state knows the learner's step after its tick, but the checkpoint the run
     /// resumes from was unreadable when the attacker started.
     CheckpointUnknown { state_step_after: u64 },
     /// The state does not say at which learner step it was saved: saved by an older build,
     /// or by an attacker attached without `--resume` into a resumed run.
-    StateUnknown,
+    StateUnknown {
+        /// The learner's checkpoint step on disk when the state was saved.
+        saved_with: Option<u64>,
+        /// The step of the checkpoint the run resumes from, if it was readable.
+        resumes_at: Option<u64>,
+    },
 }
 
 impl Placement {
@@ -101,6 +114,12 @@ impl Placement {
             _ => None,
         }
     }
+
+    /// Whether the state is where a resume expects it: with the checkpoint, or a tick from
+    /// it. Anything else is worth a warning.
+    pub fn expected(self) -> bool {
+        self.ticks().is_some_and(|t| t.abs() <= 1)
+    }
 }
 
 impl Restored {
@@ -110,7 +129,7 @@ impl Restored {
         match (self.learner_step_after, resumes_at) {
             (Some(after), Some(at)) => Placement::Ticks { ticks: offset_ticks(after, at, envs), state_step_after: after, resumes_at: at },
             (Some(after), None) => Placement::CheckpointUnknown { state_step_after: after },
-            (None, _) => Placement::StateUnknown,
+            (None, resumes_at) => Placement::StateUnknown { saved_with: self.learner_step, resumes_at },
         }
     }
 }
@@ -313,13 +332,24 @@ mod tests {
         let r = |after| Restored { tick: 9, learner_step: Some(333_129), learner_step_after: after };
         let ticks = |ticks, resumes_at| Placement::Ticks { ticks, state_step_after: 333_169, resumes_at };
         assert_eq!(r(Some(333_169)).placement(Some(333_169), 4), ticks(0, 333_169));
+        assert_eq!(r(Some(333_169)).placement(Some(333_165), 4), ticks(1, 333_165));
         assert_eq!(r(Some(333_169)).placement(Some(333_161), 4), ticks(2, 333_161));
         assert_eq!(r(Some(333_169)).placement(Some(333_181), 4), ticks(-3, 333_181));
         assert_eq!(r(Some(333_169)).placement(Some(333_181), 4).ticks(), Some(-3));
+        // No training env is counted as one.
+        assert_eq!(r(Some(333_169)).placement(Some(333_167), 0).ticks(), Some(2));
+        // With the checkpoint or a tick from it is expected; further, or unknown, is not.
+        let expected: Vec<bool> = [333_169, 333_165, 333_173, 333_161, 333_181]
+            .iter()
+            .map(|&at| r(Some(333_169)).placement(Some(at), 4).expected())
+            .collect();
+        assert_eq!(expected, [true, true, true, false, false]);
         let unread = r(Some(333_169)).placement(None, 4);
         assert_eq!(unread, Placement::CheckpointUnknown { state_step_after: 333_169 });
-        assert_eq!(unread.ticks(), None);
-        assert_eq!(r(None).placement(Some(333_169), 4), Placement::StateUnknown);
-        assert_eq!(r(None).placement(None, 4), Placement::StateUnknown);
+        assert_eq!((unread.ticks(), unread.expected()), (None, false));
+        let old = r(None).placement(Some(333_169), 4);
+        assert_eq!(old, Placement::StateUnknown { saved_with: Some(333_129), resumes_at: Some(333_169) });
+        assert_eq!((old.ticks(), old.expected()), (None, false));
+        assert_eq!(r(None).placement(None, 4), Placement::StateUnknown { saved_with: Some(333_129), resumes_at: None });
     }
 }
