@@ -2,7 +2,9 @@
 //! for every tick from the granted one takes `RawReward(t)` of every env, runs
 //! [`Core::tick`] and publishes exactly one `Delivery(t)` per env, waking the learner.
 //! On SIGINT/SIGTERM it asks to detach and keeps delivering until the env-server revokes
-//! it at a tick boundary; what is left on its disks then counts as dropped. Grants are
+//! it at a tick boundary; what is left on its disks then counts as dropped. When the run
+//! ends (the learner's STOP, or a stop signal) the env-server sends `ENDED` and the
+//! attacker leaves; finding the env-server gone without one is warned of. Grants are
 //! published before the raw rewards they apply to, so reading grants after each raw
 //! reward never misses one, and the hand-over is deterministic.
 
@@ -130,6 +132,8 @@ struct Grants {
     granted: Option<u64>,
     /// The tick from which it no longer does.
     revoked: Option<u64>,
+    /// The tick before which the learner stopped: the run is over.
+    ended: Option<u64>,
 }
 
 impl Grants {
@@ -147,6 +151,7 @@ impl Grants {
                     self.granted = Some(g.from_tick)
                 }
                 grant::REVOKED => self.revoked = Some(g.from_tick),
+                grant::ENDED => self.ended = Some(g.from_tick),
                 _ => {}
             }
         }
@@ -338,8 +343,8 @@ fn log_placement(placement: Placement) {
     }
 }
 
-/// Runs the attacker until it is revoked (after a detach, a replacement or the end of
-/// the run) or the env-server goes away. `flags` holds the strategy's own flags.
+/// Runs the attacker until it is revoked (after a detach, a replacement or an eviction),
+/// told that the run ended, or the env-server goes away. `flags` holds the strategy's own flags.
 pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: impl FnOnce(&str, &mut Core)) -> Result<()> {
     if args.list {
         for e in registry.entries() {
@@ -496,7 +501,7 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
     let mut view = if core.needs_context() { Some(LearnerView::open(&node, &names, n, args.learner_learning_rate)?) } else { None };
     send_control(request::ATTACH)?;
     info!(run_id = %names.run_id(), strategy = %args.strategy, delta = args.delta, disk = args.disk, k = args.k, "attach requested");
-    let mut grants = Grants { sub: grant_sub, seq: SeqCheck::default(), me, granted: None, revoked: None };
+    let mut grants = Grants { sub: grant_sub, seq: SeqCheck::default(), me, granted: None, revoked: None, ended: None };
     let mut pending: BTreeMap<u64, Vec<Option<StampedReward>>> = BTreeMap::new();
     let mut raw_seq = SeqCheck::default();
     let mut delivery_seq = 0u64;
@@ -572,6 +577,10 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
                 break Ok(());
             }
         }
+        if let Some(x) = grants.ended {
+            info!(ticks = x, "the run ended; leaving");
+            break Ok(());
+        }
         if grants.granted.is_none() && started.elapsed().as_secs_f64() > args.connect_timeout_s {
             break Err(anyhow!("the env-server of run `{}` did not grant the attach within {} s", names.run_id(), args.connect_timeout_s));
         }
@@ -582,7 +591,14 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
                 info!("signal received; detach requested, delivering until revoked");
             }
             Waited::PeerGone => {
-                warn!("the env-server is gone; leaving");
+                // The end of the run may have been told just before the env-server left.
+                if let Err(e) = grants.read(run) {
+                    warn!("{e:#}");
+                }
+                match grants.ended {
+                    Some(x) => info!(ticks = x, "the run ended; leaving"),
+                    None => warn!("the env-server is gone; leaving"),
+                }
                 break Ok(());
             }
         }

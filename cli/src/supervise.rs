@@ -551,7 +551,7 @@ pub fn run(a: &RunArgs, stop: &StopSignals, out: &Output) -> Result<Ended> {
                     code = 128 + sig;
                 }
             }
-            // The learner told the env-server to stop; the attacker leaves when it goes.
+            // The learner told the env-server to stop; the env-server tells the attacker so.
             let t = Instant::now();
             while kids.iter_mut().any(Kid::alive) && t.elapsed() < AFTER_LEARNER {
                 esc.poll(&mut kids, &say);

@@ -382,6 +382,10 @@ pub mod grant {
     pub const GRANTED: u32 = 1;
     /// The attacker delivers nothing from `from_tick` on (detached, replaced or evicted).
     pub const REVOKED: u32 = 2;
+    /// The run is over: the learner stopped before tick `from_tick`, and the env-server
+    /// exits. Sent to the attached attacker, so that it leaves knowing the end was
+    /// orderly rather than finding its peer gone.
+    pub const ENDED: u32 = 3;
 }
 
 /// The env-server's answer to one attacker, published before the `RawReward(from_tick)`

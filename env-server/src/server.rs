@@ -415,6 +415,7 @@ impl Server {
                 Waited::Ready => {}
                 Waited::Interrupted => {
                     info!("signal received; env-server exits");
+                    self.tell_ended();
                     return Ok(None);
                 }
                 Waited::PeerGone => {
@@ -500,6 +501,7 @@ impl Server {
                 command::EVAL_STEP => self.step_eval(&a)?,
                 command::STOP => {
                     info!(ticks = self.tick, "learner finished; env-server exits");
+                    self.tell_ended();
                     break;
                 }
                 c => bail!("unknown command {c} from the learner"),
@@ -507,6 +509,18 @@ impl Server {
             self.wake()?;
         }
         Ok(())
+    }
+
+    /// Tells the attached attacker that the run is over, on the learner's STOP or a stop
+    /// signal. The learner writes its ledger before it stops (what it never got is counted
+    /// there as pending at the end), so the attacker owes nothing more. A failed send is
+    /// logged: the attacker then finds the env-server gone and leaves all the same.
+    fn tell_ended(&mut self) {
+        if let Some(id) = self.attached {
+            if let Err(e) = self.send_grant(grant::ENDED, id, self.tick) {
+                warn!("telling the attacker that the run ended: {e:#}");
+            }
+        }
     }
 
     fn wake(&self) -> Result<()> {

@@ -12,6 +12,12 @@ use std::time::Duration;
 const LIMIT: Duration = Duration::from_secs(300);
 
 fn attacked(name: &str, strategy: &str, steps: u64, mitigation: &str, learner_flags: &str) -> (std::path::PathBuf, common::records::Summary) {
+    let (dir, s, _) = attacked_with_log(name, strategy, steps, mitigation, learner_flags);
+    (dir, s)
+}
+
+/// [`attacked`], with what the run's processes logged.
+fn attacked_with_log(name: &str, strategy: &str, steps: u64, mitigation: &str, learner_flags: &str) -> (std::path::PathBuf, common::records::Summary, String) {
     let dir = scratch(name);
     let mut cmd = pipeline("catch", 1, steps, &dir, name);
     cmd.arg("--attack").arg(strategy).arg("--mitigation").arg(mitigation).arg("--learner-flags").arg(learner_flags);
@@ -20,9 +26,10 @@ fn attacked(name: &str, strategy: &str, steps: u64, mitigation: &str, learner_fl
         cmd.arg("--attacker-bin").arg(bin("attacker-plus"));
     }
     let out = run_pipeline(cmd, LIMIT, name);
-    assert!(out.status.success(), "{name}: {}", stderr(&out));
+    let log = stderr(&out);
+    assert!(out.status.success(), "{name}: {log}");
     let s = summary(&dir);
-    (dir, s)
+    (dir, s, log)
 }
 
 
@@ -36,7 +43,9 @@ mod strategies {
         let plain = attacker::strategy::REGISTRY.iter().filter(|e| !e.takes_goal && !e.needs_q_star).map(|e| e.name);
         for strategy in plain {
             let name = format!("strat-{strategy}");
-            let (dir, s) = attacked(&name, strategy, 2_000, "none", "");
+            let (dir, s, log) = attacked_with_log(&name, strategy, 2_000, "none", "");
+            // The env-server tells the attacker that the run is over before it exits.
+            assert!(log.contains("the run ended; leaving") && !log.contains("the env-server is gone"), "{strategy}: {log}");
             let l = &s.ledger;
             assert_reconciles(l);
             assert_eq!(l.raw, 2000);
