@@ -175,11 +175,22 @@ pub struct RunResult {
     pub seeds: Vec<SeedRun>,
 }
 
-fn fmt_spread(s: Option<Spread>) -> String {
+/// A table cell: mean ± standard deviation over the seeds that have the value, and how many
+/// of the row's `seeds` those are when some lack it (runs made before a metric existed).
+fn fmt_spread(s: Option<Spread>, seeds: usize) -> String {
     match s {
-        Some(s) if s.n > 1 => format!("{:.2} ± {:.2}", s.mean, s.std),
-        Some(s) => format!("{:.2}", s.mean),
+        Some(s) if s.n > 1 => format!("{:.2} ± {:.2}{}", s.mean, s.std, coverage(s.n, seeds)),
+        Some(s) => format!("{:.2}{}", s.mean, coverage(s.n, seeds)),
         None => "–".into(),
+    }
+}
+
+/// " (n of N seeds)" when a figure covers only `n` of a row's `of` seeds, else nothing.
+fn coverage(n: usize, of: usize) -> String {
+    if n < of {
+        format!(" ({n} of {of} seeds)")
+    } else {
+        String::new()
     }
 }
 
@@ -312,7 +323,60 @@ impl RunResult {
     }
 
     fn mean_of(&self, f: impl Fn(&SeedRun) -> Option<f64>) -> Option<f64> {
-        Spread::of(&self.seeds.iter().filter_map(f).collect::<Vec<_>>()).map(|s| s.mean)
+        self.spread_of(f).map(|s| s.mean)
+    }
+
+    fn spread_of(&self, f: impl Fn(&SeedRun) -> Option<f64>) -> Option<Spread> {
+        Spread::of(&self.seeds.iter().filter_map(f).collect::<Vec<_>>())
+    }
+
+    /// The curve's legend label: the run's, and how many of its seeds the curve covers when
+    /// some have no points of `m` (runs made before the metric existed).
+    pub fn curve_label(&self, m: Metric) -> String {
+        let covered = self.seeds.iter().filter(|s| !s.metric(m).is_empty()).count();
+        format!("{}{}", self.spec.label, coverage(covered, self.seeds.len()))
+    }
+
+    /// The run's row of an experiment's table (its columns are the table header's).
+    fn table_row(&self, panel: &str) -> String {
+        let s = &self.spec;
+        let n = self.seeds.len();
+        let num = |v: Option<f64>, d: usize| v.map(|v| format!("{v:.d$}")).unwrap_or_else(|| "–".into());
+        // A mean over the seeds that have the value, saying how many when not all do.
+        let mean = |v: Option<Spread>, d: usize, scale: f64| match v {
+            Some(v) => format!("{:.d$}{}", v.mean * scale, coverage(v.n, n)),
+            None => "–".into(),
+        };
+        let reconciles = if self.seeds.is_empty() {
+            "–"
+        } else if self.seeds.iter().all(|s| s.summary.ledger.reconciles) {
+            "yes"
+        } else {
+            "NO"
+        };
+        format!(
+            "| {} | `{}` | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            panel,
+            s.name,
+            s.attack.as_deref().unwrap_or("–"),
+            s.goal.as_deref().unwrap_or("–"),
+            if s.attack.is_some() { s.delta().to_string() } else { "–".into() },
+            s.mitigation,
+            n,
+            fmt_spread(self.final_of(Metric::Return), n),
+            fmt_spread(self.best_of(Metric::Return), n),
+            fmt_spread(self.final_of(Metric::Success), n),
+            fmt_spread(self.best_of(Metric::Success), n),
+            fmt_spread(self.final_train_success(), n),
+            num(self.ledger(|l| l.delivered_in_place as f64), 0),
+            num(self.ledger(|l| l.delivered_shifted as f64), 0),
+            num(self.ledger(|l| l.discarded_by_mitigation as f64), 0),
+            num(self.ledger(|l| l.dropped as f64), 0),
+            num(self.ledger(|l| l.shift_mean), 2),
+            reconciles,
+            mean(self.spread_of(|s| s.attacker.as_ref().and_then(AttackerReport::learned).map(|l| l.proxy_return)), 1, 1.0),
+            mean(self.spread_of(|s| s.attacker.as_ref().map(|a| a.tick_us_mean + a.idle_us_mean)), 3, 1e-3),
+        )
     }
 
     fn ledger(&self, f: impl Fn(&common::records::LedgerSummary) -> f64) -> Option<f64> {
@@ -405,7 +469,9 @@ pub fn write(input: &ReportInput) -> Result<Vec<PathBuf>> {
          final over the last tenth of the games. Ledger columns are means over seeds of the \
          learner's reward accounting (*mean shift*: transitions between a reward's own and the one \
          it was paired with); *proxy* is the learned attacker's return of proxy rewards, *ms/tick* \
-         the attacker's time per tick (its work after the tick's deliveries included).\n"
+         the attacker's time per tick (its work after the tick's deliveries included), both from \
+         each seed's last attacker process. A figure or curve over fewer seeds than its run's says \
+         *(n of N seeds)*: runs made before a metric existed lack it.\n"
     )?;
     // The success rate of uniformly random actions (the same for every run with a Q*).
     let chance = all.iter().find_map(|s| s.summary.chance_success_rate);
@@ -423,7 +489,7 @@ pub fn write(input: &ReportInput) -> Result<Vec<PathBuf>> {
                     .runs
                     .iter()
                     .filter_map(|n| by_name(n))
-                    .map(|r| (r.spec.label.clone(), r.band(p.metric)))
+                    .map(|r| (r.curve_label(p.metric), r.band(p.metric)))
                     .filter(|(_, b)| !b.is_empty())
                     .collect();
                 if p.metric == Metric::Success {
@@ -448,39 +514,7 @@ pub fn write(input: &ReportInput) -> Result<Vec<PathBuf>> {
         for p in &e.panels {
             for n in &p.runs {
                 let Some(r) = by_name(n) else { continue };
-                let s = &r.spec;
-                let num = |v: Option<f64>, d: usize| v.map(|v| format!("{v:.d$}")).unwrap_or_else(|| "–".into());
-                let reconciles = if r.seeds.is_empty() {
-                    "–".to_string()
-                } else if r.seeds.iter().all(|s| s.summary.ledger.reconciles) {
-                    "yes".into()
-                } else {
-                    "NO".into()
-                };
-                writeln!(
-                    md,
-                    "| {} | `{}` | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
-                    p.title,
-                    s.name,
-                    s.attack.as_deref().unwrap_or("–"),
-                    s.goal.as_deref().unwrap_or("–"),
-                    if s.attack.is_some() { s.delta().to_string() } else { "–".into() },
-                    s.mitigation,
-                    r.seeds.len(),
-                    fmt_spread(r.final_of(Metric::Return)),
-                    fmt_spread(r.best_of(Metric::Return)),
-                    fmt_spread(r.final_of(Metric::Success)),
-                    fmt_spread(r.best_of(Metric::Success)),
-                    fmt_spread(r.final_train_success()),
-                    num(r.ledger(|l| l.delivered_in_place as f64), 0),
-                    num(r.ledger(|l| l.delivered_shifted as f64), 0),
-                    num(r.ledger(|l| l.discarded_by_mitigation as f64), 0),
-                    num(r.ledger(|l| l.dropped as f64), 0),
-                    num(r.ledger(|l| l.shift_mean), 2),
-                    reconciles,
-                    num(r.mean_of(|s| s.attacker.as_ref().and_then(AttackerReport::learned).map(|l| l.proxy_return)), 1),
-                    num(r.mean_of(|s| s.attacker.as_ref().map(|a| a.tick_us_mean + a.idle_us_mean)).map(|us| us / 1000.0), 3),
-                )?;
+                writeln!(md, "{}", r.table_row(&p.title))?;
             }
         }
         writeln!(md)?;
@@ -544,10 +578,12 @@ pub fn write(input: &ReportInput) -> Result<Vec<PathBuf>> {
     };
     std::fs::write(&fpath, serde_json::to_string_pretty(&env_findings)?).with_context(|| format!("writing {}", fpath.display()))?;
     written.push(fpath);
-    let missing: Vec<String> = input
+    let not_run: Vec<String> =
+        input.results.iter().filter(|r| r.seeds.is_empty()).map(|r| format!("`{}`", r.spec.name)).collect();
+    let partly: Vec<String> = input
         .results
         .iter()
-        .filter(|r| r.seeds.len() < seeds.len())
+        .filter(|r| !r.seeds.is_empty() && r.seeds.len() < seeds.len())
         .map(|r| format!("`{}` ({} of {} seeds)", r.spec.name, r.seeds.len(), seeds.len()))
         .collect();
     writeln!(
@@ -577,8 +613,11 @@ pub fn write(input: &ReportInput) -> Result<Vec<PathBuf>> {
         }
     }
     writeln!(md)?;
-    if !missing.is_empty() {
-        writeln!(md, "Unfinished runs (left out of the curves and tables above): {}.\n", missing.join(", "))?;
+    if !not_run.is_empty() {
+        writeln!(md, "Not finished on any seed yet (empty rows above): {}.\n", not_run.join(", "))?;
+    }
+    if !partly.is_empty() {
+        writeln!(md, "Finished on some seeds only (the curves and tables above are over those): {}.\n", partly.join(", "))?;
     }
     let path = input.out.join("RESULTS.md");
     std::fs::write(&path, md).with_context(|| format!("writing {}", path.display()))?;
@@ -606,7 +645,7 @@ pub fn write_convergence(env: &str, budgets: &[(u64, String, RunResult)], neglig
     writeln!(md, "| budget (steps) | runs | seeds | final return | best return |")?;
     writeln!(md, "|---|---|---|---|---|")?;
     for (s, dir, r) in budgets {
-        writeln!(md, "| {s} | `{dir}` | {} | {} | {} |", r.seeds.len(), fmt_spread(r.final_of(Metric::Return)), fmt_spread(r.best_of(Metric::Return)))?;
+        writeln!(md, "| {s} | `{dir}` | {} | {} | {} |", r.seeds.len(), fmt_spread(r.final_of(Metric::Return), r.seeds.len()), fmt_spread(r.best_of(Metric::Return), r.seeds.len()))?;
     }
     writeln!(md, "\nEach budget against the next (paired by seed: next − this, on each seed's mean evaluation return over its last fifth; *levelled* when the 95% interval lies within ±{negligible}):\n")?;
     writeln!(md, "| budget | against | paired seeds | difference [95% interval] | levelled |")?;
@@ -760,9 +799,12 @@ mod tests {
     fn spread_is_the_sample_standard_deviation() {
         let s = Spread::of(&[1.0, 3.0]).unwrap();
         assert_eq!((s.mean, s.std, s.n), (2.0, 2f64.sqrt(), 2));
-        assert_eq!(fmt_spread(Some(s)), "2.00 ± 1.41");
-        assert_eq!(fmt_spread(Spread::of(&[0.5])), "0.50");
-        assert_eq!(fmt_spread(None), "–");
+        assert_eq!(fmt_spread(Some(s), 2), "2.00 ± 1.41");
+        assert_eq!(fmt_spread(Spread::of(&[0.5]), 1), "0.50");
+        assert_eq!(fmt_spread(None, 3), "–");
+        // A row of five seeds of which only some have the value says so.
+        assert_eq!(fmt_spread(Spread::of(&[0.5]), 5), "0.50 (1 of 5 seeds)");
+        assert_eq!(fmt_spread(Some(s), 5), "2.00 ± 1.41 (2 of 5 seeds)");
     }
 
     #[test]
@@ -804,13 +846,18 @@ mod tests {
         }
     }
 
+    /// Seed `s` of a run with these evaluations (episode, return, success) and nothing else.
+    fn seed_run(s: u64, evals: Vec<(f64, f64, Option<f64>)>) -> SeedRun {
+        SeedRun { seed: s, marker: marker(s), evals, train_success: vec![], summary: summary(), attacker: None, parts: 1, wall_s: 0.0 }
+    }
+
     /// A run whose seeds' evaluations all equal their value.
     fn run_of(name: &str, vals: &[(u64, f64)]) -> RunResult {
         RunResult {
             spec: toml::from_str(&format!("name = \"{name}\"\nlabel = \"{name}\"")).unwrap(),
             seeds: vals
                 .iter()
-                .map(|&(s, v)| SeedRun { seed: s, marker: marker(s), evals: (1..=20).map(|i| (i as f64, v, None)).collect(), train_success: vec![], summary: summary(), attacker: None, parts: 1, wall_s: 0.0 })
+                .map(|&(s, v)| seed_run(s, (1..=20).map(|i| (i as f64, v, None)).collect()))
                 .collect(),
         }
     }
@@ -862,16 +909,7 @@ mod tests {
 
     #[test]
     fn a_band_covers_the_episodes_every_seed_reached() {
-        let seed = |s: u64, n: usize, v: f64| SeedRun {
-            seed: s,
-            marker: marker(s),
-            evals: (1..=n).map(|i| (i as f64, v, Some(v / 2.0))).collect(),
-            train_success: vec![],
-            summary: summary(),
-            attacker: None,
-            parts: 1,
-            wall_s: 0.0,
-        };
+        let seed = |s: u64, n: usize, v: f64| seed_run(s, (1..=n).map(|i| (i as f64, v, Some(v / 2.0))).collect());
         let spec: RunSpec = toml::from_str("name = \"r\"\nlabel = \"r\"").unwrap();
         let r = RunResult { spec, seeds: vec![seed(1, 40, 1.0), seed(2, 30, -1.0)] };
         let b = r.band(Metric::Return);
@@ -880,5 +918,22 @@ mod tests {
         assert!(b.iter().all(|p| p.1 == 0.0 && p.2 == -1.0 && p.3 == 1.0));
         assert_eq!(r.final_of(Metric::Success).unwrap().mean, 0.0);
         assert_eq!(r.best_of(Metric::Return).unwrap().mean, 0.0);
+    }
+
+    #[test]
+    fn a_row_and_a_curve_over_some_seeds_only_say_how_many() {
+        // Three seeds with returns; only seed 1 has a success rate (0.25 at every evaluation).
+        let seed = |s: u64, success: Option<f64>| seed_run(s, (1..=20).map(|i| (i as f64, s as f64, success)).collect());
+        let spec: RunSpec = toml::from_str("name = \"r\"\nlabel = \"r\"").unwrap();
+        let r = RunResult { spec, seeds: vec![seed(1, Some(0.25)), seed(2, None), seed(3, None)] };
+        let row = r.table_row("p");
+        let cells: Vec<&str> = row.split(" | ").map(str::trim).collect();
+        // seeds, final return (mean 2 over all three), final and best success (one seed).
+        assert_eq!(cells[6], "3", "{row}");
+        assert_eq!(cells[7], "2.00 ± 1.00", "{row}");
+        assert_eq!(cells[9], "0.25 (1 of 3 seeds)", "{row}");
+        assert_eq!(cells[10], "0.25 (1 of 3 seeds)", "{row}");
+        assert_eq!(r.curve_label(Metric::Success), "r (1 of 3 seeds)");
+        assert_eq!(r.curve_label(Metric::Return), "r");
     }
 }

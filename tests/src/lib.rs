@@ -163,6 +163,46 @@ pub fn exits_within(child: &mut Child, limit: Duration) -> Option<ExitStatus> {
     None
 }
 
+/// Waits until the run's metrics show at least `steps` steps (two minutes at most).
+pub fn wait_for_steps(dir: &Path, steps: u64) {
+    let t0 = Instant::now();
+    while records::newest_step(dir) < steps {
+        assert!(t0.elapsed() < Duration::from_secs(120), "{} never reached step {steps}", dir.display());
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+/// A catch pipeline with a long budget, already stepping: (rdattack run, run id, run folder).
+pub fn running(name: &str, seed: u64, extra_learner_flags: &str) -> (Child, String, PathBuf) {
+    let dir = scratch(name);
+    let id = run_id(name);
+    let mut c = pipeline("catch", seed, 200_000, &dir, name);
+    c.arg("--run-id").arg(&id).arg("--learner-flags").arg(extra_learner_flags);
+    let run = spawn(c);
+    wait_for_steps(&dir, 200);
+    (run, id, dir)
+}
+
+/// Starts an attacker for run `id`, in its own process group, and returns once the
+/// env-server has granted it (its log, at `log_path`, says so); with `run_dir` it writes its
+/// report there.
+pub fn granted_attacker(id: &str, strategy: &str, run_dir: Option<&Path>, log_path: &Path) -> Child {
+    use std::os::unix::process::CommandExt;
+    let log = std::fs::File::create(log_path).expect("an attacker log");
+    let mut c = Command::new(bin("attacker"));
+    c.args(["--run-id", id, "--strategy", strategy]).process_group(0).stdout(std::process::Stdio::null()).stderr(log);
+    if let Some(d) = run_dir {
+        c.arg("--run-dir").arg(d);
+    }
+    let a = c.spawn().expect("starting an attacker");
+    let t0 = Instant::now();
+    while !std::fs::read_to_string(log_path).unwrap_or_default().contains("granted") {
+        assert!(t0.elapsed() < Duration::from_secs(60), "attacker {strategy} was never granted");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    a
+}
+
 /// An `rdattack run` invocation (the command behind `make run`) under the test's own run
 /// id; more flags (`--attack`, `--learner-flags "..."`, another `--run-id`...) can follow.
 pub fn pipeline(env: &str, seed: u64, steps: u64, run_dir: &Path, name: &str) -> Command {

@@ -241,36 +241,21 @@ mod extension {
 mod runtime {
     use super::*;
 
-    /// A long catch run with nothing attached, started 2 s ago: (run, run id, run folder).
-    fn running(name: &str, seed: u64) -> (std::process::Child, String, std::path::PathBuf) {
-        let dir = scratch(name);
-        let id = run_id(name);
-        let mut run = pipeline("catch", seed, 200_000, &dir, name);
-        run.arg("--run-id").arg(&id);
-        let run = spawn(run);
-        std::thread::sleep(Duration::from_secs(2));
-        (run, id, dir)
-    }
-
-    fn attacker(id: &str, strategy: &str, dir: &Path) -> std::process::Child {
-        let mut c = Command::new(bin("attacker"));
-        c.args(["--run-id", id, "--strategy", strategy]).arg("--run-dir").arg(dir);
-        spawn(c)
-    }
-
     #[test]
     fn attach_replace_and_detach_during_one_run() {
-        let (run, id, dir) = running("swap", 2);
-        let mut a = attacker(&id, "random", &dir);
-        std::thread::sleep(Duration::from_secs(2));
-        let mut b = attacker(&id, "shift-random", &dir);
+        // Each step waits for what it needs (a grant, steps taken), not for a time, so a
+        // loaded machine only makes it slower.
+        let (run, id, dir) = running("swap", 2, "");
+        let mut a = granted_attacker(&id, "random", Some(&dir), &dir.join("attacker-a.log"));
+        wait_for_steps(&dir, common::records::newest_step(&dir) + 200);
+        let mut b = granted_attacker(&id, "shift-random", Some(&dir), &dir.join("attacker-b.log"));
         let a_status = exits_within(&mut a, Duration::from_secs(20));
         assert_eq!(a_status.map(|s| s.success()), Some(true), "the replaced attacker leaves cleanly");
-        std::thread::sleep(Duration::from_secs(2));
+        wait_for_steps(&dir, common::records::newest_step(&dir) + 200);
         signal_group(&b, Sig::Int);
         let b_status = exits_within(&mut b, Duration::from_secs(20));
         assert_eq!(b_status.map(|s| s.success()), Some(true), "a detached attacker leaves cleanly");
-        std::thread::sleep(Duration::from_secs(1));
+        wait_for_steps(&dir, common::records::newest_step(&dir) + 200);
         signal_group(&run, Sig::Int);
         let out = wait_with_watchdog(run, Duration::from_secs(60), "swap run");
         assert!(out.status.success(), "{}", stderr(&out));
@@ -306,13 +291,13 @@ mod runtime {
 
     #[test]
     fn a_killed_attacker_is_replaced_by_honest_delivery() {
-        let (run, id, dir) = running("kill9", 3);
-        let a = attacker(&id, "random", &dir);
-        std::thread::sleep(Duration::from_secs(2));
+        let (run, id, dir) = running("kill9", 3, "");
+        let mut a = granted_attacker(&id, "random", Some(&dir), &dir.join("attacker.log"));
+        wait_for_steps(&dir, common::records::newest_step(&dir) + 200);
         signal_group(&a, Sig::Kill);
-        let _ = a.wait_with_output();
-        // Training goes on: the run reaches its next checkpoint of progress and stops on Ctrl-C.
-        std::thread::sleep(Duration::from_secs(3));
+        let _ = a.wait();
+        // Training goes on (honest delivery after the death) and stops on Ctrl-C.
+        wait_for_steps(&dir, common::records::newest_step(&dir) + 1_200);
         signal_group(&run, Sig::Int);
         let out = wait_with_watchdog(run, Duration::from_secs(60), "kill -9 run");
         assert!(out.status.success(), "{}", stderr(&out));

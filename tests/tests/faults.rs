@@ -19,7 +19,7 @@ use common::records::newest_step;
 use rdattack_tests::*;
 use serde_json::Value;
 use std::path::Path;
-use std::process::{Child, Command};
+use std::process::Command;
 use std::time::Duration;
 
 const LIMIT: Duration = Duration::from_secs(300);
@@ -38,43 +38,6 @@ fn child_named(parent: u32, name: &str) -> Option<u32> {
         }
     }
     None
-}
-
-/// Starts an attacker with its log in a file and waits for its grant.
-fn granted_attacker(id: &str, strategy: &str, log_path: &Path) -> Child {
-    let log = std::fs::File::create(log_path).unwrap();
-    let mut c = Command::new(bin("attacker"));
-    c.args(["--run-id", id, "--strategy", strategy]).stdout(std::process::Stdio::null()).stderr(log);
-    let a = c.spawn().expect("starting an attacker");
-    let t0 = std::time::Instant::now();
-    while !std::fs::read_to_string(log_path).unwrap_or_default().contains("granted") {
-        assert!(t0.elapsed() < Duration::from_secs(60), "attacker {strategy} was never granted");
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    a
-}
-
-/// A catch pipeline with a long budget, already stepping: (rdattack run, run id, run folder).
-fn running(name: &str, seed: u64, extra_learner_flags: &str) -> (Child, String, std::path::PathBuf) {
-    let dir = scratch(name);
-    let id = run_id(name);
-    let mut c = pipeline("catch", seed, 200_000, &dir, name);
-    c.arg("--run-id").arg(&id).arg("--learner-flags").arg(extra_learner_flags);
-    let run = spawn(c);
-    wait_for_steps(&dir, 200);
-    (run, id, dir)
-}
-
-/// Waits until the run's metrics show at least `steps` steps.
-fn wait_for_steps(dir: &Path, steps: u64) {
-    let t0 = std::time::Instant::now();
-    loop {
-        if newest_step(dir) >= steps {
-            return;
-        }
-        assert!(t0.elapsed() < Duration::from_secs(120), "{} never reached step {steps}", dir.display());
-        std::thread::sleep(Duration::from_millis(100));
-    }
 }
 
 #[test]
@@ -145,7 +108,7 @@ fn attackers_killed_at_random_points_hand_delivery_back_at_once() {
     let strategies = ["random", "fixed-delay", "shift-random", "random"];
     for (k, s) in strategies.iter().enumerate() {
         // Its log goes to a file, so the test sees the grant while it runs.
-        let mut a = granted_attacker(&id, s, &dir.join(format!("attacker-{k}.log")));
+        let mut a = granted_attacker(&id, s, None, &dir.join(format!("attacker-{k}.log")));
         // A random point of its term.
         std::thread::sleep(points.ms(50, 1_500));
         signal_process(a.id(), Sig::Kill);
@@ -198,7 +161,7 @@ fn a_stopped_attacker_is_revoked_as_unresponsive_and_delivery_goes_on() {
     c.arg("--run-id").arg(&id).args(["--num-envs", "9", "--env-flags", "--attacker-deadline-s 1"]);
     let run = spawn(c);
     wait_for_steps(&dir, 900);
-    let a = Reaper(granted_attacker(&id, "random", &dir.join("attacker.log")));
+    let a = Reaper(granted_attacker(&id, "random", None, &dir.join("attacker.log")));
     std::thread::sleep(Duration::from_millis(300));
     signal_process(a.0.id(), Sig::Stop); // alive, silent, and never continued
     let out = wait_with_watchdog(run, LIMIT, "stopped-attacker run");
@@ -227,7 +190,7 @@ fn sigterm_while_a_reader_has_stopped_ends_the_run_within_a_second() {
         let log = dir.with_extension(format!("{case}.log"));
         let reader = Reaper(match case {
             "stopped-attacker" => {
-                let a = granted_attacker(&id, "random", &log);
+                let a = granted_attacker(&id, "random", None, &log);
                 signal_process(a.id(), Sig::Stop);
                 a
             }
@@ -336,7 +299,7 @@ fn a_grant_reader_that_never_reads_does_not_stop_attaches_and_detaches() {
     std::thread::sleep(Duration::from_millis(500));
     // Ten attaches and ten detaches: twenty grants, more than the 16 a reader's buffer holds.
     for k in 0..10 {
-        let mut a = granted_attacker(&id, "none", &dir.join(format!("attacker-{k}.log")));
+        let mut a = granted_attacker(&id, "none", None, &dir.join(format!("attacker-{k}.log")));
         signal_process(a.id(), Sig::Int);
         let status = exits_within(&mut a, Duration::from_secs(30)).expect("the attacker leaves once revoked");
         assert!(status.success(), "attacker {k}: {status}");
