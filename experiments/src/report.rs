@@ -176,7 +176,8 @@ pub struct RunResult {
 }
 
 /// A table cell: mean ± standard deviation over the seeds that have the value, and how many
-/// of the row's `seeds` those are when some lack it (runs made before a metric existed).
+/// of the row's `seeds` those are when some lack it (runs made without a Q*, or before a
+/// metric existed).
 fn fmt_spread(s: Option<Spread>, seeds: usize) -> String {
     match s {
         Some(s) if s.n > 1 => format!("{:.2} ± {:.2}{}", s.mean, s.std, coverage(s.n, seeds)),
@@ -331,7 +332,7 @@ impl RunResult {
     }
 
     /// The curve's legend label: the run's, and how many of its seeds the curve covers when
-    /// some have no points of `m` (runs made before the metric existed).
+    /// some have no points of `m` (runs made without a Q*, or before the metric existed).
     pub fn curve_label(&self, m: Metric) -> String {
         let covered = self.seeds.iter().filter(|s| !s.metric(m).is_empty()).count();
         format!("{}{}", self.spec.label, coverage(covered, self.seeds.len()))
@@ -471,7 +472,8 @@ pub fn write(input: &ReportInput) -> Result<Vec<PathBuf>> {
          it was paired with); *proxy* is the learned attacker's return of proxy rewards, *ms/tick* \
          the attacker's time per tick (its work after the tick's deliveries included), both from \
          each seed's last attacker process. A figure or curve over fewer seeds than its run's says \
-         *(n of N seeds)*: runs made before a metric existed lack it.\n"
+         *(n of N seeds)*: runs made without a Q* (no success rate) or before a metric existed \
+         lack it.\n"
     )?;
     // The success rate of uniformly random actions (the same for every run with a Q*).
     let chance = all.iter().find_map(|s| s.summary.chance_success_rate);

@@ -246,6 +246,7 @@ mod runtime {
         // Each step waits for what it needs (a grant, steps taken), not for a time, so a
         // loaded machine only makes it slower.
         let (run, id, dir) = running("swap", 2, "");
+        let before = common::records::newest_step(&dir);
         let mut a = granted_attacker(&id, "random", Some(&dir), &dir.join("attacker-a.log"));
         wait_for_steps(&dir, common::records::newest_step(&dir) + 200);
         let mut b = granted_attacker(&id, "shift-random", Some(&dir), &dir.join("attacker-b.log"));
@@ -264,7 +265,7 @@ mod runtime {
         let (ra, rb) = (&reports[0], &reports[1]);
         let a_from = ra.granted_from.unwrap();
         let b_from = rb.granted_from.unwrap();
-        assert!(a_from > 0, "attached to a running pipeline");
+        assert!(a_from >= before, "attached to a running pipeline, at tick {a_from}, after step {before}");
         assert_eq!(ra.revoked_from, Some(b_from), "A hands over exactly where B starts");
         let b_end = rb.revoked_from.unwrap();
         assert!(b_end > b_from);

@@ -304,7 +304,8 @@ mod peers {
             .env("RDATTACK_KEY", TEST_KEY);
         let es = spawn(es);
         let l = spawn(l);
-        std::thread::sleep(Duration::from_secs(3));
+        // Connected and training (its metrics show steps), however loaded the machine.
+        wait_for_steps(dir, 100);
         (es, l)
     }
 
