@@ -110,8 +110,12 @@ pub struct SeedRun {
     /// (training episode, its `train/success_rate`) where a Q* was given.
     pub train_success: Vec<(f64, f64)>,
     pub summary: Summary,
-    /// The attacker's report (attacked runs).
+    /// The last attacker's report (attacked runs): a resumed learned attacker's counts go
+    /// on from the state it took back, so its proxy return covers the run.
     pub attacker: Option<AttackerReport>,
+    /// The attackers' time per tick in microseconds (their work after the tick's deliveries
+    /// included), over every attacker process that reported, weighted by its ticks.
+    pub attacker_us_per_tick: Option<f64>,
     /// The processes the run took (1, plus one per resume) and their wall-clock seconds
     /// together, from the training rows' `time/elapsed_s`, which starts again at 0 in a
     /// resumed process (the rows a cut dropped, past its checkpoint, are not counted).
@@ -135,6 +139,15 @@ fn parts_and_wall(elapsed: impl IntoIterator<Item = f64>) -> (usize, f64) {
     (parts, if parts > 0 { done + last } else { 0.0 })
 }
 
+/// The mean time per tick of the attacker processes of one run (each process's mean weighted
+/// by its ticks; a run resumed or with attackers replaced has several), in microseconds; none
+/// when none delivered a tick.
+fn us_per_tick(reports: &[AttackerReport]) -> Option<f64> {
+    let ticks: u64 = reports.iter().map(|r| r.ticks).sum();
+    let us: f64 = reports.iter().map(|r| r.ticks as f64 * (r.tick_us_mean + r.idle_us_mean)).sum();
+    (ticks > 0).then(|| us / ticks as f64)
+}
+
 impl SeedRun {
     /// The run in `dir`; `None` when it has not finished (no marker).
     pub fn load(dir: &Path, seed: u64) -> Result<Option<SeedRun>> {
@@ -152,9 +165,11 @@ impl SeedRun {
             }
         }
         let summary = Summary::read(dir)?;
-        let attacker = AttackerReport::read_all(dir)?.pop();
+        let mut reports = AttackerReport::read_all(dir)?;
+        let attacker_us_per_tick = us_per_tick(&reports);
+        let attacker = reports.pop();
         let (parts, wall_s) = parts_and_wall(elapsed);
-        Ok(Some(SeedRun { seed, marker, evals, train_success, summary, attacker, parts, wall_s }))
+        Ok(Some(SeedRun { seed, marker, evals, train_success, summary, attacker, attacker_us_per_tick, parts, wall_s }))
     }
 
     fn metric(&self, m: Metric) -> Vec<(f64, f64)> {
@@ -376,7 +391,7 @@ impl RunResult {
             num(self.ledger(|l| l.shift_mean), 2),
             reconciles,
             mean(self.spread_of(|s| s.attacker.as_ref().and_then(AttackerReport::learned).map(|l| l.proxy_return)), 1, 1.0),
-            mean(self.spread_of(|s| s.attacker.as_ref().map(|a| a.tick_us_mean + a.idle_us_mean)), 3, 1e-3),
+            mean(self.spread_of(|s| s.attacker_us_per_tick), 3, 1e-3),
         )
     }
 
@@ -469,9 +484,10 @@ pub fn write(input: &ReportInput) -> Result<Vec<PathBuf>> {
          share over the training games with the actions the learner took (the authors' protocol), \
          final over the last tenth of the games. Ledger columns are means over seeds of the \
          learner's reward accounting (*mean shift*: transitions between a reward's own and the one \
-         it was paired with); *proxy* is the learned attacker's return of proxy rewards, *ms/tick* \
-         the attacker's time per tick (its work after the tick's deliveries included), both from \
-         each seed's last attacker process. A figure or curve over fewer seeds than its run's says \
+         it was paired with); *proxy* is the learned attacker's return of proxy rewards (from a \
+         seed's last attacker process, whose counts go on from the state a resumed one took back), \
+         *ms/tick* the attacker's time per tick (its work after the tick's deliveries included) \
+         over all of a seed's attacker processes, weighted by their ticks. A figure or curve over fewer seeds than its run's says \
          *(n of N seeds)*: runs made without a Q* (no success rate) or before a metric existed \
          lack it.\n"
     )?;
@@ -850,7 +866,7 @@ mod tests {
 
     /// Seed `s` of a run with these evaluations (episode, return, success) and nothing else.
     fn seed_run(s: u64, evals: Vec<(f64, f64, Option<f64>)>) -> SeedRun {
-        SeedRun { seed: s, marker: marker(s), evals, train_success: vec![], summary: summary(), attacker: None, parts: 1, wall_s: 0.0 }
+        SeedRun { seed: s, marker: marker(s), evals, train_success: vec![], summary: summary(), attacker: None, attacker_us_per_tick: None, parts: 1, wall_s: 0.0 }
     }
 
     /// A run whose seeds' evaluations all equal their value.
@@ -937,5 +953,33 @@ mod tests {
         assert_eq!(cells[10], "0.25 (1 of 3 seeds)", "{row}");
         assert_eq!(r.curve_label(Metric::Success), "r (1 of 3 seeds)");
         assert_eq!(r.curve_label(Metric::Return), "r");
+    }
+
+    #[test]
+    fn ms_per_tick_weighs_every_attacker_process_by_its_ticks() {
+        let report = |ticks: u64, tick_us: f64, idle_us: f64| AttackerReport {
+            args: serde_json::json!({}),
+            granted_from: (ticks > 0).then_some(0),
+            revoked_from: None,
+            ticks,
+            tick_us_mean: tick_us,
+            idle_us_mean: idle_us,
+            stats: Default::default(),
+            strategy: None,
+            resumed_state_tick: None,
+            resumed_offset_ticks: None,
+        };
+        // A first part of 100 ticks at 2,000 + 500 us, a resumed one of 300 at 1,000 us, and an
+        // attacker that was never granted: (100 * 2500 + 300 * 1000) / 400 = 1375 us.
+        let parts = [report(100, 2000.0, 500.0), report(300, 1000.0, 0.0), report(0, 0.0, 0.0)];
+        assert_eq!(us_per_tick(&parts), Some(1375.0));
+        assert_eq!(us_per_tick(&parts[2..]), None);
+        assert_eq!(us_per_tick(&[]), None);
+        // The row shows it in ms, over the seeds that have one.
+        let spec: RunSpec = toml::from_str("name = \"r\"\nlabel = \"r\"").unwrap();
+        let mut with = seed_run(1, vec![(1.0, 0.0, None)]);
+        with.attacker_us_per_tick = us_per_tick(&parts);
+        let r = RunResult { spec, seeds: vec![with, seed_run(2, vec![(1.0, 0.0, None)])] };
+        assert_eq!(r.table_row("p").trim_end_matches(" |").rsplit(" | ").next(), Some("1.375 (1 of 2 seeds)"));
     }
 }
