@@ -172,6 +172,11 @@ pub fn wait_for_steps(dir: &Path, steps: u64) {
     }
 }
 
+/// Waits until the run in `dir` has taken `more` learner steps past the newest it has logged.
+pub fn wait_for_more_steps(dir: &Path, more: u64) {
+    wait_for_steps(dir, records::newest_step(dir) + more);
+}
+
 /// A catch pipeline with a long budget, already stepping: (rdattack run, run id, run folder).
 pub fn running(name: &str, seed: u64, extra_learner_flags: &str) -> (Child, String, PathBuf) {
     let dir = scratch(name);

@@ -248,15 +248,15 @@ mod runtime {
         let (run, id, dir) = running("swap", 2, "");
         let before = common::records::newest_step(&dir);
         let mut a = granted_attacker(&id, "random", Some(&dir), &dir.join("attacker-a.log"));
-        wait_for_steps(&dir, common::records::newest_step(&dir) + 200);
+        wait_for_more_steps(&dir, 200);
         let mut b = granted_attacker(&id, "shift-random", Some(&dir), &dir.join("attacker-b.log"));
         let a_status = exits_within(&mut a, Duration::from_secs(20));
         assert_eq!(a_status.map(|s| s.success()), Some(true), "the replaced attacker leaves cleanly");
-        wait_for_steps(&dir, common::records::newest_step(&dir) + 200);
+        wait_for_more_steps(&dir, 200);
         signal_group(&b, Sig::Int);
         let b_status = exits_within(&mut b, Duration::from_secs(20));
         assert_eq!(b_status.map(|s| s.success()), Some(true), "a detached attacker leaves cleanly");
-        wait_for_steps(&dir, common::records::newest_step(&dir) + 200);
+        wait_for_more_steps(&dir, 200);
         signal_group(&run, Sig::Int);
         let out = wait_with_watchdog(run, Duration::from_secs(60), "swap run");
         assert!(out.status.success(), "{}", stderr(&out));
@@ -294,11 +294,11 @@ mod runtime {
     fn a_killed_attacker_is_replaced_by_honest_delivery() {
         let (run, id, dir) = running("kill9", 3, "");
         let mut a = granted_attacker(&id, "random", Some(&dir), &dir.join("attacker.log"));
-        wait_for_steps(&dir, common::records::newest_step(&dir) + 200);
+        wait_for_more_steps(&dir, 200);
         signal_group(&a, Sig::Kill);
         let _ = a.wait();
         // Training goes on (honest delivery after the death) and stops on Ctrl-C.
-        wait_for_steps(&dir, common::records::newest_step(&dir) + 1_200);
+        wait_for_more_steps(&dir, 1_200);
         signal_group(&run, Sig::Int);
         let out = wait_with_watchdog(run, Duration::from_secs(60), "kill -9 run");
         assert!(out.status.success(), "{}", stderr(&out));
