@@ -152,9 +152,13 @@ pub struct Summary {
     /// differ bit-wise.
     #[serde(default)]
     pub device: String,
-    /// The precision of the learner's updates (`fp32`, `bf16`).
+    /// The precision of the learner's updates (`fp32`, `bf16`) in its last process.
     #[serde(default)]
     pub precision: String,
+    /// (step, precision) from which each precision the updates ran in took over, oldest
+    /// first: more than one when a resume changed it (empty in older builds' summaries).
+    #[serde(default)]
+    pub precision_from: Vec<(u64, String)>,
     /// Whether its updates ran after the next actions were sent.
     #[serde(default)]
     pub overlap: bool,

@@ -620,7 +620,7 @@ pub fn write(input: &ReportInput) -> Result<Vec<PathBuf>> {
                 "| `{}` | {} | {} | {} | {:.2} | {} | {} | {} | `{}` |",
                 r.spec.name,
                 s.seed,
-                s.summary.precision,
+                precision_of(&s.summary),
                 s.parts,
                 s.wall_s / 3600.0,
                 s.summary.updates,
@@ -641,6 +641,20 @@ pub fn write(input: &ReportInput) -> Result<Vec<PathBuf>> {
     std::fs::write(&path, md).with_context(|| format!("writing {}", path.display()))?;
     written.push(path);
     Ok(written)
+}
+
+/// The precision a run's updates ran in: the one, or each with the step it took over from
+/// when a resume changed it ("bf16, fp32 from step 320668").
+fn precision_of(summary: &Summary) -> String {
+    match &summary.precision_from[..] {
+        [_, _, ..] => summary
+            .precision_from
+            .iter()
+            .map(|(step, p)| if *step == 0 { p.clone() } else { format!("{p} from step {step}") })
+            .collect::<Vec<_>>()
+            .join(", "),
+        _ => summary.precision.clone(),
+    }
 }
 
 /// Writes `convergence.md` and `convergence.png` into `out`: for one run at several budgets
@@ -953,6 +967,17 @@ mod tests {
         assert_eq!(cells[10], "0.25 (1 of 3 seeds)", "{row}");
         assert_eq!(r.curve_label(Metric::Success), "r (1 of 3 seeds)");
         assert_eq!(r.curve_label(Metric::Return), "r");
+    }
+
+    #[test]
+    fn the_precision_column_names_a_change_a_resume_made() {
+        let mut s = summary();
+        s.precision = "fp32".into();
+        assert_eq!(precision_of(&s), "fp32");
+        s.precision_from = vec![(0, "fp32".into())];
+        assert_eq!(precision_of(&s), "fp32");
+        s.precision_from = vec![(0, "bf16".into()), (320_668, "fp32".into())];
+        assert_eq!(precision_of(&s), "bf16, fp32 from step 320668");
     }
 
     #[test]

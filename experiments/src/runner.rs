@@ -394,12 +394,11 @@ pub fn commit(repo: &Path) -> String {
     }
 }
 
-/// CPU model, core count and memory of this machine, in one line.
+/// CPU model (with its family, model number and the vector units that decide libtorch's
+/// kernels: two CPUs of one name can differ in both speed and the last bits), core count and
+/// memory of this machine, in one line.
 pub fn machine() -> String {
-    let cpu = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|t| t.lines().find(|l| l.starts_with("model name")).map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string()))
-        .unwrap_or_else(|| "unknown CPU".into());
+    let cpu = std::fs::read_to_string("/proc/cpuinfo").map(|t| describe_cpu(&t)).unwrap_or_else(|_| "unknown CPU".into());
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     let mem_gb = std::fs::read_to_string("/proc/meminfo")
         .ok()
@@ -409,9 +408,56 @@ pub fn machine() -> String {
     format!("{cpu}, {cores} cores, {mem_gb:.0} GiB, no GPU use (CPU libtorch)")
 }
 
+/// "AMD EPYC (family 25, model 1; AVX2, no AVX-512)" from the first processor of a
+/// `/proc/cpuinfo`.
+fn describe_cpu(cpuinfo: &str) -> String {
+    let field = |name: &str| {
+        cpuinfo.lines().find(|l| l.split(':').next().is_some_and(|k| k.trim() == name)).and_then(|l| l.split_once(':')).map(|(_, v)| v.trim())
+    };
+    let name = field("model name").unwrap_or("unknown CPU");
+    let flags: Vec<&str> = field("flags").map(|f| f.split_whitespace().collect()).unwrap_or_default();
+    let has = |f: &str| flags.contains(&f);
+    let units = if flags.is_empty() {
+        "vector units unknown".to_string()
+    } else {
+        let mut u = Vec::new();
+        if has("amx_bf16") {
+            u.push("AMX");
+        }
+        if has("avx512_bf16") {
+            u.push("AVX-512 BF16");
+        } else if has("avx512f") {
+            u.push("AVX-512, no BF16");
+        } else {
+            u.push(if has("avx2") { "AVX2" } else { "no AVX2" });
+            u.push("no AVX-512");
+        }
+        u.join(", ")
+    };
+    match (field("cpu family"), field("model")) {
+        (Some(f), Some(m)) => format!("{name} (family {f}, model {m}; {units})"),
+        _ => format!("{name} ({units})"),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_cpu_is_named_with_the_vector_units_its_kernels_use() {
+        let cpu = |name: &str, family: &str, model: &str, flags: &str| {
+            format!("processor\t: 0\nvendor_id\t: x\ncpu family\t: {family}\nmodel\t\t: {model}\nmodel name\t: {name}\nflags\t\t: {flags}\n\nprocessor\t: 1\nmodel name\t: other\n")
+        };
+        assert_eq!(describe_cpu(&cpu("AMD EPYC", "25", "1", "fpu avx avx2 fma")), "AMD EPYC (family 25, model 1; AVX2, no AVX-512)");
+        assert_eq!(describe_cpu(&cpu("AMD EPYC", "25", "17", "avx2 avx512f avx512_bf16")), "AMD EPYC (family 25, model 17; AVX-512 BF16)");
+        assert_eq!(
+            describe_cpu(&cpu("Intel(R) Xeon(R) Processor", "6", "143", "avx2 avx512f avx512_bf16 amx_bf16 amx_tile")),
+            "Intel(R) Xeon(R) Processor (family 6, model 143; AMX, AVX-512 BF16)"
+        );
+        assert_eq!(describe_cpu(&cpu("Old", "6", "63", "avx avx512f")), "Old (family 6, model 63; AVX-512, no BF16)");
+        assert_eq!(describe_cpu("model name\t: Bare\n"), "Bare (vector units unknown)");
+    }
 
     #[test]
     fn the_last_step_is_read_from_the_tail_of_a_metrics_file() {

@@ -159,6 +159,23 @@ struct State {
     /// refill's transitions, so the refill goes on after it.
     #[serde(default)]
     refill_until: Option<u64>,
+    /// The precision of the updates from each step on, oldest first (absent in older builds'
+    /// checkpoints: `config`'s precision from step 0).
+    #[serde(default)]
+    precision_from: Vec<(u64, Precision)>,
+}
+
+/// The precision history of a run resumed at `step` in `now`, from the checkpoint's
+/// `saved`: a part that took no step leaves no entry, and a change adds one from `step`.
+fn precision_history(mut saved: Vec<(u64, Precision)>, step: u64, now: Precision) -> Vec<(u64, Precision)> {
+    saved.retain(|&(from, _)| from <= step);
+    if saved.len() > 1 && saved.last().is_some_and(|&(from, _)| from == step) {
+        saved.pop();
+    }
+    if saved.last().map(|&(_, p)| p) != Some(now) {
+        saved.push((step, now));
+    }
+    saved
 }
 
 /// Reads and checks `state.json` and the hashes of the files it lists.
@@ -337,6 +354,10 @@ pub struct Agent {
     /// it during a refill: the agent step up to which no update is made while the replay
     /// refills ([`Agent::refilling`]).
     refill_until: Option<u64>,
+    /// The precision the updates ran in from each step on, oldest first: one entry, unless
+    /// a resume changed it (a checkpoint trained in bf16 resumed where `--precision auto`
+    /// takes fp32); [`Agent::save`] keeps it in the checkpoint.
+    pub precision_from: Vec<(u64, Precision)>,
 }
 
 /// Writes `params` flat, in order, into uninitialised (shared) memory: one copy from each
@@ -412,6 +433,7 @@ impl Agent {
         common::fpenv::flush_denormals();
         tch::set_num_threads(cfg.threads as i32);
         let device = cfg.device.device();
+        let cfg_precision = cfg.precision;
         let in_shape = shape.net_shape();
         let (arch, actions, hidden) = (cfg.arch, shape.num_actions as i64, cfg.hidden);
         let nets = Nets::new(
@@ -436,6 +458,7 @@ impl Agent {
             align_restored: AlignStats::default(),
             ledger_restored: LedgerCounts::default(),
             refill_until: None,
+            precision_from: vec![(0, cfg_precision)],
         }
     }
 
@@ -590,6 +613,7 @@ impl Agent {
             rng: self.rng.clone(),
             files,
             refill_until: self.refill_until.filter(|&until| self.counters.global_step < until),
+            precision_from: self.precision_from.clone(),
         };
         std::fs::write(tmp.join("state.json"), serde_json::to_string_pretty(&state)?)?;
         replace_dir(&tmp, dir)
@@ -676,6 +700,8 @@ impl Agent {
         };
         self.align_restored = state.align;
         self.ledger_restored = state.ledger;
+        let saved = if state.precision_from.is_empty() { vec![(0, state.config.precision)] } else { state.precision_from };
+        self.precision_from = precision_history(saved, self.counters.global_step, self.cfg.precision);
         Ok(())
     }
 }
@@ -767,6 +793,38 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("rdattack-{name}-{}", std::process::id()));
         a.save(&dir, &AlignStats::default(), &LedgerCounts::default()).unwrap();
         (cfg, shape, a, dir)
+    }
+
+    #[test]
+    fn a_resume_in_another_precision_is_recorded_from_its_step() {
+        use crate::precision::Precision::{Bf16, Fp32};
+        let (cfg, shape, mut a, dir) = trained_and_saved("precision");
+        a.counters.global_step = 100;
+        a.save(&dir, &AlignStats::default(), &LedgerCounts::default()).unwrap();
+        let resumed = |precision, from: &Path| {
+            let mut b = Agent::new(Config { precision, ..cfg.clone() }, shape, 1);
+            b.load(from).unwrap();
+            b
+        };
+        assert_eq!(resumed(Fp32, &dir).precision_from, [(0, Fp32)], "the same precision: one entry");
+        let mut b = resumed(Bf16, &dir);
+        assert_eq!(b.precision_from, [(0, Fp32), (100, Bf16)]);
+        // Saved before it took a step, then resumed in fp32: the bf16 part left nothing.
+        let dir2 = dir.with_extension("b");
+        b.save(&dir2, &AlignStats::default(), &LedgerCounts::default()).unwrap();
+        assert_eq!(resumed(Fp32, &dir2).precision_from, [(0, Fp32)]);
+        // Saved after 150 bf16 steps, then resumed in fp32: three parts.
+        b.counters.global_step = 250;
+        b.save(&dir2, &AlignStats::default(), &LedgerCounts::default()).unwrap();
+        assert_eq!(resumed(Fp32, &dir2).precision_from, [(0, Fp32), (100, Bf16), (250, Fp32)]);
+        // A checkpoint of an older build, without the history: its config's precision from 0.
+        let state_path = dir.join("state.json");
+        let mut state: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&state_path).unwrap()).unwrap();
+        state.as_object_mut().unwrap().remove("precision_from").expect("the history is saved");
+        std::fs::write(&state_path, state.to_string()).unwrap();
+        assert_eq!(resumed(Bf16, &dir).precision_from, [(0, Fp32), (100, Bf16)]);
+        std::fs::remove_dir_all(&dir).unwrap();
+        std::fs::remove_dir_all(&dir2).unwrap();
     }
 
     #[test]

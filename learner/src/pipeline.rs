@@ -80,6 +80,19 @@ pub fn run(args: Args) -> Result<()> {
             e => e.into(),
         })?;
         info!(checkpoint = %dir.display(), step = agent.counters.global_step, "resumed");
+        if let [.., (_, before), (from, now)] = agent.precision_from[..] {
+            if from == agent.counters.global_step {
+                warn!(
+                    checkpoint = before.name(),
+                    this_part = now.name(),
+                    from_step = from,
+                    "the checkpoint's updates ran in {}, this part's run in {} (pass --precision {} to keep it); summary.json's precision_from records both",
+                    before.name(),
+                    now.name(),
+                    before.name()
+                );
+            }
+        }
         if let Some(until) = agent.refill_until() {
             info!(
                 until_step = until,
@@ -697,6 +710,7 @@ impl Pipeline {
             wall_s: t.elapsed_s(),
             device: format!("{:?}", agent.device()),
             precision: agent.cfg.precision.name().to_string(),
+            precision_from: agent.precision_from.iter().map(|&(step, p)| (step, p.name().to_string())).collect(),
             overlap: agent.cfg.overlap,
             compute_s: t.compute_s(),
             n_params: agent.n_params(),
