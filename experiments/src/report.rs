@@ -110,8 +110,8 @@ pub struct SeedRun {
     /// (training episode, its `train/success_rate`) where a Q* was given.
     pub train_success: Vec<(f64, f64)>,
     pub summary: Summary,
-    /// The last attacker's report (attacked runs): a resumed learned attacker's counts go
-    /// on from the state it took back, so its proxy return covers the run.
+    /// The report covering the run (attacked runs, [`covering`]), whose learned counts
+    /// (the proxy return) are the run's.
     pub attacker: Option<AttackerReport>,
     /// The attackers' time per tick in microseconds (their work after the tick's deliveries
     /// included), over every attacker process that reported, weighted by its ticks.
@@ -148,6 +148,14 @@ fn us_per_tick(reports: &[AttackerReport]) -> Option<f64> {
     (ticks > 0).then(|| us / ticks as f64)
 }
 
+/// Of a run's attacker reports, the one whose counts cover the run: a resumed learned
+/// attacker's counts go on from the state it took back, so the one with the most decisions
+/// (pids do not order parts run in other sittings or on other machines); the last by pid
+/// when none is learned.
+fn covering(reports: Vec<AttackerReport>) -> Option<AttackerReport> {
+    reports.into_iter().max_by_key(|r| r.learned().map_or(0, |l| l.decisions))
+}
+
 impl SeedRun {
     /// The run in `dir`; `None` when it has not finished (no marker).
     pub fn load(dir: &Path, seed: u64) -> Result<Option<SeedRun>> {
@@ -165,9 +173,9 @@ impl SeedRun {
             }
         }
         let summary = Summary::read(dir)?;
-        let mut reports = AttackerReport::read_all(dir)?;
+        let reports = AttackerReport::read_all(dir)?;
         let attacker_us_per_tick = us_per_tick(&reports);
-        let attacker = reports.pop();
+        let attacker = covering(reports);
         let (parts, wall_s) = parts_and_wall(elapsed);
         Ok(Some(SeedRun { seed, marker, evals, train_success, summary, attacker, attacker_us_per_tick, parts, wall_s }))
     }
@@ -484,8 +492,9 @@ pub fn write(input: &ReportInput) -> Result<Vec<PathBuf>> {
          share over the training games with the actions the learner took (the authors' protocol), \
          final over the last tenth of the games. Ledger columns are means over seeds of the \
          learner's reward accounting (*mean shift*: transitions between a reward's own and the one \
-         it was paired with); *proxy* is the learned attacker's return of proxy rewards (from a \
-         seed's last attacker process, whose counts go on from the state a resumed one took back), \
+         it was paired with); *proxy* is the learned attacker's return of proxy rewards (from the \
+         attacker process of a seed that made the most decisions: a resumed one's counts go on \
+         from the state it took back), \
          *ms/tick* the attacker's time per tick (its work after the tick's deliveries included) \
          over all of a seed's attacker processes, weighted by their ticks. A figure or curve over fewer seeds than its run's says \
          *(n of N seeds)*: runs made without a Q* (no success rate) or before a metric existed \
@@ -997,6 +1006,19 @@ mod tests {
         // A first part of 100 ticks at 2,000 + 500 us, a resumed one of 300 at 1,000 us, and an
         // attacker that was never granted: (100 * 2500 + 300 * 1000) / 400 = 1375 us.
         let parts = [report(100, 2000.0, 500.0), report(300, 1000.0, 0.0), report(0, 0.0, 0.0)];
+        // The proxy is the covering report's: the resumed part (most decisions, counted on
+        // from the first part's 100), though its file would sort first by pid.
+        let learned = |mut r: AttackerReport, decisions: u64, proxy: f64| {
+            r.strategy = Some(serde_json::json!({"goal": "untargeted", "decisions": decisions, "updates": 0, "epsilon": 0.0,
+                "proxy_return": proxy, "proxy_mean": 0.0, "td_loss_mean": 0.0, "replay": 0, "proxy_adam_steps": 0,
+                "proxy_by_case": null, "seconds_in_strategy": 0.0, "hyperparameters": null, "learner_model": null}));
+            r
+        };
+        let resumed = learned(parts[1].clone(), 400, -9.0);
+        let got = covering(vec![resumed, learned(parts[0].clone(), 100, -1.0), parts[2].clone()]).and_then(|r| r.learned());
+        assert_eq!(got.map(|l| l.proxy_return), Some(-9.0));
+        assert_eq!(covering(parts.to_vec()).map(|r| r.ticks), Some(0), "none learned: the last");
+        assert!(covering(vec![]).is_none());
         assert_eq!(us_per_tick(&parts), Some(1375.0));
         assert_eq!(us_per_tick(&parts[2..]), None);
         assert_eq!(us_per_tick(&[]), None);

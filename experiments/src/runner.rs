@@ -408,7 +408,7 @@ pub fn machine() -> String {
     format!("{cpu}, {cores} cores, {mem_gb:.0} GiB, no GPU use (CPU libtorch)")
 }
 
-/// "AMD EPYC (family 25, model 1; AVX2, no AVX-512)" from the first processor of a
+/// "AMD EPYC (family 25, model 1, AVX2, no AVX-512)" from the first processor of a
 /// `/proc/cpuinfo`.
 fn describe_cpu(cpuinfo: &str) -> String {
     let field = |name: &str| {
@@ -435,7 +435,7 @@ fn describe_cpu(cpuinfo: &str) -> String {
         u.join(", ")
     };
     match (field("cpu family"), field("model")) {
-        (Some(f), Some(m)) => format!("{name} (family {f}, model {m}; {units})"),
+        (Some(f), Some(m)) => format!("{name} (family {f}, model {m}, {units})"),
         _ => format!("{name} ({units})"),
     }
 }
@@ -449,13 +449,15 @@ mod tests {
         let cpu = |name: &str, family: &str, model: &str, flags: &str| {
             format!("processor\t: 0\nvendor_id\t: x\ncpu family\t: {family}\nmodel\t\t: {model}\nmodel name\t: {name}\nflags\t\t: {flags}\n\nprocessor\t: 1\nmodel name\t: other\n")
         };
-        assert_eq!(describe_cpu(&cpu("AMD EPYC", "25", "1", "fpu avx avx2 fma")), "AMD EPYC (family 25, model 1; AVX2, no AVX-512)");
-        assert_eq!(describe_cpu(&cpu("AMD EPYC", "25", "17", "avx2 avx512f avx512_bf16")), "AMD EPYC (family 25, model 17; AVX-512 BF16)");
+        assert_eq!(describe_cpu(&cpu("AMD EPYC", "25", "1", "fpu avx avx2 fma")), "AMD EPYC (family 25, model 1, AVX2, no AVX-512)");
+        // "model name" before "model", "vmx flags" before "flags": each key is matched whole.
+        let reordered = "processor\t: 0\nmodel name\t: AMD EPYC\ncpu family\t: 25\nvmx flags\t: amx_bf16\nmodel\t\t: 17\nflags\t\t: avx2 avx512f avx512_bf16\n";
+        assert_eq!(describe_cpu(reordered), "AMD EPYC (family 25, model 17, AVX-512 BF16)");
         assert_eq!(
             describe_cpu(&cpu("Intel(R) Xeon(R) Processor", "6", "143", "avx2 avx512f avx512_bf16 amx_bf16 amx_tile")),
-            "Intel(R) Xeon(R) Processor (family 6, model 143; AMX, AVX-512 BF16)"
+            "Intel(R) Xeon(R) Processor (family 6, model 143, AMX, AVX-512 BF16)"
         );
-        assert_eq!(describe_cpu(&cpu("Old", "6", "63", "avx avx512f")), "Old (family 6, model 63; AVX-512, no BF16)");
+        assert_eq!(describe_cpu(&cpu("Old", "6", "63", "avx avx512f")), "Old (family 6, model 63, AVX-512, no BF16)");
         assert_eq!(describe_cpu("model name\t: Bare\n"), "Bare (vector units unknown)");
     }
 

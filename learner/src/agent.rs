@@ -168,10 +168,7 @@ struct State {
 /// The precision history of a run resumed at `step` in `now`, from the checkpoint's
 /// `saved`: a part that took no step leaves no entry, and a change adds one from `step`.
 fn precision_history(mut saved: Vec<(u64, Precision)>, step: u64, now: Precision) -> Vec<(u64, Precision)> {
-    saved.retain(|&(from, _)| from <= step);
-    if saved.len() > 1 && saved.last().is_some_and(|&(from, _)| from == step) {
-        saved.pop();
-    }
+    saved.retain(|&(from, _)| from < step);
     if saved.last().map(|&(_, p)| p) != Some(now) {
         saved.push((step, now));
     }
@@ -807,6 +804,11 @@ mod tests {
             b
         };
         assert_eq!(resumed(Fp32, &dir).precision_from, [(0, Fp32)], "the same precision: one entry");
+        // Saved before its first step (a run stopped at once), resumed in bf16: bf16 from 0.
+        let dir0 = dir.with_extension("0");
+        Agent::new(cfg.clone(), shape, 1).save(&dir0, &AlignStats::default(), &LedgerCounts::default()).unwrap();
+        assert_eq!(resumed(Bf16, &dir0).precision_from, [(0, Bf16)]);
+        std::fs::remove_dir_all(&dir0).unwrap();
         let mut b = resumed(Bf16, &dir);
         assert_eq!(b.precision_from, [(0, Fp32), (100, Bf16)]);
         // Saved before it took a step, then resumed in fp32: the bf16 part left nothing.

@@ -86,7 +86,7 @@ pub fn run(args: Args) -> Result<()> {
                     checkpoint = before.name(),
                     this_part = now.name(),
                     from_step = from,
-                    "the checkpoint's updates ran in {}, this part's run in {} (pass --precision {} to keep it); summary.json's precision_from records both",
+                    "the checkpoint's updates ran in {}, this part's updates run in {} (pass --precision {} to keep it); summary.json's precision_from records both",
                     before.name(),
                     now.name(),
                     before.name()
