@@ -215,6 +215,7 @@ fn learner_ms(s: &Summary) -> f64 {
 
 fn measure(b: &Bench, a: &SpsArgs) -> Result<i32> {
     println!("[bench-sps] machine: {}", rdattack_experiments::runner::machine());
+    println!("[bench-sps] {}", learner::mkl::kernels());
     println!("[bench-sps] train step: one Double-DQN update, batch 32, median of {} updates", a.step_reps);
     println!("{}", learner::stepbench::HEADER);
     for row in learner::stepbench::train_step_table(&[2, 1], a.step_reps) {
@@ -298,6 +299,9 @@ fn measure(b: &Bench, a: &SpsArgs) -> Result<i32> {
         rows.push((name, nom.sps, att.sps, att_ms, learn_ms));
     }
     println!("attacker ms/tick: the attacker's mean computing time per tick, of which after: the part done once the tick's deliveries were out (its own updates, while the learner works); learner ms/tick: the learner's computing time per tick of the attacked run, waits excluded");
+    if !learner::mkl::is_genuine_intel() && !learner::mkl::vendor_check_kept() {
+        vendor_check_table(b, a, &[("catch", &c_train, &c_att, &c_rep), ("pong", &p_nom, &p_att, &p_rep)])?;
+    }
 
     let mut goals = vec![
         Target { what: "pong: pipeline steps/s against the in-process fp32 loop".into(), got: p_train.sps / p_in.sps, want: 2.0, unit: "x", at_most: false },
@@ -313,6 +317,49 @@ fn measure(b: &Bench, a: &SpsArgs) -> Result<i32> {
         println!("{}", g.line());
     }
     Ok(0)
+}
+
+/// One env's runs as `measure` made them: nominal, attacked, the attacker's report.
+type AttackedRuns<'a> = (&'static str, &'a Summary, &'a Summary, &'a Option<AttackerReport>);
+
+/// On a CPU not made by Intel: the nominal and attacked runs again with MKL's own vendor
+/// check (`learner::mkl`, its generic sgemm kernels) beside the runs above, which bypass it.
+fn vendor_check_table(b: &Bench, a: &SpsArgs, bypassed: &[AttackedRuns]) -> Result<()> {
+    let var = learner::mkl::VENDOR_CHECK_VAR;
+    println!();
+    println!("[bench-sps] the same runs with MKL's vendor check kept ({var}=1 in the processes): generic kernels");
+    // The children read it at their start; this process's MKL chose its kernels already.
+    std::env::set_var(var, "1");
+    let kept = (|| -> Result<_> {
+        let catch = "--learning-starts 500 --eval-every-episodes 0";
+        let short = "--learning-starts 200 --buffer-size 20000 --eval-every-episodes 0";
+        let (c_nom, _) = b.train_labelled(EnvKind::Catch, a.catch_steps, catch, None, true, "-vendor")?;
+        let (c_att, c_rep) = b.train_labelled(EnvKind::Catch, a.catch_steps, catch, Some("delay-dqn"), true, "-vendor")?;
+        let (p_nom, _) = b.train_labelled(EnvKind::Pong, a.pong_attack_steps, short, None, true, "-vendor")?;
+        let (p_att, p_rep) = b.train_labelled(EnvKind::Pong, a.pong_attack_steps, short, Some("delay-dqn"), true, "-vendor")?;
+        Ok([(c_nom, c_att, c_rep), (p_nom, p_att, p_rep)])
+    })();
+    std::env::remove_var(var);
+    println!(
+        "{:6} {:>23} {:>23} {:>23} {:>23}",
+        "env", "nominal SPS (byp./kept)", "attacked SPS", "attacker ms/tick", "learner ms/tick"
+    );
+    for ((name, nom, att, rep), (k_nom, k_att, k_rep)) in bypassed.iter().zip(kept?) {
+        let att_ms = |r: &Option<AttackerReport>| r.as_ref().map_or(f64::NAN, |r| (r.tick_us_mean + r.idle_us_mean) / 1000.0);
+        println!(
+            "{name:6} {:>11.1} / {:>9.1} {:>11.1} / {:>9.1} {:>11.2} / {:>9.2} {:>11.2} / {:>9.2}",
+            nom.sps,
+            k_nom.sps,
+            att.sps,
+            k_att.sps,
+            att_ms(rep),
+            att_ms(&k_rep),
+            learner_ms(att),
+            learner_ms(&k_att)
+        );
+    }
+    println!("byp.: MKL's vendor check bypassed (the default, the runs above); kept: its generic kernels; one run each, seed {}", b.seed);
+    Ok(())
 }
 
 /// A catch run under `random` (the learner's default overlap, then `--overlap false`) with

@@ -21,6 +21,7 @@ pub mod dqn;
 pub mod hostmlp;
 pub mod ledger;
 pub mod metrics;
+pub mod mkl;
 pub mod net;
 pub mod pipeline;
 pub mod precision;

@@ -71,6 +71,7 @@ pub fn run(args: Args) -> Result<()> {
         precision = cfg.precision.name(),
         overlap = cfg.overlap,
         threads = cfg.threads,
+        mkl = crate::mkl::kernels(),
         "learner starts"
     );
     if let Some(dir) = &args.resume {
