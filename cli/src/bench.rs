@@ -9,7 +9,8 @@
 //! Pong; the train-step table (`learner::stepbench`); the learned attacker's cost
 //! (`delay-dqn --goal untargeted`, Q~ formed once per window of 64 published transitions,
 //! SPEC section 6) beside the learner's; and each goal of issue 13, met or missed by how
-//! much.
+//! much. On an x86 CPU not made by Intel it also runs the nominal and attacked runs again
+//! with MKL's own vendor check (`learner::mkl`) beside the default, which bypasses it.
 
 use std::path::PathBuf;
 use std::process::Command;
@@ -141,6 +142,21 @@ impl Bench {
         telemetry: bool,
         label: &str,
     ) -> Result<(Summary, Option<AttackerReport>)> {
+        self.train_in(env, steps, flags, attack, telemetry, label, &[])
+    }
+
+    /// [`Bench::train_labelled`] with `vars` set in the run's processes.
+    #[allow(clippy::too_many_arguments)]
+    fn train_in(
+        &self,
+        env: EnvKind,
+        steps: u64,
+        flags: &str,
+        attack: Option<&str>,
+        telemetry: bool,
+        label: &str,
+        vars: &[(String, String)],
+    ) -> Result<(Summary, Option<AttackerReport>)> {
         let attacked = attack.is_some();
         let name = format!("{}{}{label}", env.name(), attack.map_or(String::new(), |a| format!("-{a}")));
         let dir = self.tmp.join(&name);
@@ -153,6 +169,7 @@ impl Bench {
         r.q_star = Some("none".into());
         r.learner_flags = vec![format!("--no-progress {flags}")];
         r.no_telemetry = !telemetry;
+        r.child_env = vars.to_vec();
         if let Some(a) = attack {
             r.attack = Some(a.into());
             r.goal = (a == "delay-dqn").then_some(Goal::Untargeted);
@@ -299,8 +316,11 @@ fn measure(b: &Bench, a: &SpsArgs) -> Result<i32> {
         rows.push((name, nom.sps, att.sps, att_ms, learn_ms));
     }
     println!("attacker ms/tick: the attacker's mean computing time per tick, of which after: the part done once the tick's deliveries were out (its own updates, while the learner works); learner ms/tick: the learner's computing time per tick of the attacked run, waits excluded");
-    if !learner::mkl::is_genuine_intel() && !learner::mkl::vendor_check_kept() {
-        vendor_check_table(b, a, &[("catch", &c_train, &c_att, &c_rep), ("pong", &p_nom, &p_att, &p_rep)])?;
+    if learner::mkl::applies() && !learner::mkl::vendor_check_kept() {
+        // A comparison beside the goals: its failure leaves them standing.
+        if let Err(e) = vendor_check_table(b, a, &[("catch", &c_train, &c_att, &c_rep), ("pong", &p_nom, &p_att, &p_rep)]) {
+            println!("[bench-sps] the runs with MKL's vendor check kept failed, so that table is missing: {e:#}");
+        }
     }
 
     let mut goals = vec![
@@ -322,43 +342,42 @@ fn measure(b: &Bench, a: &SpsArgs) -> Result<i32> {
 /// One env's runs as `measure` made them: nominal, attacked, the attacker's report.
 type AttackedRuns<'a> = (&'static str, &'a Summary, &'a Summary, &'a Option<AttackerReport>);
 
-/// On a CPU not made by Intel: the nominal and attacked runs again with MKL's own vendor
-/// check (`learner::mkl`, its generic sgemm kernels) beside the runs above, which bypass it.
+/// On an x86 CPU not made by Intel: the nominal and attacked runs again with MKL's own
+/// vendor check (`learner::mkl`, its non-Intel `def` kernels), beside the runs above, which
+/// bypass it.
 fn vendor_check_table(b: &Bench, a: &SpsArgs, bypassed: &[AttackedRuns]) -> Result<()> {
     let var = learner::mkl::VENDOR_CHECK_VAR;
     println!();
-    println!("[bench-sps] the same runs with MKL's vendor check kept ({var}=1 in the processes): generic kernels");
-    // The children read it at their start; this process's MKL chose its kernels already.
-    std::env::set_var(var, "1");
-    let kept = (|| -> Result<_> {
-        let catch = "--learning-starts 500 --eval-every-episodes 0";
-        let short = "--learning-starts 200 --buffer-size 20000 --eval-every-episodes 0";
-        let (c_nom, _) = b.train_labelled(EnvKind::Catch, a.catch_steps, catch, None, true, "-vendor")?;
-        let (c_att, c_rep) = b.train_labelled(EnvKind::Catch, a.catch_steps, catch, Some("delay-dqn"), true, "-vendor")?;
-        let (p_nom, _) = b.train_labelled(EnvKind::Pong, a.pong_attack_steps, short, None, true, "-vendor")?;
-        let (p_att, p_rep) = b.train_labelled(EnvKind::Pong, a.pong_attack_steps, short, Some("delay-dqn"), true, "-vendor")?;
-        Ok([(c_nom, c_att, c_rep), (p_nom, p_att, p_rep)])
-    })();
-    std::env::remove_var(var);
+    println!("[bench-sps] the same runs with MKL's vendor check kept ({var}=1 in their processes)");
+    let catch = "--learning-starts 500 --eval-every-episodes 0";
+    let short = "--learning-starts 200 --buffer-size 20000 --eval-every-episodes 0";
+    let env = [(var.to_string(), "1".to_string())];
+    let (c_nom, _) = b.train_in(EnvKind::Catch, a.catch_steps, catch, None, true, "-vendor", &env)?;
+    let (c_att, c_rep) = b.train_in(EnvKind::Catch, a.catch_steps, catch, Some("delay-dqn"), true, "-vendor", &env)?;
+    let (p_nom, _) = b.train_in(EnvKind::Pong, a.pong_attack_steps, short, None, true, "-vendor", &env)?;
+    let (p_att, p_rep) = b.train_in(EnvKind::Pong, a.pong_attack_steps, short, Some("delay-dqn"), true, "-vendor", &env)?;
     println!(
         "{:6} {:>23} {:>23} {:>23} {:>23}",
-        "env", "nominal SPS (byp./kept)", "attacked SPS", "attacker ms/tick", "learner ms/tick"
+        "env", "nominal SPS (byp./def)", "attacked SPS (byp./def)", "attacker ms (byp./def)", "learner ms (byp./def)"
     );
-    for ((name, nom, att, rep), (k_nom, k_att, k_rep)) in bypassed.iter().zip(kept?) {
-        let att_ms = |r: &Option<AttackerReport>| r.as_ref().map_or(f64::NAN, |r| (r.tick_us_mean + r.idle_us_mean) / 1000.0);
+    let att_ms = |r: &Option<AttackerReport>| -> Result<f64> {
+        let r = r.as_ref().context("an attacked run without its report")?;
+        Ok((r.tick_us_mean + r.idle_us_mean) / 1000.0)
+    };
+    for ((name, nom, att, rep), (k_nom, k_att, k_rep)) in bypassed.iter().zip([(c_nom, c_att, c_rep), (p_nom, p_att, p_rep)]) {
         println!(
             "{name:6} {:>11.1} / {:>9.1} {:>11.1} / {:>9.1} {:>11.2} / {:>9.2} {:>11.2} / {:>9.2}",
             nom.sps,
             k_nom.sps,
             att.sps,
             k_att.sps,
-            att_ms(rep),
-            att_ms(&k_rep),
+            att_ms(rep)?,
+            att_ms(&k_rep)?,
             learner_ms(att),
             learner_ms(&k_att)
         );
     }
-    println!("byp.: MKL's vendor check bypassed (the default, the runs above); kept: its generic kernels; one run each, seed {}", b.seed);
+    println!("byp.: MKL's vendor check bypassed (the default, the runs above); def: kept, its non-Intel kernels; ms: per tick; one run each, seed {}", b.seed);
     Ok(())
 }
 

@@ -111,6 +111,10 @@ pub struct RunArgs {
     /// `--telemetry-every 0` to the learner (what telemetry costs: `make bench-sps`).
     #[arg(long)]
     pub no_telemetry: bool,
+    /// Environment variables set in the three processes only (`bench sps` sets
+    /// `RDATTACK_MKL_VENDOR_CHECK` this way, leaving its own environment alone).
+    #[arg(skip)]
+    pub child_env: Vec<(String, String)>,
 }
 
 impl RunArgs {
@@ -448,11 +452,12 @@ fn spawn(
     program: &Path,
     args: &[String],
     key: Option<&str>,
+    envs: &[(String, String)],
     group: &mut Option<i32>,
     out: &Output,
 ) -> Result<Kid> {
     let mut cmd = Command::new(program);
-    cmd.args(args).env_remove(common::tag::KEY_ENV);
+    cmd.args(args).env_remove(common::tag::KEY_ENV).envs(envs.iter().map(|(k, v)| (k, v)));
     cmd.process_group(group.unwrap_or(0));
     cmd.stdin(if key.is_some() { Stdio::piped() } else { Stdio::null() });
     if let Output::File(p) = out {
@@ -525,7 +530,7 @@ pub fn run(a: &RunArgs, stop: &StopSignals, out: &Output) -> Result<Ended> {
             return ended(&mut kids, &mut esc, 128 + sig);
         }
         let program = if name == "attacker" { p.attacker_bin.clone() } else { p.bin.join(name) };
-        match spawn(name, &program, args, keyed.then_some(key.as_str()), &mut group, out) {
+        match spawn(name, &program, args, keyed.then_some(key.as_str()), &a.child_env, &mut group, out) {
             Ok(k) => kids.push(k),
             Err(e) => {
                 for k in kids.iter_mut() {

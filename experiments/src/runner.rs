@@ -405,7 +405,9 @@ pub fn machine() -> String {
         .and_then(|t| t.lines().next().and_then(|l| l.split_whitespace().nth(1)).and_then(|k| k.parse::<f64>().ok()))
         .map(|kb| kb / 1024.0 / 1024.0)
         .unwrap_or(0.0);
-    format!("{cpu}, {cores} cores, {mem_gb:.0} GiB, no GPU use (CPU libtorch)")
+    // Where the hook applies, MKL's path changes the bits (learner::mkl).
+    let mkl = if learner::mkl::applies() { format!(", MKL {}", learner::mkl::mode()) } else { String::new() };
+    format!("{cpu}, {cores} cores, {mem_gb:.0} GiB, no GPU use (CPU libtorch{mkl})")
 }
 
 /// "AMD EPYC (family 25, model 1, AVX2, no AVX-512)" from the first processor of a

@@ -157,7 +157,7 @@ impl Nets {
     ) -> Result<Nets, tch::TchError> {
         common::fpenv::flush_denormals();
         // Every binary that makes networks comes here, so each holds MKL's dispatch hook.
-        crate::mkl::vendor_check_kept();
+        crate::mkl::link_hook();
         let pair = || -> Result<_, tch::TchError> {
             let online_vs = nn::VarStore::new(device);
             let online = build(&online_vs.root());

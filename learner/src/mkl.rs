@@ -1,17 +1,20 @@
-//! Which of MKL's kernels libtorch's CPU matrix products run on x86 CPUs not made by Intel.
+//! Which MKL code path libtorch's CPU kernels take on x86 CPUs not made by Intel.
 //!
 //! The MKL inside libtorch (`libtorch_cpu.so`) asks `mkl_serv_intel_cpu_true` whether the CPU
-//! is Intel's; where it is not, every sgemm runs MKL's generic `def` kernels whatever vector
-//! units the CPU has. On the 2-core AMD EPYC of 2026-12-23 that was 40% of a minatar
-//! attacker's samples (docs/measurements.md). libtorch exports the function and calls it
-//! through its PLT, so a definition in the executable's dynamic symbol table takes its
-//! place: this one answers yes, and MKL then picks its kernels by the CPU's feature flags
-//! (AVX2 there) as it does on Intel's. `RDATTACK_MKL_VENDOR_CHECK=1` gives MKL's own answer
-//! back (the CPUID vendor string), which is how `bench sps` measures the difference.
+//! is Intel's. Where it is not, MKL takes its non-Intel path: `def` kernels (on the AMD EPYC
+//! of 2026-12-23 `mkl_blas_def_sgemm_kernel_0_zen` and its packing routines, 40% of a
+//! minatar attacker's samples, docs/measurements.md). libtorch exports the function and
+//! calls it through its PLT, so a definition in the executable's dynamic symbol table takes
+//! its place: this one answers yes, and MKL then picks its kernels by the CPU's feature flags
+//! as on Intel's (`mkl_blas_avx2_sgemm_*` on that EPYC). The answer holds for every MKL
+//! routine of the process, not only sgemm. `RDATTACK_MKL_VENDOR_CHECK` set to anything but
+//! empty or `0` gives MKL's own answer back (the CPUID vendor string); `bench sps` times both.
+//! The two paths sum in other orders, so on such a CPU they give different bits: the learner
+//! records which it ran ([`mode`], `summary.json`'s `mkl`) and the runner's machine line too.
 //!
 //! The linker puts the symbol in the dynamic table because `libtorch_cpu.so`, linked into
-//! every binary that holds this crate, defines it too; [`vendor_check_kept`] is the call that
-//! keeps this object in the link, and [`kernels`] names the answer for the logs.
+//! every binary that holds this crate, defines it too; [`link_hook`] is the call that keeps
+//! this object in the link.
 
 use std::os::raw::c_int;
 use std::sync::OnceLock;
@@ -19,7 +22,8 @@ use std::sync::OnceLock;
 /// The environment variable that keeps MKL's own vendor check.
 pub const VENDOR_CHECK_VAR: &str = "RDATTACK_MKL_VENDOR_CHECK";
 
-fn keep_vendor_check() -> bool {
+/// Whether `RDATTACK_MKL_VENDOR_CHECK` asks for MKL's own check (read once per process).
+pub fn vendor_check_kept() -> bool {
     static KEEP: OnceLock<bool> = OnceLock::new();
     *KEEP.get_or_init(|| std::env::var_os(VENDOR_CHECK_VAR).is_some_and(|v| !v.is_empty() && v != "0"))
 }
@@ -42,25 +46,43 @@ pub fn is_genuine_intel() -> bool {
     }
 }
 
-/// MKL's question, answered for the whole process (see the module's text).
+/// Whether the hook changes anything here: an x86-64 CPU not made by Intel.
+pub fn applies() -> bool {
+    cfg!(target_arch = "x86_64") && !is_genuine_intel()
+}
+
+/// MKL's question, answered once for the whole process (see the module's text).
 #[no_mangle]
 pub extern "C" fn mkl_serv_intel_cpu_true() -> c_int {
-    c_int::from(!keep_vendor_check() || is_genuine_intel())
+    static ANSWER: OnceLock<c_int> = OnceLock::new();
+    *ANSWER.get_or_init(|| c_int::from(!vendor_check_kept() || is_genuine_intel()))
 }
 
-/// Whether MKL's vendor check is kept (`RDATTACK_MKL_VENDOR_CHECK=1`); referencing the
-/// hook here keeps it in every binary that calls this.
-pub fn vendor_check_kept() -> bool {
+/// Keeps [`mkl_serv_intel_cpu_true`] in the binary: every binary that makes networks calls
+/// this (`Nets::new`), so each holds the hook.
+pub fn link_hook() {
     std::hint::black_box(mkl_serv_intel_cpu_true as extern "C" fn() -> c_int);
-    keep_vendor_check()
 }
 
-/// How MKL chooses its kernels in this process, for logs and benchmark tables.
+/// The process's MKL path in a word, for records: `intel` (an Intel CPU), `feature-flags`
+/// (the hook's answer), `vendor-check` (MKL's own non-Intel path), `none` (not x86-64).
+pub fn mode() -> &'static str {
+    link_hook();
+    match (cfg!(target_arch = "x86_64"), is_genuine_intel(), vendor_check_kept()) {
+        (false, _, _) => "none",
+        (true, true, _) => "intel",
+        (true, false, false) => "feature-flags",
+        (true, false, true) => "vendor-check",
+    }
+}
+
+/// The same for logs and benchmark tables.
 pub fn kernels() -> &'static str {
-    match (vendor_check_kept(), is_genuine_intel()) {
-        (_, true) => "MKL: Intel CPU, kernels by its feature flags",
-        (false, false) => "MKL: vendor check bypassed, kernels by the CPU's feature flags",
-        (true, false) => "MKL: vendor check kept, generic kernels",
+    match mode() {
+        "none" => "MKL: not on this architecture",
+        "intel" => "MKL: Intel CPU, kernels by its feature flags",
+        "feature-flags" => "MKL: vendor check bypassed, kernels by the CPU's feature flags",
+        _ => "MKL: vendor check kept, its non-Intel (def) kernels",
     }
 }
 
@@ -69,15 +91,14 @@ mod tests {
     use super::*;
 
     #[test]
-    fn the_executable_hook_is_the_one_mkl_finds() {
+    fn the_process_wide_definition_is_this_crates() {
         // What libtorch's PLT call binds to: the first definition in the process's global
         // scope. Without the hook in the test binary's dynamic table this is libtorch's own.
-        crate::mkl::vendor_check_kept();
+        link_hook();
         let name = std::ffi::CString::new("mkl_serv_intel_cpu_true").unwrap();
+        // SAFETY: a NUL-terminated name looked up in the process's global scope.
         let found = unsafe { libc::dlsym(libc::RTLD_DEFAULT, name.as_ptr()) };
-        assert!(!found.is_null(), "libtorch_cpu.so defines mkl_serv_intel_cpu_true");
-        assert_eq!(found as usize, mkl_serv_intel_cpu_true as usize, "the process's mkl_serv_intel_cpu_true is not this crate's");
-        let answer = unsafe { std::mem::transmute::<*mut libc::c_void, extern "C" fn() -> c_int>(found)() };
-        assert_eq!(answer == 1, !vendor_check_kept() || is_genuine_intel());
+        assert!(!found.is_null(), "nothing in the process defines mkl_serv_intel_cpu_true (libtorch_cpu.so is not loaded)");
+        assert_eq!(found as usize, mkl_serv_intel_cpu_true as usize, "the process's mkl_serv_intel_cpu_true is libtorch's, not this crate's");
     }
 }

@@ -71,7 +71,7 @@ pub fn run(args: Args) -> Result<()> {
         precision = cfg.precision.name(),
         overlap = cfg.overlap,
         threads = cfg.threads,
-        mkl = crate::mkl::kernels(),
+        mkl = crate::mkl::mode(),
         "learner starts"
     );
     if let Some(dir) = &args.resume {
@@ -712,6 +712,7 @@ impl Pipeline {
             device: format!("{:?}", agent.device()),
             precision: agent.cfg.precision.name().to_string(),
             precision_from: agent.precision_from.iter().map(|&(step, p)| (step, p.name().to_string())).collect(),
+            mkl: crate::mkl::mode().to_string(),
             overlap: agent.cfg.overlap,
             compute_s: t.compute_s(),
             n_params: agent.n_params(),
