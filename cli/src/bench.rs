@@ -128,26 +128,14 @@ impl Bench {
 
     /// A training run without evaluation; its summary and, attacked, its attacker's report.
     fn train(&self, env: EnvKind, steps: u64, flags: &str, attacked: bool) -> Result<(Summary, Option<AttackerReport>)> {
-        self.train_labelled(env, steps, flags, attacked.then_some("delay-dqn"), true, "")
+        self.train_labelled(env, steps, flags, attacked.then_some("delay-dqn"), true, "", &[])
     }
 
     /// [`Bench::train`] under any attack (`delay-dqn` goes untargeted), with channel
-    /// telemetry on or off, in the run folder `<env>[-<attack>]<label>`.
-    fn train_labelled(
-        &self,
-        env: EnvKind,
-        steps: u64,
-        flags: &str,
-        attack: Option<&str>,
-        telemetry: bool,
-        label: &str,
-    ) -> Result<(Summary, Option<AttackerReport>)> {
-        self.train_in(env, steps, flags, attack, telemetry, label, &[])
-    }
-
-    /// [`Bench::train_labelled`] with `vars` set in the run's processes.
+    /// telemetry on or off and `vars` set in the run's processes, in the run folder
+    /// `<env>[-<attack>]<label>`.
     #[allow(clippy::too_many_arguments)]
-    fn train_in(
+    fn train_labelled(
         &self,
         env: EnvKind,
         steps: u64,
@@ -246,12 +234,12 @@ fn measure(b: &Bench, a: &SpsArgs) -> Result<i32> {
     let c_env = b.env_only(EnvKind::Catch, 1_000_000)?;
     let (c_train, _) = b.train(EnvKind::Catch, a.catch_steps, "--learning-starts 500 --eval-every-episodes 0", false)?;
     let c_in = b.in_process(EnvKind::Catch, a.catch_steps, &["--learning-starts", "500"])?;
-    let (c_quiet, _) = b.train_labelled(EnvKind::Catch, a.catch_steps, "--learning-starts 500 --eval-every-episodes 0", None, false, "-quiet")?;
+    let (c_quiet, _) = b.train_labelled(EnvKind::Catch, a.catch_steps, "--learning-starts 500 --eval-every-episodes 0", None, false, "-quiet", &[])?;
     println!("[bench-sps] pong: env-only 5,000 steps; training {} steps (learning starts at 500, one update per 4 steps)", a.pong_steps);
     let p_env = b.env_only(EnvKind::Pong, 5000)?;
     let pong_flags = "--learning-starts 500 --buffer-size 20000 --eval-every-episodes 0";
     let (p_train, _) = b.train(EnvKind::Pong, a.pong_steps, pong_flags, false)?;
-    let (p_quiet, _) = b.train_labelled(EnvKind::Pong, a.pong_steps, pong_flags, None, false, "-quiet")?;
+    let (p_quiet, _) = b.train_labelled(EnvKind::Pong, a.pong_steps, pong_flags, None, false, "-quiet", &[])?;
     let p_in = b.in_process(EnvKind::Pong, a.pong_steps, &["--learning-starts", "500", "--buffer-size", "20000"])?;
     println!(
         "[bench-sps] attacked: catch {} steps and pong {} steps (learning starts at 200) under delay-dqn --goal untargeted",
@@ -352,10 +340,10 @@ fn vendor_check_table(b: &Bench, a: &SpsArgs, bypassed: &[AttackedRuns]) -> Resu
     let catch = "--learning-starts 500 --eval-every-episodes 0";
     let short = "--learning-starts 200 --buffer-size 20000 --eval-every-episodes 0";
     let env = [(var.to_string(), "1".to_string())];
-    let (c_nom, _) = b.train_in(EnvKind::Catch, a.catch_steps, catch, None, true, "-vendor", &env)?;
-    let (c_att, c_rep) = b.train_in(EnvKind::Catch, a.catch_steps, catch, Some("delay-dqn"), true, "-vendor", &env)?;
-    let (p_nom, _) = b.train_in(EnvKind::Pong, a.pong_attack_steps, short, None, true, "-vendor", &env)?;
-    let (p_att, p_rep) = b.train_in(EnvKind::Pong, a.pong_attack_steps, short, Some("delay-dqn"), true, "-vendor", &env)?;
+    let (c_nom, _) = b.train_labelled(EnvKind::Catch, a.catch_steps, catch, None, true, "-vendor", &env)?;
+    let (c_att, c_rep) = b.train_labelled(EnvKind::Catch, a.catch_steps, catch, Some("delay-dqn"), true, "-vendor", &env)?;
+    let (p_nom, _) = b.train_labelled(EnvKind::Pong, a.pong_attack_steps, short, None, true, "-vendor", &env)?;
+    let (p_att, p_rep) = b.train_labelled(EnvKind::Pong, a.pong_attack_steps, short, Some("delay-dqn"), true, "-vendor", &env)?;
     println!(
         "{:6} {:>23} {:>23} {:>23} {:>23}",
         "env", "nominal SPS (byp./def)", "attacked SPS (byp./def)", "attacker ms (byp./def)", "learner ms (byp./def)"
@@ -405,7 +393,7 @@ fn telemetry_in(b: &Bench, a: &TelemetryArgs) -> Result<i32> {
     for (label, extra) in [("overlap (default)", ""), ("--overlap false", " --overlap false")] {
         println!("[bench-telemetry] catch, seed {}, {} steps under random, {label}, {} waits", a.seed, a.steps, a.wait);
         let tag = if extra.is_empty() { "-overlap" } else { "-no-overlap" };
-        let (s, _) = b.train_labelled(EnvKind::Catch, a.steps, &format!("{flags}{extra}"), Some("random"), true, tag)?;
+        let (s, _) = b.train_labelled(EnvKind::Catch, a.steps, &format!("{flags}{extra}"), Some("random"), true, tag, &[])?;
         let dir = b.tmp.join(format!("catch-random{tag}"));
         let rows: Vec<common::records::ChannelRow> = common::records::read_metric_rows(&dir.join(common::records::METRICS_FILE))?
             .into_iter()
