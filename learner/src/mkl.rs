@@ -2,8 +2,9 @@
 //!
 //! The MKL inside libtorch (`libtorch_cpu.so`) asks `mkl_serv_intel_cpu_true` whether the CPU
 //! is Intel's. Where it is not, MKL takes its non-Intel path: `def` kernels (on the AMD EPYC
-//! of 2026-12-23 `mkl_blas_def_sgemm_kernel_0_zen` and its packing routines, 40% of a
-//! minatar attacker's samples, docs/measurements.md). libtorch exports the function and
+//! of 2026-12-23 `mkl_blas_def_sgemm_kernel_0_zen` and its packing routines). Bypassing it
+//! took 13-26% off a Pong attacker's time per tick there and nothing measurable off a
+//! minatar-breakout one (docs/measurements.md, 2026-12-24). libtorch exports the function and
 //! calls it through its PLT, so a definition in the executable's dynamic symbol table takes
 //! its place: this one answers yes, and MKL then picks its kernels by the CPU's feature flags
 //! as on Intel's (`mkl_blas_avx2_sgemm_*` on that EPYC). The answer holds for every MKL
