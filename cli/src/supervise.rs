@@ -457,7 +457,8 @@ fn spawn(
     out: &Output,
 ) -> Result<Kid> {
     let mut cmd = Command::new(program);
-    cmd.args(args).env_remove(common::tag::KEY_ENV).envs(envs.iter().map(|(k, v)| (k, v)));
+    // The key is removed after the extra variables, so none of them can hand it on.
+    cmd.args(args).envs(envs.iter().map(|(k, v)| (k, v))).env_remove(common::tag::KEY_ENV);
     cmd.process_group(group.unwrap_or(0));
     cmd.stdin(if key.is_some() { Stdio::piped() } else { Stdio::null() });
     if let Output::File(p) = out {

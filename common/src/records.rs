@@ -159,10 +159,11 @@ pub struct Summary {
     /// first: more than one when a resume changed it (empty in older builds' summaries).
     #[serde(default)]
     pub precision_from: Vec<(u64, String)>,
-    /// The MKL path of the learner's last process (`learner::mkl::mode`): `intel`,
-    /// `feature-flags`, `vendor-check` or `none`; empty in summaries older than the field.
+    /// (step, MKL path) from which each path the learner's processes took over, oldest
+    /// first (`learner::mkl::mode`: `intel`, `feature-flags`, `vendor-check` or `none`);
+    /// empty in summaries older than the field.
     #[serde(default)]
-    pub mkl: String,
+    pub mkl_from: Vec<(u64, String)>,
     /// Whether its updates ran after the next actions were sent.
     #[serde(default)]
     pub overlap: bool,

@@ -313,7 +313,7 @@ pub fn run_one(
         budget_flags: plan.learner_flags.clone(),
         spec: serde_json::to_value(spec)?,
         commit: commit.to_string(),
-        machine: machine.to_string(),
+        machine: with_mkl(machine, &summary.mkl_from, learner::mkl::applies()),
         wall_s: t0.elapsed().as_secs_f64(),
         resumed: resume,
         command: std::iter::once("rdattack".to_string()).chain(command).collect(),
@@ -405,9 +405,23 @@ pub fn machine() -> String {
         .and_then(|t| t.lines().next().and_then(|l| l.split_whitespace().nth(1)).and_then(|k| k.parse::<f64>().ok()))
         .map(|kb| kb / 1024.0 / 1024.0)
         .unwrap_or(0.0);
-    // Where the hook applies, MKL's path changes the bits (learner::mkl).
-    let mkl = if learner::mkl::applies() { format!(", MKL {}", learner::mkl::mode()) } else { String::new() };
-    format!("{cpu}, {cores} cores, {mem_gb:.0} GiB, no GPU use (CPU libtorch{mkl})")
+    format!("{cpu}, {cores} cores, {mem_gb:.0} GiB, no GPU use (CPU libtorch)")
+}
+
+/// A run's machine line with the MKL path its learner recorded (`summary.json`'s
+/// `mkl_from`), where the path changes the bits (`applies`: an x86 CPU not made by Intel):
+/// ", MKL feature-flags", ", MKL vendor-check from 0, feature-flags from 4000" after a
+/// resume on the other, ", MKL path unrecorded" from a learner older than the record.
+fn with_mkl(machine: &str, mkl_from: &[(u64, String)], applies: bool) -> String {
+    if !applies {
+        return machine.to_string();
+    }
+    let path = match mkl_from {
+        [] => "path unrecorded".to_string(),
+        [(_, only)] => only.clone(),
+        parts => parts.iter().map(|(from, p)| format!("{p} from {from}")).collect::<Vec<_>>().join(", "),
+    };
+    format!("{machine}, MKL {path}")
 }
 
 /// "AMD EPYC (family 25, model 1, AVX2, no AVX-512)" from the first processor of a
@@ -445,6 +459,20 @@ fn describe_cpu(cpuinfo: &str) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_machine_line_names_the_mkl_path_the_learner_recorded() {
+        let m = "AMD EPYC (family 25, model 1, AVX2, no AVX-512), 2 cores";
+        let path = |parts: &[(u64, &str)]| parts.iter().map(|&(f, p)| (f, p.to_string())).collect::<Vec<_>>();
+        assert_eq!(with_mkl(m, &path(&[(0, "feature-flags")]), true), format!("{m}, MKL feature-flags"));
+        assert_eq!(
+            with_mkl(m, &path(&[(0, "vendor-check"), (4000, "feature-flags")]), true),
+            format!("{m}, MKL vendor-check from 0, feature-flags from 4000")
+        );
+        assert_eq!(with_mkl(m, &[], true), format!("{m}, MKL path unrecorded"));
+        // On Intel's CPUs there is one path: the line stays as it was.
+        assert_eq!(with_mkl(m, &path(&[(0, "intel")]), false), m);
+    }
 
     #[test]
     fn a_cpu_is_named_with_the_vector_units_its_kernels_use() {

@@ -163,16 +163,31 @@ struct State {
     /// checkpoints: `config`'s precision from step 0).
     #[serde(default)]
     precision_from: Vec<(u64, Precision)>,
+    /// MKL's path (`crate::mkl::mode`) from each step on, oldest first (absent in older
+    /// builds' checkpoints: see [`legacy_mkl`]).
+    #[serde(default)]
+    mkl_from: Vec<(u64, String)>,
 }
 
-/// The precision history of a run resumed at `step` in `now`, from the checkpoint's
-/// `saved`: a part that took no step leaves no entry, and a change adds one from `step`.
-fn precision_history(mut saved: Vec<(u64, Precision)>, step: u64, now: Precision) -> Vec<(u64, Precision)> {
-    saved.retain(|&(from, _)| from < step);
-    if saved.last().map(|&(_, p)| p) != Some(now) {
+/// The history of a setting (the precision, MKL's path) of a run resumed at `step` with
+/// `now`, from the checkpoint's `saved`: a part that took no step leaves no entry, and a
+/// change adds one from `step`.
+fn history<T: PartialEq>(mut saved: Vec<(u64, T)>, step: u64, now: T) -> Vec<(u64, T)> {
+    saved.retain(|(from, _)| *from < step);
+    if saved.last().map(|(_, p)| p) != Some(&now) {
         saved.push((step, now));
     }
     saved
+}
+
+/// MKL's path of a checkpoint saved before the path was recorded: the one builds before
+/// `mkl.rs` took on this CPU (`vendor-check` on an x86 CPU not made by Intel).
+fn legacy_mkl() -> &'static str {
+    if crate::mkl::applies() {
+        "vendor-check"
+    } else {
+        crate::mkl::mode()
+    }
 }
 
 /// Reads and checks `state.json` and the hashes of the files it lists.
@@ -355,6 +370,9 @@ pub struct Agent {
     /// a resume changed it (a checkpoint trained in bf16 resumed where `--precision auto`
     /// takes fp32); [`Agent::save`] keeps it in the checkpoint.
     pub precision_from: Vec<(u64, Precision)>,
+    /// MKL's path from each step on, oldest first, kept the same way (`crate::mkl`: the two
+    /// paths of an AMD CPU give different bits).
+    pub mkl_from: Vec<(u64, String)>,
 }
 
 /// Writes `params` flat, in order, into uninitialised (shared) memory: one copy from each
@@ -456,6 +474,7 @@ impl Agent {
             ledger_restored: LedgerCounts::default(),
             refill_until: None,
             precision_from: vec![(0, cfg_precision)],
+            mkl_from: vec![(0, crate::mkl::mode().to_string())],
         }
     }
 
@@ -611,6 +630,7 @@ impl Agent {
             files,
             refill_until: self.refill_until.filter(|&until| self.counters.global_step < until),
             precision_from: self.precision_from.clone(),
+            mkl_from: self.mkl_from.clone(),
         };
         std::fs::write(tmp.join("state.json"), serde_json::to_string_pretty(&state)?)?;
         replace_dir(&tmp, dir)
@@ -698,7 +718,9 @@ impl Agent {
         self.align_restored = state.align;
         self.ledger_restored = state.ledger;
         let saved = if state.precision_from.is_empty() { vec![(0, state.config.precision)] } else { state.precision_from };
-        self.precision_from = precision_history(saved, self.counters.global_step, self.cfg.precision);
+        self.precision_from = history(saved, self.counters.global_step, self.cfg.precision);
+        let saved = if state.mkl_from.is_empty() { vec![(0, legacy_mkl().to_string())] } else { state.mkl_from };
+        self.mkl_from = history(saved, self.counters.global_step, crate::mkl::mode().to_string());
         Ok(())
     }
 }
@@ -827,6 +849,33 @@ mod tests {
         assert_eq!(resumed(Bf16, &dir).precision_from, [(0, Fp32), (100, Bf16)]);
         std::fs::remove_dir_all(&dir).unwrap();
         std::fs::remove_dir_all(&dir2).unwrap();
+    }
+
+    #[test]
+    fn a_resume_on_another_mkl_path_is_recorded_from_its_step() {
+        let (cfg, shape, mut a, dir) = trained_and_saved("mkl");
+        let now = crate::mkl::mode().to_string();
+        a.counters.global_step = 100;
+        a.save(&dir, &AlignStats::default(), &LedgerCounts::default()).unwrap();
+        let resumed = || {
+            let mut b = Agent::new(cfg.clone(), shape, 1);
+            b.load(&dir).unwrap();
+            b.mkl_from
+        };
+        assert_eq!(resumed(), [(0, now.clone())], "the same path: one entry");
+        let state_path = dir.join("state.json");
+        let mut state: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&state_path).unwrap()).unwrap();
+        // A checkpoint made on the other path (a process's path is fixed at its start).
+        state["mkl_from"] = serde_json::json!([[0, "elsewhere"]]);
+        std::fs::write(&state_path, state.to_string()).unwrap();
+        assert_eq!(resumed(), [(0, "elsewhere".to_string()), (100, now.clone())]);
+        // An older build's checkpoint: the path such builds took on this CPU, from 0.
+        state.as_object_mut().unwrap().remove("mkl_from");
+        std::fs::write(&state_path, state.to_string()).unwrap();
+        let old = resumed();
+        assert_eq!(old[0], (0, legacy_mkl().to_string()));
+        assert_eq!(old.len(), if crate::mkl::applies() && now != "vendor-check" { 2 } else { 1 });
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

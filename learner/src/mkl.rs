@@ -11,7 +11,8 @@
 //! routine of the process, not only sgemm. `RDATTACK_MKL_VENDOR_CHECK` set to anything but
 //! empty or `0` gives MKL's own answer back (the CPUID vendor string); `bench sps` times both.
 //! The two paths sum in other orders, so on such a CPU they give different bits: the learner
-//! records which it ran ([`mode`], `summary.json`'s `mkl`) and the runner's machine line too.
+//! records which it ran from each step on ([`mode`]; the checkpoint's and `summary.json`'s
+//! `mkl_from`, warning on a resume that changes it), and the runner's machine line shows it.
 //!
 //! The linker puts the symbol in the dynamic table because `libtorch_cpu.so`, linked into
 //! every binary that holds this crate, defines it too; [`link_hook`] is the call that keeps
@@ -99,7 +100,7 @@ mod tests {
         let name = std::ffi::CString::new("mkl_serv_intel_cpu_true").unwrap();
         // SAFETY: a NUL-terminated name looked up in the process's global scope.
         let found = unsafe { libc::dlsym(libc::RTLD_DEFAULT, name.as_ptr()) };
-        assert!(!found.is_null(), "nothing in the process defines mkl_serv_intel_cpu_true (libtorch_cpu.so is not loaded)");
+        assert!(!found.is_null(), "nothing in the global scope defines mkl_serv_intel_cpu_true: libtorch_cpu.so is not loaded and the hook is not exported");
         assert_eq!(found as usize, mkl_serv_intel_cpu_true as usize, "the process's mkl_serv_intel_cpu_true is libtorch's, not this crate's");
     }
 }

@@ -94,6 +94,16 @@ pub fn run(args: Args) -> Result<()> {
                 );
             }
         }
+        if let [.., (_, before), (from, now)] = &agent.mkl_from[..] {
+            if *from == agent.counters.global_step {
+                warn!(
+                    checkpoint = before.as_str(),
+                    this_part = now.as_str(),
+                    from_step = from,
+                    "the checkpoint was trained on MKL's {before} path, this part runs on its {now} path, which gives other bits (RDATTACK_MKL_VENDOR_CHECK=1 selects vendor-check on a CPU not made by Intel); summary.json's mkl_from records both"
+                );
+            }
+        }
         if let Some(until) = agent.refill_until() {
             info!(
                 until_step = until,
@@ -712,7 +722,7 @@ impl Pipeline {
             device: format!("{:?}", agent.device()),
             precision: agent.cfg.precision.name().to_string(),
             precision_from: agent.precision_from.iter().map(|&(step, p)| (step, p.name().to_string())).collect(),
-            mkl: crate::mkl::mode().to_string(),
+            mkl_from: agent.mkl_from.clone(),
             overlap: agent.cfg.overlap,
             compute_s: t.compute_s(),
             n_params: agent.n_params(),

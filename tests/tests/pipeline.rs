@@ -161,6 +161,33 @@ mod resume {
     }
 
     #[test]
+    fn a_resume_on_the_other_mkl_path_records_both_parts() {
+        let first = scratch("resume-mkl-1");
+        let mut cmd = pipeline("catch", 5, 1_000, &first, "resume-mkl-1");
+        cmd.env("RDATTACK_MKL_VENDOR_CHECK", "1");
+        let out = run_pipeline(cmd, LIMIT, "first part, MKL's vendor check kept");
+        assert!(out.status.success(), "{}", stderr(&out));
+        let before = summary(&first).mkl_from;
+        let second = scratch("resume-mkl-2");
+        let mut cmd = pipeline("catch", 5, 2_000, &second, "resume-mkl-2");
+        cmd.env_remove("RDATTACK_MKL_VENDOR_CHECK");
+        cmd.arg("--learner-flags").arg(format!("--resume {}", first.join("checkpoint").display()));
+        let out = run_pipeline(cmd, LIMIT, "second part, the hook's path");
+        assert!(out.status.success(), "{}", stderr(&out));
+        let after = summary(&second).mkl_from;
+        let part = |from: u64, p: &str| (from, p.to_string());
+        match before.as_slice() {
+            // An Intel CPU, or no MKL: one path whatever the variable says.
+            [(0, p)] if p == "intel" || p == "none" => assert_eq!(after, before),
+            _ => {
+                assert_eq!(before, [part(0, "vendor-check")], "the variable reached the learner through rdattack run");
+                assert_eq!(after, [part(0, "vendor-check"), part(1_000, "feature-flags")]);
+                assert!(stderr(&out).contains("this part runs on its feature-flags path"), "{}", stderr(&out));
+            }
+        }
+    }
+
+    #[test]
     fn a_resume_with_another_number_of_envs_is_refused_with_exit_2() {
         let first = scratch("resume-envs-1");
         let out = run_pipeline(pipeline("catch", 5, 600, &first, "resume-envs-1"), LIMIT, "first run");
