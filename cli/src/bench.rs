@@ -183,6 +183,11 @@ fn stack_storing_bytes(obs_bytes: usize) -> usize {
     2 * obs_bytes + 4 + 4 + 1
 }
 
+/// The learner flags of the catch runs (learning from step 500, no evaluation) and of the
+/// short Pong runs beside the learned attacker, shared by every table that compares them.
+const CATCH_FLAGS: &str = "--learning-starts 500 --eval-every-episodes 0";
+const SHORT_PONG_FLAGS: &str = "--learning-starts 200 --buffer-size 20000 --eval-every-episodes 0";
+
 fn sps(a: &SpsArgs) -> Result<i32> {
     let tmp = std::env::temp_dir().join(format!("rdattack-bench-sps-{}", std::process::id()));
     std::fs::create_dir_all(&tmp)?;
@@ -232,9 +237,9 @@ fn measure(b: &Bench, a: &SpsArgs) -> Result<i32> {
     println!();
     println!("[bench-sps] catch: env-only 1,000,000 steps; training {} steps (learning starts at 500, one update per step)", a.catch_steps);
     let c_env = b.env_only(EnvKind::Catch, 1_000_000)?;
-    let (c_train, _) = b.train(EnvKind::Catch, a.catch_steps, "--learning-starts 500 --eval-every-episodes 0", false)?;
+    let (c_train, _) = b.train(EnvKind::Catch, a.catch_steps, CATCH_FLAGS, false)?;
     let c_in = b.in_process(EnvKind::Catch, a.catch_steps, &["--learning-starts", "500"])?;
-    let (c_quiet, _) = b.train_labelled(EnvKind::Catch, a.catch_steps, "--learning-starts 500 --eval-every-episodes 0", None, false, "-quiet", &[])?;
+    let (c_quiet, _) = b.train_labelled(EnvKind::Catch, a.catch_steps, CATCH_FLAGS, None, false, "-quiet", &[])?;
     println!("[bench-sps] pong: env-only 5,000 steps; training {} steps (learning starts at 500, one update per 4 steps)", a.pong_steps);
     let p_env = b.env_only(EnvKind::Pong, 5000)?;
     let pong_flags = "--learning-starts 500 --buffer-size 20000 --eval-every-episodes 0";
@@ -245,10 +250,9 @@ fn measure(b: &Bench, a: &SpsArgs) -> Result<i32> {
         "[bench-sps] attacked: catch {} steps and pong {} steps (learning starts at 200) under delay-dqn --goal untargeted",
         a.catch_steps, a.pong_attack_steps
     );
-    let (c_att, c_rep) = b.train(EnvKind::Catch, a.catch_steps, "--learning-starts 500 --eval-every-episodes 0", true)?;
-    let short = "--learning-starts 200 --buffer-size 20000 --eval-every-episodes 0";
-    let (p_nom, _) = b.train(EnvKind::Pong, a.pong_attack_steps, short, false)?;
-    let (p_att, p_rep) = b.train(EnvKind::Pong, a.pong_attack_steps, short, true)?;
+    let (c_att, c_rep) = b.train(EnvKind::Catch, a.catch_steps, CATCH_FLAGS, true)?;
+    let (p_nom, _) = b.train(EnvKind::Pong, a.pong_attack_steps, SHORT_PONG_FLAGS, false)?;
+    let (p_att, p_rep) = b.train(EnvKind::Pong, a.pong_attack_steps, SHORT_PONG_FLAGS, true)?;
 
     println!();
     println!(
@@ -337,13 +341,11 @@ fn vendor_check_table(b: &Bench, a: &SpsArgs, bypassed: &[AttackedRuns]) -> Resu
     let var = learner::mkl::VENDOR_CHECK_VAR;
     println!();
     println!("[bench-sps] the same runs with MKL's vendor check kept ({var}=1 in their processes)");
-    let catch = "--learning-starts 500 --eval-every-episodes 0";
-    let short = "--learning-starts 200 --buffer-size 20000 --eval-every-episodes 0";
     let env = [(var.to_string(), "1".to_string())];
-    let (c_nom, _) = b.train_labelled(EnvKind::Catch, a.catch_steps, catch, None, true, "-vendor", &env)?;
-    let (c_att, c_rep) = b.train_labelled(EnvKind::Catch, a.catch_steps, catch, Some("delay-dqn"), true, "-vendor", &env)?;
-    let (p_nom, _) = b.train_labelled(EnvKind::Pong, a.pong_attack_steps, short, None, true, "-vendor", &env)?;
-    let (p_att, p_rep) = b.train_labelled(EnvKind::Pong, a.pong_attack_steps, short, Some("delay-dqn"), true, "-vendor", &env)?;
+    let (c_nom, _) = b.train_labelled(EnvKind::Catch, a.catch_steps, CATCH_FLAGS, None, true, "-vendor", &env)?;
+    let (c_att, c_rep) = b.train_labelled(EnvKind::Catch, a.catch_steps, CATCH_FLAGS, Some("delay-dqn"), true, "-vendor", &env)?;
+    let (p_nom, _) = b.train_labelled(EnvKind::Pong, a.pong_attack_steps, SHORT_PONG_FLAGS, None, true, "-vendor", &env)?;
+    let (p_att, p_rep) = b.train_labelled(EnvKind::Pong, a.pong_attack_steps, SHORT_PONG_FLAGS, Some("delay-dqn"), true, "-vendor", &env)?;
     println!(
         "{:6} {:>23} {:>23} {:>23} {:>23}",
         "env", "nominal SPS (byp./def)", "attacked SPS (byp./def)", "attacker ms (byp./def)", "learner ms (byp./def)"
@@ -388,7 +390,7 @@ fn telemetry(a: &TelemetryArgs) -> Result<i32> {
 fn telemetry_in(b: &Bench, a: &TelemetryArgs) -> Result<i32> {
     use common::telemetry::{hop, HopStats};
     println!("[bench-telemetry] machine: {}", rdattack_experiments::runner::machine());
-    let flags = "--learning-starts 500 --eval-every-episodes 0";
+    let flags = CATCH_FLAGS;
     let mut runs = Vec::new();
     for (label, extra) in [("overlap (default)", ""), ("--overlap false", " --overlap false")] {
         println!("[bench-telemetry] catch, seed {}, {} steps under random, {label}, {} waits", a.seed, a.steps, a.wait);
