@@ -94,7 +94,7 @@ soak: build ## catch trains while attackers attach, swap, detach and die (kill -
 chaos: build ## kill -9 the learner, the env-server and the attacker at seeded points, TRIALS (20) each, resuming where that ends the run; prints what each lost (CHAOS_STEPS, OUT)
 	@$(RD) chaos --trials $(or $(TRIALS),20) --seed $(SEED) $(if $(CHAOS_STEPS),--steps $(CHAOS_STEPS)) $(if $(OUT),--out $(OUT))
 
-bench-sps: build ## env-only vs full-training steps/s for catch and pong, replay bytes per transition, the learned attacker's cost per tick, on x86 CPUs not made by Intel both MKL paths unless RDATTACK_MKL_VENDOR_CHECK is set (CATCH_STEPS PONG_STEPS PONG_ATTACK_STEPS)
+bench-sps: build ## env-only vs full-training steps/s for catch and pong, replay bytes per transition, the learned attacker's cost per tick, the host loops at each vector level, on x86 CPUs not made by Intel both MKL paths unless RDATTACK_MKL_VENDOR_CHECK is set (CATCH_STEPS PONG_STEPS PONG_ATTACK_STEPS)
 	@$(RD) bench sps --seed $(SEED) $(if $(CATCH_STEPS),--catch-steps $(CATCH_STEPS)) $(if $(PONG_STEPS),--pong-steps $(PONG_STEPS)) $(if $(PONG_ATTACK_STEPS),--pong-attack-steps $(PONG_ATTACK_STEPS))
 
 watch: build ## live view of the running pipeline RUN_ID (or a run folder): step, returns, executor, ledger, latency

@@ -355,6 +355,7 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
     if args.disk > MAX_DISK {
         bail!("--disk must be at most {MAX_DISK}");
     }
+    learner::simd::env_cap().map_err(anyhow::Error::msg)?;
     if args.threads < 1 {
         bail!("--threads must be at least 1");
     }

@@ -9,8 +9,10 @@
 //! Pong; the train-step table (`learner::stepbench`); the learned attacker's cost
 //! (`delay-dqn --goal untargeted`, Q~ formed once per window of 64 published transitions,
 //! SPEC section 6) beside the learner's; and each goal of issue 13, met or missed by how
-//! much. On an x86 CPU not made by Intel it also runs the nominal and attacked runs again
-//! with MKL's own vendor check (`learner::mkl`) beside the default, which bypasses it.
+//! much. It times the host loops at each vector level the CPU has (`learner::simd`) and,
+//! where that is more than the baseline, runs catch's nominal and attacked runs again at
+//! the baseline. On an x86 CPU not made by Intel it also runs the nominal and attacked runs
+//! again with MKL's own vendor check (`learner::mkl`) beside the default, which bypasses it.
 
 use std::path::PathBuf;
 use std::process::Command;
@@ -234,6 +236,15 @@ fn measure(b: &Bench, a: &SpsArgs) -> Result<i32> {
     println!("libtorch-Adam: the same passes in f32 with libtorch's Adam (a CleanRL-shaped step); fp32 and bf16: Nets::update");
     println!("{}", learner::stepbench::subnormal_adam(0.35, a.step_reps));
     println!("(the share a Pong learner's checkpoint at 300k steps held; every process that trains flushes them: common::fpenv)");
+    println!(
+        "[bench-sps] host loops at each vector level this CPU has (widest: {}), median of {} calls; the same bits at every level",
+        learner::simd::detected().name(),
+        a.step_reps
+    );
+    println!("{}", learner::stepbench::VECTOR_HEADER);
+    for row in learner::stepbench::vector_table(a.step_reps) {
+        println!("{row}");
+    }
     println!();
     println!("[bench-sps] catch: env-only 1,000,000 steps; training {} steps (learning starts at 500, one update per step)", a.catch_steps);
     let c_env = b.env_only(EnvKind::Catch, 1_000_000)?;
@@ -308,10 +319,32 @@ fn measure(b: &Bench, a: &SpsArgs) -> Result<i32> {
         rows.push((name, nom.sps, att.sps, att_ms, learn_ms));
     }
     println!("attacker ms/tick: the attacker's mean computing time per tick, of which after: the part done once the tick's deliveries were out (its own updates, while the learner works); learner ms/tick: the learner's computing time per tick of the attacked run, waits excluded");
+    let catch_runs = (EnvKind::Catch, &c_train, &c_att, &c_rep);
     if learner::mkl::applies() && !learner::mkl::vendor_check_kept() {
+        let var = learner::mkl::VENDOR_CHECK_VAR;
+        let again = Rerun {
+            title: format!("the same runs with MKL's vendor check kept ({var}=1 in their processes)"),
+            vars: vec![(var.to_string(), "1".to_string())],
+            label: "-vendor",
+            names: ("byp.", "def"),
+            note: "byp.: MKL's vendor check bypassed (the default, the runs above); def: kept, its non-Intel kernels",
+        };
         // A comparison beside the goals: its failure leaves them standing.
-        if let Err(e) = vendor_check_table(b, a, &[("catch", &c_train, &c_att, &c_rep), ("pong", &p_nom, &p_att, &p_rep)]) {
+        if let Err(e) = rerun_table(b, a, &[catch_runs, (EnvKind::Pong, &p_nom, &p_att, &p_rep)], &again) {
             println!("[bench-sps] the runs with MKL's vendor check kept failed, so that table is missing: {e:#}");
+        }
+    }
+    if learner::simd::level() > learner::simd::Simd::Baseline {
+        let var = learner::simd::CAP_VAR;
+        let again = Rerun {
+            title: format!("catch's runs again at the baseline vector level ({var}=baseline in their processes)"),
+            vars: vec![(var.to_string(), "baseline".to_string())],
+            label: "-baseline",
+            names: (learner::simd::level().name(), "base"),
+            note: "the host loops (catch's MLPs, the fused Adam pass) at this CPU's widest vector level (the runs above) and at the baseline's; the same bits",
+        };
+        if let Err(e) = rerun_table(b, a, &[catch_runs], &again) {
+            println!("[bench-sps] the runs at the baseline vector level failed, so that table is missing: {e:#}");
         }
     }
 
@@ -332,31 +365,46 @@ fn measure(b: &Bench, a: &SpsArgs) -> Result<i32> {
 }
 
 /// One env's runs as `measure` made them: nominal, attacked, the attacker's report.
-type AttackedRuns<'a> = (&'static str, &'a Summary, &'a Summary, &'a Option<AttackerReport>);
+type AttackedRuns<'a> = (EnvKind, &'a Summary, &'a Summary, &'a Option<AttackerReport>);
 
-/// On an x86 CPU not made by Intel: the nominal and attacked runs again with MKL's own
-/// vendor check (`learner::mkl`, its non-Intel `def` kernels), beside the runs above, which
-/// bypass it.
-fn vendor_check_table(b: &Bench, a: &SpsArgs, bypassed: &[AttackedRuns]) -> Result<()> {
-    let var = learner::mkl::VENDOR_CHECK_VAR;
+/// Runs made again with variables set in their processes only, beside the runs made
+/// without them.
+struct Rerun {
+    title: String,
+    vars: Vec<(String, String)>,
+    /// Appended to each run's folder name.
+    label: &'static str,
+    /// The columns' short names: the runs above, then these.
+    names: (&'static str, &'static str),
+    note: &'static str,
+}
+
+/// Each env's nominal and attacked runs of `before` made again as `again` says, and the
+/// two side by side (one run each; those made again come after).
+fn rerun_table(b: &Bench, a: &SpsArgs, before: &[AttackedRuns], again: &Rerun) -> Result<()> {
     println!();
-    println!("[bench-sps] the same runs with MKL's vendor check kept ({var}=1 in their processes)");
-    let env = [(var.to_string(), "1".to_string())];
-    let (c_nom, _) = b.train_labelled(EnvKind::Catch, a.catch_steps, CATCH_FLAGS, None, true, "-vendor", &env)?;
-    let (c_att, c_rep) = b.train_labelled(EnvKind::Catch, a.catch_steps, CATCH_FLAGS, Some("delay-dqn"), true, "-vendor", &env)?;
-    let (p_nom, _) = b.train_labelled(EnvKind::Pong, a.pong_attack_steps, SHORT_PONG_FLAGS, None, true, "-vendor", &env)?;
-    let (p_att, p_rep) = b.train_labelled(EnvKind::Pong, a.pong_attack_steps, SHORT_PONG_FLAGS, Some("delay-dqn"), true, "-vendor", &env)?;
-    println!(
-        "{:6} {:>23} {:>23} {:>23} {:>23}",
-        "env", "nominal SPS (byp./def)", "attacked SPS (byp./def)", "attacker ms (byp./def)", "learner ms (byp./def)"
-    );
+    println!("[bench-sps] {}", again.title);
+    let mut rows = Vec::new();
+    for &(env, nom, att, rep) in before {
+        let (steps, flags) = match env {
+            EnvKind::Catch => (a.catch_steps, CATCH_FLAGS),
+            _ => (a.pong_attack_steps, SHORT_PONG_FLAGS),
+        };
+        let (k_nom, _) = b.train_labelled(env, steps, flags, None, true, again.label, &again.vars)?;
+        let (k_att, k_rep) = b.train_labelled(env, steps, flags, Some("delay-dqn"), true, again.label, &again.vars)?;
+        rows.push(((env, nom, att, rep), (k_nom, k_att, k_rep)));
+    }
+    let (x, y) = again.names;
+    let col = |what: &str| format!("{what} ({x}/{y})");
+    println!("{:6} {:>23} {:>23} {:>23} {:>23}", "env", col("nominal SPS"), col("attacked SPS"), col("attacker ms"), col("learner ms"));
     let att_ms = |r: &Option<AttackerReport>| -> Result<f64> {
         let r = r.as_ref().context("an attacked run without its report")?;
         Ok((r.tick_us_mean + r.idle_us_mean) / 1000.0)
     };
-    for ((name, nom, att, rep), (k_nom, k_att, k_rep)) in bypassed.iter().zip([(c_nom, c_att, c_rep), (p_nom, p_att, p_rep)]) {
+    for ((env, nom, att, rep), (k_nom, k_att, k_rep)) in rows {
         println!(
-            "{name:6} {:>11.1} / {:>9.1} {:>11.1} / {:>9.1} {:>11.2} / {:>9.2} {:>11.2} / {:>9.2}",
+            "{:6} {:>11.1} / {:>9.1} {:>11.1} / {:>9.1} {:>11.2} / {:>9.2} {:>11.2} / {:>9.2}",
+            env.name(),
             nom.sps,
             k_nom.sps,
             att.sps,
@@ -367,7 +415,7 @@ fn vendor_check_table(b: &Bench, a: &SpsArgs, bypassed: &[AttackedRuns]) -> Resu
             learner_ms(&k_att)
         );
     }
-    println!("byp.: MKL's vendor check bypassed (the default, the runs above); def: kept, its non-Intel kernels; ms: per tick; one run each, seed {}", b.seed);
+    println!("{}; ms: per tick; one run each, seed {}", again.note, b.seed);
     Ok(())
 }
 

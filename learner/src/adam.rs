@@ -11,6 +11,7 @@
 //! is accumulated into a parameter's `.grad` and none needs clearing. The tensor-op form (about twenty passes
 //! over memory a parameter) remains for other devices.
 
+use crate::simd::{self, Simd};
 use tch::{Device, Kind, Tensor};
 
 /// Adam's state for a fixed, ordered list of parameters.
@@ -234,29 +235,28 @@ pub fn f32_to_bf16(x: f32) -> u16 {
 }
 
 /// The fused Adam pass over one parameter, on one thread: splitting it over this machine's
-/// two cores measured slower. Where the CPU has AVX-512 it runs sixteen lanes wide: for the
-/// Nature CNN's 3.3M weights (92 MB read and written in mixed precision) 2.7-3.3 ms against
-/// 6.1-6.8 ms at the baseline's four lanes, near this machine's copy bandwidth (27 GB/s).
+/// two cores measured slower. It runs as wide as the CPU's vector units allow
+/// ([`crate::simd`]): for the Nature CNN's 3.3M weights (92 MB read and written in mixed
+/// precision) 2.7-3.3 ms at AVX-512's sixteen lanes against 6.1-6.8 ms at the baseline's
+/// four, near that machine's copy bandwidth (27 GB/s).
 fn fused(c: Coef, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: Grad, out: Out) {
-    #[cfg(target_arch = "x86_64")]
-    if has_avx512() {
-        // SAFETY: the CPU has every feature `fused_avx512` is compiled for (checked just above).
-        unsafe { fused_avx512(c, p, m, v, g, out) };
-        return;
-    }
-    fused_body(c, p, m, v, g, out)
+    fused_at(simd::level(), c, p, m, v, g, out)
 }
 
-/// Whether the CPU has the AVX-512 features [`fused_avx512`] is compiled for, which
-/// include the one the host MLP's pass ([`crate::hostmlp`]) needs; asked of the CPU once.
-#[cfg(target_arch = "x86_64")]
-pub(crate) fn has_avx512() -> bool {
-    static HAS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *HAS.get_or_init(|| {
-        std::is_x86_feature_detected!("avx512f")
-            && std::is_x86_feature_detected!("avx512bw")
-            && std::is_x86_feature_detected!("avx512vl")
-    })
+/// [`fused`] at level `level`, or at the widest the CPU has if that is narrower.
+fn fused_at(level: Simd, c: Coef, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: Grad, out: Out) {
+    #[cfg(target_arch = "x86_64")]
+    match simd::clamp(level) {
+        // SAFETY: `clamp` keeps the level to what the CPU has, and each function is
+        // compiled for exactly its level's features.
+        Simd::Avx512 => return unsafe { fused_avx512(c, p, m, v, g, out) },
+        // SAFETY: as above.
+        Simd::Avx2 => return unsafe { fused_avx2(c, p, m, v, g, out) },
+        Simd::Baseline => {}
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = level;
+    fused_body(c, p, m, v, g, out)
 }
 
 /// [`fused_body`] compiled for AVX-512: the same operations in the same order (IEEE
@@ -266,6 +266,13 @@ pub(crate) fn has_avx512() -> bool {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
 unsafe fn fused_avx512(c: Coef, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: Grad, out: Out) {
+    fused_body(c, p, m, v, g, out)
+}
+
+/// [`fused_body`] compiled for AVX2, as [`fused_avx512`]: eight lanes at a time.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn fused_avx2(c: Coef, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: Grad, out: Out) {
     fused_body(c, p, m, v, g, out)
 }
 
@@ -471,35 +478,39 @@ mod tests {
     }
 
     #[test]
-    fn the_avx512_pass_gives_the_portable_passs_bits() {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if !has_avx512() {
-                eprintln!("no AVX-512 here: nothing to compare");
-                return;
-            }
-            let n = 10_007;
-            let draw = |k: u32| -> Vec<f32> { (0..n).map(|i| ((i as f32 * 0.37 + k as f32).sin() * 3.0).powi(3)).collect() };
-            let c = Adam { lr: 1e-3, beta1: 0.9, beta2: 0.999, eps: 1e-8, t: 6, m: vec![], v: vec![] }.coef();
-            let g = draw(1);
-            let g16: Vec<u16> = g.iter().map(|&x| f32_to_bf16(x)).collect();
-            for bf16_grad in [false, true] {
-                let run = |wide: bool| {
+    fn every_vector_level_gives_the_baselines_bits() {
+        let levels = simd::available();
+        if levels.len() < 2 {
+            eprintln!("only the baseline here: nothing to compare");
+            return;
+        }
+        // Not a multiple of any lane count, so every level runs its tail too.
+        let n = 10_007;
+        let draw = |k: u32| -> Vec<f32> { (0..n).map(|i| ((i as f32 * 0.37 + k as f32).sin() * 3.0).powi(3)).collect() };
+        let c = Adam { lr: 1e-3, beta1: 0.9, beta2: 0.999, eps: 1e-8, t: 6, m: vec![], v: vec![] }.coef();
+        let g = draw(1);
+        let g16: Vec<u16> = g.iter().map(|&x| f32_to_bf16(x)).collect();
+        for bf16_grad in [false, true] {
+            for bf16_out in [false, true] {
+                let run = |level: Simd| {
                     let (mut p, mut m, mut v) = (draw(2), draw(3), draw(4).iter().map(|x| x.abs()).collect::<Vec<f32>>());
-                    let mut o = vec![0u16; n];
+                    let (mut o16, mut o32) = (vec![0u16; n], vec![0f32; n]);
                     let grad = if bf16_grad { Grad::Bf16(&g16) } else { Grad::F32(&g) };
-                    if wide {
-                        // SAFETY: the features were detected above.
-                        unsafe { fused_avx512(c, &mut p, &mut m, &mut v, grad, Out::Bf16(&mut o)) }
-                    } else {
-                        fused_body(c, &mut p, &mut m, &mut v, grad, Out::Bf16(&mut o));
-                    }
-                    let bits = |x: &[f32]| x.iter().map(|f| f.to_bits()).collect::<Vec<u32>>();
-                    (bits(&p), bits(&m), bits(&v), o)
+                    let out = if bf16_out { Out::Bf16(&mut o16) } else { Out::F32(&mut o32) };
+                    fused_at(level, c, &mut p, &mut m, &mut v, grad, out);
+                    (bits_of(&p), bits_of(&m), bits_of(&v), o16, bits_of(&o32))
                 };
-                assert!(run(true) == run(false), "bf16 gradients: {bf16_grad}");
+                let base = run(Simd::Baseline);
+                assert_ne!(base.0, bits_of(&draw(2)), "the step moved the weights");
+                for &level in &levels[1..] {
+                    assert!(run(level) == base, "{}: bf16 gradients {bf16_grad}, bf16 out {bf16_out}", level.name());
+                }
             }
         }
+    }
+
+    fn bits_of(x: &[f32]) -> Vec<u32> {
+        x.iter().map(|f| f.to_bits()).collect()
     }
 
     #[test]

@@ -16,7 +16,7 @@
 //! them to the same Adam step ([`crate::dqn::HOST_UPDATE_MACS`] says up to which size).
 //!
 //! Its sums run in fixed orders without fused multiply-adds, so its results are the same
-//! bits on every machine and with or without AVX-512 (with subnormals flushed, as every
+//! bits on every machine and at every vector level, [`crate::simd`] (with subnormals flushed, as every
 //! process that trains sets them, [`common::fpenv`]): a one-row forward sums each output
 //! in sixteen lanes and then the lanes in turn; an update's forwards add each input's
 //! column of the transposed weight to the bias in input order, passing over inputs of 0
@@ -24,8 +24,7 @@
 //! 0). The two orders give one row other last bits, and both differ from libtorch's, whose
 //! kernels the CPU picks.
 
-#[cfg(target_arch = "x86_64")]
-use crate::adam::has_avx512;
+use crate::simd::{self, Simd};
 use tch::{Device, Kind, Tensor};
 
 /// One linear layer: the indices of its weight `[out, inp]` and bias `[out]` among the
@@ -145,12 +144,24 @@ impl HostMlp {
         if !fits {
             return None;
         }
+        Some(self.pass_at(simd::level(), vars, x, info).q)
+    }
+
+    /// [`HostMlp::pass`] without transposed weights at level `level`, or at the widest the
+    /// CPU has if that is narrower ([`crate::simd`]: the same bits at every level).
+    fn pass_at(&self, level: Simd, vars: &[&[f32]], x: &[f32], info: &[f32]) -> Pass {
         #[cfg(target_arch = "x86_64")]
-        if has_avx512() {
-            // SAFETY: the CPU has every feature `pass_avx512` is compiled for (checked just above).
-            return Some(unsafe { pass_avx512(self, vars, x, info) }.q);
+        match simd::clamp(level) {
+            // SAFETY: `clamp` keeps the level to what the CPU has, and each function is
+            // compiled for exactly its level's features.
+            Simd::Avx512 => return unsafe { pass_avx512(self, vars, x, info) },
+            // SAFETY: as above.
+            Simd::Avx2 => return unsafe { pass_avx2(self, vars, x, info) },
+            Simd::Baseline => {}
         }
-        Some(self.pass(vars, None, x, info).q)
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = level;
+        self.pass(vars, None, x, info)
     }
 
     /// Every weight of `vars` transposed to `[inp, out]`, at its variable's index (the
@@ -220,12 +231,24 @@ impl HostMlp {
         if !fits {
             return None;
         }
+        Some(self.grads_at(simd::level(), online, target, b, gamma))
+    }
+
+    /// [`HostMlp::grads_body`] at level `level`, or at the widest the CPU has if that is
+    /// narrower, as [`HostMlp::pass_at`].
+    fn grads_at(&self, level: Simd, online: &[&[f32]], target: &[&[f32]], b: &HostBatch, gamma: f64) -> (Vec<Vec<f32>>, f64, f64) {
         #[cfg(target_arch = "x86_64")]
-        if has_avx512() {
-            // SAFETY: the CPU has every feature `grads_avx512` is compiled for (checked just above).
-            return Some(unsafe { grads_avx512(self, online, target, b, gamma) });
+        match simd::clamp(level) {
+            // SAFETY: `clamp` keeps the level to what the CPU has, and each function is
+            // compiled for exactly its level's features.
+            Simd::Avx512 => return unsafe { grads_avx512(self, online, target, b, gamma) },
+            // SAFETY: as above.
+            Simd::Avx2 => return unsafe { grads_avx2(self, online, target, b, gamma) },
+            Simd::Baseline => {}
         }
-        Some(self.grads_body(online, target, b, gamma))
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = level;
+        self.grads_body(online, target, b, gamma)
     }
 
     /// [`HostMlp::td_grads`] once the lengths are checked.
@@ -438,6 +461,20 @@ unsafe fn grads_avx512(h: &HostMlp, online: &[&[f32]], target: &[&[f32]], b: &Ho
     h.grads_body(online, target, b, gamma)
 }
 
+/// [`HostMlp::pass`] compiled for AVX2, as [`pass_avx512`]: eight lanes a vector step.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn pass_avx2(h: &HostMlp, vars: &[&[f32]], x: &[f32], info: &[f32]) -> Pass {
+    h.pass(vars, None, x, info)
+}
+
+/// [`HostMlp::grads_body`] compiled for AVX2, as [`pass_avx512`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn grads_avx2(h: &HostMlp, online: &[&[f32]], target: &[&[f32]], b: &HostBatch, gamma: f64) -> (Vec<Vec<f32>>, f64, f64) {
+    h.grads_body(online, target, b, gamma)
+}
+
 /// Sixteen lanes, then the lanes in turn and the tail: one order everywhere.
 #[inline(always)]
 fn dot_body(a: &[f32], b: &[f32]) -> f32 {
@@ -591,46 +628,45 @@ mod tests {
     }
 
     #[test]
-    fn compiled_for_avx512_it_gives_the_portable_bits() {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if !has_avx512() {
-                eprintln!("no AVX-512 here: nothing to compare");
-                return;
-            }
-            // The one-row forward's dot products at lengths around the sixteen lanes.
-            for n in [1, 15, 16, 17, 64, 100, 257] {
-                let (vs, _) = {
-                    let vs = nn::VarStore::new(Device::Cpu);
-                    let q = with_torch_generator(Some(n as i64), || QNet::with_info(&vs.root(), Arch::Mlp, [1, 1, n], 0, 3, 8));
-                    (vs, q)
-                };
-                let host = HostMlp::of(&vs).unwrap();
-                let (_, params) = crate::agent::sorted_vars(&vs);
-                // SAFETY: nothing writes the variables in this test.
-                let vars = unsafe { host_slices(&params) }.unwrap();
-                let x = inputs(n as usize, 1.0, 2);
-                // SAFETY: checked above.
-                let fast = unsafe { pass_avx512(&host, &vars, &x, &[]) }.q;
-                assert_eq!(fast.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), host.pass(&vars, None, &x, &[]).q.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), "length {n}");
-            }
-            let (vs, _) = net(9, 6);
+    fn every_vector_level_gives_the_baselines_bits() {
+        let levels = simd::available();
+        if levels.len() < 2 {
+            eprintln!("only the baseline here: nothing to compare");
+            return;
+        }
+        let bits = |q: &[f32]| q.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        // The one-row forward's dot products at lengths around the lane counts.
+        for n in [1, 7, 8, 9, 15, 16, 17, 64, 100, 257] {
+            let vs = nn::VarStore::new(Device::Cpu);
+            let _q = with_torch_generator(Some(n as i64), || QNet::with_info(&vs.root(), Arch::Mlp, [1, 1, n], 0, 3, 8));
             let host = HostMlp::of(&vs).unwrap();
             let (_, params) = crate::agent::sorted_vars(&vs);
             // SAFETY: nothing writes the variables in this test.
             let vars = unsafe { host_slices(&params) }.unwrap();
-            let rows = 8;
-            let (x, x2, info, info2) = (inputs(30 * rows, 1.0, 0), inputs(30 * rows, 1.0, 4), inputs(9 * rows, 2.0, 1), inputs(9 * rows, 2.0, 2));
-            let actions: Vec<i64> = (0..rows as i64).map(|r| r % 4).collect();
-            let (rewards, dones) = (vec![1.0, 0.0, -1.0, 0.0, 1.0, 0.0, 0.0, -1.0], vec![0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0]);
-            let b = HostBatch { obs: &x, next_obs: &x2, info: &info, next_info: &info2, actions: &actions, rewards: &rewards, dones: &dones };
-            let bits = |g: &[Vec<f32>]| g.iter().flatten().map(|v| v.to_bits()).collect::<Vec<_>>();
-            // SAFETY: checked above.
-            let (fast_q, fast_g) = unsafe { (pass_avx512(&host, &vars, &x[..30], &info[..9]).q, grads_avx512(&host, &vars, &vars, &b, 0.9)) };
-            let (q, g) = (host.pass(&vars, None, &x[..30], &info[..9]).q, host.grads_body(&vars, &vars, &b, 0.9));
-            assert_eq!(fast_q.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), q.iter().map(|v| v.to_bits()).collect::<Vec<_>>());
-            assert_eq!(bits(&fast_g.0), bits(&g.0), "gradients");
-            assert_eq!((fast_g.1.to_bits(), fast_g.2.to_bits()), (g.1.to_bits(), g.2.to_bits()));
+            let x = inputs(n as usize, 1.0, 2);
+            let base = host.pass_at(Simd::Baseline, &vars, &x, &[]).q;
+            for &level in &levels[1..] {
+                assert_eq!(bits(&host.pass_at(level, &vars, &x, &[]).q), bits(&base), "{}, length {n}", level.name());
+            }
+        }
+        let (vs, _) = net(9, 6);
+        let host = HostMlp::of(&vs).unwrap();
+        let (_, params) = crate::agent::sorted_vars(&vs);
+        // SAFETY: nothing writes the variables in this test.
+        let vars = unsafe { host_slices(&params) }.unwrap();
+        let rows = 8;
+        let (x, x2, info, info2) = (inputs(30 * rows, 1.0, 0), inputs(30 * rows, 1.0, 4), inputs(9 * rows, 2.0, 1), inputs(9 * rows, 2.0, 2));
+        let actions: Vec<i64> = (0..rows as i64).map(|r| r % 4).collect();
+        let (rewards, dones) = (vec![1.0, 0.0, -1.0, 0.0, 1.0, 0.0, 0.0, -1.0], vec![0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0]);
+        let b = HostBatch { obs: &x, next_obs: &x2, info: &info, next_info: &info2, actions: &actions, rewards: &rewards, dones: &dones };
+        let all_bits = |g: &[Vec<f32>]| g.iter().flatten().map(|v| v.to_bits()).collect::<Vec<_>>();
+        let (q, g) = (host.pass_at(Simd::Baseline, &vars, &x[..30], &info[..9]).q, host.grads_at(Simd::Baseline, &vars, &vars, &b, 0.9));
+        assert!(g.0.iter().flatten().any(|&v| v != 0.0), "some gradient is not 0");
+        for &level in &levels[1..] {
+            let (fast_q, fast_g) = (host.pass_at(level, &vars, &x[..30], &info[..9]).q, host.grads_at(level, &vars, &vars, &b, 0.9));
+            assert_eq!(bits(&fast_q), bits(&q), "{}: forward with info", level.name());
+            assert_eq!(all_bits(&fast_g.0), all_bits(&g.0), "{}: gradients", level.name());
+            assert_eq!((fast_g.1.to_bits(), fast_g.2.to_bits()), (g.1.to_bits(), g.2.to_bits()), "{}: loss and mean Q", level.name());
         }
     }
 }

@@ -26,5 +26,6 @@ pub mod net;
 pub mod pipeline;
 pub mod precision;
 pub mod replay;
+pub mod simd;
 pub mod stepbench;
 pub mod trainer;

@@ -101,6 +101,6 @@ mod tests {
         // SAFETY: a NUL-terminated name looked up in the process's global scope.
         let found = unsafe { libc::dlsym(libc::RTLD_DEFAULT, name.as_ptr()) };
         assert!(!found.is_null(), "nothing in the global scope defines mkl_serv_intel_cpu_true: libtorch_cpu.so is not loaded and the hook is not exported");
-        assert_eq!(found as usize, mkl_serv_intel_cpu_true as usize, "the process's mkl_serv_intel_cpu_true is libtorch's, not this crate's");
+        assert_eq!(found as usize, mkl_serv_intel_cpu_true as *const () as usize, "the process's mkl_serv_intel_cpu_true is libtorch's, not this crate's");
     }
 }

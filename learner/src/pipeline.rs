@@ -37,6 +37,7 @@ use tracing::{info, warn};
 pub fn run(args: Args) -> Result<()> {
     let cfg = Config::resolve(&args);
     cfg.validate().map_err(common::logging::Usage)?;
+    crate::simd::env_cap().map_err(common::logging::Usage)?;
     let names = RunNames::new(&args.run_id)?;
     // Non-dumpable before the key is in memory (an exec makes a process dumpable again).
     common::proc::no_dump().context("marking the learner non-dumpable")?;
@@ -72,6 +73,7 @@ pub fn run(args: Args) -> Result<()> {
         overlap = cfg.overlap,
         threads = cfg.threads,
         mkl = crate::mkl::mode(),
+        simd = crate::simd::level().name(),
         "learner starts"
     );
     if let Some(dir) = &args.resume {

@@ -219,3 +219,84 @@ impl std::fmt::Display for SubnormalAdam {
         )
     }
 }
+
+/// One host loop's time at each vector level this CPU has ([`crate::simd`]; the same bits
+/// at every level, so only the time differs).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct VectorRow {
+    pub work: &'static str,
+    /// (level, median milliseconds), narrowest first.
+    pub ms: Vec<(&'static str, f64)>,
+}
+
+impl std::fmt::Display for VectorRow {
+    fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        write!(f, "{:38}", self.work)?;
+        for name in crate::simd::Simd::ALL.map(|l| l.name()) {
+            match self.ms.iter().find(|(n, _)| *n == name) {
+                Some((_, ms)) => write!(f, " {ms:>9.3}")?,
+                None => write!(f, " {:>9}", "-")?,
+            }
+        }
+        let (base, wide) = (self.ms[0].1, self.ms[self.ms.len() - 1].1);
+        write!(f, " {:>8.2}x", base / wide)
+    }
+}
+
+/// The header line matching [`VectorRow`]'s `Display`.
+pub const VECTOR_HEADER: &str = "host loop (one thread)                  baseline ms   avx2 ms avx512 ms  widest vs baseline";
+
+/// Times the host loops at every vector level this CPU has, `reps` calls each (median), on
+/// this thread: catch's f32 update (host gradients and the fused Adam step), one-row
+/// forwards of minatar-breakout's learner (100 a call), and the f32 Adam pass over the Nature CNN's
+/// weights (Pong's fp32 learner and attacker). Leaves the level uncapped.
+pub fn vector_table(reps: usize) -> Vec<VectorRow> {
+    use crate::simd;
+    let levels = simd::available();
+    let timed = |f: &mut dyn FnMut()| -> Vec<(&'static str, f64)> {
+        let ms = levels
+            .iter()
+            .map(|&l| {
+                simd::set_cap(Some(l));
+                (l.name(), median_ms(reps, &mut *f))
+            })
+            .collect();
+        simd::set_cap(None);
+        ms
+    };
+    let mut rows = Vec::new();
+
+    let catch = NETS[2];
+    let b = batch(&catch, 32);
+    let build = |p: &nn::Path| QNet::new(p, catch.arch, catch.in_shape, catch.actions, catch.hidden);
+    let mut nets = Nets::new(Device::Cpu, Some(1), 1e-4, Precision::Fp32, build).expect("two networks of one architecture");
+    rows.push(VectorRow { work: "mlp-64 (catch) f32 update, batch 32", ms: timed(&mut || {
+        nets.update(&b, 0.99);
+    }) });
+
+    let minatar = NETS[1];
+    let build = |p: &nn::Path| QNet::new(p, minatar.arch, minatar.in_shape, minatar.actions, minatar.hidden);
+    let nets = Nets::new(Device::Cpu, Some(1), 1e-4, Precision::Fp32, build).expect("two networks of one architecture");
+    let x: Vec<f32> = (0..minatar.in_shape.iter().product::<i64>()).map(|i| (i % 7 == 0) as u8 as f32).collect();
+    rows.push(VectorRow {
+        work: "mlp-256 (minatar) 100 one-row forwards",
+        ms: timed(&mut || {
+            for _ in 0..100 {
+                drop(nets.host_q(&x, &[]).expect("an MLP on the host"));
+            }
+        }),
+    });
+
+    let pong = NETS[0];
+    let vs = nn::VarStore::new(Device::Cpu);
+    let _net = QNet::new(&vs.root(), pong.arch, pong.in_shape, pong.actions, pong.hidden);
+    let (_, params) = crate::agent::sorted_vars(&vs);
+    let mut params: Vec<Tensor> = params.iter().map(|p| p.detach().copy()).collect();
+    let grads: Vec<Tensor> = tch::no_grad(|| params.iter().map(|p| p.randn_like() * 1e-3).collect());
+    let mut adam = crate::adam::Adam::new(&params, 1e-4);
+    rows.push(VectorRow {
+        work: "adam f32 over the nature-cnn (3.3M)",
+        ms: timed(&mut || adam.step_grads(&mut params, &grads, None)),
+    });
+    rows
+}

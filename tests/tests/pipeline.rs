@@ -112,6 +112,40 @@ mod determinism {
         assert_ne!(metrics_without_wall_clock(&a), metrics_without_wall_clock(&b));
     }
 
+    /// The host loops give the same bits at every vector level (`learner::simd`): a catch
+    /// run under `delay-dqn` (the learner's and the attacker's MLPs and Adam steps on the
+    /// host) at the baseline level is the run at the CPU's widest, to the checkpoint's and
+    /// the attacker's saved networks' bytes.
+    #[test]
+    fn the_vector_level_changes_no_bit_of_a_run() {
+        #[cfg(target_arch = "x86_64")]
+        if !std::is_x86_feature_detected!("avx2") {
+            eprintln!("only the baseline vector level here: nothing to compare");
+            return;
+        }
+        let runs: Vec<_> = ["", "baseline"]
+            .into_iter()
+            .map(|level| {
+                let name = format!("simd-{}", if level.is_empty() { "widest" } else { level });
+                let dir = scratch(&name);
+                let mut cmd = pipeline("catch", 8, 3_000, &dir, &name);
+                cmd.env("RDATTACK_SIMD", level).args(["--attack", "delay-dqn", "--goal", "untargeted", "--eval-envs", "2"]);
+                cmd.args(["--learner-flags", "--learning-starts 300"]);
+                let out = run_pipeline(cmd, LIMIT, &name);
+                assert!(out.status.success(), "{name}: {}", stderr(&out));
+                let state: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("attacker-state/state.json")).unwrap()).unwrap();
+                let tensors = std::fs::read(dir.join("checkpoint/tensors.safetensors")).unwrap();
+                (metrics_without_wall_clock(&dir), tensors, state["files"].clone(), state["state"].clone())
+            })
+            .collect();
+        assert!(runs[0].0.len() > 50, "only {} metrics lines", runs[0].0.len());
+        assert!(runs[0].2.as_array().is_some_and(|f| !f.is_empty()), "the attacker saved its networks: {}", runs[0].2);
+        assert!(runs[0].0 == runs[1].0, "the metrics differ between the levels");
+        assert!(runs[0].1 == runs[1].1, "the learner's checkpoints differ between the levels");
+        assert_eq!(runs[0].2, runs[1].2, "the attacker's saved files differ between the levels");
+        assert_eq!(runs[0].3, runs[1].3, "the attacker's saved state differs between the levels");
+    }
+
     /// `--tick-rate` holds the run to its rate and changes nothing else: the metrics are
     /// those of the same run unpaced.
     #[test]
@@ -273,6 +307,17 @@ mod bad_input {
             .output()
             .unwrap();
         assert!(stderr(&out).contains("--tick-rate must be") && stderr(&out).contains("got -5"), "{}", stderr(&out));
+    }
+
+    #[test]
+    fn a_vector_level_that_names_none_is_refused_saying_what_to_write() {
+        let dir = scratch("simd-bad");
+        let mut cmd = pipeline("catch", 1, 500, &dir, "simd-bad");
+        cmd.env("RDATTACK_SIMD", "avx3");
+        let out = run_pipeline(cmd, LIMIT, "a misspelt RDATTACK_SIMD");
+        let err = stderr(&out);
+        assert!(!out.status.success(), "{err}");
+        assert!(err.contains("RDATTACK_SIMD=avx3") && err.contains("baseline, avx2 or avx512"), "{err}");
     }
 
     #[test]
