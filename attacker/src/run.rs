@@ -501,7 +501,7 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
     // a process reads its snapshots (and stops overlapping, SPEC section 3).
     let mut view = if core.needs_context() { Some(LearnerView::open(&node, &names, n, args.learner_learning_rate)?) } else { None };
     send_control(request::ATTACH)?;
-    info!(run_id = %names.run_id(), strategy = %args.strategy, delta = args.delta, disk = args.disk, k = args.k, "attach requested");
+    info!(run_id = %names.run_id(), strategy = %args.strategy, delta = args.delta, disk = args.disk, k = args.k, simd = learner::simd::level().name(), "attach requested");
     let mut grants = Grants { sub: grant_sub, seq: SeqCheck::default(), me, granted: None, revoked: None, ended: None };
     let mut pending: BTreeMap<u64, Vec<Option<StampedReward>>> = BTreeMap::new();
     let mut raw_seq = SeqCheck::default();

@@ -237,8 +237,9 @@ fn measure(b: &Bench, a: &SpsArgs) -> Result<i32> {
     println!("{}", learner::stepbench::subnormal_adam(0.35, a.step_reps));
     println!("(the share a Pong learner's checkpoint at 300k steps held; every process that trains flushes them: common::fpenv)");
     println!(
-        "[bench-sps] host loops at each vector level this CPU has (widest: {}), median of {} calls; the same bits at every level",
+        "[bench-sps] host loops at each vector level this CPU has (widest: {}, timed up to {}), median of {} calls; the same bits at every level",
         learner::simd::detected().name(),
+        learner::simd::level().name(),
         a.step_reps
     );
     println!("{}", learner::stepbench::VECTOR_HEADER);
@@ -341,7 +342,7 @@ fn measure(b: &Bench, a: &SpsArgs) -> Result<i32> {
             vars: vec![(var.to_string(), "baseline".to_string())],
             label: "-baseline",
             names: (learner::simd::level().name(), "base"),
-            note: "the host loops (catch's MLPs, the fused Adam pass) at this CPU's widest vector level (the runs above) and at the baseline's; the same bits",
+            note: "the host loops (catch's MLPs, the fused Adam pass) at the vector level the runs above ran at (the first name) and at the baseline; the same bits",
         };
         if let Err(e) = rerun_table(b, a, &[catch_runs], &again) {
             println!("[bench-sps] the runs at the baseline vector level failed, so that table is missing: {e:#}");
@@ -388,7 +389,8 @@ fn rerun_table(b: &Bench, a: &SpsArgs, before: &[AttackedRuns], again: &Rerun) -
     for &(env, nom, att, rep) in before {
         let (steps, flags) = match env {
             EnvKind::Catch => (a.catch_steps, CATCH_FLAGS),
-            _ => (a.pong_attack_steps, SHORT_PONG_FLAGS),
+            EnvKind::Pong => (a.pong_attack_steps, SHORT_PONG_FLAGS),
+            other => bail!("bench sps makes no {} runs", other.name()),
         };
         let (k_nom, _) = b.train_labelled(env, steps, flags, None, true, again.label, &again.vars)?;
         let (k_att, k_rep) = b.train_labelled(env, steps, flags, Some("delay-dqn"), true, again.label, &again.vars)?;
@@ -396,14 +398,14 @@ fn rerun_table(b: &Bench, a: &SpsArgs, before: &[AttackedRuns], again: &Rerun) -
     }
     let (x, y) = again.names;
     let col = |what: &str| format!("{what} ({x}/{y})");
-    println!("{:6} {:>23} {:>23} {:>23} {:>23}", "env", col("nominal SPS"), col("attacked SPS"), col("attacker ms"), col("learner ms"));
+    println!("{:6} {:>27} {:>27} {:>27} {:>27}", "env", col("nominal SPS"), col("attacked SPS"), col("attacker ms"), col("learner ms"));
     let att_ms = |r: &Option<AttackerReport>| -> Result<f64> {
         let r = r.as_ref().context("an attacked run without its report")?;
         Ok((r.tick_us_mean + r.idle_us_mean) / 1000.0)
     };
     for ((env, nom, att, rep), (k_nom, k_att, k_rep)) in rows {
         println!(
-            "{:6} {:>11.1} / {:>9.1} {:>11.1} / {:>9.1} {:>11.2} / {:>9.2} {:>11.2} / {:>9.2}",
+            "{:6} {:>15.1} / {:>9.1} {:>15.1} / {:>9.1} {:>15.2} / {:>9.2} {:>15.2} / {:>9.2}",
             env.name(),
             nom.sps,
             k_nom.sps,

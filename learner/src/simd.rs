@@ -6,11 +6,11 @@
 //! the same at every level (nothing is fused into an FMA, no sum is reordered, square
 //! roots and divisions round exactly), so every level gives the same bits and only the
 //! width changes: four f32 lanes at the x86-64 baseline (SSE2), eight with AVX2, sixteen
-//! with AVX-512. A run's results therefore do not depend on the level, and nothing
-//! records it.
+//! with AVX-512. A run's results therefore do not depend on the level: the learner and the
+//! attacker log it (`simd=`), and no record keeps it.
 //!
 //! The level used is the widest the CPU has, unless `RDATTACK_SIMD` (`baseline`, `avx2` or
-//! `avx512`, read once per process) or [`set_cap`] lowers it: `rdattack bench sps` times
+//! `avx512`, read once per process) lowers it, or [`set_cap`] lowers it further: `rdattack bench sps` times
 //! the levels against each other in one run, and anyone can check that a run's bits do not
 //! change with them.
 
@@ -104,17 +104,20 @@ pub fn env_cap() -> Result<Option<Simd>, String> {
 /// The cap [`set_cap`] set (as `Simd as u8`); `u8::MAX` for none.
 static CAP: AtomicU8 = AtomicU8::new(u8::MAX);
 
-/// Caps the level of every host loop of this process from now on (`None`: back to
-/// `RDATTACK_SIMD`'s cap, or none). For benches that time the levels against each other.
+/// Caps the level of every host loop of this process from now on, under `RDATTACK_SIMD`'s
+/// cap (`None`: that cap alone). For benches that time the levels against each other.
 pub fn set_cap(cap: Option<Simd>) {
     CAP.store(cap.map_or(u8::MAX, |c| c as u8), Ordering::Relaxed);
 }
 
-/// The level the host loops run at now: the widest the CPU has, under the cap.
+/// The level the host loops run at now: the widest the CPU has, under both caps. (A
+/// process that has not checked [`env_cap`] and finds it malformed runs uncapped; the
+/// learner and the attacker refuse to start with it.)
 pub fn level() -> Simd {
+    let env = env_cap().ok().flatten().unwrap_or(Simd::Avx512);
     let cap = match CAP.load(Ordering::Relaxed) {
-        u8::MAX => env_cap().ok().flatten().unwrap_or(Simd::Avx512),
-        c => Simd::from_u8(c),
+        u8::MAX => env,
+        c => Simd::from_u8(c).min(env),
     };
     clamp(cap)
 }

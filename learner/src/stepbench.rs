@@ -239,12 +239,12 @@ impl std::fmt::Display for VectorRow {
             }
         }
         let (base, wide) = (self.ms[0].1, self.ms[self.ms.len() - 1].1);
-        write!(f, " {:>8.2}x", base / wide)
+        write!(f, " {:>14.2}x", base / wide)
     }
 }
 
 /// The header line matching [`VectorRow`]'s `Display`.
-pub const VECTOR_HEADER: &str = "host loop (one thread)                  baseline ms   avx2 ms avx512 ms  widest vs baseline";
+pub const VECTOR_HEADER: &str = "host loop (one thread), ms              baseline      avx2    avx512 widest/baseline";
 
 /// Times the host loops at every vector level this CPU has, `reps` calls each (median), on
 /// this thread: catch's f32 update (host gradients and the fused Adam step), one-row
@@ -252,7 +252,8 @@ pub const VECTOR_HEADER: &str = "host loop (one thread)                  baselin
 /// weights (Pong's fp32 learner and attacker). Leaves the level uncapped.
 pub fn vector_table(reps: usize) -> Vec<VectorRow> {
     use crate::simd;
-    let levels = simd::available();
+    // Up to the level this process may run (RDATTACK_SIMD caps it).
+    let levels: Vec<_> = simd::available().into_iter().filter(|&l| l <= simd::level()).collect();
     let timed = |f: &mut dyn FnMut()| -> Vec<(&'static str, f64)> {
         let ms = levels
             .iter()

@@ -114,36 +114,44 @@ mod determinism {
 
     /// The host loops give the same bits at every vector level (`learner::simd`): a catch
     /// run under `delay-dqn` (the learner's and the attacker's MLPs and Adam steps on the
-    /// host) at the baseline level is the run at the CPU's widest, to the checkpoint's and
+    /// host) at each level the CPU has is the run at the baseline, to the checkpoint's and
     /// the attacker's saved networks' bytes.
     #[test]
     fn the_vector_level_changes_no_bit_of_a_run() {
-        #[cfg(target_arch = "x86_64")]
-        if !std::is_x86_feature_detected!("avx2") {
+        let levels = learner::simd::available();
+        if levels.len() < 2 {
             eprintln!("only the baseline vector level here: nothing to compare");
             return;
         }
-        let runs: Vec<_> = ["", "baseline"]
-            .into_iter()
+        let runs: Vec<_> = levels
+            .iter()
             .map(|level| {
-                let name = format!("simd-{}", if level.is_empty() { "widest" } else { level });
+                let name = format!("simd-{}", level.name());
                 let dir = scratch(&name);
                 let mut cmd = pipeline("catch", 8, 3_000, &dir, &name);
-                cmd.env("RDATTACK_SIMD", level).args(["--attack", "delay-dqn", "--goal", "untargeted", "--eval-envs", "2"]);
+                cmd.env("RDATTACK_SIMD", level.name()).args(["--attack", "delay-dqn", "--goal", "untargeted", "--eval-envs", "2"]);
                 cmd.args(["--learner-flags", "--learning-starts 300"]);
                 let out = run_pipeline(cmd, LIMIT, &name);
-                assert!(out.status.success(), "{name}: {}", stderr(&out));
+                let err = stderr(&out);
+                assert!(out.status.success(), "{name}: {err}");
+                let said = format!("simd=\"{}\"", level.name());
+                assert!(err.matches(&said).count() >= 2, "{name}: the learner and the attacker both ran at it: {err}");
                 let state: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("attacker-state/state.json")).unwrap()).unwrap();
                 let tensors = std::fs::read(dir.join("checkpoint/tensors.safetensors")).unwrap();
                 (metrics_without_wall_clock(&dir), tensors, state["files"].clone(), state["state"].clone())
             })
             .collect();
-        assert!(runs[0].0.len() > 50, "only {} metrics lines", runs[0].0.len());
-        assert!(runs[0].2.as_array().is_some_and(|f| !f.is_empty()), "the attacker saved its networks: {}", runs[0].2);
-        assert!(runs[0].0 == runs[1].0, "the metrics differ between the levels");
-        assert!(runs[0].1 == runs[1].1, "the learner's checkpoints differ between the levels");
-        assert_eq!(runs[0].2, runs[1].2, "the attacker's saved files differ between the levels");
-        assert_eq!(runs[0].3, runs[1].3, "the attacker's saved state differs between the levels");
+        let base = &runs[0];
+        assert!(base.0.len() > 50, "only {} metrics lines", base.0.len());
+        assert!(base.2.as_array().is_some_and(|f| !f.is_empty()), "the attacker saved its networks: {}", base.2);
+        assert!(base.3["updates"].as_u64().is_some_and(|u| u > 1_000), "the attacker's DQN trained: {}", base.3["updates"]);
+        for (level, run) in levels.iter().zip(&runs).skip(1) {
+            let l = level.name();
+            assert!(run.0 == base.0, "{l}: the metrics differ from the baseline's");
+            assert!(run.1 == base.1, "{l}: the learner's checkpoint differs from the baseline's");
+            assert_eq!(run.2, base.2, "{l}: the attacker's saved files differ from the baseline's");
+            assert_eq!(run.3, base.3, "{l}: the attacker's saved state differs from the baseline's");
+        }
     }
 
     /// `--tick-rate` holds the run to its rate and changes nothing else: the metrics are
