@@ -194,23 +194,30 @@ impl HostMlp {
     /// update's many rows read fastest.
     #[inline(always)]
     fn pass(&self, vars: &[&[f32]], t: Option<&[Vec<f32>]>, x: &[f32], info: &[f32]) -> Pass {
-        let h1 = layer(self.l1, vars, t, x, true);
-        let mut f = layer(self.l2, vars, t, &h1, true);
-        f.extend_from_slice(info);
-        let (v, vh) = head(&self.value, vars, t, &f);
-        let (a, ah) = head(&self.adv, vars, t, &f);
-        let v = v[0];
+        let mut p = Pass::default();
+        self.pass_into(vars, t, x, info, &mut p);
+        p
+    }
+
+    /// [`HostMlp::pass`] into `p`'s buffers, which an update reuses from row to row (the
+    /// same operations in the same order: only the allocations go).
+    #[inline(always)]
+    fn pass_into(&self, vars: &[&[f32]], t: Option<&[Vec<f32>]>, x: &[f32], info: &[f32], p: &mut Pass) {
+        layer(self.l1, vars, t, x, true, &mut p.h1);
+        layer(self.l2, vars, t, &p.h1, true, &mut p.f);
+        p.f.extend_from_slice(info);
+        head(&self.value, vars, t, &p.f, &mut p.vh, &mut p.v);
+        head(&self.adv, vars, t, &p.f, &mut p.ah, &mut p.q);
+        let v = p.v[0];
         // libtorch's `v + a - mean(a)`, in that order.
         let mut sum = 0f32;
-        for &ai in &a {
+        for &ai in &p.q {
             sum += ai;
         }
-        let mean = sum / a.len() as f32;
-        let mut q = a;
-        for x in q.iter_mut() {
+        let mean = sum / p.q.len() as f32;
+        for x in p.q.iter_mut() {
             *x = (v + *x) - mean;
         }
-        Pass { h1, f, vh, ah, q }
     }
 
     /// One Double-DQN step's gradients on the host, as [`crate::dqn::td_update`] takes them
@@ -260,51 +267,57 @@ impl HostMlp {
         let (g32, a_n) = (gamma as f32, self.n_actions() as f32);
         let (t_online, t_target) = (self.transposed(online), self.transposed(target));
         let (t_online, t_target) = (Some(t_online.as_slice()), Some(t_target.as_slice()));
-        let mut passes: Vec<(Pass, f32)> = Vec::with_capacity(n);
+        let norm = 2.0 / n as f32;
+        // Buffers reused from row to row. Each row's backward follows its own forwards: the
+        // weights do not change within the update, and the gradients still sum over the
+        // rows in row order.
+        let (mut next, mut p) = (Pass::default(), Pass::default());
+        let (mut da, mut df, mut dh, mut du, mut dh2, mut dh1) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for r in 0..n {
             let (x2, i2) = (row(b.next_obs, r, n_in), row(b.next_info, r, n_info));
-            let best = argmax(&self.pass(online, t_online, x2, i2).q);
-            let value = self.pass(target, t_target, x2, i2).q[best];
+            self.pass_into(online, t_online, x2, i2, &mut next);
+            let best = argmax(&next.q);
+            self.pass_into(target, t_target, x2, i2, &mut next);
+            let value = next.q[best];
             let y = b.rewards[r] + value * (1.0 - b.dones[r]) * g32;
-            let p = self.pass(online, t_online, row(b.obs, r, n_in), row(b.info, r, n_info));
-            let diff = p.q[b.actions[r] as usize] - y;
-            loss += diff * diff;
-            q_sum += p.q[b.actions[r] as usize];
-            passes.push((p, diff));
-        }
-        let norm = 2.0 / n as f32;
-        for (r, (p, diff)) in passes.iter().enumerate() {
-            let g = norm * diff;
+            self.pass_into(online, t_online, row(b.obs, r, n_in), row(b.info, r, n_info), &mut p);
             let act = b.actions[r] as usize;
+            let diff = p.q[act] - y;
+            loss += diff * diff;
+            q_sum += p.q[act];
+            let g = norm * diff;
             // Through `v + a - mean(a)`: only Q(s, a) carries a gradient.
-            let mut da = vec![0f32; self.n_actions()];
-            for (j, d) in da.iter_mut().enumerate() {
-                *d = if j == act { g } else { 0.0 } - g / a_n;
-            }
-            let mut df = vec![0f32; p.f.len()];
-            for (h, d_out, hidden) in [(&self.value, vec![g], &p.vh), (&self.adv, da, &p.ah)] {
+            da.clear();
+            da.extend((0..self.n_actions()).map(|j| if j == act { g } else { 0.0 } - g / a_n));
+            df.clear();
+            df.resize(p.f.len(), 0f32);
+            let dv = [g];
+            for (h, d_out, hidden) in [(&self.value, &dv[..], &p.vh), (&self.adv, &da[..], &p.ah)] {
                 match h.hidden {
                     Some(d) => {
-                        let mut dh = back(h.out, online, hidden, &d_out, &mut grads, true);
+                        back(h.out, online, hidden, d_out, &mut grads, true, &mut dh);
                         relu_back(&mut dh, hidden);
-                        add(&mut df, &back(d, online, &p.f, &dh, &mut grads, true));
+                        back(d, online, &p.f, &dh, &mut grads, true, &mut du);
                     }
-                    None => add(&mut df, &back(h.out, online, &p.f, &d_out, &mut grads, true)),
+                    None => back(h.out, online, &p.f, d_out, &mut grads, true, &mut du),
                 }
+                add(&mut df, &du);
             }
             let h2 = &p.f[..self.l2.out];
-            let mut dh2 = df[..self.l2.out].to_vec();
+            dh2.clear();
+            dh2.extend_from_slice(&df[..self.l2.out]);
             relu_back(&mut dh2, h2);
-            let mut dh1 = back(self.l2, online, &p.h1, &dh2, &mut grads, true);
+            back(self.l2, online, &p.h1, &dh2, &mut grads, true, &mut dh1);
             relu_back(&mut dh1, &p.h1);
             // The input needs no gradient.
-            back(self.l1, online, row(b.obs, r, n_in), &dh1, &mut grads, false);
+            back(self.l1, online, row(b.obs, r, n_in), &dh1, &mut grads, false, &mut du);
         }
         (grads, (loss / n as f32) as f64, (q_sum / n as f32) as f64)
     }
 }
 
 /// What one row's forward keeps for the backward pass.
+#[derive(Default)]
 struct Pass {
     h1: Vec<f32>,
     /// The heads' input: the trunk's output, then the info vector.
@@ -312,6 +325,9 @@ struct Pass {
     /// The value and advantage heads' hidden activations (empty without them).
     vh: Vec<f32>,
     ah: Vec<f32>,
+    /// The value head's output.
+    v: Vec<f32>,
+    /// The advantage head's output, then `Q`.
     q: Vec<f32>,
 }
 
@@ -327,26 +343,29 @@ pub struct HostBatch<'a> {
     pub dones: &'a [f32],
 }
 
-/// A head's output (and its hidden activations, empty without a hidden layer) of the
-/// features `f`.
+/// A head's output into `out` (and its hidden activations into `hidden`, emptied without
+/// a hidden layer) of the features `f`.
 #[inline(always)]
-fn head(h: &Head, vars: &[&[f32]], t: Option<&[Vec<f32>]>, f: &[f32]) -> (Vec<f32>, Vec<f32>) {
+fn head(h: &Head, vars: &[&[f32]], t: Option<&[Vec<f32>]>, f: &[f32], hidden: &mut Vec<f32>, out: &mut Vec<f32>) {
     match h.hidden {
         Some(d) => {
-            let hidden = layer(d, vars, t, f, true);
-            (layer(h.out, vars, t, &hidden, false), hidden)
+            layer(d, vars, t, f, true, hidden);
+            layer(h.out, vars, t, hidden, false, out);
         }
-        None => (layer(h.out, vars, t, f, false), Vec::new()),
+        None => {
+            hidden.clear();
+            layer(h.out, vars, t, f, false, out);
+        }
     }
 }
 
-/// Layer `d` of `x`: from the transposed weights `t` where given ([`dense_t`]), else from
-/// the variables ([`dense`]).
+/// Layer `d` of `x` into `out`: from the transposed weights `t` where given ([`dense_t`]),
+/// else from the variables ([`dense`]).
 #[inline(always)]
-fn layer(d: Dense, vars: &[&[f32]], t: Option<&[Vec<f32>]>, x: &[f32], relu: bool) -> Vec<f32> {
+fn layer(d: Dense, vars: &[&[f32]], t: Option<&[Vec<f32>]>, x: &[f32], relu: bool, out: &mut Vec<f32>) {
     match t {
-        Some(t) => dense_t(d, &t[d.w], vars[d.b], x, relu),
-        None => dense(d, vars, x, relu),
+        Some(t) => dense_t(d, &t[d.w], vars[d.b], x, relu, out),
+        None => dense(d, vars, x, relu, out),
     }
 }
 
@@ -355,8 +374,9 @@ fn layer(d: Dense, vars: &[&[f32]], t: Option<&[Vec<f32>]>, x: &[f32], relu: boo
 /// of 0 adds nothing and is passed over (the built-in games' observations and the relus'
 /// outputs are mostly 0).
 #[inline(always)]
-fn dense_t(d: Dense, wt: &[f32], b: &[f32], x: &[f32], relu: bool) -> Vec<f32> {
-    let mut out = b.to_vec();
+fn dense_t(d: Dense, wt: &[f32], b: &[f32], x: &[f32], relu: bool, out: &mut Vec<f32>) {
+    out.clear();
+    out.extend_from_slice(b);
     for (k, &xk) in x.iter().enumerate().take(d.inp) {
         if xk == 0.0 {
             continue;
@@ -373,15 +393,16 @@ fn dense_t(d: Dense, wt: &[f32], b: &[f32], x: &[f32], relu: bool) -> Vec<f32> {
             }
         }
     }
-    out
 }
 
 /// Layer `d`'s backward for one row: adds `dz u^T` and `dz` to its weight's and bias's
-/// gradients, and returns the gradient of its input `u`, `W^T dz` (empty unless `input`).
+/// gradients, and writes the gradient of its input `u`, `W^T dz`, into `du` (empty unless
+/// `input`).
 #[inline(always)]
-fn back(d: Dense, vars: &[&[f32]], u: &[f32], dz: &[f32], grads: &mut [Vec<f32>], input: bool) -> Vec<f32> {
+fn back(d: Dense, vars: &[&[f32]], u: &[f32], dz: &[f32], grads: &mut [Vec<f32>], input: bool, du: &mut Vec<f32>) {
     let w = vars[d.w];
-    let mut du = vec![0f32; if input { d.inp } else { 0 }];
+    du.clear();
+    du.resize(if input { d.inp } else { 0 }, 0f32);
     for (j, &g) in dz.iter().enumerate() {
         if g == 0.0 || !input {
             continue;
@@ -403,7 +424,6 @@ fn back(d: Dense, vars: &[&[f32]], u: &[f32], dz: &[f32], grads: &mut [Vec<f32>]
     for (x, &g) in grads[d.b].iter_mut().zip(dz) {
         *x += g;
     }
-    du
 }
 
 /// Row `r` of rows of width `w` laid end to end.
@@ -431,17 +451,17 @@ fn add(acc: &mut [f32], x: &[f32]) {
 
 /// `relu(W x + b)` (or without the relu) of layer `d`.
 #[inline(always)]
-fn dense(d: Dense, vars: &[&[f32]], x: &[f32], relu: bool) -> Vec<f32> {
+fn dense(d: Dense, vars: &[&[f32]], x: &[f32], relu: bool, out: &mut Vec<f32>) {
     let (w, b) = (vars[d.w], vars[d.b]);
     // Plain loops: a closure is a function of its own, which keeps the caller's AVX-512
     // only where LLVM inlines it.
-    let mut out = vec![0f32; d.out];
+    out.clear();
+    out.resize(d.out, 0f32);
     for j in 0..d.out {
         let y = b[j] + dot_body(&w[j * d.inp..(j + 1) * d.inp], x);
         // NaN stays NaN, as in libtorch.
         out[j] = if relu && y < 0.0 { 0.0 } else { y };
     }
-    out
 }
 
 /// [`HostMlp::pass`] compiled for AVX-512: everything it calls is `#[inline(always)]`, so
