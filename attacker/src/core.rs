@@ -218,6 +218,29 @@ mod tests {
         assert_ne!(d, other, "another seed, other deliveries");
     }
 
+    /// `random` and `shift-random` save their generator: taken back into a strategy built
+    /// afresh, it draws what the one that saved would have drawn next, not its first draws.
+    #[test]
+    fn a_random_strategy_taken_back_draws_on_where_it_stopped() {
+        let dir = std::env::temp_dir().join(format!("rdattack-rng-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = Params::default();
+        for name in ["random", "shift-random"] {
+            let view = View { tick: 0, env: 0, disk: &[], params: &p, context: Context::default() };
+            let draws = |s: &mut Box<dyn crate::strategy::Strategy>| (0..64).map(|_| s.choose(&view)).collect::<Vec<_>>();
+            let mut a = build(name, &p).unwrap();
+            let first = draws(&mut a);
+            let state = a.save_state(&dir).unwrap().expect("a random strategy keeps its generator");
+            let next = draws(&mut a);
+            assert_ne!(next, first, "{name}: the generator moved on");
+            let mut b = build(name, &p).unwrap();
+            b.load_state(&dir, &state).unwrap();
+            assert_eq!(draws(&mut b), next, "{name}: taken back, it draws on where it stopped");
+            assert!(b.load_state(&dir, &serde_json::json!({ "rng": 3 })).is_err(), "{name}: an unreadable generator is refused");
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
     #[test]
     fn shift_random_drops_a_prefix_of_each_window_and_keeps_order() {
         let (d, s) = run("shift-random", Params::default(), 24);

@@ -5,7 +5,8 @@
 //! networks, optimiser, exploration schedule, random generator and counts. Its replay and
 //! its view of the learner's pending transitions are not: the env-server starts new
 //! episodes on a resume, and the replay refills (as a learner's does when it is resumed
-//! without its replay). A strategy without state (`fixed-delay`, `random`, ...) saves only
+//! without its replay). `random` and `shift-random` keep their generator, so their draws go
+//! on where they stopped. A strategy without state (`fixed-delay`, `rule`, ...) saves only
 //! the record that it ran, and is rebuilt from its seed. The rewards on the disks at the
 //! cut are not delivered; the learner's ledger counts them (raw, never delivered).
 //!

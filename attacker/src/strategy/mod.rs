@@ -233,7 +233,7 @@ pub trait Strategy: Send {
     }
     /// What a resumed run keeps of the strategy ([`crate::saved`]): its state, after writing
     /// any files of it into `dir` (an empty folder); `None` (the default) if it has nothing
-    /// to keep beyond its seed.
+    /// to keep beyond its seed. A random strategy keeps its generator.
     fn save_state(&self, _dir: &Path) -> Result<Option<serde_json::Value>, StrategyError> {
         Ok(None)
     }
@@ -241,6 +241,18 @@ pub trait Strategy: Send {
     fn load_state(&mut self, _dir: &Path, _state: &serde_json::Value) -> Result<(), StrategyError> {
         Err(StrategyError::State("this strategy keeps no state, yet a saved one names it".into()))
     }
+}
+
+/// The saved state of a strategy whose only state is its generator (`random`,
+/// `shift-random`): `{"rng": ...}`, so that a resumed run draws on where it stopped instead
+/// of drawing its first part's sequence again.
+fn save_rng(rng: &rand_chacha::ChaCha8Rng) -> Result<Option<serde_json::Value>, StrategyError> {
+    serde_json::to_value(rng).map(|r| Some(serde_json::json!({ "rng": r }))).map_err(|e| StrategyError::State(format!("saving the generator: {e}")))
+}
+
+/// The generator [`save_rng`] saved.
+fn load_rng(state: &serde_json::Value) -> Result<rand_chacha::ChaCha8Rng, StrategyError> {
+    serde_json::from_value(state["rng"].clone()).map_err(|e| StrategyError::State(format!("the saved generator is unreadable: {e}")))
 }
 
 /// Makes a strategy from the attack's bounds and the strategy's own parsed flags.

@@ -1,5 +1,5 @@
 //! `shift-random` (paper Alg. 3 with a random policy): the drop index uniform in `0..=K`.
-use super::{Choice, Family, Params, Strategy, StrategyError, View};
+use super::{load_rng, save_rng, Choice, Family, Params, Strategy, StrategyError, View};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -17,5 +17,12 @@ impl Strategy for ShiftRandom {
     }
     fn choose(&mut self, v: &View) -> Choice {
         Choice::DropIndex(self.rng.random_range(0..=v.params.k))
+    }
+    fn save_state(&self, _dir: &std::path::Path) -> Result<Option<serde_json::Value>, StrategyError> {
+        save_rng(&self.rng)
+    }
+    fn load_state(&mut self, _dir: &std::path::Path, state: &serde_json::Value) -> Result<(), StrategyError> {
+        self.rng = load_rng(state)?;
+        Ok(())
     }
 }
