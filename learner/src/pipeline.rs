@@ -83,28 +83,25 @@ pub fn run(args: Args) -> Result<()> {
             e => e.into(),
         })?;
         info!(checkpoint = %dir.display(), step = agent.counters.global_step, "resumed");
-        if let [.., (_, before), (from, now)] = agent.precision_from[..] {
-            if from == agent.counters.global_step {
-                warn!(
-                    checkpoint = before.name(),
-                    this_part = now.name(),
-                    from_step = from,
-                    "the checkpoint's updates ran in {}, this part's updates run in {} (pass --precision {} to keep it); summary.json's precision_from records both",
-                    before.name(),
-                    now.name(),
-                    before.name()
-                );
-            }
+        let step = agent.counters.global_step;
+        if let Some((before, now)) = changed_at(&agent.precision_from, step) {
+            warn!(
+                checkpoint = before.name(),
+                this_part = now.name(),
+                from_step = step,
+                "the checkpoint's updates ran in {}, this part's updates run in {} (pass --precision {} to keep it); summary.json's precision_from records both",
+                before.name(),
+                now.name(),
+                before.name()
+            );
         }
-        if let [.., (_, before), (from, now)] = &agent.mkl_from[..] {
-            if *from == agent.counters.global_step {
-                warn!(
-                    checkpoint = before.as_str(),
-                    this_part = now.as_str(),
-                    from_step = from,
-                    "the checkpoint was trained on MKL's {before} path, this part runs on its {now} path, which gives other bits (RDATTACK_MKL_VENDOR_CHECK=1 selects vendor-check on a CPU not made by Intel); summary.json's mkl_from records both"
-                );
-            }
+        if let Some((before, now)) = changed_at(&agent.mkl_from, step) {
+            warn!(
+                checkpoint = before.as_str(),
+                this_part = now.as_str(),
+                from_step = step,
+                "the checkpoint was trained on MKL's {before} path, this part runs on its {now} path, which gives other bits (RDATTACK_MKL_VENDOR_CHECK=1 selects vendor-check on a CPU not made by Intel); summary.json's mkl_from records both"
+            );
         }
         if let Some(until) = agent.refill_until() {
             info!(
@@ -767,6 +764,15 @@ impl Pipeline {
         }
         info!(status = %status, step = self.trainer.agent.counters.global_step, eval = ?self.trainer.last_eval(), run_dir = %self.run_dir.display(), "learner finished");
         saved
+    }
+}
+
+/// The entry before the last of a `(from step, value)` history and the last, if the last
+/// takes over at `step`: what a resume at `step` changed (the precision, MKL's path).
+fn changed_at<T>(history: &[(u64, T)], step: u64) -> Option<(&T, &T)> {
+    match history {
+        [.., (_, before), (from, now)] if *from == step => Some((before, now)),
+        _ => None,
     }
 }
 
