@@ -114,7 +114,9 @@ pub fn set_cap(cap: Option<Simd>) {
 /// process that has not checked [`env_cap`] and finds it malformed runs uncapped; the
 /// learner and the attacker refuse to start with it.)
 pub fn level() -> Simd {
-    let env = env_cap().ok().flatten().unwrap_or(Simd::Avx512);
+    // Resolved once: this runs before every host forward and Adam pass.
+    static ENV: OnceLock<Simd> = OnceLock::new();
+    let env = *ENV.get_or_init(|| env_cap().ok().flatten().unwrap_or(Simd::Avx512));
     let cap = match CAP.load(Ordering::Relaxed) {
         u8::MAX => env,
         c => Simd::from_u8(c).min(env),
