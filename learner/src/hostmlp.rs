@@ -169,8 +169,7 @@ impl HostMlp {
     #[inline(always)]
     fn transposed(&self, vars: &[&[f32]]) -> Vec<Vec<f32>> {
         let mut t = vec![Vec::new(); vars.len()];
-        let heads = [self.value, self.adv].into_iter().flat_map(|h| [h.hidden, Some(h.out)]).flatten();
-        for d in [self.l1, self.l2].into_iter().chain(heads) {
+        for d in self.layers() {
             let (w, mut out) = (vars[d.w], vec![0f32; d.out * d.inp]);
             // Column k of the weight is row k of its transpose: strided reads, contiguous
             // writes (no index checks per element).
@@ -182,6 +181,13 @@ impl HostMlp {
             t[d.w] = out;
         }
         t
+    }
+
+    /// Every linear layer: the trunk's, then each head's.
+    #[inline(always)]
+    fn layers(&self) -> impl Iterator<Item = Dense> {
+        let heads = [self.value, self.adv].into_iter().flat_map(|h| [h.hidden, Some(h.out)]).flatten();
+        [self.l1, self.l2].into_iter().chain(heads)
     }
 
     /// Whether `vars` has the layout's variables.
@@ -268,10 +274,12 @@ impl HostMlp {
         let (t_online, t_target) = (self.transposed(online), self.transposed(target));
         let (t_online, t_target) = (Some(t_online.as_slice()), Some(t_target.as_slice()));
         let norm = 2.0 / n as f32;
-        // Buffers reused from row to row. Each row's backward follows its own forwards: the
-        // weights do not change within the update, and the gradients still sum over the
-        // rows in row order.
+        // Buffers reused from row to row. Each row's backward follows its own forwards (the
+        // weights do not change within the update); the weights' gradients come after the
+        // last row, from every row's layer inputs and output gradients, and still sum over
+        // the rows in row order.
         let (mut next, mut p) = (Pass::default(), Pass::default());
+        let mut rows = Rows { u: vec![Vec::new(); self.lens.len()], dz: vec![Vec::new(); self.lens.len()] };
         let (mut da, mut df, mut dh, mut du, mut dh2, mut dh1) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for r in 0..n {
             let (x2, i2) = (row(b.next_obs, r, n_in), row(b.next_info, r, n_info));
@@ -295,11 +303,11 @@ impl HostMlp {
             for (h, d_out, hidden) in [(&self.value, &dv[..], &p.vh), (&self.adv, &da[..], &p.ah)] {
                 match h.hidden {
                     Some(d) => {
-                        back(h.out, online, hidden, d_out, &mut grads, true, &mut dh);
+                        back(h.out, online, hidden, d_out, &mut grads, true, &mut dh, &mut rows);
                         relu_back(&mut dh, hidden);
-                        back(d, online, &p.f, &dh, &mut grads, true, &mut du);
+                        back(d, online, &p.f, &dh, &mut grads, true, &mut du, &mut rows);
                     }
-                    None => back(h.out, online, &p.f, d_out, &mut grads, true, &mut du),
+                    None => back(h.out, online, &p.f, d_out, &mut grads, true, &mut du, &mut rows),
                 }
                 add(&mut df, &du);
             }
@@ -307,10 +315,13 @@ impl HostMlp {
             dh2.clear();
             dh2.extend_from_slice(&df[..self.l2.out]);
             relu_back(&mut dh2, h2);
-            back(self.l2, online, &p.h1, &dh2, &mut grads, true, &mut dh1);
+            back(self.l2, online, &p.h1, &dh2, &mut grads, true, &mut dh1, &mut rows);
             relu_back(&mut dh1, &p.h1);
             // The input needs no gradient.
-            back(self.l1, online, row(b.obs, r, n_in), &dh1, &mut grads, false, &mut du);
+            back(self.l1, online, row(b.obs, r, n_in), &dh1, &mut grads, false, &mut du, &mut rows);
+        }
+        for d in self.layers() {
+            weight_grads(d, &rows, &mut grads, n);
         }
         (grads, (loss / n as f32) as f64, (q_sum / n as f32) as f64)
     }
@@ -370,21 +381,14 @@ fn layer(d: Dense, vars: &[&[f32]], t: Option<&[Vec<f32>]>, x: &[f32], relu: boo
 }
 
 /// [`dense`] from the weight transposed to `[inp, out]`: the bias, then each input's
-/// column added in turn, sixteen outputs a vector step with no sum across lanes. An input
-/// of 0 adds nothing and is passed over (the built-in games' observations and the relus'
-/// outputs are mostly 0).
+/// column added in turn ([`accumulate`]: each output's sum in input order, with no sum
+/// across lanes). An input of 0 adds nothing and is passed over (the built-in games'
+/// observations and the relus' outputs are mostly 0).
 #[inline(always)]
 fn dense_t(d: Dense, wt: &[f32], b: &[f32], x: &[f32], relu: bool, out: &mut Vec<f32>) {
     out.clear();
     out.extend_from_slice(b);
-    for (k, &xk) in x.iter().enumerate().take(d.inp) {
-        if xk == 0.0 {
-            continue;
-        }
-        for (o, &w) in out.iter_mut().zip(&wt[k * d.out..(k + 1) * d.out]) {
-            *o += xk * w;
-        }
-    }
+    accumulate(out, &x[..d.inp], 1, wt, d.out);
     if relu {
         for o in out.iter_mut() {
             // NaN stays NaN, as in libtorch.
@@ -395,35 +399,102 @@ fn dense_t(d: Dense, wt: &[f32], b: &[f32], x: &[f32], relu: bool, out: &mut Vec
     }
 }
 
-/// Layer `d`'s backward for one row: adds `dz u^T` and `dz` to its weight's and bias's
-/// gradients, and writes the gradient of its input `u`, `W^T dz`, into `du` (empty unless
-/// `input`).
+/// Layer `d`'s backward for one row: writes the gradient of its input `u`, `W^T dz`, into
+/// `du` (empty unless `input`), adds `dz` to its bias's gradient, and keeps `u` and `dz`
+/// in `rows` for the weight's gradient ([`weight_grads`]).
 #[inline(always)]
-fn back(d: Dense, vars: &[&[f32]], u: &[f32], dz: &[f32], grads: &mut [Vec<f32>], input: bool, du: &mut Vec<f32>) {
-    let w = vars[d.w];
+fn back(d: Dense, vars: &[&[f32]], u: &[f32], dz: &[f32], grads: &mut [Vec<f32>], input: bool, du: &mut Vec<f32>, rows: &mut Rows) {
     du.clear();
-    du.resize(if input { d.inp } else { 0 }, 0f32);
-    for (j, &g) in dz.iter().enumerate() {
-        if g == 0.0 || !input {
-            continue;
-        }
-        let row = &w[j * d.inp..(j + 1) * d.inp];
-        for (x, &wk) in du.iter_mut().zip(row) {
-            *x += wk * g;
-        }
-    }
-    let gw = &mut grads[d.w];
-    for (j, &g) in dz.iter().enumerate() {
-        if g == 0.0 {
-            continue;
-        }
-        for (x, &uk) in gw[j * d.inp..(j + 1) * d.inp].iter_mut().zip(u) {
-            *x += g * uk;
-        }
+    if input {
+        du.resize(d.inp, 0f32);
+        accumulate(du, dz, 1, vars[d.w], d.inp);
     }
     for (x, &g) in grads[d.b].iter_mut().zip(dz) {
         *x += g;
     }
+    rows.u[d.w].extend_from_slice(u);
+    rows.dz[d.w].extend_from_slice(dz);
+}
+
+/// Every row's layer inputs `u` and output gradients `dz`, rows end to end, at the
+/// index of the layer's weight: what the weights' gradients `sum_r dz_r u_r^T` need.
+struct Rows {
+    u: Vec<Vec<f32>>,
+    dz: Vec<Vec<f32>>,
+}
+
+/// Layer `d`'s weight gradient from the `n` rows kept in `rows`: row `j` of it is
+/// `sum_r dz_r[j] u_r`, summed in row order over the rows whose `dz_r[j]` is not 0 (the
+/// order a row-by-row `+= dz u^T` has, so the same bits), each block of it in registers
+/// across the rows.
+#[inline(always)]
+fn weight_grads(d: Dense, rows: &Rows, grads: &mut [Vec<f32>], n: usize) {
+    let (u, dz) = (&rows.u[d.w], &rows.dz[d.w]);
+    debug_assert_eq!((u.len(), dz.len()), (n * d.inp, n * d.out));
+    for (j, gw) in grads[d.w].chunks_exact_mut(d.inp).enumerate().take(d.out) {
+        accumulate(gw, &dz[j..], d.out, u, d.inp);
+    }
+}
+
+/// `acc[i] += s[t * s_step] * m[t * m_step + i]` for `t` in order over the terms whose
+/// scalar is not 0 (a 0 adds nothing and is passed over), for as many terms as `s` has
+/// scalars. Each element sums in term order, so how `acc` is cut into blocks changes no
+/// bit. The terms that count are listed first, without a branch (a relu's zeros fall at
+/// random, and a branch on each would be mispredicted half the time). Then the blocks (64,
+/// 32, 16 and 8 wide) stay in registers across those terms, where a term-by-term `acc += s m`
+/// loads and stores every element once a term; the last elements (fewer than 8) go term
+/// by term.
+#[inline(always)]
+fn accumulate(acc: &mut [f32], s: &[f32], s_step: usize, m: &[f32], m_step: usize) {
+    const CHUNK: usize = 128;
+    let terms = s.len().div_ceil(s_step);
+    let mut list = [0u32; CHUNK];
+    // The terms a chunk at a time: each element still sums them in order.
+    for t0 in (0..terms).step_by(CHUNK) {
+        let mut k = 0;
+        for t in t0..terms.min(t0 + CHUNK) {
+            list[k] = t as u32;
+            // NaN is not 0: it counts, as it would in the sum.
+            k += (s[t * s_step] != 0.0) as usize;
+        }
+        let nz = &list[..k];
+        let mut at = 0;
+        at = blocks::<64>(acc, at, s, s_step, nz, m, m_step);
+        at = blocks::<32>(acc, at, s, s_step, nz, m, m_step);
+        at = blocks::<16>(acc, at, s, s_step, nz, m, m_step);
+        at = blocks::<8>(acc, at, s, s_step, nz, m, m_step);
+        let n = acc.len() - at;
+        if n == 0 {
+            continue;
+        }
+        let tail = &mut acc[at..];
+        for &t in nz {
+            let (st, r) = (s[t as usize * s_step], t as usize * m_step + at);
+            for (a, &w) in tail.iter_mut().zip(&m[r..r + n]) {
+                *a += st * w;
+            }
+        }
+    }
+}
+
+/// [`accumulate`] over the whole blocks of `W` elements of `acc` from `at`, for the terms
+/// `nz`; returns where the blocks end.
+#[inline(always)]
+fn blocks<const W: usize>(acc: &mut [f32], mut at: usize, s: &[f32], s_step: usize, nz: &[u32], m: &[f32], m_step: usize) -> usize {
+    while at + W <= acc.len() {
+        let block: &mut [f32; W] = (&mut acc[at..at + W]).try_into().expect("W elements");
+        let mut a = *block;
+        for &t in nz {
+            let (st, r) = (s[t as usize * s_step], t as usize * m_step + at);
+            let row: &[f32; W] = m[r..r + W].try_into().expect("W elements");
+            for i in 0..W {
+                a[i] += st * row[i];
+            }
+        }
+        *block = a;
+        at += W;
+    }
+    at
 }
 
 /// Row `r` of rows of width `w` laid end to end.
@@ -687,6 +758,126 @@ mod tests {
             assert_eq!(bits(&fast_q), bits(&q), "{}: forward with info", level.name());
             assert_eq!(all_bits(&fast_g.0), all_bits(&g.0), "{}: gradients", level.name());
             assert_eq!((fast_g.1.to_bits(), fast_g.2.to_bits()), (g.1.to_bits(), g.2.to_bits()), "{}: loss and mean Q", level.name());
+        }
+    }
+
+    /// One layer of [`reference_grads`]: the bias, then each input that is not 0 times its
+    /// column of the weight, in input order.
+    fn reference_layer(d: Dense, vars: &[&[f32]], x: &[f32], relu: bool) -> Vec<f32> {
+        let (w, mut out) = (vars[d.w], vars[d.b].to_vec());
+        for (k, &xk) in x.iter().enumerate() {
+            if xk != 0.0 {
+                for (o, y) in out.iter_mut().enumerate() {
+                    *y += xk * w[o * d.inp + k];
+                }
+            }
+        }
+        if relu {
+            out.iter_mut().filter(|y| **y < 0.0).for_each(|y| *y = 0.0);
+        }
+        out
+    }
+
+    /// One layer's backward in [`reference_grads`], a row at a time: adds `dz u^T` and `dz`
+    /// to the gradients and returns `W^T dz`, over the outputs whose `dz` is not 0.
+    fn reference_back(d: Dense, vars: &[&[f32]], u: &[f32], dz: &[f32], grads: &mut [Vec<f32>]) -> Vec<f32> {
+        let mut du = vec![0f32; d.inp];
+        for (j, &g) in dz.iter().enumerate().filter(|(_, g)| **g != 0.0) {
+            for k in 0..d.inp {
+                du[k] += vars[d.w][j * d.inp + k] * g;
+                grads[d.w][j * d.inp + k] += g * u[k];
+            }
+        }
+        for (x, &g) in grads[d.b].iter_mut().zip(dz) {
+            *x += g;
+        }
+        du
+    }
+
+    /// The Double-DQN gradients of [`HostMlp::td_grads`] the plain way: each row's
+    /// forwards and backward in turn, every sum term by term in the order its doc gives.
+    fn reference_grads(h: &HostMlp, online: &[&[f32]], target: &[&[f32]], b: &HostBatch, gamma: f32) -> (Vec<Vec<f32>>, f32, f32) {
+        let (n, n_in, n_info) = (b.rewards.len(), h.l1.inp, h.info_dim);
+        let forward = |vars: &[&[f32]], x: &[f32], info: &[f32]| {
+            let h1 = reference_layer(h.l1, vars, x, true);
+            let mut f = reference_layer(h.l2, vars, &h1, true);
+            f.extend_from_slice(info);
+            let head = |hd: &Head| match hd.hidden {
+                Some(d) => {
+                    let hidden = reference_layer(d, vars, &f, true);
+                    (reference_layer(hd.out, vars, &hidden, false), hidden)
+                }
+                None => (reference_layer(hd.out, vars, &f, false), Vec::new()),
+            };
+            let ((v, vh), (a, ah)) = (head(&h.value), head(&h.adv));
+            let mean = a.iter().fold(0f32, |s, x| s + x) / a.len() as f32;
+            let q: Vec<f32> = a.iter().map(|x| (v[0] + x) - mean).collect();
+            (q, h1, f, vh, ah)
+        };
+        let mut grads: Vec<Vec<f32>> = h.lens.iter().map(|&l| vec![0f32; l]).collect();
+        let (mut loss, mut q_sum, a_n) = (0f32, 0f32, h.n_actions() as f32);
+        for r in 0..n {
+            let (x2, i2) = (row(b.next_obs, r, n_in), row(b.next_info, r, n_info));
+            let best = argmax(&forward(online, x2, i2).0);
+            let y = b.rewards[r] + forward(target, x2, i2).0[best] * (1.0 - b.dones[r]) * gamma;
+            let (q, h1, f, vh, ah) = forward(online, row(b.obs, r, n_in), row(b.info, r, n_info));
+            let act = b.actions[r] as usize;
+            let diff = q[act] - y;
+            loss += diff * diff;
+            q_sum += q[act];
+            let g = 2.0 / n as f32 * diff;
+            let da: Vec<f32> = (0..h.n_actions()).map(|j| if j == act { g } else { 0.0 } - g / a_n).collect();
+            let mut df = vec![0f32; f.len()];
+            for (hd, d_out, hidden) in [(&h.value, vec![g], &vh), (&h.adv, da, &ah)] {
+                let du = match hd.hidden {
+                    Some(d) => {
+                        let mut dh = reference_back(hd.out, online, hidden, &d_out, &mut grads);
+                        relu_back(&mut dh, hidden);
+                        reference_back(d, online, &f, &dh, &mut grads)
+                    }
+                    None => reference_back(hd.out, online, &f, &d_out, &mut grads),
+                };
+                df.iter_mut().zip(&du).for_each(|(a, b)| *a += b);
+            }
+            let mut dh2 = df[..h.l2.out].to_vec();
+            relu_back(&mut dh2, &f[..h.l2.out]);
+            let mut dh1 = reference_back(h.l2, online, &h1, &dh2, &mut grads);
+            relu_back(&mut dh1, &h1);
+            reference_back(h.l1, online, row(b.obs, r, n_in), &dh1, &mut grads);
+        }
+        (grads, loss / n as f32, q_sum / n as f32)
+    }
+
+    #[test]
+    fn the_update_gives_the_bits_of_its_sums_taken_row_by_row() {
+        // The learned attacker's shape (hidden heads over an info vector) and a plain one;
+        // observations mostly 0, as the games' are; more rows than one chunk of terms.
+        for (info_dim, hidden, rows, seed) in [(23usize, 64i64, 130usize, 7i64), (0, 64, 32, 8), (5, 8, 3, 9)] {
+            let build = |s: i64| {
+                let vs = nn::VarStore::new(Device::Cpu);
+                let _q = with_torch_generator(Some(s), || QNet::with_info(&vs.root(), Arch::Mlp, [1, 10, 5], info_dim as i64, 9, hidden));
+                vs
+            };
+            let (vs, tvs) = (build(seed), build(seed + 100));
+            let host = HostMlp::of(&vs).unwrap();
+            let ((_, p), (_, tp)) = (crate::agent::sorted_vars(&vs), crate::agent::sorted_vars(&tvs));
+            // SAFETY: nothing writes the variables in this test.
+            let (vars, tvars) = unsafe { (host_slices(&p).unwrap(), host_slices(&tp).unwrap()) };
+            let sparse = |n: usize, shift: usize| -> Vec<f32> { inputs(n, 1.0, shift).into_iter().enumerate().map(|(i, v)| if (i + shift) % 4 == 0 { v } else { 0.0 }).collect() };
+            let (x, x2) = (sparse(50 * rows, 0), sparse(50 * rows, 3));
+            let (info, info2) = (inputs(info_dim * rows, 2.0, 1), inputs(info_dim * rows, 2.0, 5));
+            let actions: Vec<i64> = (0..rows as i64).map(|r| (r * 5) % 9).collect();
+            let rewards: Vec<f32> = (0..rows).map(|r| [1.0, 0.0, -1.0, 0.0, 0.0][r % 5]).collect();
+            let dones: Vec<f32> = (0..rows).map(|r| (r % 7 == 3) as u8 as f32).collect();
+            let b = HostBatch { obs: &x, next_obs: &x2, info: &info, next_info: &info2, actions: &actions, rewards: &rewards, dones: &dones };
+            let (want, loss, q) = reference_grads(&host, &vars, &tvars, &b, 0.99);
+            assert!(want.iter().flatten().filter(|&&v| v != 0.0).count() > want.iter().map(Vec::len).sum::<usize>() / 4, "most gradients are not 0");
+            let all_bits = |g: &[Vec<f32>]| g.iter().flatten().map(|v| v.to_bits()).collect::<Vec<_>>();
+            for level in simd::available() {
+                let got = host.grads_at(level, &vars, &tvars, &b, 0.99);
+                assert_eq!(all_bits(&got.0), all_bits(&want), "{}: info {info_dim}, {rows} rows", level.name());
+                assert_eq!((got.1, got.2), ((loss as f64), (q as f64)), "{}: loss and mean Q", level.name());
+            }
         }
     }
 }

@@ -274,6 +274,16 @@ pub fn vector_table(reps: usize) -> Vec<VectorRow> {
     rows.push(VectorRow { work: "mlp-64 (catch) f32 update, batch 32", ms: timed(&mut || {
         nets.update(&b, 0.99);
     }) });
+    // The learned attacker's DQN on catch: hidden heads over a 23-value info vector
+    // (disk 8), 9 actions.
+    let (info_dim, actions) = (23, 9);
+    let build = |p: &nn::Path| QNet::with_info(p, catch.arch, catch.in_shape, info_dim, actions, catch.hidden);
+    let mut nets = Nets::new(Device::Cpu, Some(1), 1e-4, Precision::Fp32, build).expect("two networks of one architecture");
+    let info = || Some(Tensor::rand([32, info_dim], (Kind::Float, Device::Cpu)));
+    let b = TensorBatch { info: info(), next_info: info(), actions: Tensor::randint(actions, [32, 1], (Kind::Int64, Device::Cpu)), ..batch(&catch, 32) };
+    rows.push(VectorRow { work: "mlp-64+info (catch attacker) update", ms: timed(&mut || {
+        nets.update(&b, 0.99);
+    }) });
 
     let minatar = NETS[1];
     let build = |p: &nn::Path| QNet::new(p, minatar.arch, minatar.in_shape, minatar.actions, minatar.hidden);
