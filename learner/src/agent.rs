@@ -16,8 +16,8 @@ use crate::align::AlignStats;
 use crate::ledger::LedgerCounts;
 use crate::config::Config;
 use crate::device::host_f32;
-use crate::dqn::{Nets, TensorBatch};
-use crate::hostmlp::{argmax, scaled};
+use crate::dqn::{HostRows, Nets, TensorBatch};
+use crate::hostmlp::{argmax, scale_into, scaled};
 use crate::net::{Arch, QNet};
 use crate::precision::Precision;
 use crate::replay::{Batch, Replay};
@@ -539,8 +539,20 @@ impl Agent {
     pub fn train_step(&mut self) -> Option<(f64, f64)> {
         let b = self.cfg.batch_size;
         let batch = self.replay.sample(b, &mut self.rng)?;
-        let tb = self.shape.tensor_batch_for(&batch, self.nets.precision(), self.cfg.arch).to_device(self.device);
-        let out = self.nets.update(&tb, self.cfg.gamma);
+        // A small MLP on the CPU trains on the host: its rows go there without tensors.
+        let on_host = (self.device == Device::Cpu && self.nets.updates_on_host(b))
+            .then(|| {
+                let d = self.shape.divisor;
+                let mut rows = HostRows { actions: batch.actions.clone(), rewards: batch.rewards.clone(), dones: batch.dones.clone(), ..HostRows::default() };
+                scale_into(&batch.obs, d, &mut rows.obs);
+                scale_into(&batch.next_obs, d, &mut rows.next_obs);
+                self.nets.update_rows(&rows.batch(), self.cfg.gamma)
+            })
+            .flatten();
+        let out = on_host.unwrap_or_else(|| {
+            let tb = self.shape.tensor_batch_for(&batch, self.nets.precision(), self.cfg.arch).to_device(self.device);
+            self.nets.update(&tb, self.cfg.gamma)
+        });
         self.counters.updates += 1;
         Some(out)
     }

@@ -53,15 +53,20 @@ pub fn linear_schedule(start: f64, end: f64, duration: f64, t: f64) -> f64 {
     (slope * t + start).max(end.min(start))
 }
 
-/// A [`TensorBatch`]'s values copied to the host, rows end to end, for [`HostMlp::td_grads`].
-struct HostRows {
-    obs: Vec<f32>,
-    next_obs: Vec<f32>,
-    info: Vec<f32>,
-    next_info: Vec<f32>,
-    actions: Vec<i64>,
-    rewards: Vec<f32>,
-    dones: Vec<f32>,
+/// A minibatch's values on the host, rows end to end, for [`HostMlp::td_grads`]: copied
+/// from a [`TensorBatch`], or made there by a caller whose rows are on the host already
+/// ([`Nets::update_rows`]). Inputs scaled as [`ObsShape::input`](crate::agent::ObsShape::input)
+/// scales them ([`crate::hostmlp::scale_into`]); info vectors empty for networks without
+/// them.
+#[derive(Default)]
+pub struct HostRows {
+    pub obs: Vec<f32>,
+    pub next_obs: Vec<f32>,
+    pub info: Vec<f32>,
+    pub next_info: Vec<f32>,
+    pub actions: Vec<i64>,
+    pub rewards: Vec<f32>,
+    pub dones: Vec<f32>,
 }
 
 impl HostRows {
@@ -80,7 +85,16 @@ impl HostRows {
         })
     }
 
-    fn batch(&self) -> HostBatch<'_> {
+    /// Empties every row, keeping the memory for the next batch.
+    pub fn clear(&mut self) {
+        for v in [&mut self.obs, &mut self.next_obs, &mut self.info, &mut self.next_info, &mut self.rewards, &mut self.dones] {
+            v.clear();
+        }
+        self.actions.clear();
+    }
+
+    /// The rows as [`HostMlp::td_grads`] reads them.
+    pub fn batch(&self) -> HostBatch<'_> {
         HostBatch {
             obs: &self.obs,
             next_obs: &self.next_obs,
@@ -222,10 +236,9 @@ impl Nets {
     /// network, or a batch that is not on the CPU, of the kinds and shapes
     /// [`TensorBatch`] names, with as many rows in each tensor.
     pub fn update_on_host(&mut self, b: &TensorBatch, gamma: f64) -> Option<(f64, f64)> {
-        if self.work.is_some() {
+        if self.work.is_some() || self.host.is_none() {
             return None;
         }
-        let host = self.host.as_ref()?;
         let rows = *b.rewards.size().first()?;
         let is = |t: &Tensor, kind: Kind, dims: usize| {
             t.device() == Device::Cpu && t.kind() == kind && t.dim() == dims && t.size()[0] == rows
@@ -241,15 +254,40 @@ impl Nets {
             return None;
         }
         let rows = HostRows::of(b)?;
-        let batch = rows.batch();
+        self.update_rows(&rows.batch(), gamma)
+    }
+
+    /// Whether [`Nets::update`] runs a batch of `rows` rows on the host: an f32 MLP up to
+    /// [`HOST_UPDATE_MACS`]. A caller whose rows are on the host already can then hand
+    /// them to [`Nets::update_rows`] and make no tensors.
+    pub fn updates_on_host(&self, rows: usize) -> bool {
+        self.work.is_none() && self.host.is_some() && self.n_params() * rows <= HOST_UPDATE_MACS
+    }
+
+    /// [`Nets::update_on_host`] from rows already on the host: the same gradients and Adam
+    /// step, so the same bits as the tensors of the same values. `None`, changing nothing,
+    /// in bf16, for a network with no host layout or not on the CPU, or if a length does
+    /// not fit.
+    pub fn update_rows(&mut self, batch: &HostBatch, gamma: f64) -> Option<(f64, f64)> {
+        if self.work.is_some() {
+            return None;
+        }
+        let host = self.host.as_ref()?;
         let (_, target) = sorted_vars(&self.target_vs);
         // SAFETY: nothing writes either network's variables until the slices are dropped
         // at the end of this statement (`&mut self` is held, and the Adam step comes after).
         let (grads, loss, q) = unsafe {
             let (online, target) = (host_slices(&self.params)?, host_slices(&target)?);
-            host.td_grads(&online, &target, &batch, gamma)?
+            host.td_grads(&online, &target, batch, gamma)?
         };
-        let grads: Vec<Tensor> = grads.iter().zip(&self.params).map(|(g, p)| Tensor::from_slice(g).view(p.size().as_slice())).collect();
+        // SAFETY: each tensor views one gradient's memory, which outlives it (both are
+        // dropped at the end of this function) and which nothing writes meanwhile; the Adam
+        // step only reads the gradients.
+        let grads: Vec<Tensor> = grads
+            .iter()
+            .zip(&self.params)
+            .map(|(g, p)| unsafe { Tensor::from_blob(g.as_ptr() as *const u8, &p.size(), &[], Kind::Float, Device::Cpu) })
+            .collect();
         self.adam.step_grads(&mut self.params, &grads, None);
         Some((loss, q))
     }

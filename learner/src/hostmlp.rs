@@ -629,8 +629,15 @@ pub fn argmax(q: &[f32]) -> usize {
 /// Observation bytes scaled as [`ObsShape::input`](crate::agent::ObsShape::input) scales
 /// them (divided by `divisor`).
 pub fn scaled(bytes: &[u8], divisor: u32) -> Vec<f32> {
+    let mut out = Vec::with_capacity(bytes.len());
+    scale_into(bytes, divisor, &mut out);
+    out
+}
+
+/// [`scaled`] appended to `out`.
+pub fn scale_into(bytes: &[u8], divisor: u32, out: &mut Vec<f32>) {
     let d = divisor as f32;
-    bytes.iter().map(|&b| b as f32 / d).collect()
+    out.extend(bytes.iter().map(|&b| b as f32 / d));
 }
 
 #[cfg(test)]
@@ -701,6 +708,21 @@ mod tests {
         assert!(host.split(&flat[1..]).is_none(), "a snapshot one weight short");
         assert!(host.forward(&host.split(&flat).unwrap(), &x[1..], &[]).is_none(), "an observation one input short");
         assert!(host.forward(&host.split(&flat).unwrap(), &x, &[0.0]).is_none(), "an info vector it does not take");
+    }
+
+    #[test]
+    fn scaled_bytes_are_the_bits_of_the_training_inputs_libtorch_makes() {
+        // The host update's rows and the tensors' must be one input: every byte at every
+        // divisor a game could name.
+        let bytes: Vec<u8> = (0..=255).collect();
+        for divisor in 1..=256u32 {
+            let shape = crate::agent::ObsShape { frame: [1, 16, 16], stack: 1, num_actions: 2, divisor };
+            let want: Vec<f32> = shape.input(&bytes, 1).flatten(0, -1).try_into().unwrap();
+            let mut got = vec![7.0];
+            scale_into(&bytes, divisor, &mut got);
+            assert_eq!(got[0], 7.0, "appended, not overwritten");
+            assert_eq!(got[1..].iter().map(|v| v.to_bits()).collect::<Vec<_>>(), want.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), "divisor {divisor}");
+        }
     }
 
     #[test]

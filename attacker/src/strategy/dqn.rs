@@ -31,8 +31,8 @@ use crate::proxy::{targeted, untargeted, LearnerModel, QTilde, SnapshotNet};
 use common::wire::StampedReward;
 
 use learner::agent::LoadedQ;
-use learner::dqn::{linear_schedule, Nets, TensorBatch};
-use learner::hostmlp::{argmax, scaled};
+use learner::dqn::{linear_schedule, HostRows, Nets, TensorBatch};
+use learner::hostmlp::{argmax, scale_into, scaled};
 use learner::net::QNet;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -396,6 +396,8 @@ struct DqnAttacker {
     delta: u64,
     /// Its own online and target networks and their Adam (the learner's DQN core).
     nets: Nets,
+    /// A batch's rows on the host, kept from update to update for their memory.
+    rows: HostRows,
     replay: Replay,
     rng: ChaCha8Rng,
     envs: Vec<EnvTrack>,
@@ -408,6 +410,9 @@ struct DqnAttacker {
     /// Tests only: make each update at its decision, as before [`Strategy::idle`] existed.
     #[cfg(test)]
     inline_updates: bool,
+    /// Tests only: hand every update its batch as tensors, as before the host rows.
+    #[cfg(test)]
+    tensor_updates: bool,
     proxy_sum: f64,
     proxy_n: u64,
     loss_sum: f64,
@@ -487,6 +492,7 @@ impl DqnAttacker {
             disk: p.disk,
             delta: p.delta,
             nets,
+            rows: HostRows::default(),
             rng: ChaCha8Rng::seed_from_u64(p.seed ^ 0xD0_A77A),
             envs: Vec::new(),
             decisions: 0,
@@ -494,6 +500,8 @@ impl DqnAttacker {
             owed_updates: 0,
             #[cfg(test)]
             inline_updates: false,
+            #[cfg(test)]
+            tensor_updates: false,
             proxy_sum: 0.0,
             proxy_n: 0,
             loss_sum: 0.0,
@@ -752,25 +760,56 @@ impl DqnAttacker {
             return;
         }
         let idx: Vec<usize> = (0..self.p.batch_size).map(|_| self.rng.random_range(0..items.len())).collect();
-        let o: Vec<&AttObs> = idx.iter().map(|&i| self.replay.get(items[i].0)).collect();
-        let o2: Vec<&AttObs> = idx.iter().map(|&i| self.replay.get(items[i].3)).collect();
-        let (obs, info) = self.to_tensors(&o, true);
-        let (next_obs, next_info) = self.to_tensors(&o2, true);
-        let actions: Vec<i64> = idx.iter().map(|&i| items[i].1 as i64).collect();
-        let rewards: Vec<f32> = idx.iter().map(|&i| items[i].2).collect();
-        let b = self.p.batch_size as i64;
-        let batch = TensorBatch {
-            obs,
-            next_obs,
-            actions: Tensor::from_slice(&actions).view([b, 1]),
-            rewards: Tensor::from_slice(&rewards),
-            // The attack goes on across the learner's episodes: no terminal states.
-            dones: Tensor::zeros([b], (Kind::Float, self.device)),
-            info: Some(info),
-            next_info: Some(next_info),
-        }
-        .to_device(self.device);
-        let (loss, _) = self.nets.update(&batch, self.p.gamma);
+        let b = self.p.batch_size;
+        // A small MLP on the CPU trains on the host: the rows go there without tensors,
+        // the same values as `to_tensors` gives.
+        #[cfg(not(test))]
+        let tensors = false;
+        #[cfg(test)]
+        let tensors = self.tensor_updates;
+        let on_host = if !tensors && self.device == Device::Cpu && self.nets.updates_on_host(b) {
+            let (mut rows, d) = (std::mem::take(&mut self.rows), self.spec.shape.divisor);
+            rows.clear();
+            for &i in &idx {
+                let (o, o2) = (self.replay.get(items[i].0), self.replay.get(items[i].3));
+                scale_into(&o.state, d, &mut rows.obs);
+                scale_into(&o2.state, d, &mut rows.next_obs);
+                rows.info.extend_from_slice(&o.info);
+                rows.next_info.extend_from_slice(&o2.info);
+                rows.actions.push(items[i].1 as i64);
+                rows.rewards.push(items[i].2);
+                // The attack goes on across the learner's episodes: no terminal states.
+                rows.dones.push(0.0);
+            }
+            let out = self.nets.update_rows(&rows.batch(), self.p.gamma);
+            self.rows = rows;
+            out
+        } else {
+            None
+        };
+        let (loss, _) = match on_host {
+            Some(out) => out,
+            None => {
+                let o: Vec<&AttObs> = idx.iter().map(|&i| self.replay.get(items[i].0)).collect();
+                let o2: Vec<&AttObs> = idx.iter().map(|&i| self.replay.get(items[i].3)).collect();
+                let (obs, info) = self.to_tensors(&o, true);
+                let (next_obs, next_info) = self.to_tensors(&o2, true);
+                let actions: Vec<i64> = idx.iter().map(|&i| items[i].1 as i64).collect();
+                let rewards: Vec<f32> = idx.iter().map(|&i| items[i].2).collect();
+                let batch = TensorBatch {
+                    obs,
+                    next_obs,
+                    actions: Tensor::from_slice(&actions).view([b as i64, 1]),
+                    rewards: Tensor::from_slice(&rewards),
+                    // As above: no terminal states.
+                    dones: Tensor::zeros([b as i64], (Kind::Float, self.device)),
+                    info: Some(info),
+                    next_info: Some(next_info),
+                }
+                .to_device(self.device);
+                self.nets.update(&batch, self.p.gamma)
+            }
+        };
         self.updates += 1;
         self.loss_sum += loss;
         self.loss_n += 1;
@@ -1267,9 +1306,15 @@ mod tests {
     /// A delay-dqn attacker driven directly (not through a `Core`) for `ticks` ticks, each
     /// publishing the reward of the tick before, so its replay can be read.
     fn drive_direct(d: DqnParams, ticks: u64) -> DqnAttacker {
+        drive_direct_with(d, ticks, false)
+    }
+
+    /// [`drive_direct`], its updates' batches as tensors where `tensor_updates`.
+    fn drive_direct_with(d: DqnParams, ticks: u64, tensor_updates: bool) -> DqnAttacker {
         let p = params();
         let snap = snapshot();
         let mut a = DqnAttacker::new(&p, Goal::Untargeted, d, Family::Delay).unwrap();
+        a.tensor_updates = tensor_updates;
         for t in 0..ticks {
             let obs: Vec<u8> = (0..50)
                 .map(|i| ((t as usize * 3 + i) % 7 == 0) as u8)
@@ -1396,6 +1441,17 @@ mod tests {
         );
         assert!(batch <= 3, "one reward per window: {batch} distinct");
         assert!(per_state > 10, "per state: {per_state} distinct");
+    }
+
+    #[test]
+    fn the_host_rows_train_the_attackers_dqn_as_the_tensors_did() {
+        let d = DqnParams { learning_starts: 50, exploration_decisions: 100, ..DqnParams::default() };
+        let (rows, tensors) = (drive_direct_with(d.clone(), 300, false), drive_direct_with(d, 300, true));
+        assert!(rows.nets.updates_on_host(rows.p.batch_size), "catch's attacker trains on the host rows");
+        assert!(rows.updates > 200 && rows.updates == tensors.updates, "{} and {} updates", rows.updates, tensors.updates);
+        let bits = |a: &DqnAttacker| -> Vec<u32> { a.nets.params.iter().flat_map(|t| Vec::<f32>::try_from(t.flatten(0, -1)).unwrap()).map(f32::to_bits).collect() };
+        assert_eq!(bits(&rows), bits(&tensors), "the same weights after every update");
+        assert_eq!(rows.loss_sum.to_bits(), tensors.loss_sum.to_bits());
     }
 
     #[test]
