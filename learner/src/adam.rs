@@ -7,8 +7,10 @@
 //! On the CPU one step is a single fused pass per parameter ([`fused`]): it reads the
 //! weight, its gradient (f32, or bf16 from a mixed-precision working copy) and both
 //! moments, writes the weight and moments back and, in mixed precision, the new weight's
-//! bf16 copy. Gradients come from `Tensor::run_backward` ([`Adam::step_grads`]), so none
-//! is accumulated into a parameter's `.grad` and none needs clearing. The tensor-op form (about twenty passes
+//! bf16 copy. Gradients come from `Tensor::run_backward`, or from the host update
+//! ([`crate::hostmlp`], as tensors viewing its buffers), and are handed to
+//! [`Adam::step_grads`], so none is accumulated into a parameter's `.grad` and none needs
+//! clearing. The tensor-op form (about twenty passes
 //! over memory a parameter) remains for other devices.
 
 use crate::simd::{self, Simd};

@@ -101,6 +101,15 @@ impl ObsShape {
         }
     }
 
+    /// [`ObsShape::tensor_batch`]'s values on the host, for an update there
+    /// ([`Nets::update_rows`]).
+    pub fn host_rows(&self, b: &Batch) -> HostRows {
+        let mut rows = HostRows { actions: b.actions.clone(), rewards: b.rewards.clone(), dones: b.dones.clone(), ..HostRows::default() };
+        scale_into(&b.obs, self.divisor, &mut rows.obs);
+        scale_into(&b.next_obs, self.divisor, &mut rows.next_obs);
+        rows
+    }
+
     /// The network input shape `[C*stack, H, W]`.
     pub fn net_shape(&self) -> [i64; 3] {
         [(self.frame[0] * self.stack) as i64, self.frame[1] as i64, self.frame[2] as i64]
@@ -541,13 +550,7 @@ impl Agent {
         let batch = self.replay.sample(b, &mut self.rng)?;
         // A small MLP on the CPU trains on the host: its rows go there without tensors.
         let on_host = (self.device == Device::Cpu && self.nets.updates_on_host(b))
-            .then(|| {
-                let d = self.shape.divisor;
-                let mut rows = HostRows { actions: batch.actions.clone(), rewards: batch.rewards.clone(), dones: batch.dones.clone(), ..HostRows::default() };
-                scale_into(&batch.obs, d, &mut rows.obs);
-                scale_into(&batch.next_obs, d, &mut rows.next_obs);
-                self.nets.update_rows(&rows.batch(), self.cfg.gamma)
-            })
+            .then(|| self.nets.update_rows(&self.shape.host_rows(&batch).batch(), self.cfg.gamma))
             .flatten();
         let out = on_host.unwrap_or_else(|| {
             let tb = self.shape.tensor_batch_for(&batch, self.nets.precision(), self.cfg.arch).to_device(self.device);
@@ -783,6 +786,24 @@ mod tests {
         let mut v = vec![0f32; a.n_params()];
         a.snapshot_into(&mut v);
         v
+    }
+
+    #[test]
+    fn a_train_step_from_host_rows_trains_as_one_from_tensors() {
+        let (cfg, shape) = small();
+        let (mut a, mut b) = (Agent::new(cfg.clone(), shape, 1), Agent::new(cfg.clone(), shape, 1));
+        fill(&mut a, 0, 100);
+        fill(&mut b, 0, 100);
+        assert!(a.device() == Device::Cpu && a.nets.updates_on_host(cfg.batch_size), "catch's MLP trains on the host rows");
+        for _ in 0..5 {
+            a.train_step().unwrap();
+            // The tensor path, as `train_step` took it before the host rows.
+            let batch = b.replay.sample(cfg.batch_size, &mut b.rng).unwrap();
+            b.nets.update(&b.shape.tensor_batch(&batch), cfg.gamma);
+        }
+        let bits = |a: &Agent| weights(a).iter().map(|w| w.to_bits()).collect::<Vec<_>>();
+        assert_ne!(bits(&a), bits(&Agent::new(cfg, shape, 1)), "the steps moved the weights");
+        assert_eq!(bits(&a), bits(&b));
     }
 
     #[test]

@@ -437,8 +437,8 @@ fn weight_grads(d: Dense, rows: &Rows, grads: &mut [Vec<f32>], n: usize) {
 }
 
 /// `acc[i] += s[t * s_step] * m[t * m_step + i]` for `t` in order over the terms whose
-/// scalar is not 0 (a 0 adds nothing and is passed over), for as many terms as `s` has
-/// scalars. Each element sums in term order, so how `acc` is cut into blocks changes no
+/// scalar is not 0 (a 0 adds nothing and is passed over), for every `t` whose scalar lies
+/// in `s` (`s.len()` divided by `s_step`, rounded up). Each element sums in term order, so how `acc` is cut into blocks changes no
 /// bit. The terms that count are listed first, without a branch (a relu's zeros fall at
 /// random, and a branch on each would be mispredicted half the time). Then the blocks (64,
 /// 32, 16 and 8 wide) stay in registers across those terms, where a term-by-term `acc += s m`

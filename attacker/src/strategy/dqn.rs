@@ -410,9 +410,12 @@ struct DqnAttacker {
     /// Tests only: make each update at its decision, as before [`Strategy::idle`] existed.
     #[cfg(test)]
     inline_updates: bool,
-    /// Tests only: hand every update its batch as tensors, as before the host rows.
+    /// Tests only: hand every update its batch as tensors, as before the host rows; and
+    /// the updates made from host rows.
     #[cfg(test)]
     tensor_updates: bool,
+    #[cfg(test)]
+    host_row_updates: u64,
     proxy_sum: f64,
     proxy_n: u64,
     loss_sum: f64,
@@ -502,6 +505,8 @@ impl DqnAttacker {
             inline_updates: false,
             #[cfg(test)]
             tensor_updates: false,
+            #[cfg(test)]
+            host_row_updates: 0,
             proxy_sum: 0.0,
             proxy_n: 0,
             loss_sum: 0.0,
@@ -558,6 +563,7 @@ impl DqnAttacker {
         #[cfg(test)]
         {
             self.inline_updates = old.inline_updates;
+            self.tensor_updates = old.tensor_updates;
         }
         self.busy_s = old.busy_s;
         self.train_s = old.train_s;
@@ -787,6 +793,10 @@ impl DqnAttacker {
         } else {
             None
         };
+        #[cfg(test)]
+        {
+            self.host_row_updates += on_host.is_some() as u64;
+        }
         let (loss, _) = match on_host {
             Some(out) => out,
             None => {
@@ -1447,8 +1457,8 @@ mod tests {
     fn the_host_rows_train_the_attackers_dqn_as_the_tensors_did() {
         let d = DqnParams { learning_starts: 50, exploration_decisions: 100, ..DqnParams::default() };
         let (rows, tensors) = (drive_direct_with(d.clone(), 300, false), drive_direct_with(d, 300, true));
-        assert!(rows.nets.updates_on_host(rows.p.batch_size), "catch's attacker trains on the host rows");
         assert!(rows.updates > 200 && rows.updates == tensors.updates, "{} and {} updates", rows.updates, tensors.updates);
+        assert_eq!((rows.host_row_updates, tensors.host_row_updates), (rows.updates, 0), "every update from host rows in one, none in the other");
         let bits = |a: &DqnAttacker| -> Vec<u32> { a.nets.params.iter().flat_map(|t| Vec::<f32>::try_from(t.flatten(0, -1)).unwrap()).map(f32::to_bits).collect() };
         assert_eq!(bits(&rows), bits(&tensors), "the same weights after every update");
         assert_eq!(rows.loss_sum.to_bits(), tensors.loss_sum.to_bits());
