@@ -354,7 +354,9 @@ fn a_learner_killed_at_a_random_point_resumes_from_its_checkpoint_with_its_count
     let dir = scratch("lkill");
     let flags = "--checkpoint-frequency 500";
     let mut c = pipeline("catch", 6, steps, &dir, "lkill");
-    c.arg("--learner-flags").arg(flags);
+    // Paced, so the kill lands before the end however fast the machine trains: 6,000
+    // steps take 4 s, the kill comes 0.8-2.3 s in.
+    c.arg("--learner-flags").arg(flags).args(["--env-flags", "--tick-rate 1500"]);
     let run = spawn(c);
     wait_for_steps(&dir, 1_200);
     std::thread::sleep(points.ms(0, 1_500));

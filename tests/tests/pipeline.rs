@@ -549,7 +549,9 @@ mod telemetry {
     fn a_run_under_random_records_every_hop_and_no_telemetry_records_none() {
         let dir = scratch("telemetry-on");
         let mut cmd = pipeline("catch", 4, 3_000, &dir, "telemetry-on");
-        cmd.args(["--attack", "random", "--eval-envs", "0"]);
+        // Paced to 1.5 s, so the attacker and the env-server write their hop files (every
+        // half second) into some window however fast the machine runs catch.
+        cmd.args(["--attack", "random", "--eval-envs", "0", "--env-flags", "--tick-rate 2000"]);
         let out = run_pipeline(cmd, LIMIT, "catch under random");
         assert!(out.status.success(), "{}", stderr(&out));
         let rows = channel_rows(&dir);
@@ -573,7 +575,7 @@ mod telemetry {
 
         let quiet = scratch("telemetry-off");
         let mut cmd = pipeline("catch", 4, 3_000, &quiet, "telemetry-off");
-        cmd.args(["--attack", "random", "--eval-envs", "0", "--no-telemetry"]);
+        cmd.args(["--attack", "random", "--eval-envs", "0", "--no-telemetry", "--env-flags", "--tick-rate 2000"]);
         let out = run_pipeline(cmd, LIMIT, "catch under random without telemetry");
         assert!(out.status.success(), "{}", stderr(&out));
         assert!(channel_rows(&quiet).is_empty());
