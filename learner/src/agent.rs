@@ -790,7 +790,9 @@ mod tests {
 
     #[test]
     fn a_train_step_from_host_rows_trains_as_one_from_tensors() {
+        // A divisor other than 1, so the rows must be scaled as the tensors are.
         let (cfg, shape) = small();
+        let shape = ObsShape { divisor: 255, ..shape };
         let (mut a, mut b) = (Agent::new(cfg.clone(), shape, 1), Agent::new(cfg.clone(), shape, 1));
         fill(&mut a, 0, 100);
         fill(&mut b, 0, 100);
@@ -802,8 +804,13 @@ mod tests {
             b.nets.update(&b.shape.tensor_batch(&batch), cfg.gamma);
         }
         let bits = |a: &Agent| weights(a).iter().map(|w| w.to_bits()).collect::<Vec<_>>();
-        assert_ne!(bits(&a), bits(&Agent::new(cfg, shape, 1)), "the steps moved the weights");
+        assert_ne!(bits(&a), bits(&Agent::new(cfg.clone(), shape, 1)), "the steps moved the weights");
         assert_eq!(bits(&a), bits(&b));
+        // The host path took the rows: a batch of them fits (else `train_step` would have
+        // fallen back to the tensors unseen).
+        let batch = a.replay.sample(cfg.batch_size, &mut a.rng).unwrap();
+        let rows = a.shape.host_rows(&batch);
+        assert!(a.nets.update_rows(&rows.batch(), cfg.gamma).is_some(), "the host update takes the rows");
     }
 
     #[test]
