@@ -549,7 +549,7 @@ impl Agent {
         let b = self.cfg.batch_size;
         let batch = self.replay.sample(b, &mut self.rng)?;
         // A small MLP on the CPU trains on the host: its rows go there without tensors.
-        let on_host = (self.device == Device::Cpu && self.nets.updates_on_host(b))
+        let on_host = self.nets.updates_on_host(b)
             .then(|| self.nets.update_rows(&self.shape.host_rows(&batch).batch(), self.cfg.gamma))
             .flatten();
         let out = on_host.unwrap_or_else(|| {

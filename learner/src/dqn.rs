@@ -257,8 +257,8 @@ impl Nets {
         self.update_rows(&rows.batch(), gamma)
     }
 
-    /// Whether [`Nets::update`] runs a batch of `rows` rows on the host: an f32 MLP up to
-    /// [`HOST_UPDATE_MACS`]. A caller whose rows are on the host already can then hand
+    /// Whether [`Nets::update`] runs a batch of `rows` rows on the host: an f32 MLP on the
+    /// CPU (the only networks with a host layout) up to [`HOST_UPDATE_MACS`]. A caller whose rows are on the host already can then hand
     /// them to [`Nets::update_rows`] and make no tensors.
     pub fn updates_on_host(&self, rows: usize) -> bool {
         self.work.is_none() && self.host.is_some() && self.n_params() * rows <= HOST_UPDATE_MACS

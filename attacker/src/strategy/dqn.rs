@@ -773,7 +773,7 @@ impl DqnAttacker {
         let tensors = false;
         #[cfg(test)]
         let tensors = self.tensor_updates;
-        let on_host = if !tensors && self.device == Device::Cpu && self.nets.updates_on_host(b) {
+        let on_host = if !tensors && self.nets.updates_on_host(b) {
             let (mut rows, d) = (std::mem::take(&mut self.rows), self.spec.shape.divisor);
             rows.clear();
             for &i in &idx {
