@@ -160,7 +160,11 @@ mod tests {
         for i in 0..5000 {
             let o = g.step(i % 3);
             g.write_obs(&mut out);
+            let (r, c) = g.ball;
+            assert!((0..10).contains(&r) && (0..10).contains(&c), "step {i}: the ball at {:?} is off the 10x10 board", g.ball);
+            // The ball's plane lights that one cell and no other.
             assert_eq!(out[100..200].iter().filter(|&&x| x == 1).count(), 1);
+            assert_eq!(out[100 + r as usize * 10 + c as usize], 1, "step {i}: the lit cell is not the ball's");
             if o.done {
                 g.reset();
             }
