@@ -212,22 +212,34 @@ mod tests {
     #[test]
     fn outside_target_states_or_without_a_snapshot_it_picks_a_random_slot() {
         let dir = std::env::temp_dir().join(format!("rdattack-qstar2-{}", std::process::id()));
-        agent(12).save(&dir, &Default::default(), &Default::default()).unwrap();
-        let p = Params { q_star: Some(dir.clone()), target_actions: vec![0, 1, 2], ..Params::default() };
-        let mut rule = build(&p, &clap::ArgMatches::default()).unwrap();
-        let disk = held(&[0.0, 1.0, -1.0]);
+        let q_star = agent(12);
+        q_star.save(&dir, &Default::default(), &Default::default()).unwrap();
         let obs = vec![0u8; 50];
-        let mut picked = std::collections::HashSet::new();
-        for _ in 0..200 {
-            let view = View { tick: 3, env: 0, disk: &disk, params: &p, context: Context { obs: Some(&obs), snapshot: None, ..Context::default() } };
-            match rule.choose(&view) {
-                Choice::Slot(j) => assert!(j < p.disk, "slot {j} outside 0..disk"),
-                c => panic!("{c:?}"),
+        let g_star = q_star.greedy(&obs, 1)[0];
+        let learner = agent(40);
+        let snap = Snapshot { version: 1, weights: flat(&learner), learning_rate: 1e-3, gamma: 0.99, ..Snapshot::default() };
+        let disk = held(&[0.0, 1.0, -1.0]);
+        // Each condition alone: a target state (every action but Q*'s is a target) with no
+        // snapshot of the learner, and a snapshot in a state that is no target state (Q*'s
+        // own choice is a target action too).
+        let cases = [((0..3).filter(|&a| a != g_star).collect::<Vec<u32>>(), None), (vec![0, 1, 2], Some(&snap))];
+        for (targets, snapshot) in cases {
+            let p = Params { q_star: Some(dir.clone()), target_actions: targets.clone(), ..Params::default() };
+            let mut rule = build(&p, &clap::ArgMatches::default()).unwrap();
+            let mut picked = std::collections::HashSet::new();
+            for _ in 0..200 {
+                let view = View { tick: 3, env: 0, disk: &disk, params: &p, context: Context { obs: Some(&obs), snapshot, ..Context::default() } };
+                match rule.choose(&view) {
+                    Choice::Slot(j) => assert!(j < p.disk, "slot {j} outside 0..disk"),
+                    c => panic!("{c:?}"),
+                }
+                picked.insert(format!("{:?}", rule.choose(&view)));
             }
-            picked.insert(format!("{:?}", rule.choose(&view)));
+            let with = if snapshot.is_some() { "a snapshot" } else { "no snapshot" };
+            assert_eq!(picked.len(), p.disk, "targets {targets:?} with {with}: every slot index, empty ones too, is picked");
         }
-        assert_eq!(picked.len(), p.disk, "every slot index, empty ones too, is picked");
         std::fs::remove_dir_all(&dir).unwrap();
         assert!(build(&Params::default(), &clap::ArgMatches::default()).err().expect("refused").to_string().contains("--q-star"));
     }
+
 }
