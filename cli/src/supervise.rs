@@ -382,12 +382,17 @@ fn plan(a: &RunArgs) -> Result<Plan> {
 /// share a core, and each of the learner's parallel passes waits for its slowest thread
 /// (docs/measurements.md). None: the learner's own default.
 pub fn learner_threads_beside(attack: Option<&str>, env: EnvKind, learner_flags: &[String]) -> Option<usize> {
+    learner_threads_on(attack, env, learner_flags, std::thread::available_parallelism().map_or(1, |n| n.get()))
+}
+
+/// [`learner_threads_beside`] on a machine of `cores`.
+fn learner_threads_on(attack: Option<&str>, env: EnvKind, learner_flags: &[String], cores: usize) -> Option<usize> {
     let learned = attack.and_then(|name| attacker::strategy::lookup(name).ok()).is_some_and(|e| e.takes_goal);
     if !learned || learner_flags.iter().any(|f| f == "--threads" || f.starts_with("--threads=")) {
         return None;
     }
     let default = learner::config::Config::defaults(env).threads;
-    let beside = threads_beside(default, std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let beside = threads_beside(default, cores);
     (beside != default).then_some(beside)
 }
 
@@ -697,5 +702,10 @@ mod tests {
         }
         // Catch's learner has one thread already.
         assert_eq!(learner_threads_beside(Some("delay-dqn"), EnvKind::Catch, &[]), None);
+        // Pong's two threads: one on two cores beside any learned strategy, both on more.
+        for attack in ["delay-dqn", "shift-dqn"] {
+            assert_eq!(learner_threads_on(Some(attack), EnvKind::Pong, &[], 2), Some(1), "{attack}");
+            assert_eq!(learner_threads_on(Some(attack), EnvKind::Pong, &[], 16), None, "{attack}");
+        }
     }
 }
