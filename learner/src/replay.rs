@@ -281,5 +281,17 @@ mod tests {
         let m = Replay::new(1000, 2, 84 * 84, 4);
         assert_eq!(m.bytes_per_transition(), 84 * 84 + 6);
         assert_eq!(m.capacity(), 1000);
+        // The figure the summary reports is what the rings' buffers hold.
+        let held: usize = m
+            .rings
+            .iter()
+            .map(|r| {
+                std::mem::size_of_val(r.frames.as_slice())
+                    + std::mem::size_of_val(r.actions.as_slice())
+                    + std::mem::size_of_val(r.rewards.as_slice())
+                    + std::mem::size_of_val(r.flags.as_slice())
+            })
+            .sum();
+        assert_eq!(held, m.capacity() * m.bytes_per_transition());
     }
 }
