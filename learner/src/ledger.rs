@@ -374,8 +374,16 @@ mod tests {
         assert!(c.reconciles());
         // An older build kept raw and the outcomes only.
         let old = LedgerCounts { raw: 10, in_place: 6, discarded: 1, ..LedgerCounts::default() };
-        let c = Ledger::resume(1, old).closed(0);
+        let mut r = Ledger::resume(1, old);
+        let c = r.closed(0);
         assert_eq!((c.never_delivered, c.format), (3, FORMAT));
+        // Its new part adds to those counts: one reward delivered, one never.
+        r.delivered(0, 0, 0);
+        r.paired(0);
+        publish(&mut r, 1, 0);
+        publish(&mut r, 1, 1);
+        let c = r.closed(0);
+        assert_eq!((c.raw, c.in_place, c.never_delivered), (12, 7, 4));
         assert!(c.reconciles());
     }
 }
