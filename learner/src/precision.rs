@@ -71,16 +71,15 @@ impl Precision {
 /// `avx512_bf16` (false where it cannot be read).
 pub fn cpu_has_bf16() -> bool {
     static HAS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *HAS.get_or_init(|| {
-        std::fs::read_to_string("/proc/cpuinfo")
-            .map(|s| {
-                s.lines().filter(|l| l.starts_with("flags")).any(|l| {
-                    l.split_whitespace()
-                        .any(|f| f == "amx_bf16" || f == "avx512_bf16")
-                })
-            })
-            .unwrap_or(false)
-    })
+    *HAS.get_or_init(|| std::fs::read_to_string("/proc/cpuinfo").is_ok_and(|s| lists_bf16(&s)))
+}
+
+/// Whether a `/proc/cpuinfo` text's `flags` lines name `amx_bf16` or `avx512_bf16`.
+fn lists_bf16(cpuinfo: &str) -> bool {
+    cpuinfo
+        .lines()
+        .filter(|l| l.starts_with("flags"))
+        .any(|l| l.split_whitespace().any(|f| f == "amx_bf16" || f == "avx512_bf16"))
 }
 
 /// The bf16 training input `[B, C, H, W]` of `bytes`, `B` observations of shape `[C, H,
@@ -176,6 +175,17 @@ mod tests {
         // The table is per divisor.
         let ones = bf16_channels_last(&[255, 10], [1, 2, 1, 1], 1).to_kind(Kind::Float);
         assert_eq!(Vec::<f32>::try_from(&ones.flatten(0, -1)).unwrap(), [255.0, 10.0]);
+    }
+
+    #[test]
+    fn bf16_is_read_from_the_flags_lines_alone() {
+        let info = |flags: &str| format!("processor\t: 0\nmodel name\t: A CPU with bf16 in its name\nflags\t\t: {flags}\nbugs\t\t: avx512_bf16\n");
+        assert!(lists_bf16(&info("fpu sse2 avx2 avx512f avx512_bf16 avx512_vnni")));
+        assert!(lists_bf16(&info("fpu avx2 amx_bf16 amx_tile")));
+        // Other flags that merely contain the letters, and the name and bugs lines, do not count.
+        assert!(!lists_bf16(&info("fpu sse2 avx2 avx512f avx512_fp16 avx_vnni")));
+        assert!(!lists_bf16(&info("fpu avx512_bf16x")));
+        assert!(!lists_bf16(""));
     }
 
     #[test]
