@@ -588,6 +588,14 @@ impl Agent {
         write_flat(&self.nets.params, out)
     }
 
+    /// The online network's weights, flat in sorted-name order (what
+    /// [`Agent::snapshot_into`] writes).
+    pub fn online_weights(&self) -> Vec<f32> {
+        let mut v = vec![0f32; self.n_params()];
+        self.snapshot_into(&mut v);
+        v
+    }
+
     /// The target network's weights, flat in sorted-name order.
     pub fn target_weights(&self) -> Vec<f32> {
         sorted_vars(&self.nets.target_vs).1.iter().flat_map(|p| Vec::<f32>::try_from(host_f32(p).view([-1])).unwrap_or_default()).collect()
@@ -783,9 +791,7 @@ mod tests {
     }
 
     fn weights(a: &Agent) -> Vec<f32> {
-        let mut v = vec![0f32; a.n_params()];
-        a.snapshot_into(&mut v);
-        v
+        a.online_weights()
     }
 
     #[test]

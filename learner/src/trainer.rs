@@ -604,12 +604,7 @@ mod tests {
     fn honest_deliveries_are_counted_in_place_and_land_in_replay_with_their_values() {
         let mut t = trainer(Mitigation::None, 1, |_| {});
         t.start(&frame(0));
-        let weights = |t: &Trainer| {
-            let mut v = vec![0f32; t.agent.n_params()];
-            t.agent.snapshot_into(&mut v);
-            v
-        };
-        let before = weights(&t);
+        let before = t.agent.online_weights();
         for tick in 0..6u64 {
             assert_eq!(t.tick(), tick);
             assert_eq!(t.actions().len(), 1);
@@ -624,7 +619,7 @@ mod tests {
         // Learning starts at step 4: updates 5 and 6 were made, each logged, and the
         // network changed.
         assert_eq!(t.agent.counters.updates, 2);
-        assert_ne!(weights(&t), before, "two updates left the network as it was");
+        assert_ne!(t.agent.online_weights(), before, "two updates left the network as it was");
         assert_eq!(t.agent.replay.ready(), 6);
         // Every stored transition carries its own tick's reward: the state's lit cell is
         // the tick, and so is the reward delivered for it.

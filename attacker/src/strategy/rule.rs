@@ -148,9 +148,7 @@ mod tests {
     }
 
     fn flat(a: &Agent) -> Vec<f32> {
-        let mut v = vec![0.0; a.n_params()];
-        a.snapshot_into(&mut v);
-        v
+        a.online_weights()
     }
 
     fn held(values: &[f32]) -> Vec<Held> {
