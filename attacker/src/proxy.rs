@@ -273,8 +273,7 @@ mod tests {
         };
         let mut a = Agent::new(cfg.clone(), shape, 1);
         fill(&mut a);
-        let mut snapshot = vec![0.0; a.n_params()];
-        a.snapshot_into(&mut snapshot);
+        let snapshot = a.online_weights();
         let batch = a.replay.sample(cfg.batch_size, &mut a.rng.clone()).unwrap();
         let model = LearnerModel::new(cfg.arch, cfg.hidden, shape, a.device());
         let tb = shape.tensor_batch(&batch);
@@ -293,8 +292,7 @@ mod tests {
         };
         let tilde = after(&mut fresh);
         a.train_step().unwrap();
-        let mut learner_after = vec![0.0; a.n_params()];
-        a.snapshot_into(&mut learner_after);
+        let learner_after = a.online_weights();
         assert_eq!(tilde, learner_after, "Q~ must be exactly the learner's next network");
         assert_ne!(tilde, snapshot);
         // Fresh: every update from the same snapshot and batch is the same. Persistent: the
@@ -319,14 +317,12 @@ mod tests {
         };
         let mut parted = 0;
         for _ in 0..4 {
-            let mut online = vec![0.0; b.n_params()];
-            b.snapshot_into(&mut online);
+            let online = b.online_weights();
             let tb = shape.tensor_batch(&b.replay.sample(cfg.batch_size, &mut b.rng.clone()).unwrap());
             own.update(&online, &target, &tb, cfg.learning_rate, cfg.gamma).unwrap();
             stand_in.update(&online, &online, &tb, cfg.learning_rate, cfg.gamma).unwrap();
             b.train_step().unwrap();
-            let mut next = vec![0.0; b.n_params()];
-            b.snapshot_into(&mut next);
+            let next = b.online_weights();
             assert_eq!(flat(&own), next, "Q~ with the learner's target is its next network");
             parted += (flat(&stand_in) != next) as u32;
         }
@@ -341,8 +337,7 @@ mod tests {
         let shape = ObsShape { frame: [1, 10, 5], stack: 1, num_actions: 3, divisor: 1 };
         let cfg = Config { seed: 9, device: learner::device::DeviceChoice::Cpu, ..Config::defaults(EnvKind::Catch) };
         let a = Agent::new(cfg.clone(), shape, 1);
-        let mut weights = vec![0.0; a.n_params()];
-        a.snapshot_into(&mut weights);
+        let weights = a.online_weights();
         let snapshot = Snapshot {
             version: 1,
             weights,

@@ -1211,8 +1211,7 @@ mod tests {
     fn drive_with(name: &str, goal: Goal, states: ProxyStates, ticks: u64, updates: Updates) -> (serde_json::Value, Vec<u64>) {
         let p = if goal == Goal::Targeted { with_q_star(name).0 } else { params() };
         let learner = Agent::new(Config { buffer_size: 100, ..Config::defaults(EnvKind::Catch) }, SHAPE, 1);
-        let mut w = vec![0.0; learner.n_params()];
-        learner.snapshot_into(&mut w);
+        let w = learner.online_weights();
         let d = Config::defaults(EnvKind::Catch);
         let snap = Snapshot { version: 1, weights: w, learning_rate: d.learning_rate, gamma: d.gamma, arch: Some(d.arch), hidden: d.hidden, precision: None, target: vec![] };
         let mut core = Core::new(strategy_with(name, &p, goal, states, updates == Updates::Inline), p.clone(), 1);
@@ -1299,8 +1298,7 @@ mod tests {
             SHAPE,
             1,
         );
-        let mut w = vec![0.0; learner.n_params()];
-        learner.snapshot_into(&mut w);
+        let w = learner.online_weights();
         Snapshot {
             version: 1,
             weights: w,
@@ -1629,8 +1627,7 @@ mod tests {
         let p = params();
         let cfg = Config { buffer_size: 100, hidden: 32, ..Config::defaults(EnvKind::Catch) };
         let learner = Agent::new(cfg.clone(), SHAPE, 1);
-        let mut w = vec![0.0; learner.n_params()];
-        learner.snapshot_into(&mut w);
+        let w = learner.online_weights();
         let snap = Snapshot {
             version: 1,
             weights: w,
