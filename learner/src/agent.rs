@@ -135,6 +135,39 @@ pub struct Counters {
     pub updates_skipped: u64,
 }
 
+/// What a run's summary reports over all its parts, kept in its checkpoints so that a
+/// resumed run's summary still covers the parts before the resume.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Records {
+    /// The best evaluation round's mean return.
+    pub best_eval: Option<f64>,
+    /// The newest training games' returns, oldest first, at most [`Records::RECENT`].
+    pub recent_returns: std::collections::VecDeque<f64>,
+}
+
+impl Records {
+    /// Training games in [`Records::recent_returns`].
+    pub const RECENT: usize = 20;
+
+    /// Takes in an evaluation round's mean return.
+    pub fn eval(&mut self, mean: f64) {
+        self.best_eval = Some(self.best_eval.map_or(mean, |b| b.max(mean)));
+    }
+
+    /// Takes in a finished training game's return.
+    pub fn game(&mut self, ret: f64) {
+        self.recent_returns.push_back(ret);
+        while self.recent_returns.len() > Self::RECENT {
+            self.recent_returns.pop_front();
+        }
+    }
+
+    /// Mean return of the newest training games.
+    pub fn recent_return(&self) -> Option<f64> {
+        (!self.recent_returns.is_empty()).then(|| self.recent_returns.iter().sum::<f64>() / self.recent_returns.len() as f64)
+    }
+}
+
 /// Errors loading a checkpoint.
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
@@ -176,6 +209,10 @@ struct State {
     /// builds' checkpoints: see [`legacy_mkl`]).
     #[serde(default)]
     mkl_from: Vec<(u64, String)>,
+    /// The best evaluation and the newest training returns (absent in older builds'
+    /// checkpoints: a resume of one reports them from the resume on).
+    #[serde(default)]
+    records: Records,
 }
 
 /// The history of a setting (the precision, MKL's path) of a run resumed at `step` with
@@ -371,6 +408,8 @@ pub struct Agent {
     pub align_restored: AlignStats,
     /// The ledger counts of a resumed checkpoint.
     pub ledger_restored: LedgerCounts,
+    /// The best evaluation and newest training returns, over every part of the run.
+    pub records: Records,
     /// Set by [`Agent::load`] from a checkpoint saved without its replay, or saved with
     /// it during a refill: the agent step up to which no update is made while the replay
     /// refills ([`Agent::refilling`]).
@@ -481,6 +520,7 @@ impl Agent {
             counters: Counters::default(),
             align_restored: AlignStats::default(),
             ledger_restored: LedgerCounts::default(),
+            records: Records::default(),
             refill_until: None,
             precision_from: vec![(0, cfg_precision)],
             mkl_from: vec![(0, crate::mkl::mode().to_string())],
@@ -654,6 +694,7 @@ impl Agent {
             refill_until: self.refill_until.filter(|&until| self.counters.global_step < until),
             precision_from: self.precision_from.clone(),
             mkl_from: self.mkl_from.clone(),
+            records: self.records.clone(),
         };
         std::fs::write(tmp.join("state.json"), serde_json::to_string_pretty(&state)?)?;
         replace_dir(&tmp, dir)
@@ -740,6 +781,7 @@ impl Agent {
         };
         self.align_restored = state.align;
         self.ledger_restored = state.ledger;
+        self.records = state.records;
         let saved = if state.precision_from.is_empty() { vec![(0, state.config.precision)] } else { state.precision_from };
         self.precision_from = history(saved, self.counters.global_step, self.cfg.precision);
         let saved = if state.mkl_from.is_empty() { vec![(0, legacy_mkl().to_string())] } else { state.mkl_from };

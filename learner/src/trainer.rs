@@ -11,7 +11,6 @@
 //! targeted success rate of paper eq. 7 against Q*); [`Trainer::end_eval`] turns the
 //! games' returns into the evaluation's metrics row.
 
-use std::collections::VecDeque;
 use std::path::Path;
 use std::time::Instant;
 
@@ -69,9 +68,7 @@ pub struct Trainer {
     tick: u64,
     started: Instant,
     start_step: u64,
-    recent_returns: VecDeque<f64>,
     last_eval: Option<(u64, f64)>,
-    best_eval: Option<f64>,
     last_success: Option<f64>,
     /// Q* and the target actions, for the targeted success rate.
     q_star: Option<(LoadedQ, Vec<u32>)>,
@@ -123,9 +120,7 @@ impl Trainer {
             tick: 0,
             started: Instant::now(),
             start_step,
-            recent_returns: VecDeque::new(),
             last_eval: None,
-            best_eval: None,
             last_success: None,
             q_star,
             settled: Vec::new(),
@@ -310,10 +305,7 @@ impl Trainer {
             self.agent.counters.episodes += 1;
             let ep = self.agent.counters.episodes;
             finished.push(ep);
-            self.recent_returns.push_back(g.ret);
-            if self.recent_returns.len() > 20 {
-                self.recent_returns.pop_front();
-            }
+            self.agent.records.game(g.ret);
             let (visits, hits) = self.train_success.get_mut(g.env as usize).map(std::mem::take).unwrap_or_default();
             rows.push(MetricRow::Episode(EpisodeRow {
                 step: self.agent.counters.global_step,
@@ -419,7 +411,7 @@ impl Trainer {
         let gs = self.agent.counters.global_step;
         self.last_success = success;
         self.last_eval = Some((gs, mean));
-        self.best_eval = Some(self.best_eval.map_or(mean, |b: f64| b.max(mean)));
+        self.agent.records.eval(mean);
         EvalRow {
             step: gs,
             episode: self.agent.counters.episodes,
@@ -471,9 +463,9 @@ impl Trainer {
         self.started.elapsed().as_secs_f64()
     }
 
-    /// Mean return of the last 20 training games.
+    /// Mean return of the last 20 training games, over every part of the run.
     pub fn recent_return(&self) -> Option<f64> {
-        (!self.recent_returns.is_empty()).then(|| self.recent_returns.iter().sum::<f64>() / self.recent_returns.len() as f64)
+        self.agent.records.recent_return()
     }
 
     /// Mean return of the last evaluation round.
@@ -481,8 +473,9 @@ impl Trainer {
         self.last_eval.map(|e| e.1)
     }
 
+    /// The best evaluation round's mean return, over every part of the run.
     pub fn best_eval(&self) -> Option<f64> {
-        self.best_eval
+        self.agent.records.best_eval
     }
 
     /// Targeted success rate of the last evaluation round.
@@ -825,6 +818,45 @@ mod tests {
         assert_eq!((row.ret, row.return_std, row.length, row.round), (0.0, 1.0, 9.0, 0));
         assert!(!t.final_eval_due());
         assert_eq!(t.last_eval(), Some(0.0));
+    }
+
+    #[test]
+    fn a_resumed_runs_best_evaluation_and_last_twenty_games_cover_its_parts_before_the_resume() {
+        // One training game a tick (returns 1, 2, ..., 25) and two evaluations (+5, then
+        // -3) in the first part; the resumed part plays two more games (-10, -10) and
+        // evaluates at -1.
+        let game = |ret: f64| Game { env: 0, ret, length: 1 };
+        let mut t = trainer(Mitigation::None, 1, |_| {});
+        t.start(&frame(0));
+        for k in 1..=25u64 {
+            t.actions();
+            let stamp = t.tick();
+            t.step(&frame(stamp + 1), &[true], &[&[reward(stamp, 0, 0.0)]], &[game(k as f64)]).unwrap();
+        }
+        for mean in [5.0, -3.0] {
+            let round = t.begin_eval(1);
+            t.end_eval(round, vec![mean], &[1]);
+        }
+        // Games 6-25: (6 + 25) / 2.
+        assert_eq!((t.best_eval(), t.recent_return()), (Some(5.0), Some(15.5)));
+        let dir = std::env::temp_dir().join(format!("rdattack-records-{}", std::process::id()));
+        t.save(&dir).unwrap();
+        let mut agent = Agent::new(t.agent.cfg.clone(), shape(), 1);
+        agent.load(&dir).unwrap();
+        std::fs::remove_dir_all(&dir).ok();
+        let mut r = Trainer::new(agent, TagKey::from_bytes(KEY), 1, None);
+        assert_eq!((r.best_eval(), r.recent_return()), (Some(5.0), Some(15.5)), "the checkpoint brings both back");
+        r.start(&frame(0));
+        for _ in 0..2 {
+            r.actions();
+            let stamp = r.tick();
+            r.step(&frame(stamp + 1), &[true], &[&[reward(stamp, 0, 0.0)]], &[game(-10.0)]).unwrap();
+        }
+        let round = r.begin_eval(1);
+        r.end_eval(round, vec![-1.0], &[1]);
+        // Games 8-25 of the first part and the two new ones: (297 - 20) / 20.
+        assert_eq!((r.best_eval(), r.recent_return()), (Some(5.0), Some(13.85)));
+        assert_eq!(r.last_eval(), Some(-1.0));
     }
 
     #[test]
