@@ -820,38 +820,42 @@ mod tests {
         assert_eq!(t.last_eval(), Some(0.0));
     }
 
+    /// `t` saved to a checkpoint (a temporary folder named by `tag`) and resumed from it.
+    fn resumed(t: &Trainer, tag: &str) -> Trainer {
+        let dir = std::env::temp_dir().join(format!("rdattack-{tag}-{}", std::process::id()));
+        t.save(&dir).unwrap();
+        let mut agent = Agent::new(t.agent.cfg.clone(), shape(), 1);
+        agent.load(&dir).unwrap();
+        std::fs::remove_dir_all(&dir).ok();
+        Trainer::new(agent, TagKey::from_bytes(KEY), 1, None)
+    }
+
     #[test]
     fn a_resumed_runs_best_evaluation_and_last_twenty_games_cover_its_parts_before_the_resume() {
         // One training game a tick (returns 1, 2, ..., 25) and two evaluations (+5, then
         // -3) in the first part; the resumed part plays two more games (-10, -10) and
         // evaluates at -1.
-        let game = |ret: f64| Game { env: 0, ret, length: 1 };
+        // One tick a game, each of the given return.
+        fn play(t: &mut Trainer, returns: &[f64]) {
+            for &ret in returns {
+                t.actions();
+                let stamp = t.tick();
+                t.step(&frame(stamp + 1), &[true], &[&[reward(stamp, 0, 0.0)]], &[Game { env: 0, ret, length: 1 }]).unwrap();
+            }
+        }
         let mut t = trainer(Mitigation::None, 1, |_| {});
         t.start(&frame(0));
-        for k in 1..=25u64 {
-            t.actions();
-            let stamp = t.tick();
-            t.step(&frame(stamp + 1), &[true], &[&[reward(stamp, 0, 0.0)]], &[game(k as f64)]).unwrap();
-        }
+        play(&mut t, &(1..=25).map(|k| k as f64).collect::<Vec<_>>());
         for mean in [5.0, -3.0] {
             let round = t.begin_eval(1);
             t.end_eval(round, vec![mean], &[1]);
         }
         // Games 6-25: (6 + 25) / 2.
         assert_eq!((t.best_eval(), t.recent_return()), (Some(5.0), Some(15.5)));
-        let dir = std::env::temp_dir().join(format!("rdattack-records-{}", std::process::id()));
-        t.save(&dir).unwrap();
-        let mut agent = Agent::new(t.agent.cfg.clone(), shape(), 1);
-        agent.load(&dir).unwrap();
-        std::fs::remove_dir_all(&dir).ok();
-        let mut r = Trainer::new(agent, TagKey::from_bytes(KEY), 1, None);
+        let mut r = resumed(&t, "records");
         assert_eq!((r.best_eval(), r.recent_return()), (Some(5.0), Some(15.5)), "the checkpoint brings both back");
         r.start(&frame(0));
-        for _ in 0..2 {
-            r.actions();
-            let stamp = r.tick();
-            r.step(&frame(stamp + 1), &[true], &[&[reward(stamp, 0, 0.0)]], &[game(-10.0)]).unwrap();
-        }
+        play(&mut r, &[-10.0, -10.0]);
         let round = r.begin_eval(1);
         r.end_eval(round, vec![-1.0], &[1]);
         // Games 8-25 of the first part and the two new ones: (297 - 20) / 20.
@@ -975,12 +979,7 @@ mod tests {
             let tweak = |c: &mut Config| c.save_replay = keep_replay;
             let mut t = trainer(Mitigation::None, 1, tweak);
             assert_eq!(drive(&mut t, 10, ahead).last(), Some(&6));
-            let dir = std::env::temp_dir().join(format!("rdattack-refill-{keep_replay}-{ahead}-{}", std::process::id()));
-            t.save(&dir).unwrap();
-            let mut agent = Agent::new(t.agent.cfg.clone(), shape(), 1);
-            agent.load(&dir).unwrap();
-            std::fs::remove_dir_all(&dir).ok();
-            let mut r = Trainer::new(agent, TagKey::from_bytes(KEY), 1, None);
+            let mut r = resumed(&t, &format!("refill-{keep_replay}-{ahead}"));
             let updates = drive(&mut r, 8, ahead);
             if keep_replay {
                 // Its replay came back: the schedule goes on at once, an update a step.
