@@ -151,6 +151,12 @@ impl Core {
         self.strategy.report()
     }
 
+    /// Tells the strategy the learner's step at this part's tick 0
+    /// ([`Strategy::learner_starts_at`]), with this executor's env count.
+    pub fn learner_starts_at(&mut self, step: u64) {
+        self.strategy.learner_starts_at(step, self.disks.len());
+    }
+
     /// Whether the strategy has state a resumed run must take back.
     pub fn keeps_state(&self) -> bool {
         self.strategy.keeps_state()

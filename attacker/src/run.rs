@@ -475,6 +475,11 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
         },
         _ => None,
     };
+    // Once its state is back: where the learner's steps stand, for a strategy that lines
+    // its work up with the learner's updates.
+    if let Some(step) = part_start {
+        core.learner_starts_at(step);
+    }
     // After the tick `t` it had delivered last: saves the strategy's state.
     let save_state = |core: &Core, t: u64| -> Result<()> {
         match &state_dir {

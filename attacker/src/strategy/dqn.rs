@@ -403,6 +403,9 @@ struct DqnAttacker {
     envs: Vec<EnvTrack>,
     learner_net: SnapshotNet,
     decisions: u64,
+    /// The learner's step at this part's tick 0 and the training envs, once told
+    /// ([`Strategy::learner_starts_at`]); see [`DqnAttacker::update_due`].
+    learner_clock: Option<(u64, u64)>,
     updates: u64,
     /// Updates due at decisions already taken and not yet made: made once the tick's
     /// deliveries are out ([`Strategy::idle`]), or first thing at the next call.
@@ -499,6 +502,7 @@ impl DqnAttacker {
             rng: ChaCha8Rng::seed_from_u64(p.seed ^ 0xD0_A77A),
             envs: Vec::new(),
             decisions: 0,
+            learner_clock: None,
             updates: 0,
             owed_updates: 0,
             #[cfg(test)]
@@ -559,6 +563,7 @@ impl DqnAttacker {
         self.envs = old.envs;
         self.replay = old.replay;
         self.decisions = old.decisions;
+        self.learner_clock = old.learner_clock;
         self.owed_updates = old.owed_updates;
         #[cfg(test)]
         {
@@ -882,7 +887,7 @@ impl DqnAttacker {
             first,
         });
         self.settle(v.env);
-        if self.decisions % self.p.train_frequency == 0 {
+        if self.update_due(v) {
             // Made once the deliveries are out (`idle`): the learner need not wait for it.
             self.owed_updates += 1;
             #[cfg(test)]
@@ -892,6 +897,24 @@ impl DqnAttacker {
         }
         self.busy_s += started.elapsed().as_secs_f64();
         self.choice(action)
+    }
+
+    /// Whether the decision just taken owes an update of its own DQN: one every
+    /// `train_frequency` decisions. A delay strategy told the learner's clock counts them on
+    /// the learner's steps instead (its step once it has this env's transition of the tick),
+    /// so that its updates fall on the ticks the learner's own do (the learner's learning
+    /// start being a multiple of the frequency, as every preset's is) and the two run side
+    /// by side on the two cores rather than one after the other. Its own count can be off
+    /// the learner's steps: a resume that finds its state a tick ahead of the learner's
+    /// checkpoint (a stop mid-tick) goes on from its own count. In a fresh run from tick 0
+    /// the two counts are the same. A shift strategy decides once a window, so it keeps its
+    /// own count.
+    fn update_due(&self, v: &View) -> bool {
+        let f = self.p.train_frequency;
+        match (self.family, self.learner_clock) {
+            (Family::Delay, Some((base, envs))) => (base + v.tick * envs + v.env as u64 + 1) % f == 0,
+            _ => self.decisions % f == 0,
+        }
     }
 
     /// Mean proxy reward and count by (learner action in `a^T` or not, reward published
@@ -985,6 +1008,10 @@ impl Strategy for DqnAttacker {
 
     fn idle(&mut self) {
         self.make_owed_updates();
+    }
+
+    fn learner_starts_at(&mut self, step: u64, envs: usize) {
+        self.learner_clock = Some((step, envs as u64));
     }
 
     /// Follows the learner's pairing (as `--learner-pairing` models it): which transition
@@ -1479,6 +1506,39 @@ mod tests {
             four * 4 <= one + 4 && four * 4 + 4 >= one,
             "every 4th decision: {four} against {one}"
         );
+    }
+
+    #[test]
+    fn told_the_learners_clock_its_updates_fall_on_the_ticks_the_learner_trains_on() {
+        // As after a resume that found the attacker's state a tick ahead of the learner's
+        // checkpoint at step 12: its own count is one ahead of the learner's steps.
+        let p = params();
+        let learner = Config { learning_starts: 0, train_frequency: 4, ..Config::defaults(EnvKind::Catch) };
+        let due_ticks = |told: bool| {
+            let d = DqnParams { train_frequency: 4, ..DqnParams::default() };
+            let mut a = DqnAttacker::new(&p, Goal::Untargeted, d, Family::Delay).unwrap();
+            a.decisions = 13;
+            if told {
+                a.learner_starts_at(12, 1);
+            }
+            let obs = [0u8; 50];
+            let mut ticks = Vec::new();
+            for t in 0..12 {
+                let ctx = Context { obs: Some(&obs), snapshot: None, action: Some(0), episode_start: t == 0 };
+                let v = View { tick: t, env: 0, disk: &[], params: &p, context: ctx };
+                a.observe(&v);
+                a.choose(&v);
+                if a.owed_updates > 0 {
+                    ticks.push(t);
+                }
+                a.idle();
+            }
+            ticks
+        };
+        let learners: Vec<u64> = (0..12).filter(|t| learner.updates_due(12 + t + 1) > learner.updates_due(12 + t)).collect();
+        assert_eq!(learners, [3, 7, 11]);
+        assert_eq!(due_ticks(true), learners, "told, it owes its updates on the learner's update ticks");
+        assert_eq!(due_ticks(false), [2, 6, 10], "untold, its own count decides: a tick before the learner's");
     }
 
     #[test]

@@ -222,6 +222,12 @@ pub trait Strategy: Send {
     /// does must not depend on whether it ran here or is left to the next call of
     /// [`Strategy::observe`] or [`Strategy::choose`], which must do whatever it left.
     fn idle(&mut self) {}
+    /// Told once, before the first tick, where the learner's steps stand: `step` is its step
+    /// at this part's tick 0 (the checkpoint a resumed run goes on from, 0 for a fresh run),
+    /// with `envs` training envs, so that a strategy whose work follows the learner's
+    /// schedule can line up with it. Not called where that step is unknown (an attacker
+    /// attached without `--resume` into a run that has a checkpoint).
+    fn learner_starts_at(&mut self, _step: u64, _envs: usize) {}
     /// The strategy's own figures for the attacker's report.
     fn report(&self) -> Option<serde_json::Value> {
         None
