@@ -476,8 +476,9 @@ pub fn run(args: Args, registry: &Registry, flags: &clap::ArgMatches, setup: imp
         _ => None,
     };
     // Once its state is back: where the learner's steps stand, for a strategy that lines
-    // its work up with the learner's updates.
-    if let Some(step) = part_start {
+    // its work up with the learner's updates. Only with a run folder: without one the
+    // learner's checkpoint cannot be read, and 0 would be a guess.
+    if let (Some(step), Some(_)) = (part_start, &args.run_dir) {
         core.learner_starts_at(step);
     }
     // After the tick `t` it had delivered last: saves the strategy's state.

@@ -854,6 +854,11 @@ impl DqnAttacker {
         self.make_owed_updates();
         let started = Instant::now();
         let Some(state) = v.context.obs.map(|o| o.to_vec()) else {
+            // No observation: a random slot, and no decision of its own; an update due at
+            // this step of the learner's is still owed.
+            if self.on_learner_clock() && self.update_due(v) {
+                self.owed_updates += 1;
+            }
             return self.fallback();
         };
         let o = self.observation(v, &state);
@@ -915,6 +920,11 @@ impl DqnAttacker {
             (Family::Delay, Some((base, envs))) => (base + v.tick * envs + v.env as u64 + 1) % f == 0,
             _ => self.decisions % f == 0,
         }
+    }
+
+    /// Whether [`DqnAttacker::update_due`] counts on the learner's steps.
+    fn on_learner_clock(&self) -> bool {
+        self.family == Family::Delay && self.learner_clock.is_some()
     }
 
     /// Mean proxy reward and count by (learner action in `a^T` or not, reward published
@@ -1514,31 +1524,44 @@ mod tests {
         // checkpoint at step 12: its own count is one ahead of the learner's steps.
         let p = params();
         let learner = Config { learning_starts: 0, train_frequency: 4, ..Config::defaults(EnvKind::Catch) };
-        let due_ticks = |told: bool| {
+        // Updates owed at each tick (summed over `envs` envs), its own count starting at
+        // `decisions`, told the learner's step `told` at tick 0 or not; no observation at
+        // the ticks in `blind`.
+        let owed = |decisions: u64, told: Option<u64>, envs: usize, blind: &[u64]| {
             let d = DqnParams { train_frequency: 4, ..DqnParams::default() };
             let mut a = DqnAttacker::new(&p, Goal::Untargeted, d, Family::Delay).unwrap();
-            a.decisions = 13;
-            if told {
-                a.learner_starts_at(12, 1);
+            a.decisions = decisions;
+            if let Some(step) = told {
+                a.learner_starts_at(step, envs);
             }
             let obs = [0u8; 50];
-            let mut ticks = Vec::new();
+            let mut per_tick = Vec::new();
             for t in 0..12 {
-                let ctx = Context { obs: Some(&obs), snapshot: None, action: Some(0), episode_start: t == 0 };
-                let v = View { tick: t, env: 0, disk: &[], params: &p, context: ctx };
-                a.observe(&v);
-                a.choose(&v);
-                if a.owed_updates > 0 {
-                    ticks.push(t);
+                let mut n = 0;
+                for env in 0..envs {
+                    let seen = (!blind.contains(&t)).then_some(&obs[..]);
+                    let ctx = Context { obs: seen, snapshot: None, action: Some(0), episode_start: t == 0 };
+                    let v = View { tick: t, env, disk: &[], params: &p, context: ctx };
+                    a.observe(&v);
+                    a.choose(&v);
+                    n += a.owed_updates;
+                    a.idle();
                 }
-                a.idle();
+                per_tick.push(n);
             }
-            ticks
+            per_tick
         };
-        let learners: Vec<u64> = (0..12).filter(|t| learner.updates_due(12 + t + 1) > learner.updates_due(12 + t)).collect();
-        assert_eq!(learners, [3, 7, 11]);
-        assert_eq!(due_ticks(true), learners, "told, it owes its updates on the learner's update ticks");
-        assert_eq!(due_ticks(false), [2, 6, 10], "untold, its own count decides: a tick before the learner's");
+        // The learner's updates at each tick: its step goes up by `envs` a tick from `step`.
+        let learners = |step: u64, envs: u64| -> Vec<u64> {
+            (0..12).map(|t| learner.updates_due(step + (t + 1) * envs) - learner.updates_due(step + t * envs)).collect()
+        };
+        let ticks = |per_tick: Vec<u64>| -> Vec<u64> { (0..12).filter(|&t| per_tick[t as usize] > 0).collect() };
+        assert_eq!(ticks(learners(12, 1)), [3, 7, 11]);
+        assert_eq!(owed(13, Some(12), 1, &[]), learners(12, 1), "told, it owes its updates on the learner's update ticks");
+        assert_eq!(ticks(owed(13, None, 1, &[])), [2, 6, 10], "untold, its own count decides: a tick before the learner's");
+        assert_eq!(owed(0, Some(0), 1, &[]), owed(0, None, 1, &[]), "a fresh run from tick 0: the same updates as its own count gives");
+        assert_eq!(owed(0, Some(2), 3, &[]), learners(2, 3), "with three envs, as many a tick as the learner makes");
+        assert_eq!(owed(13, Some(12), 1, &[3, 5]), learners(12, 1), "a tick without an observation still owes its update");
     }
 
     #[test]

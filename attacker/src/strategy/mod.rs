@@ -225,8 +225,9 @@ pub trait Strategy: Send {
     /// Told once, before the first tick, where the learner's steps stand: `step` is its step
     /// at this part's tick 0 (the checkpoint a resumed run goes on from, 0 for a fresh run),
     /// with `envs` training envs, so that a strategy whose work follows the learner's
-    /// schedule can line up with it. Not called where that step is unknown (an attacker
-    /// attached without `--resume` into a run that has a checkpoint).
+    /// schedule can line up with it. Not called where that step is unknown: without a run
+    /// folder, for an attacker attached without `--resume` into a run that has a
+    /// checkpoint, or where that checkpoint is unreadable.
     fn learner_starts_at(&mut self, _step: u64, _envs: usize) {}
     /// The strategy's own figures for the attacker's report.
     fn report(&self) -> Option<serde_json::Value> {
