@@ -405,7 +405,7 @@ struct DqnAttacker {
     decisions: u64,
     /// The learner's step at this part's tick 0 and the training envs, once told
     /// ([`Strategy::learner_starts_at`]); see [`DqnAttacker::update_due`].
-    learner_clock: Option<(u64, u64)>,
+    learner_clock: Option<(u64, usize)>,
     updates: u64,
     /// Updates due at decisions already taken and not yet made: made once the tick's
     /// deliveries are out ([`Strategy::idle`]), or first thing at the next call.
@@ -856,7 +856,7 @@ impl DqnAttacker {
         let Some(state) = v.context.obs.map(|o| o.to_vec()) else {
             // No observation: a random slot, and no decision of its own; an update due at
             // this step of the learner's is still owed.
-            if self.on_learner_clock() && self.update_due(v) {
+            if self.due_on_learner_clock(v) == Some(true) {
                 self.owed_updates += 1;
             }
             return self.fallback();
@@ -915,16 +915,16 @@ impl DqnAttacker {
     /// the two counts are the same. A shift strategy decides once a window, so it keeps its
     /// own count.
     fn update_due(&self, v: &View) -> bool {
-        let f = self.p.train_frequency;
-        match (self.family, self.learner_clock) {
-            (Family::Delay, Some((base, envs))) => (base + v.tick * envs + v.env as u64 + 1) % f == 0,
-            _ => self.decisions % f == 0,
-        }
+        self.due_on_learner_clock(v).unwrap_or(self.decisions % self.p.train_frequency == 0)
     }
 
-    /// Whether [`DqnAttacker::update_due`] counts on the learner's steps.
-    fn on_learner_clock(&self) -> bool {
-        self.family == Family::Delay && self.learner_clock.is_some()
+    /// [`DqnAttacker::update_due`] on the learner's steps, for a delay strategy told them;
+    /// `None` where it keeps its own count.
+    fn due_on_learner_clock(&self, v: &View) -> Option<bool> {
+        let (base, envs) = self.learner_clock.filter(|_| self.family == Family::Delay)?;
+        // Env `v.env`'s transition is the learner's step `v.env + 1` of the tick's `envs`.
+        let step = crate::saved::step_after(base, v.tick, envs) - (envs - 1 - v.env) as u64;
+        Some(step % self.p.train_frequency == 0)
     }
 
     /// Mean proxy reward and count by (learner action in `a^T` or not, reward published
@@ -1021,7 +1021,7 @@ impl Strategy for DqnAttacker {
     }
 
     fn learner_starts_at(&mut self, step: u64, envs: usize) {
-        self.learner_clock = Some((step, envs as u64));
+        self.learner_clock = Some((step, envs));
     }
 
     /// Follows the learner's pairing (as `--learner-pairing` models it): which transition
